@@ -1,0 +1,229 @@
+"""Synthesize a whole studio dataset: walk images, bar images and ground truth."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocaplab.body.skeleton import default_skeleton
+from mocaplab.dataset import Dataset, DatasetMeta, write_rig
+from mocaplab.progress import progress_bar
+
+from . import bar as barmod
+from .body import _noise, body_scales, build_body
+from .cameras import studio_rig
+from .config import StudioConfig, preset
+from .motion import walk_states
+from .render import Scene, pixel_normalized_map, render_view
+
+__all__ = ["cache_root", "cached_dataset", "synthesize"]
+
+
+def cache_root() -> Path:
+    """Where synthesized datasets are cached: ``$MOCAPLAB_CACHE`` or ``~/.cache/mocaplab``."""
+    env = os.environ.get("MOCAPLAB_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "mocaplab"
+
+
+def cached_dataset(name: str | StudioConfig = "small", *, seed: int = 0,
+                   root: str | Path | None = None, progress: bool = False) -> Dataset:
+    """The dataset of a preset (or config), synthesized once and then reused.
+
+    The folder name holds the config's digest, so a changed parameter makes a
+    new dataset; a folder is only ever complete (written under a temporary
+    name, then renamed).
+    """
+    cfg = preset(name, seed=seed) if isinstance(name, str) else name
+    folder = Path(root) if root is not None else cache_root() / "studio"
+    target = folder / f"{cfg.name}-{cfg.digest()}"
+    if not (target / "dataset.json").is_file():
+        synthesize(target, cfg, progress=progress)
+    return Dataset(target)
+
+
+def _rngs(seed: int):
+    ss = np.random.SeedSequence(seed)
+    names = ["body", "motion", "cameras", "render", "bar"]
+    return dict(zip(names, (np.random.default_rng(s) for s in ss.spawn(len(names))), strict=True))
+
+
+def _backdrop(cfg: StudioConfig, rig, rng):
+    """Wall behind the walking line and floor textures (used when background='textured')."""
+    h = np.deg2rad(cfg.motion.heading_deg)
+    walk = np.array([np.cos(h), np.sin(h), 0.0])
+    away = -np.array([np.sin(h), -np.cos(h), 0.0])  # from the cameras across the walk
+    c = np.array([*cfg.motion.centre, 0.0])
+    texel = 0.004
+    wall = np.clip(0.45 + 0.12 * _noise((512, 512), 3.0, rng) + 0.08 * _noise((512, 512), 12.0, rng),
+                   0.05, 0.95).astype(np.float64)
+    floor = np.clip(0.30 + 0.10 * _noise((512, 512), 2.5, rng), 0.05, 0.95).astype(np.float64)
+    return dict(wall_point=c + 2.5 * away, wall_normal=away, wall_u=walk,
+                wall_v=np.array([0.0, 0.0, 1.0]), wall_texture=wall, floor_texture=floor,
+                background_texel=texel)
+
+
+def _field_times(cfg: StudioConfig) -> np.ndarray:
+    T = cfg.motion.frames
+    t0 = np.arange(T) / cfg.motion.fps
+    times = np.stack([t0, t0], axis=1)
+    if cfg.render.interlaced:
+        times[:, 1 - cfg.render.first_field] += cfg.render.field_delay
+    return times
+
+
+def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress: bool = True,
+               overwrite: bool = False) -> Dataset:
+    """Render a studio dataset into ``folder`` (see ``data_synth`` and DESIGN's layout).
+
+    The dataset is written to ``<folder>.partial`` and renamed when complete,
+    so an interrupted run leaves no half dataset behind (rerunning starts over).
+
+    Returns
+    -------
+    Dataset
+    """
+    cfg = cfg or StudioConfig()
+    folder = Path(folder)
+    if folder.exists():
+        if not overwrite and (folder / "dataset.json").is_file():
+            raise FileExistsError(f"{folder}: a dataset is already there (pass overwrite=True)")
+        shutil.rmtree(folder)
+    work = folder.with_name(folder.name + ".partial")
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    ds = Dataset(work)
+    t_start = time.perf_counter()
+    rngs = _rngs(cfg.seed)
+
+    skeleton = default_skeleton()
+    scales = body_scales(skeleton, cfg.subject)
+    mesh = build_body(skeleton, cfg.subject, rngs["body"])
+    feet = [skeleton.part_index(n) for n in ("foot_l", "foot_r")]
+    foot_v = [mesh.vertices[mesh.vertex_part == p] for p in feet]
+
+    def lowest_point(states):
+        T = skeleton.part_transforms(states, scales)
+        z = [np.einsum("tj,vj->tv", T[:, p, 2, :3], fv) + T[:, p, 2, 3, None]
+             for p, fv in zip(feet, foot_v, strict=True)]
+        return np.minimum(z[0].min(1), z[1].min(1))
+
+    times = _field_times(cfg)
+    Tn = cfg.motion.frames
+    states = walk_states(skeleton, cfg.motion, times.ravel(), rngs["motion"],
+                         lowest_point).reshape(Tn, 2, -1)
+    part_T = skeleton.part_transforms(states, scales)  # (T, 2, P, 4, 4)
+    joints = skeleton.joint_positions(states, scales)
+
+    rig, gains, offsets = studio_rig(cfg.cameras, rngs["cameras"],
+                                     heading_deg=cfg.motion.heading_deg, centre=cfg.motion.centre)
+    light = np.asarray(cfg.render.light, dtype=np.float64)
+    scene = Scene(mesh.faces, mesh.face_part, mesh.tex, mesh.atlas, mesh.atlas_offset,
+                  mesh.atlas_rows, mesh.atlas_cols, light / np.linalg.norm(light),
+                  cfg.render.ambient, cfg.render.background, cfg.render.background_level,
+                  **_backdrop(cfg, rig, rngs["render"]))
+    nms = [pixel_normalized_map(cam) for cam in rig]
+    render_seed = int(rngs["render"].integers(2**32))
+
+    fields = [0, 1] if cfg.render.interlaced else [None]
+    H, W = cfg.cameras.image_height, cfg.cameras.width
+
+    def render_frame(job):
+        k, c = job
+        cam = rig[c]
+        frame = np.zeros((H, W), np.uint8)
+        tri = np.full((H, W), -1, np.int32)
+        depth = np.full((H, W), np.inf, np.float32)
+        for p in fields:
+            ti = 0 if p is None else p
+            V, N = mesh.posed(part_T[k, ti])
+            row0, step = (0, 1) if p is None else (p, 2)
+            view = render_view(scene, cam, nms[c], V, N, row0=row0, row_step=step,
+                               supersample=cfg.render.supersample)
+            img = view.radiance.astype(np.float64) * 255.0 * cfg.render.exposure
+            if cfg.render.blur > 0:
+                sy = cfg.render.blur / step
+                img = cv2.GaussianBlur(img, (0, 0), sigmaX=cfg.render.blur, sigmaY=sy)
+            rng = np.random.default_rng([render_seed, k, c, ti])
+            img = gains[c] * img + offsets[c] + rng.normal(0.0, cfg.render.noise, img.shape)
+            frame[row0::step] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            tri[row0::step] = view.tri
+            depth[row0::step] = view.depth
+        ds.save_image(cam.name, k, frame)
+        ds.save_arrays(f"truth/maps/{cam.name}/{k:06d}", {"tri": tri, "depth": depth},
+                       compress=True)
+        return job
+
+    jobs = [(k, c) for k in range(Tn) for c in range(len(rig))]
+    with ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1))) as pool:
+        for _ in progress_bar(pool.map(render_frame, jobs), total=len(jobs), desc="walk",
+                              disable=not progress):
+            pass
+
+    # The reference bar.
+    bt = barmod.bar_truth(cfg.bar, rig, rngs["bar"])
+    bar_seed = int(rngs["bar"].integers(2**32))
+    strays = []
+
+    def render_bar(job):
+        pidx, c = job
+        rng = np.random.default_rng([bar_seed, pidx, c])
+        img, st = barmod.render_bar_image(cfg.bar, rig, c, bt.targets[pidx], bt.state[c, pidx],
+                                          gains[c], offsets[c], rng)
+        ds.save_image(rig[c].name, pidx, img, kind="calibration")
+        return [(c, pidx, x, y) for x, y in st]
+
+    bjobs = [(p, c) for p in range(len(bt.targets)) for c in range(len(rig))]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for st in progress_bar(pool.map(render_bar, bjobs), total=len(bjobs), desc="bar",
+                               disable=not progress):
+            strays += st
+
+    # Ground truth.
+    write_rig(work / "truth" / "rig.json", rig)
+    ds.save_arrays("truth/states", {
+        "times": times, "states": states, "scales": scales,
+        "dof_names": np.array(skeleton.dof_names), "part_names": np.array(skeleton.part_names),
+        "part_transforms": part_T, "joints": joints,
+        "bone_lengths": skeleton.bone_lengths(scales),
+    })
+    V0 = np.stack([mesh.posed(part_T[k, 0])[0] for k in range(Tn)]).astype(np.float32)
+    ds.save_arrays("truth/mesh", {
+        "faces": mesh.faces, "vertex_part": mesh.vertex_part, "rest_vertices": mesh.vertices,
+        "rest_normals": mesh.normals, "tex": mesh.tex, "posed_vertices": V0,
+    }, compress=True)
+    ds.save_arrays("truth/texture", {"atlas": mesh.atlas, "offset": mesh.atlas_offset,
+                                     "rows": mesh.atlas_rows, "cols": mesh.atlas_cols},
+                   compress=True)
+    ds.save_arrays("truth/bar", {
+        "targets": bt.targets, "state": bt.state, "projections": bt.projections,
+        "strays": np.array(strays, dtype=np.float64).reshape(-1, 4),
+        "gains": gains, "offsets": offsets,
+    })
+    ds.save_json("truth/studio.json", {"config": cfg.to_dict(), "digest": cfg.digest(),
+                                       "seconds": round(time.perf_counter() - t_start, 2)})
+    ds.save_meta(DatasetMeta(
+        name=cfg.name, cameras=tuple(rig.names), fps=cfg.motion.fps, frame_count=Tn,
+        image_size=(W, H), interlaced=cfg.render.interlaced, parity=0,
+        first_field=cfg.render.first_field, field_delay=cfg.render.field_delay,
+        bar_length=cfg.bar.length, calibration_count=len(bt.targets),
+        source=f"mocaplab synthetic studio, seed {cfg.seed}, config {cfg.digest()}",
+        extra={"focal_guess": cfg.cameras.focal}))
+    os.replace(work, folder)
+    return Dataset(folder)
+
+
+def describe(ds: Dataset) -> str:
+    """One line about a synthesized dataset."""
+    info = json.loads((ds.root / "truth" / "studio.json").read_text())
+    m = ds.load_meta()
+    return (f"{m.name}: {len(m.cameras)} cameras, {m.frame_count} frames "
+            f"{m.image_size[0]}x{m.image_size[1]}, {m.calibration_count} bar positions, "
+            f"synthesized in {info['seconds']} s")

@@ -1,0 +1,260 @@
+"""Ground truth of a synthesized dataset, and true correspondences between views.
+
+A *view* is one image of one camera at one frame: ``(camera, frame)`` in
+frame coordinates, or ``(camera, frame, parity)`` in the coordinates of the
+field ``frame[parity::2]`` (interlaced datasets: each field was exposed at its
+own time).  A surface point is a triangle of the studio mesh and barycentric
+coordinates in it; since every triangle moves rigidly with one body part, the
+same point can be posed at any time and projected into any camera.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from mocaplab.camera import Rig
+from mocaplab.dataset import Dataset, DatasetMeta, read_rig
+from mocaplab.errors import DatasetError
+
+__all__ = ["Correspondence", "StudioTruth", "ViewKey"]
+
+
+class ViewKey(NamedTuple):
+    """``(camera, frame, parity)``; ``parity=None`` means frame coordinates."""
+
+    camera: int | str
+    frame: int
+    parity: int | None = None
+
+
+class Correspondence(NamedTuple):
+    """Result of :meth:`StudioTruth.correspond` for N pixels.
+
+    xy : (N, 2) position in the destination view (NaN where the source pixel
+    sees no body); visible : (N,) the point is seen (not occluded, inside the
+    image) in the destination view; xyz : (N, 3) world position at the
+    destination time; depth : (N,) camera-frame Z in the destination camera.
+    """
+
+    xy: np.ndarray
+    visible: np.ndarray
+    xyz: np.ndarray
+    depth: np.ndarray
+
+
+@dataclass
+class StudioTruth:
+    """Everything true about a studio dataset, read lazily from its ``truth/`` folder.
+
+    Attributes
+    ----------
+    meta : DatasetMeta
+    rig : Rig
+        True rig in frame coordinates.
+    times : ndarray, shape (T, 2)
+        Exposure time of field parity 0 and 1 of every frame (equal when
+        progressive), seconds.
+    states : ndarray, shape (T, 2, D)
+        True ``S_motion`` at those times; ``scales`` (P,) is ``S_skel``.
+    part_transforms : ndarray, shape (T, 2, P, 4, 4)
+        World-from-part transforms at those times.
+    faces, vertex_part, rest_vertices :
+        The studio mesh (rest vertices in part coordinates).
+    """
+
+    dataset: Dataset
+    meta: DatasetMeta
+    rig: Rig
+    times: np.ndarray
+    states: np.ndarray
+    scales: np.ndarray
+    dof_names: list
+    part_names: list
+    part_transforms: np.ndarray
+    joints: np.ndarray
+    faces: np.ndarray
+    vertex_part: np.ndarray
+    rest_vertices: np.ndarray
+    cache_size: int = 64
+
+    @classmethod
+    def load(cls, dataset: Dataset | str) -> StudioTruth:
+        ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+        if not (ds.root / "truth").is_dir():
+            raise DatasetError(f"{ds.root}: no truth/ folder (not a synthetic dataset)")
+        meta = ds.load_meta()
+        st = ds.load_arrays("truth/states")
+        mesh = ds.load_arrays("truth/mesh")
+        obj = cls(ds, meta, read_rig(ds.root / "truth" / "rig.json"), st["times"], st["states"],
+                  st["scales"], [str(x) for x in st["dof_names"]],
+                  [str(x) for x in st["part_names"]], st["part_transforms"], st["joints"],
+                  mesh["faces"], mesh["vertex_part"], mesh["rest_vertices"])
+        obj._maps = OrderedDict()
+        return obj
+
+    # -- basic look-ups ---------------------------------------------------------
+    def camera_index(self, camera: int | str) -> int:
+        return self.rig.index(camera) if isinstance(camera, str) else int(camera)
+
+    def time_index(self, parity: int) -> int:
+        """Which column of ``times`` a row of this parity was exposed at."""
+        return int(parity) if self.meta.interlaced else 0
+
+    def posed_vertices(self, frame: int, parity: int = 0) -> np.ndarray:
+        """World positions of the mesh vertices at a field's time, (V, 3)."""
+        T = self.part_transforms[frame, self.time_index(parity)][self.vertex_part]
+        return np.einsum("vij,vj->vi", T[:, :3, :3], self.rest_vertices) + T[:, :3, 3]
+
+    def maps(self, camera: int | str, frame: int) -> dict[str, np.ndarray]:
+        """``tri`` (H, W) int32 (triangle at each pixel centre, -1 none) and ``depth`` (H, W).
+
+        Rows of each parity were rendered at their own field's time.
+        """
+        c = self.camera_index(camera)
+        key = (c, frame)
+        if key not in self._maps:
+            self._maps[key] = self.dataset.load_arrays(
+                f"truth/maps/{self.rig[c].name}/{frame:06d}")
+            while len(self._maps) > self.cache_size:
+                self._maps.popitem(last=False)
+        return self._maps[key]
+
+    def body_mask(self, view: ViewKey) -> np.ndarray:
+        """True where the view's pixel centres see the body, (H, W) or (H/2, W) for a field."""
+        m = self.maps(view.camera, view.frame)["tri"] >= 0
+        return m if view.parity is None else m[view.parity::2]
+
+    # -- surface points --------------------------------------------------------------
+    def _to_frame(self, view: ViewKey, xy):
+        xy = np.array(xy, dtype=np.float64).reshape(-1, 2)
+        if view.parity is not None:
+            xy[:, 1] = 2.0 * xy[:, 1] + view.parity
+        return xy
+
+    def _rows(self, view: ViewKey, y):
+        """Nearest pixel row (frame coordinates) of the view's own rows."""
+        if view.parity is None or not self.meta.interlaced:
+            return np.rint(y).astype(int)
+        return 2 * np.rint((y - view.parity) / 2.0).astype(int) + view.parity
+
+    def surface_points(self, view: ViewKey, xy):
+        """The surface point each pixel position sees.
+
+        Parameters
+        ----------
+        view : ViewKey
+        xy : array_like, shape (N, 2)
+            Sub-pixel positions in the view's coordinates.
+
+        Returns
+        -------
+        tri : ndarray of int, shape (N,)
+            Triangle (-1 where no body is seen at the nearest pixel centre).
+        bary : ndarray, shape (N, 3)
+            Barycentric coordinates of the ray's intersection with that
+            triangle's plane (exact inside the triangle; at sub-pixel offsets
+            that cross into a neighbour, the tangent-plane error is far below
+            a thousandth of a pixel on this smooth mesh).
+        xyz : ndarray, shape (N, 3)
+            World position at the view's time.
+        """
+        view = ViewKey(*view)
+        c = self.camera_index(view.camera)
+        cam = self.rig[c]
+        fxy = self._to_frame(view, xy)
+        H, W = cam.height, cam.width
+        rows = self._rows(view, fxy[:, 1])
+        cols = np.rint(fxy[:, 0]).astype(int)
+        inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
+        tri = np.full(len(fxy), -1)
+        m = self.maps(c, view.frame)["tri"]
+        tri[inside] = m[rows[inside], cols[inside]]
+        bary = np.full((len(fxy), 3), np.nan)
+        xyz = np.full((len(fxy), 3), np.nan)
+        for parity in (0, 1):
+            sel = (tri >= 0) & ((rows % 2 == parity) if self.meta.interlaced else (parity == 0))
+            if not np.any(sel):
+                continue
+            V = self.posed_vertices(view.frame, parity)
+            tv = V[self.faces[tri[sel]]]  # (n, 3, 3)
+            xn = cam.pixel_to_normalized(fxy[sel])
+            d = np.concatenate([xn, np.ones((len(xn), 1))], 1) @ cam.R
+            o = cam.centre
+            e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+            n = np.cross(e1, e2)
+            s = np.einsum("ij,ij->i", n, tv[:, 0] - o) / np.einsum("ij,ij->i", n, d)
+            X = o + s[:, None] * d
+            # barycentrics of X in the triangle
+            w = X - tv[:, 0]
+            d00, d01, d11 = (np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2),
+                             np.einsum("ij,ij->i", e2, e2))
+            d20, d21 = np.einsum("ij,ij->i", w, e1), np.einsum("ij,ij->i", w, e2)
+            den = d00 * d11 - d01 * d01
+            l1 = (d11 * d20 - d01 * d21) / den
+            l2 = (d00 * d21 - d01 * d20) / den
+            bary[sel] = np.stack([1 - l1 - l2, l1, l2], 1)
+            xyz[sel] = X
+        return tri, bary, xyz
+
+    def pose_surface_points(self, tri, bary, frame: int, parity: int = 0) -> np.ndarray:
+        """World positions (N, 3) of surface points at another field's time (NaN for tri < 0)."""
+        tri = np.asarray(tri)
+        out = np.full((len(tri), 3), np.nan)
+        ok = tri >= 0
+        V = self.posed_vertices(frame, parity)
+        out[ok] = np.einsum("nk,nki->ni", bary[ok], V[self.faces[tri[ok]]])
+        return out
+
+    def correspond(self, src: ViewKey, xy, dst: ViewKey, *, depth_tol: float = 0.01
+                   ) -> Correspondence:
+        """True positions in view ``dst`` of pixels ``xy`` of view ``src``.
+
+        Parameters
+        ----------
+        src, dst : ViewKey
+            E.g. ``ViewKey("center", 0, 0)`` for the odd field of frame 0.
+        xy : array_like, shape (N, 2)
+            Positions in ``src`` coordinates.
+        depth_tol : float
+            A point is visible in ``dst`` when the surface seen at its nearest
+            pixel centre there is the same triangle or lies within this many
+            metres of its depth.
+
+        Returns
+        -------
+        Correspondence
+        """
+        src, dst = ViewKey(*src), ViewKey(*dst)
+        tri, bary, _ = self.surface_points(src, xy)
+        c = self.camera_index(dst.camera)
+        cam = self.rig[c]
+        parity = dst.parity if dst.parity is not None else self.meta.first_field
+        X = self.pose_surface_points(tri, bary, dst.frame, parity)
+        p = cam.project(X)
+        if dst.parity is None and self.meta.interlaced:
+            # In frame coordinates the time depends on the row a point lands on.
+            other = self._rows(dst, p[:, 1]) % 2 != parity
+            if np.any(other):
+                X2 = self.pose_surface_points(tri[other], bary[other], dst.frame, 1 - parity)
+                X[other] = X2
+                p[other] = cam.project(X2)
+        depth = cam.world_to_camera(X)[:, 2]
+        rows = self._rows(dst, p[:, 1])
+        cols = np.rint(p[:, 0]).astype(int)
+        inside = np.isfinite(p).all(1) & cam.in_image(np.nan_to_num(p, nan=-9.0), margin=0.0)
+        inside &= (rows >= 0) & (rows < cam.height) & (cols >= 0) & (cols < cam.width)
+        visible = np.zeros(len(p), bool)
+        mp = self.maps(c, dst.frame)
+        r, cc = rows[inside], cols[inside]
+        seen_tri = mp["tri"][r, cc]
+        seen_depth = mp["depth"][r, cc]
+        visible[inside] = (seen_tri >= 0) & ((seen_tri == tri[inside])
+                                             | (np.abs(seen_depth - depth[inside]) < depth_tol))
+        out = p.copy()
+        if dst.parity is not None:
+            out[:, 1] = (out[:, 1] - dst.parity) / 2.0
+        return Correspondence(out, visible & (tri >= 0), X, depth)

@@ -1,0 +1,267 @@
+"""Skeleton of single-DoF joints and its state vector (the paper, section 3.2).
+
+The state of the body is ``S_body = [S_skel, S_motion]`` (eq. 1): ``S_skel``
+holds one length coefficient ``s`` per body part (1.0 for the default
+adult), ``S_motion`` one value per degree of freedom.  Every node of the
+hierarchy has a single DoF, a rotation about (or translation along) one axis;
+a hip is three nodes at one place.
+
+Convention
+----------
+A node's transform to its parent is ``T = Trans(s * offset) @ Rot(axis, theta)``,
+the paper's ``D = D_rot_z(theta) . D_ini`` (eq. 3) written parent-from-child:
+``D_ini`` translates by the scaled bone and turns the node's local z onto
+``axis``; the angle then turns about it.  World positions of a node-local point
+follow from the product of the chain (eq. 2).  All transforms are 4x4
+homogeneous ``world_from_node`` matrices; units are metres and radians.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError, ShapeError
+
+__all__ = ["Dof", "Part", "Skeleton", "default_skeleton", "load_skeleton", "skeleton_from_dict"]
+
+
+@dataclass(frozen=True)
+class Dof:
+    """One single-DoF node.
+
+    Attributes
+    ----------
+    name : str
+    parent : int
+        Index of the parent node, -1 for the world.
+    kind : {"rotation", "translation"}
+    axis : tuple of 3 floats
+        Unit axis in the parent's frame at rest.
+    offset : tuple of 3 floats
+        Position of the node in its parent's frame at rest (metres, before scaling).
+    scale : int
+        Index into ``Skeleton.parts`` of the length coefficient that multiplies
+        ``offset``, or -1 for none.
+    limits : tuple of 2 floats
+        Lower and upper bound (radians, metres for translations).
+    """
+
+    name: str
+    parent: int
+    kind: str
+    axis: tuple[float, float, float]
+    offset: tuple[float, float, float]
+    scale: int
+    limits: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Part:
+    """A body part: rigidly attached to ``node``, spanning ``bone`` from the node's origin."""
+
+    name: str
+    node: int
+    bone: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """A hierarchy of single-DoF nodes carrying body parts."""
+
+    name: str
+    dofs: tuple[Dof, ...]
+    parts: tuple[Part, ...]
+    height: float
+
+    # -- names -------------------------------------------------------------
+    @property
+    def n_dofs(self) -> int:
+        return len(self.dofs)
+
+    @property
+    def dof_names(self) -> list[str]:
+        return [d.name for d in self.dofs]
+
+    @property
+    def part_names(self) -> list[str]:
+        return [p.name for p in self.parts]
+
+    def dof_index(self, name: str) -> int:
+        for i, d in enumerate(self.dofs):
+            if d.name == name:
+                return i
+        raise KeyError(f"no DoF named {name!r}")
+
+    def part_index(self, name: str) -> int:
+        for i, p in enumerate(self.parts):
+            if p.name == name:
+                return i
+        raise KeyError(f"no body part named {name!r}; parts are {self.part_names}")
+
+    @property
+    def limits(self) -> np.ndarray:
+        """Joint limits, shape (D, 2)."""
+        return np.array([d.limits for d in self.dofs])
+
+    def rest_state(self) -> np.ndarray:
+        """All DoFs zero: shape (D,)."""
+        return np.zeros(self.n_dofs)
+
+    def unit_scales(self) -> np.ndarray:
+        """``S_skel`` of the default body: shape (P,) of ones."""
+        return np.ones(len(self.parts))
+
+    def state_from_dict(self, values: Mapping[str, float]) -> np.ndarray:
+        """A motion state (D,) from ``{dof name: value}``; unnamed DoFs are zero."""
+        theta = self.rest_state()
+        for k, v in values.items():
+            theta[self.dof_index(k)] = v
+        return theta
+
+    # -- kinematics --------------------------------------------------------
+    def local_transforms(self, theta, scales=None) -> np.ndarray:
+        """Parent-from-node transforms, (..., D) -> (..., D, 4, 4)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.shape[-1:] != (self.n_dofs,):
+            raise ShapeError(f"theta: expected shape (..., {self.n_dofs}), got {theta.shape}")
+        s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
+        if s.shape[-1:] != (len(self.parts),):
+            raise ShapeError(f"scales: expected shape (..., {len(self.parts)}), got {s.shape}")
+        batch = np.broadcast_shapes(theta.shape[:-1], s.shape[:-1])
+        T = np.zeros(batch + (self.n_dofs, 4, 4))
+        T[..., 3, 3] = 1.0
+        for i, d in enumerate(self.dofs):
+            a = np.array(d.axis)
+            th = theta[..., i]
+            off = np.array(d.offset) * (s[..., d.scale, None] if d.scale >= 0 else 1.0)
+            off = np.broadcast_to(off, batch + (3,))
+            if d.kind == "translation":
+                T[..., i, :3, :3] = np.eye(3)
+                T[..., i, :3, 3] = off + th[..., None] * a
+            else:
+                c, sn = np.cos(th)[..., None, None], np.sin(th)[..., None, None]
+                K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+                T[..., i, :3, :3] = np.eye(3) + sn * K + (1 - c) * (K @ K)
+                T[..., i, :3, 3] = off
+        return T
+
+    def forward(self, theta, scales=None, root=None) -> np.ndarray:
+        """World-from-node transforms of every node (eq. 2).
+
+        Parameters
+        ----------
+        theta : array_like, shape (..., D)
+            ``S_motion``.
+        scales : array_like, shape (..., P), optional
+            ``S_skel``, one length coefficient per part (default ones).
+        root : array_like, shape (4, 4), optional
+            World-from-model transform applied before the root node.
+
+        Returns
+        -------
+        T : ndarray, shape (..., D, 4, 4)
+        """
+        L = self.local_transforms(theta, scales)
+        W = np.empty_like(L)
+        for i, d in enumerate(self.dofs):
+            if d.parent < 0:
+                W[..., i, :, :] = L[..., i, :, :] if root is None else root @ L[..., i, :, :]
+            else:
+                W[..., i, :, :] = W[..., d.parent, :, :] @ L[..., i, :, :]
+        return W
+
+    def part_transforms(self, theta, scales=None) -> np.ndarray:
+        """World-from-part transforms, (..., D) -> (..., P, 4, 4)."""
+        W = self.forward(theta, scales)
+        return W[..., [p.node for p in self.parts], :, :]
+
+    def joint_positions(self, theta, scales=None) -> np.ndarray:
+        """World positions of every node's origin, (..., D) -> (..., D, 3)."""
+        return self.forward(theta, scales)[..., :3, 3]
+
+    def part_ends(self, theta, scales=None) -> np.ndarray:
+        """World positions of each part's proximal and distal end, (..., P, 2, 3)."""
+        T = self.part_transforms(theta, scales)
+        s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
+        bones = np.array([p.bone for p in self.parts]) * s[..., None]
+        distal = np.einsum("...ij,...j->...i", T[..., :3, :3], bones) + T[..., :3, 3]
+        return np.stack([T[..., :3, 3], distal], axis=-2)
+
+    def bone_lengths(self, scales=None) -> np.ndarray:
+        """Length of every part's bone in metres, shape (P,)."""
+        s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
+        return np.linalg.norm(np.array([p.bone for p in self.parts]), axis=1) * s
+
+
+def skeleton_from_dict(d: Mapping, *, source: str = "skeleton") -> Skeleton:
+    """Build and validate a :class:`Skeleton` from the TOML layout of ``human.toml``."""
+    model = d.get("model", {})
+    dofs_in = d.get("dof")
+    parts_in = d.get("part")
+    if not dofs_in or not parts_in:
+        raise ConfigError(f"{source}: expected [[dof]] and [[part]] tables")
+    part_names = [p.get("name") for p in parts_in]
+    dof_names: list[str] = []
+    dofs = []
+    for i, e in enumerate(dofs_in):
+        where = f"{source}: dof[{i}]"
+        name = e.get("name")
+        if not isinstance(name, str) or name in dof_names:
+            raise ConfigError(f"{where}.name: expected a new name, got {name!r}")
+        parent = e.get("parent", "")
+        if parent and parent not in dof_names:
+            raise ConfigError(f"{where}.parent: {parent!r} is not an earlier DoF")
+        kind = e.get("kind", "rotation")
+        if kind not in ("rotation", "translation"):
+            raise ConfigError(f"{where}.kind: expected 'rotation' or 'translation', got {kind!r}")
+        axis = np.asarray(e.get("axis", (0.0, 0.0, 1.0)), dtype=np.float64)
+        if axis.shape != (3,) or not np.isclose(np.linalg.norm(axis), 1.0):
+            raise ConfigError(f"{where}.axis: expected a unit 3-vector, got {axis.tolist()}")
+        offset = np.asarray(e.get("offset", (0.0, 0.0, 0.0)), dtype=np.float64)
+        if offset.shape != (3,):
+            raise ConfigError(f"{where}.offset: expected 3 numbers, got {offset.tolist()}")
+        scale = e.get("scale", "")
+        if scale and scale not in part_names:
+            raise ConfigError(f"{where}.scale: {scale!r} is not a part name")
+        lim = np.asarray(e.get("limits", (-180.0, 180.0)), dtype=np.float64)
+        if lim.shape != (2,) or lim[0] > lim[1]:
+            raise ConfigError(f"{where}.limits: expected [low, high], got {lim.tolist()}")
+        if kind == "rotation":
+            lim = np.deg2rad(lim)
+        dofs.append(Dof(name, dof_names.index(parent) if parent else -1, kind, tuple(axis),
+                        tuple(offset), part_names.index(scale) if scale else -1, tuple(lim)))
+        dof_names.append(name)
+    parts = []
+    for i, e in enumerate(parts_in):
+        where = f"{source}: part[{i}]"
+        node = e.get("node")
+        if node not in dof_names:
+            raise ConfigError(f"{where}.node: {node!r} is not a DoF name")
+        bone = np.asarray(e.get("bone"), dtype=np.float64)
+        if bone.shape != (3,):
+            raise ConfigError(f"{where}.bone: expected 3 numbers, got {e.get('bone')!r}")
+        parts.append(Part(str(e.get("name")), dof_names.index(node), tuple(bone)))
+    return Skeleton(str(model.get("name", "skeleton")), tuple(dofs), tuple(parts),
+                    float(model.get("height", 1.75)))
+
+
+def load_skeleton(path: str | Path) -> Skeleton:
+    """Read a skeleton TOML file (see ``mocaplab/body/data/human.toml``)."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read skeleton ({e})") from None
+    return skeleton_from_dict(d, source=str(path))
+
+
+def default_skeleton() -> Skeleton:
+    """The default adult skeleton (17 parts, 38 DoFs), from ``human.toml``."""
+    text = resources.files("mocaplab.body").joinpath("data/human.toml").read_text()
+    return skeleton_from_dict(tomllib.loads(text), source="human.toml")

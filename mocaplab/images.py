@@ -1,0 +1,84 @@
+"""Image arrays: grey conversion, interlaced fields, gradients.
+
+Convention: images are ``uint8`` arrays indexed ``image[row, col]``; a stack of
+one camera's frames is (T, H, W) and of several cameras (T, C, H, W).  Pixel
+(x, y) = (col, row) with the centre of ``image[0, 0]`` at (0.0, 0.0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ShapeError
+
+__all__ = ["field", "field_row_to_frame", "frame_row_to_field", "gradients", "to_grey"]
+
+
+def to_grey(image, *, order: str = "rgb") -> np.ndarray:
+    """Convert an image to 8-bit grey, shape (H, W).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), (H, W, 3) or (H, W, 4)
+        uint8 (or float in [0, 255], rounded).
+    order : {"rgb", "bgr"}
+        Channel order of colour input (OpenCV reads BGR).
+
+    Notes
+    -----
+    ITU-R BT.601 luma weights (0.299, 0.587, 0.114), as video cameras use.
+    """
+    a = np.asarray(image)
+    if a.ndim == 2:
+        g = a
+    elif a.ndim == 3 and a.shape[2] in (3, 4):
+        c = a[..., :3].astype(np.float64)
+        if order == "bgr":
+            c = c[..., ::-1]
+        elif order != "rgb":
+            raise ValueError(f"order: expected 'rgb' or 'bgr', got {order!r}")
+        g = c @ np.array([0.299, 0.587, 0.114])
+    elif a.ndim == 3 and a.shape[2] == 1:
+        g = a[..., 0]
+    else:
+        raise ShapeError(f"image: expected shape (H, W) or (H, W, 3|4), got {a.shape}")
+    if g.dtype == np.uint8:
+        return np.ascontiguousarray(g)
+    return np.clip(np.rint(g), 0, 255).astype(np.uint8)
+
+
+def field(frames, parity: int) -> np.ndarray:
+    """One field of interlaced frames: rows ``parity, parity + 2, ...``.
+
+    Works on (H, W), (T, H, W) or (T, C, H, W): the rows are the second-to-last
+    axis.  Use the rig's :meth:`~mocaplab.camera.Rig.field` for the matching
+    camera model.
+    """
+    if parity not in (0, 1):
+        raise ValueError(f"parity: expected 0 or 1, got {parity!r}")
+    a = np.asarray(frames)
+    if a.ndim < 2:
+        raise ShapeError(f"frames: expected at least 2 dimensions, got {a.shape}")
+    return np.ascontiguousarray(a[..., parity::2, :])
+
+
+def frame_row_to_field(y, parity: int):
+    """Field row coordinate of a frame row coordinate: ``(y - parity) / 2``."""
+    return (np.asarray(y, dtype=np.float64) - parity) / 2.0
+
+
+def field_row_to_frame(y, parity: int):
+    """Frame row coordinate of a field row coordinate: ``2 y + parity``."""
+    return 2.0 * np.asarray(y, dtype=np.float64) + parity
+
+
+def gradients(image) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference gradients ``(g_x, g_y)`` in grey levels per pixel, float64 (H, W).
+
+    One-sided differences on the border.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    if a.ndim != 2:
+        raise ShapeError(f"image: expected shape (H, W), got {a.shape}")
+    gy, gx = np.gradient(a)
+    return gx, gy
