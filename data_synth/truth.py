@@ -109,6 +109,23 @@ class StudioTruth:
         T = self.part_transforms[frame, self.time_index(parity)][self.vertex_part]
         return np.einsum("vij,vj->vi", T[:, :3, :3], self.rest_vertices) + T[:, :3, 3]
 
+    def face_neighbours(self) -> np.ndarray:
+        """For every face the faces across its three edges (-1 on an open edge), (F, 3)."""
+        if getattr(self, "_adj", None) is None:
+            F = self.faces
+            e = np.sort(np.stack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], 1), axis=2)
+            e = e.reshape(-1, 2)
+            key = e[:, 0].astype(np.int64) * (F.max() + 1) + e[:, 1]
+            order = np.argsort(key, kind="stable")
+            ks = key[order]
+            adj = np.full(len(key), -1)
+            same = ks[1:] == ks[:-1]
+            a, b = order[:-1][same], order[1:][same]
+            adj[a] = b // 3
+            adj[b] = a // 3
+            self._adj = adj.reshape(-1, 3)
+        return self._adj
+
     def maps(self, camera: int | str, frame: int) -> dict[str, np.ndarray]:
         """``tri`` (H, W) int32 (triangle at each pixel centre, -1 none) and ``depth`` (H, W).
 
@@ -169,35 +186,68 @@ class StudioTruth:
         H, W = cam.height, cam.width
         rows = self._rows(view, fxy[:, 1])
         cols = np.rint(fxy[:, 0]).astype(int)
-        inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
-        tri = np.full(len(fxy), -1)
+        n = len(fxy)
         m = self.maps(c, view.frame)["tri"]
-        tri[inside] = m[rows[inside], cols[inside]]
-        bary = np.full((len(fxy), 3), np.nan)
-        xyz = np.full((len(fxy), 3), np.nan)
+        # Candidates: the triangles seen at the nearest pixel centre and its
+        # neighbours (same field rows); the ray is cut with each one's plane and
+        # the nearest hit inside its triangle wins.
+        step = 2 if (view.parity is not None and self.meta.interlaced) else 1
+        dr, dc = np.meshgrid([0, -step, step], [0, -1, 1], indexing="ij")
+        rr = rows[:, None] + dr.ravel()[None]
+        cc = cols[:, None] + dc.ravel()[None]
+        ok = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
+        cand = np.full(rr.shape, -1)
+        cand[ok] = m[rr[ok], cc[ok]]
+        centre_tri = cand[:, 0].copy()
+        # ... and their neighbours across an edge: slivers at grazing angles
+        # may cover no pixel centre at all.
+        adj = self.face_neighbours()
+        cand = np.concatenate([cand, np.where(cand[:, :, None] >= 0, adj[cand], -1)
+                               .reshape(n, -1)], axis=1)
+        tri = np.full(n, -1)
+        bary = np.full((n, 3), np.nan)
+        xyz = np.full((n, 3), np.nan)
+        xn = cam.pixel_to_normalized(fxy)
+        d = np.concatenate([xn, np.ones((n, 1))], 1) @ cam.R
+        o = cam.centre
+        best = np.full(n, np.inf)
         for parity in (0, 1):
-            sel = (tri >= 0) & ((rows % 2 == parity) if self.meta.interlaced else (parity == 0))
-            if not np.any(sel):
+            # Which time the rows of this parity were rendered at.
+            if self.meta.interlaced:
+                sel_rows = (rows % 2 == parity)
+            else:
+                sel_rows = np.full(n, parity == 0)
+            if not np.any(sel_rows & (centre_tri >= 0)):
                 continue
             V = self.posed_vertices(view.frame, parity)
-            tv = V[self.faces[tri[sel]]]  # (n, 3, 3)
-            xn = cam.pixel_to_normalized(fxy[sel])
-            d = np.concatenate([xn, np.ones((len(xn), 1))], 1) @ cam.R
-            o = cam.centre
-            e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
-            n = np.cross(e1, e2)
-            s = np.einsum("ij,ij->i", n, tv[:, 0] - o) / np.einsum("ij,ij->i", n, d)
-            X = o + s[:, None] * d
-            # barycentrics of X in the triangle
-            w = X - tv[:, 0]
-            d00, d01, d11 = (np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2),
-                             np.einsum("ij,ij->i", e2, e2))
-            d20, d21 = np.einsum("ij,ij->i", w, e1), np.einsum("ij,ij->i", w, e2)
-            den = d00 * d11 - d01 * d01
-            l1 = (d11 * d20 - d01 * d21) / den
-            l2 = (d00 * d21 - d01 * d20) / den
-            bary[sel] = np.stack([1 - l1 - l2, l1, l2], 1)
-            xyz[sel] = X
+            for k in range(cand.shape[1]):
+                sel = sel_rows & (cand[:, k] >= 0) & (centre_tri >= 0)
+                if not np.any(sel):
+                    continue
+                t_k = cand[sel, k]
+                tv = V[self.faces[t_k]]
+                e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+                nrm = np.cross(e1, e2)
+                s = np.einsum("ij,ij->i", nrm, tv[:, 0] - o) / np.einsum("ij,ij->i", nrm, d[sel])
+                X = o + s[:, None] * d[sel]
+                w = X - tv[:, 0]
+                d00, d01, d11 = (np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2),
+                                 np.einsum("ij,ij->i", e2, e2))
+                d20, d21 = np.einsum("ij,ij->i", w, e1), np.einsum("ij,ij->i", w, e2)
+                den = d00 * d11 - d01 * d01
+                l1 = (d11 * d20 - d01 * d21) / den
+                l2 = (d00 * d21 - d01 * d20) / den
+                lam = np.stack([1 - l1 - l2, l1, l2], 1)
+                inside = np.all(lam >= -1e-9, axis=1)
+                # The centre pixel's triangle is the fallback (tangent plane).
+                score = np.where(inside, s, np.inf if k else 1e30 + s)
+                idx = np.nonzero(sel)[0]
+                better = score < best[idx]
+                j = idx[better]
+                best[j] = score[better]
+                tri[j] = t_k[better]
+                bary[j] = lam[better]
+                xyz[j] = X[better]
         return tri, bary, xyz
 
     def pose_surface_points(self, tri, bary, frame: int, parity: int = 0) -> np.ndarray:
@@ -209,7 +259,7 @@ class StudioTruth:
         out[ok] = np.einsum("nk,nki->ni", bary[ok], V[self.faces[tri[ok]]])
         return out
 
-    def correspond(self, src: ViewKey, xy, dst: ViewKey, *, depth_tol: float = 0.01
+    def correspond(self, src: ViewKey, xy, dst: ViewKey, *, tol: float = 1e-4
                    ) -> Correspondence:
         """True positions in view ``dst`` of pixels ``xy`` of view ``src``.
 
@@ -219,10 +269,10 @@ class StudioTruth:
             E.g. ``ViewKey("center", 0, 0)`` for the odd field of frame 0.
         xy : array_like, shape (N, 2)
             Positions in ``src`` coordinates.
-        depth_tol : float
-            A point is visible in ``dst`` when the surface seen at its nearest
-            pixel centre there is the same triangle or lies within this many
-            metres of its depth.
+        tol : float
+            A point is visible in ``dst`` when the ray through its projection
+            meets the surface first within this many metres of the point (a
+            ray cast against the triangles seen around that pixel).
 
         Returns
         -------
@@ -243,17 +293,14 @@ class StudioTruth:
                 X[other] = X2
                 p[other] = cam.project(X2)
         depth = cam.world_to_camera(X)[:, 2]
-        rows = self._rows(dst, p[:, 1])
-        cols = np.rint(p[:, 0]).astype(int)
-        inside = np.isfinite(p).all(1) & cam.in_image(np.nan_to_num(p, nan=-9.0), margin=0.0)
-        inside &= (rows >= 0) & (rows < cam.height) & (cols >= 0) & (cols < cam.width)
+        inside = np.isfinite(p).all(1)
+        inside[inside] = cam.in_image(p[inside])
+        # Visible when the ray through the projection hits this very point first.
         visible = np.zeros(len(p), bool)
-        mp = self.maps(c, dst.frame)
-        r, cc = rows[inside], cols[inside]
-        seen_tri = mp["tri"][r, cc]
-        seen_depth = mp["depth"][r, cc]
-        visible[inside] = (seen_tri >= 0) & ((seen_tri == tri[inside])
-                                             | (np.abs(seen_depth - depth[inside]) < depth_tol))
+        if np.any(inside):
+            dkey = ViewKey(dst.camera, dst.frame, None)
+            _, _, hit = self.surface_points(dkey, p[inside])
+            visible[inside] = np.linalg.norm(hit - X[inside], axis=1) < tol
         out = p.copy()
         if dst.parity is not None:
             out[:, 1] = (out[:, 1] - dst.parity) / 2.0

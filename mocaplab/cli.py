@@ -1,2 +1,87 @@
-def main(argv=None):
-    raise SystemExit("not yet")
+"""The ``mocaplab`` command: ``synth``, ``demo`` and ``bench``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import MocaplabError
+
+__all__ = ["main"]
+
+
+def _cmd_synth(args) -> int:
+    from data_synth import load_config, preset, synthesize
+    from data_synth.studio import describe
+
+    cfg = preset(args.preset, seed=args.seed)
+    if args.config:
+        cfg = load_config(args.config, cfg)
+    ds = synthesize(args.dir, cfg, progress=not args.quiet, overwrite=args.overwrite)
+    print(describe(ds))
+    print(f"written to {ds.root}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .bench import format_table, run_bench
+
+    results = run_bench(args.stage, args.dataset)
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else results, indent=2))
+    else:
+        print(format_table(results))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .report import run_demo
+
+    report = run_demo(Path(args.out), preset=args.preset, seed=args.seed, dataset=args.dataset,
+                      timeout=args.timeout)
+    print(f"report: {report}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mocaplab", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="synthesize a studio dataset with full ground truth")
+    s.add_argument("dir", help="dataset folder to create")
+    s.add_argument("--preset", default="default", choices=["default", "small"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--config", help="TOML file overriding studio parameters")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=_cmd_synth)
+
+    d = sub.add_parser("demo", help="synthesize, run every stage and write an HTML report")
+    d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    d.add_argument("--preset", default="default", choices=["default", "small"])
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--dataset", help="use this dataset folder instead of synthesizing one")
+    d.add_argument("--timeout", type=int, default=1800, help="seconds per notebook cell")
+    d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="measure a stage against ground truth and peers")
+    b.add_argument("stage", help="stage name or 'all'")
+    b.add_argument("--dataset", help="studio dataset folder (default: the default preset)")
+    b.add_argument("--json", action="store_true", help="print the JSON form")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (MocaplabError, FileExistsError) as e:
+        print(f"mocaplab {args.command}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -177,7 +177,7 @@ def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> n
                 out.append(to_grey(img, order="bgr"))
             i += 1
         cap.release()
-        if not out:
+        if i == 0:
             raise ImageError(f"{source}: the video has no readable frames")
         if want is not None and len(out) != len(want):
             raise FrameCountError(f"{source}: asked for frames up to {max(want)}, the video has {i}")

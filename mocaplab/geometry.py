@@ -88,25 +88,26 @@ def rotvec_from_matrix(R):
     R = np.asarray(R, dtype=np.float64)
     if R.shape[-2:] != (3, 3):
         raise ShapeError(f"R: expected shape (..., 3, 3), got {R.shape}")
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     vee = np.stack(
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
         -1,
     )
-    sin = np.sin(theta)
-    out = np.empty(R.shape[:-2] + (3,))
-    general = sin > 1e-6
-    scale = np.where(general, theta / np.where(general, 2.0 * sin, 1.0), 0.5)
-    out[...] = vee * scale[..., None]
+    sin = np.linalg.norm(vee, axis=-1) / 2.0
+    theta = np.arctan2(sin, cos)  # precise at every angle, unlike arccos near 0 and pi
+    general = sin > 1e-4
+    scale = np.where(general, theta / np.where(general, 2.0 * sin, 1.0), 0.5 + theta**2 / 12.0)
+    out = vee * scale[..., None]
     # Near pi the antisymmetric part vanishes: take the axis from R + I.
     near_pi = (~general) & (cos < 0.0)
     if np.any(near_pi):
         Rp = R[near_pi]
-        B = (Rp + np.eye(3)) / 2.0
+        B = ((Rp + np.swapaxes(Rp, -1, -2)) / 2.0 + np.eye(3)) / 2.0
         col = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
         axis = B[np.arange(len(Rp)), :, col]
         axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        sign = np.sign(np.sum(axis * vee[near_pi], axis=-1))
+        axis *= np.where(sign == 0, 1.0, sign)[..., None]
         out[near_pi] = axis * theta[near_pi][..., None]
     return out
 
@@ -215,6 +216,14 @@ def intersect(rig: Rig, xy, *, sigma_px: float | None = None, min_views: int = 2
         dirs[c, seen[c]] = d / np.linalg.norm(d, axis=1, keepdims=True)
     X, ok_lin = _linear_intersection(centres, dirs, seen)
     usable = (n_views >= min_views) & ok_lin
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _refine(rig, xy, X, seen, usable, n_views, sigma_px, iterations)
+
+
+def _refine(rig, xy, X, seen, usable, n_views, sigma_px, iterations) -> Intersection:
+    """Gauss-Newton on the reprojection error, then residuals and covariance."""
+    N = xy.shape[1]
+    X = np.where(usable[:, None], X, 0.0)
 
     obs = np.where(seen[..., None], xy, 0.0)
     w = seen.astype(np.float64)[..., None]  # (C,N,1)

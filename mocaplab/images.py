@@ -11,7 +11,8 @@ import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["field", "field_row_to_frame", "frame_row_to_field", "gradients", "to_grey"]
+__all__ = ["field", "field_row_to_frame", "frame_row_to_field", "gradients", "ncc", "sample_patches",
+           "to_grey"]
 
 
 def to_grey(image, *, order: str = "rgb") -> np.ndarray:
@@ -82,3 +83,42 @@ def gradients(image) -> tuple[np.ndarray, np.ndarray]:
         raise ShapeError(f"image: expected shape (H, W), got {a.shape}")
     gy, gx = np.gradient(a)
     return gx, gy
+
+
+def sample_patches(image, xy, half: int, *, order: int = 3) -> np.ndarray:
+    """Square patches centred on sub-pixel positions, resampled by splines.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+    xy : array_like, shape (N, 2)
+        Patch centres (x, y) in pixels.
+    half : int
+        Patches are (2 half + 1) x (2 half + 1).
+    order : int
+        Spline order of the resampling (3 = cubic, 1 = bilinear).
+
+    Returns
+    -------
+    patches : ndarray, shape (N, 2 half + 1, 2 half + 1), float64
+    """
+    from scipy.ndimage import map_coordinates
+
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    d = np.arange(-half, half + 1, dtype=np.float64)
+    ys = xy[:, 1, None, None] + d[None, :, None]
+    xs = xy[:, 0, None, None] + d[None, None, :]
+    ys, xs = np.broadcast_arrays(ys, xs)
+    return map_coordinates(np.asarray(image, dtype=np.float64), [ys, xs], order=order,
+                           mode="nearest")
+
+
+def ncc(a, b) -> np.ndarray:
+    """Normalised cross-correlation of patch stacks (N, h, w) -> (N,); NaN for flat patches."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    a = a - a.mean(axis=(-2, -1), keepdims=True)
+    b = b - b.mean(axis=(-2, -1), keepdims=True)
+    den = np.sqrt((a * a).sum(axis=(-2, -1)) * (b * b).sum(axis=(-2, -1)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, (a * b).sum(axis=(-2, -1)) / den, np.nan)

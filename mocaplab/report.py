@@ -1,0 +1,138 @@
+"""The demo report: synthesize a dataset, execute every notebook, export HTML.
+
+Notebooks read the dataset folder from ``MOCAPLAB_DATASET`` (and use the small
+preset when ``MOCAPLAB_QUICK=1``), so the same notebooks serve the demo at
+full size and the tests in quick mode.  A rerun skips what is up to date: the
+dataset is kept while its config digest matches, and a notebook's HTML while
+the notebook, the package version and the dataset are unchanged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import json
+import os
+import time
+from pathlib import Path
+
+from .dataset import Dataset, atomic_write_text
+from .errors import DatasetError
+
+__all__ = ["notebooks_dir", "run_demo", "run_notebook"]
+
+
+def notebooks_dir() -> Path:
+    """The project's ``notebooks/`` folder (next to the package in a source checkout)."""
+    here = Path(__file__).resolve().parent.parent / "notebooks"
+    if not here.is_dir():
+        raise DatasetError(f"{here}: notebooks folder not found; the demo runs from a source "
+                           "checkout (pip install -e .)")
+    return here
+
+
+def _missing(what: str, extra: str = "notebooks"):
+    return ImportError(f"{what} is needed for this; install it with pip install -e \".[{extra}]\"")
+
+
+def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int = 1800) -> dict:
+    """Execute one notebook with ``env`` set; write ``<name>.ipynb`` and ``<name>.html``."""
+    try:
+        import nbformat
+        from nbclient import NotebookClient
+        from nbclient.exceptions import CellExecutionError
+        from nbconvert import HTMLExporter
+    except ImportError:
+        raise _missing("nbclient/nbconvert") from None
+    nb = nbformat.read(path, as_version=4)
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    t0 = time.perf_counter()
+    error = None
+    try:
+        client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                                resources={"metadata": {"path": str(out_dir)}})
+        client.execute()
+    except CellExecutionError as e:
+        error = str(e).splitlines()[-1] if str(e) else "cell error"
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    seconds = time.perf_counter() - t0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / path.name, nbformat.writes(nb))
+    body, _ = HTMLExporter().from_notebook_node(nb)
+    atomic_write_text(out_dir / (path.stem + ".html"), body)
+    return {"notebook": path.name, "html": path.stem + ".html", "seconds": round(seconds, 1),
+            "error": error}
+
+
+def _stamp(nb: Path, dataset: Path) -> str:
+    from . import __version__
+
+    h = hashlib.sha256(nb.read_bytes())
+    h.update(__version__.encode())
+    info = dataset / "truth" / "studio.json"
+    h.update(info.read_bytes() if info.is_file() else str(dataset).encode())
+    return h.hexdigest()[:16]
+
+
+def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str | None = None,
+             timeout: int = 1800) -> Path:
+    """Synthesize (or reuse) the dataset, execute the notebooks, write ``report/index.html``."""
+    from data_synth import preset as make_preset
+    from data_synth import synthesize
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if dataset is None:
+        cfg = make_preset(preset, seed=seed)
+        ds_dir = out / "dataset"
+        info = ds_dir / "truth" / "studio.json"
+        if not (info.is_file() and json.loads(info.read_text()).get("digest") == cfg.digest()):
+            print(f"synthesizing the {preset} studio dataset into {ds_dir} ...", flush=True)
+            synthesize(ds_dir, cfg, overwrite=True)
+        ds = Dataset(ds_dir)
+    else:
+        ds = Dataset(dataset)
+        ds.load_meta()
+    report = out / "report"
+    stamps_file = report / "stamps.json"
+    stamps = json.loads(stamps_file.read_text()) if stamps_file.is_file() else {}
+    results = []
+    env = {"MOCAPLAB_DATASET": str(ds.root.resolve()), "MOCAPLAB_QUICK": "0",
+           "MOCAPLAB_PROGRESS": "0"}
+    for nb in sorted(notebooks_dir().glob("[0-9][0-9]_*.ipynb")):
+        stamp = _stamp(nb, ds.root)
+        prev = stamps.get(nb.name)
+        if prev and prev["stamp"] == stamp and prev["error"] is None \
+                and (report / prev["html"]).is_file():
+            print(f"{nb.name}: up to date", flush=True)
+            results.append(prev)
+            continue
+        print(f"executing {nb.name} ...", flush=True)
+        r = run_notebook(nb, report, env, timeout=timeout)
+        r["stamp"] = stamp
+        print(f"  {r['seconds']} s" + (f", ERROR: {r['error']}" if r["error"] else ""), flush=True)
+        results.append(r)
+        stamps[nb.name] = r
+        atomic_write_text(stamps_file, json.dumps(stamps, indent=2))
+    rows = "\n".join(
+        f"<tr><td><a href='{html.escape(r['html'])}'>{html.escape(r['notebook'])}</a></td>"
+        f"<td>{r['seconds']} s</td><td>{'ok' if r['error'] is None else html.escape(r['error'])}"
+        "</td></tr>" for r in results)
+    meta = ds.load_meta()
+    page = (f"<!doctype html><meta charset='utf-8'><title>mocaplab demo</title>"
+            f"<h1>mocaplab demo</h1><p>Dataset <b>{html.escape(meta.name)}</b>: "
+            f"{len(meta.cameras)} cameras, {meta.frame_count} frames, "
+            f"{meta.image_size[0]}x{meta.image_size[1]}.</p>"
+            f"<table border=1 cellpadding=4><tr><th>notebook</th><th>time</th><th>status</th></tr>"
+            f"{rows}</table>")
+    atomic_write_text(report / "index.html", page)
+    failed = [r["notebook"] for r in results if r["error"]]
+    if failed:
+        raise DatasetError(f"notebooks failed: {failed}; see {report}")
+    return report / "index.html"

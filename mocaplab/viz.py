@@ -1,0 +1,153 @@
+"""Figure builders: matplotlib for images, plotly for 3-D views.
+
+Every function returns a figure and shows nothing by itself.  Plotly figures
+are plain ``go.Figure`` objects (they survive into offline HTML reports;
+widgets do not).  Call :func:`setup_notebook` once per notebook so that
+figures are embedded with their JavaScript when the notebook is exported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .camera import Camera, Rig
+
+__all__ = [
+    "bar_figure",
+    "cloud_trace",
+    "mesh_trace",
+    "rig_traces",
+    "scene_figure",
+    "setup_notebook",
+    "show_images",
+]
+
+
+def setup_notebook() -> None:
+    """Plotly renderer that shows figures live and keeps them in exported HTML."""
+    import plotly.io as pio
+
+    pio.renderers.default = "plotly_mimetype+notebook"
+
+
+def show_images(images: Sequence[np.ndarray], titles: Sequence[str] = (), *,
+                points: Sequence[np.ndarray | None] | None = None, aspect: float = 1.0,
+                width: float = 15.0, cmap: str = "gray", vmin=0, vmax=255):
+    """Images side by side, optionally with points (N, 2) marked on each.
+
+    ``aspect`` is the pixel height / width ratio (2.0 for a field of an
+    interlaced frame, so the body keeps its proportions).
+    """
+    import matplotlib.pyplot as plt
+
+    n = len(images)
+    h, w = images[0].shape[:2]
+    fig, axes = plt.subplots(1, n, figsize=(width, width / n * h * aspect / w + 0.6),
+                             squeeze=False)
+    for i, (ax, img) in enumerate(zip(axes[0], images, strict=True)):
+        ax.imshow(img, cmap=cmap, vmin=vmin, vmax=vmax, aspect=aspect, interpolation="nearest")
+        if i < len(titles):
+            ax.set_title(titles[i])
+        if points is not None and points[i] is not None and len(points[i]):
+            p = np.asarray(points[i])
+            ax.scatter(p[:, 0], p[:, 1], s=40, facecolors="none", edgecolors="#ff3030",
+                       linewidths=1.5)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    return fig
+
+
+def rig_traces(rig: Rig, *, scale: float = 0.3, color: str = "#1f77b4"):
+    """Plotly traces drawing each camera as a small frustum with its name."""
+    import plotly.graph_objects as go
+
+    traces = []
+    for cam in rig:
+        traces += _frustum(cam, scale, color, go)
+    return traces
+
+
+def _frustum(cam: Camera, scale: float, color: str, go):
+    w, h = cam.width, cam.height
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+    xn = np.stack([(corners[:, 0] - cam.cx) / cam.fx, (corners[:, 1] - cam.cy) / cam.fy], 1)
+    rays = np.concatenate([xn, np.ones((4, 1))], 1) * scale
+    world = rays @ cam.R + cam.centre
+    c = cam.centre
+    xs, ys, zs = [], [], []
+    for i in range(4):
+        for p in (c, world[i], world[(i + 1) % 4], c):
+            xs.append(p[0])
+            ys.append(p[1])
+            zs.append(p[2])
+        xs.append(None)
+        ys.append(None)
+        zs.append(None)
+    return [
+        go.Scatter3d(x=xs, y=ys, z=zs, mode="lines", line=dict(color=color, width=3),
+                     name=cam.name, showlegend=False, hoverinfo="skip"),
+        go.Scatter3d(x=[c[0]], y=[c[1]], z=[c[2]], mode="markers+text", text=[cam.name],
+                     marker=dict(size=3, color=color), showlegend=False),
+    ]
+
+
+def mesh_trace(vertices: np.ndarray, faces: np.ndarray, *, intensity=None, color="#c8b49a",
+               name: str = "mesh", max_faces: int = 60000, opacity: float = 1.0):
+    """A plotly Mesh3d of a triangle mesh (faces subsampled to ``max_faces``)."""
+    import plotly.graph_objects as go
+
+    f = np.asarray(faces)
+    if len(f) > max_faces:
+        f = f[:: int(np.ceil(len(f) / max_faces))]
+    kw = dict(intensity=intensity, colorscale="Gray", showscale=False) if intensity is not None \
+        else dict(color=color)
+    return go.Mesh3d(x=vertices[:, 0], y=vertices[:, 1], z=vertices[:, 2], i=f[:, 0], j=f[:, 1],
+                     k=f[:, 2], name=name, flatshading=False, opacity=opacity,
+                     lighting=dict(ambient=0.4, diffuse=0.8), hoverinfo="skip", **kw)
+
+
+def cloud_trace(xyz: np.ndarray, *, color=None, size: float = 1.5, name: str = "points",
+                max_points: int = 200_000, colorscale: str = "Viridis", rng=0):
+    """A plotly point cloud, randomly thinned to ``max_points`` (float32 to keep HTML small)."""
+    import plotly.graph_objects as go
+
+    xyz = np.asarray(xyz)
+    idx = np.arange(len(xyz))
+    if len(xyz) > max_points:
+        idx = np.sort(np.random.default_rng(rng).choice(len(xyz), max_points, replace=False))
+    c = None if color is None else (np.asarray(color)[idx] if np.ndim(color) else color)
+    p = xyz[idx].astype(np.float32)
+    return go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", name=name,
+                        marker=dict(size=size, color=c, colorscale=colorscale), hoverinfo="skip")
+
+
+def scene_figure(traces, *, title: str = "", height: int = 600):
+    """A 3-D figure with equal axis scales, Z up."""
+    import plotly.graph_objects as go
+
+    fig = go.Figure(traces)
+    fig.update_layout(
+        title=title, height=height, margin=dict(l=0, r=0, t=40 if title else 0, b=0),
+        scene=dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)",
+                   zaxis_title="z (m)", camera=dict(up=dict(x=0, y=0, z=1))),
+    )
+    return fig
+
+
+def bar_figure(targets: np.ndarray, rig: Rig | None = None, *, title: str = "Bar positions"):
+    """Plotly view of bar positions (P, 2, 3) as segments, with the cameras."""
+    import plotly.graph_objects as go
+
+    xs, ys, zs = [], [], []
+    for a, b in targets:
+        xs += [a[0], b[0], None]
+        ys += [a[1], b[1], None]
+        zs += [a[2], b[2], None]
+    traces = [go.Scatter3d(x=xs, y=ys, z=zs, mode="lines+markers", name="bar",
+                           line=dict(color="#d62728", width=2), marker=dict(size=2))]
+    if rig is not None:
+        traces += rig_traces(rig)
+    return scene_figure(traces, title=title)
