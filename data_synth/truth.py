@@ -298,8 +298,10 @@ class StudioTruth:
         # Visible when the ray through the projection hits this very point first.
         visible = np.zeros(len(p), bool)
         if np.any(inside):
-            dkey = ViewKey(dst.camera, dst.frame, None)
-            _, _, hit = self.surface_points(dkey, p[inside])
+            q = p[inside].copy()
+            if dst.parity is not None:
+                q[:, 1] = (q[:, 1] - dst.parity) / 2.0
+            _, _, hit = self.surface_points(dst, q)
             visible[inside] = np.linalg.norm(hit - X[inside], axis=1) < tol
         out = p.copy()
         if dst.parity is not None:

@@ -1,0 +1,28 @@
+import json
+
+from mocaplab.cli import main
+
+
+def test_synth_and_bench_commands(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[motion]\nframes = 2\n[bar]\npositions = 60\n")
+    out = tmp_path / "ds"
+    assert main(["synth", str(out), "--preset", "small", "--config", str(cfg), "--quiet"]) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["frame_count"] == 2 and meta["calibration_count"] == 60
+    assert main(["synth", str(out), "--preset", "small", "--quiet"]) == 2  # exists already
+    assert "already there" in capsys.readouterr().err
+    assert main(["bench", "synth", "--dataset", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["bench"] == "synth" and res["machine"]["cores"] >= 1
+    figs = {f["name"]: f for f in res["figures"]}
+    assert figs["true_correspondence_ncc_median"]["value"] > 0.5
+    assert figs["correspondence_roundtrip_px_p99"]["met"] is True
+    assert main(["bench", "nothing", "--dataset", str(out)]) == 2
+
+
+def test_bad_config_is_a_clear_error(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[studio]\nx = 1\n")
+    assert main(["synth", str(tmp_path / "d"), "--preset", "small", "--config", str(cfg)]) == 2
+    assert "unknown section or key 'studio'" in capsys.readouterr().err

@@ -1,0 +1,53 @@
+import numpy as np
+import pytest
+
+from mocaplab.body.skeleton import default_skeleton, skeleton_from_dict
+from mocaplab.errors import ConfigError, ShapeError
+
+
+def test_default_skeleton():
+    sk = default_skeleton()
+    assert len(sk.parts) == 17 and sk.n_dofs == 36
+    J = sk.joint_positions(sk.rest_state())
+    i = sk.dof_index
+    assert np.allclose(J[i("knee_l_flex")] - J[i("hip_l_flex")], [0, 0, -0.42])
+    assert J[i("shoulder_l_flex"), 1] > 0 > J[i("shoulder_r_flex"), 1]
+
+
+def test_bone_lengths_do_not_change_with_the_pose(rng):
+    sk = default_skeleton()
+    theta = rng.uniform(-1, 1, (50, sk.n_dofs))
+    scales = rng.uniform(0.8, 1.2, len(sk.parts))
+    ends = sk.part_ends(theta, scales)
+    L = np.linalg.norm(ends[..., 1, :] - ends[..., 0, :], axis=-1)
+    assert np.allclose(L, sk.bone_lengths(scales)[None], atol=1e-12)
+    T = sk.forward(theta, scales)
+    R = T[..., :3, :3]
+    assert np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-12)
+
+
+def test_single_dof_joints_rotate_about_their_axis():
+    sk = default_skeleton()
+    th = sk.state_from_dict({"knee_l_flex": np.deg2rad(90)})
+    J = sk.joint_positions(th)
+    i = sk.dof_index
+    # knee flexion swings the shank backwards (-x) in the sagittal plane
+    assert np.allclose(J[i("ankle_l_flex")] - J[i("knee_l_flex")], [-0.42, 0, 0], atol=1e-12)
+    th = sk.state_from_dict({"hip_l_flex": np.deg2rad(90)})
+    J = sk.joint_positions(th)
+    assert np.allclose(J[i("knee_l_flex")] - J[i("hip_l_flex")], [0.42, 0, 0], atol=1e-12)
+
+
+def test_shape_checks():
+    sk = default_skeleton()
+    with pytest.raises(ShapeError, match=r"theta: expected shape \(\.\.\., 36\)"):
+        sk.forward(np.zeros(3))
+
+
+def test_malformed_skeleton_data():
+    with pytest.raises(ConfigError, match=r"dof\[1\].parent: 'nowhere'"):
+        skeleton_from_dict({"dof": [{"name": "a"}, {"name": "b", "parent": "nowhere"}],
+                            "part": [{"name": "p", "node": "a", "bone": [0, 0, 1]}]})
+    with pytest.raises(ConfigError, match=r"dof\[0\].axis"):
+        skeleton_from_dict({"dof": [{"name": "a", "axis": [1, 1, 0]}],
+                            "part": [{"name": "p", "node": "a", "bone": [0, 0, 1]}]})

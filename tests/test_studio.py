@@ -1,0 +1,164 @@
+"""The synthetic studio: its images agree with its ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from data_synth import StudioTruth, load_config, preset, synthesize
+from data_synth.truth import ViewKey
+from mocaplab.dataset import read_rig
+from mocaplab.errors import ConfigError
+from mocaplab.images import ncc, sample_patches
+
+
+def test_dataset_layout_and_truth(small_dataset):
+    m = small_dataset.load_meta()
+    assert m.cameras == ("left", "center", "right") and m.interlaced
+    frames = small_dataset.load_frames()
+    assert frames.shape == (m.frame_count, 3, 288, 384) and frames.dtype == np.uint8
+    tr = StudioTruth.load(small_dataset)
+    assert tr.states.shape == (m.frame_count, 2, 36)
+    assert np.allclose(tr.times[:, 1] - tr.times[:, 0], 0.02)
+    assert tr.joints.shape == (m.frame_count, 2, 36, 3)
+    assert len(tr.part_names) >= 15
+    mesh = small_dataset.load_arrays("truth/mesh")
+    assert mesh["posed_vertices"].shape == (m.frame_count, len(mesh["rest_vertices"]), 3)
+    assert read_rig(small_dataset.root / "truth" / "rig.json").names == list(m.cameras)
+    # the posed mesh is the mesh the truth poses
+    assert np.allclose(mesh["posed_vertices"][1], tr.posed_vertices(1, 0), atol=1e-6)
+
+
+def test_same_seed_same_bytes_other_seed_other_images(small_dataset, tmp_path):
+    cfg = preset("small").with_overrides({"motion": {"frames": 2}, "bar": {"positions": 60}})
+    a = synthesize(tmp_path / "a", cfg, progress=False)
+    b = synthesize(tmp_path / "b", cfg, progress=False)
+    c = synthesize(tmp_path / "c", cfg.with_overrides({"seed": 1}), progress=False)
+    for rel in ("frames/center/000001.png", "calibration/left/000007.png",
+                "truth/maps/right/000001.npz"):
+        assert (a.root / rel).read_bytes() == (b.root / rel).read_bytes()
+    fa, fc = a.load_frames("center"), c.load_frames("center")
+    assert np.mean(fa != fc) > 0.2
+
+
+def test_true_correspondences_correlate(small_progressive):
+    """At the true position in another camera the texture looks the same (progressive frames)."""
+    tr = StudioTruth.load(small_progressive)
+    imgs = small_progressive.load_frames()
+    rng = np.random.default_rng(3)
+    src = ViewKey("center", 0)
+    ys, xs = np.nonzero(tr.body_mask(src))
+    pick = rng.choice(len(xs), 1500, replace=False)
+    xy = np.stack([xs[pick], ys[pick]], 1) + rng.uniform(-0.5, 0.5, (1500, 2))
+    a_all = sample_patches(imgs[0, 1], xy, 5)
+    for c, name in ((0, "left"), (2, "right")):
+        co = tr.correspond(src, xy, ViewKey(name, 0))
+        v = co.visible
+        assert 0.75 < v.mean() < 0.999  # some points are hidden from the side cameras
+        good = np.nanmedian(ncc(a_all[v], sample_patches(imgs[0, c], co.xy[v], 5)))
+        wrong = np.nanmedian(ncc(a_all[v], sample_patches(imgs[0, c], co.xy[v] + [3.0, 0], 5)))
+        assert good > 0.9
+        assert wrong < 0.6  # the test would notice a wrong correspondence
+
+
+def test_correspondences_are_consistent_across_frames_and_fields(small_dataset):
+    tr = StudioTruth.load(small_dataset)
+    src = ViewKey("center", 1, 0)
+    ys, xs = np.nonzero(tr.body_mask(src))
+    xy = np.stack([xs[::7], ys[::7]], 1).astype(float) + 0.3
+    for dst in (ViewKey("left", 2, 0), ViewKey("center", 1, 1), ViewKey("right", 0, 1)):
+        co = tr.correspond(src, xy, dst)
+        v = co.visible
+        assert v.mean() > 0.5
+        back = tr.correspond(dst, co.xy[v], src)
+        err = np.linalg.norm(back.xy[back.visible] - xy[v][back.visible], axis=1)
+        assert np.percentile(err, 99) < 1e-3
+    # the next field was exposed 20 ms later: the body moved by several pixels
+    co = tr.correspond(src, xy, ViewKey("center", 1, 1))
+    shift = np.median(np.abs(co.xy[co.visible, 0] - xy[co.visible, 0]))
+    assert 2.0 < shift < 8.0
+
+
+def test_pixels_without_body_have_no_correspondence(small_dataset):
+    tr = StudioTruth.load(small_dataset)
+    co = tr.correspond(ViewKey("center", 0, 0), [[2.0, 2.0]], ViewKey("left", 0, 0))
+    assert not co.visible[0] and np.isnan(co.xy[0]).all()
+
+
+def test_interlacing_is_real(small_dataset, tmp_path):
+    def row_pairs(ds):
+        tr = StudioTruth.load(ds)
+        img = ds.load_frames("center")[1].astype(float)
+        body = tr.maps("center", 1)["tri"] >= 0
+        h = img.shape[0] // 2 * 2
+        d = np.abs(img[0:h:2] - img[1:h:2])
+        both_bg = ~body[0:h:2] & ~body[1:h:2]
+        xor = body[0:h:2] ^ body[1:h:2]
+        return d, both_bg, xor, body
+
+    d, bg, xor, body = row_pairs(small_dataset)
+    assert 1.0 < d[bg].mean() < 5.0  # static background: sensor noise only
+    assert d[xor].mean() > 15.0  # moving edges: the saw pattern
+    prog = synthesize(tmp_path / "p", preset("small").with_overrides(
+        {"render": {"interlaced": False}, "motion": {"frames": 2}}), progress=False)
+    _, _, xor_p, body_p = row_pairs(prog)
+    assert xor.sum() / body.sum() > 3 * xor_p.sum() / body_p.sum()
+
+
+def test_bar_targets_are_where_the_truth_says(small_dataset):
+    bar = small_dataset.load_arrays("truth/bar")
+    imgs = small_dataset.load_frames(kind="calibration")
+    P = imgs.shape[0]
+    errs, dark = [], []
+    for c in range(3):
+        for p in range(P):
+            for k in range(2):
+                x, y = bar["projections"][c, p, k]
+                if bar["state"][c, p, k] == 3:
+                    continue
+                xi, yi = int(round(x)), int(round(y))
+                win = imgs[p, c, yi - 5:yi + 6, xi - 5:xi + 6].astype(float)
+                if bar["state"][c, p, k] == 1:
+                    dark.append(win.max())
+                elif bar["state"][c, p, k] == 0:
+                    w = np.clip(win - 60, 0, None)
+                    yy, xx = np.mgrid[-5:6, -5:6]
+                    errs.append(np.hypot((w * xx).sum() / w.sum() + xi - x,
+                                         (w * yy).sum() / w.sum() + yi - y))
+    assert np.median(errs) < 0.1
+    assert len(dark) > 0 and np.max(dark) < 100  # occluded targets are not drawn
+    assert len(bar["strays"]) > 3
+    assert (bar["state"] == 2).sum() > 0
+
+
+def test_config_file_overrides(tmp_path):
+    p = tmp_path / "studio.toml"
+    p.write_text('seed = 4\n[cameras]\ncount = 4\nbaseline = 0.5\n[subject]\nheight = 1.6\n'
+                 '[render]\nbackground = "textured"\n')
+    cfg = load_config(p, preset("small"))
+    assert cfg.seed == 4 and cfg.cameras.count == 4 and cfg.subject.height == 1.6
+    assert cfg.render.background == "textured" and cfg.motion.frames == 4
+    assert cfg.digest() != preset("small").digest()
+    p.write_text("[cameras]\nlens = 3\n")
+    with pytest.raises(ConfigError, match=r"studio.toml: \[cameras\]: unknown key 'lens'"):
+        load_config(p)
+    p.write_text('[motion]\nframes = "many"\n')
+    with pytest.raises(ConfigError, match=r"\[motion\].frames: expected a value like 30"):
+        load_config(p)
+
+
+def test_other_studios_render(tmp_path):
+    cfg = preset("small").with_overrides({
+        "motion": {"frames": 1, "heading_deg": 30.0}, "cameras": {"count": 4, "baseline": 0.5},
+        "render": {"background": "textured"}, "subject": {"height": 1.6, "girth": 1.1},
+        "bar": {"positions": 60}})
+    ds = synthesize(tmp_path / "x", cfg, progress=False)
+    m = ds.load_meta()
+    assert m.cameras == ("cam0", "cam1", "cam2", "cam3")
+    img = ds.load_frames("cam1")[0]
+    tr = StudioTruth.load(ds)
+    body = tr.maps("cam1", 0)["tri"] >= 0
+    assert body.mean() > 0.03
+    assert img[~body].std() > 8  # the textured wall and floor
+    info = json.loads((ds.root / "truth" / "studio.json").read_text())
+    assert info["config"]["subject"]["height"] == 1.6
