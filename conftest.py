@@ -6,4 +6,3 @@ import os
 def pytest_configure(config):
     os.environ.setdefault("MOCAPLAB_QUICK", "1")
     os.environ.setdefault("MOCAPLAB_PROGRESS", "0")
-    os.environ.setdefault("MPLBACKEND", "Agg")

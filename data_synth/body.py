@@ -24,7 +24,7 @@ from mocaplab.body.skeleton import Skeleton
 
 from .config import SubjectConfig
 
-__all__ = ["BodyMesh", "build_body", "body_scales"]
+__all__ = ["BodyMesh", "body_scales", "build_body"]
 
 # Cross-section profiles per part: (s, half depth, half width, depth offset)
 # in metres along the bone for the default adult; ``caps`` are the lengths of

@@ -13,10 +13,10 @@ from typing import Any
 from mocaplab.errors import ConfigError
 
 __all__ = [
+    "PRESETS",
     "BarConfig",
     "CameraConfig",
     "MotionConfig",
-    "PRESETS",
     "RenderConfig",
     "StudioConfig",
     "SubjectConfig",

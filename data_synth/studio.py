@@ -23,7 +23,7 @@ from .config import StudioConfig, preset
 from .motion import walk_states
 from .render import Scene, pixel_normalized_map, render_view
 
-__all__ = ["cache_root", "cached_dataset", "synthesize"]
+__all__ = ["cache_root", "cached_dataset", "code_digest", "synthesize"]
 
 
 def cache_root() -> Path:
@@ -32,17 +32,31 @@ def cache_root() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "mocaplab"
 
 
+def code_digest() -> str:
+    """Hash of the studio's own code and the skeleton data: a changed renderer makes new data."""
+    import hashlib
+
+    import mocaplab.body
+
+    h = hashlib.sha256()
+    files = sorted(Path(__file__).parent.glob("*.py"))
+    files.append(Path(mocaplab.body.__file__).parent / "data" / "human.toml")
+    for f in files:
+        h.update(f.read_bytes())
+    return h.hexdigest()[:8]
+
+
 def cached_dataset(name: str | StudioConfig = "small", *, seed: int = 0,
                    root: str | Path | None = None, progress: bool = False) -> Dataset:
     """The dataset of a preset (or config), synthesized once and then reused.
 
-    The folder name holds the config's digest, so a changed parameter makes a
-    new dataset; a folder is only ever complete (written under a temporary
-    name, then renamed).
+    The folder name holds the config's digest and the studio code's, so a
+    changed parameter or renderer makes a new dataset; a folder is only ever
+    complete (written under a temporary name, then renamed).
     """
     cfg = preset(name, seed=seed) if isinstance(name, str) else name
     folder = Path(root) if root is not None else cache_root() / "studio"
-    target = folder / f"{cfg.name}-{cfg.digest()}"
+    target = folder / f"{cfg.name}-{cfg.digest()}-{code_digest()}"
     if not (target / "dataset.json").is_file():
         synthesize(target, cfg, progress=progress)
     return Dataset(target)
@@ -208,6 +222,7 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
         "gains": gains, "offsets": offsets,
     })
     ds.save_json("truth/studio.json", {"config": cfg.to_dict(), "digest": cfg.digest(),
+                                       "code": code_digest(),
                                        "seconds": round(time.perf_counter() - t_start, 2)})
     ds.save_meta(DatasetMeta(
         name=cfg.name, cameras=tuple(rig.names), fps=cfg.motion.fps, frame_count=Tn,

@@ -50,6 +50,15 @@ KINDS = ("frames", "calibration")
 
 
 # -- atomic file writes ---------------------------------------------------------
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
@@ -58,6 +67,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, _FILE_MODE)  # mkstemp makes private files; ours are ordinary ones
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -276,7 +286,7 @@ class DatasetMeta:
             if key not in d:
                 raise DatasetError(f"{source}: missing field {key!r} ({what})")
             v = d[key]
-            if isinstance(v, bool) and bool not in types or not isinstance(v, types):
+            if (isinstance(v, bool) and bool not in types) or not isinstance(v, types):
                 raise DatasetError(f"{source}: field {key!r}: expected {what}, got {v!r}")
             return v
 
@@ -525,7 +535,7 @@ class MemoryDataset(_Base):
             raise ImageError(f"images: expected uint8 of shape (T, H, W), got {images.dtype} "
                              f"{images.shape}")
         old = self._images.get((kind, camera))
-        if old is None or start == 0 and len(images) >= len(old):
+        if old is None or (start == 0 and len(images) >= len(old)):
             self._images[(kind, camera)] = images.copy()
         else:
             new = np.concatenate([old[:start], images, old[start + len(images):]])

@@ -13,6 +13,7 @@ import hashlib
 import html
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -45,6 +46,7 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
     except ImportError:
         raise _missing("nbclient/nbconvert") from None
     nb = nbformat.read(path, as_version=4)
+    out_dir.mkdir(parents=True, exist_ok=True)
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     t0 = time.perf_counter()
@@ -62,12 +64,25 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
             else:
                 os.environ[k] = v
     seconds = time.perf_counter() - t0
-    out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / path.name, nbformat.writes(nb))
-    body, _ = HTMLExporter().from_notebook_node(nb)
-    atomic_write_text(out_dir / (path.stem + ".html"), body)
+    html_nb = nbformat.from_dict(nb)
+    html_nb.metadata.pop("widgets", None)  # widgets cannot run in a static page
+    body, _ = HTMLExporter().from_notebook_node(html_nb)
+    atomic_write_text(out_dir / (path.stem + ".html"), _offline(body))
     return {"notebook": path.name, "html": path.stem + ".html", "seconds": round(seconds, 1),
             "error": error}
+
+
+_REMOTE_SCRIPT = re.compile(r"<script[^>]*\ssrc=[\"']https?://[^>]*>\s*</script>", re.I)
+
+
+def _offline(page: str) -> str:
+    """Drop scripts the HTML template loads from the network (MathJax, the widget manager).
+
+    The report must read offline: figures carry their own plotly.js, and
+    widgets do not render in static HTML anyway.
+    """
+    return _REMOTE_SCRIPT.sub("", page)
 
 
 def _stamp(nb: Path, dataset: Path) -> str:
@@ -85,6 +100,7 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
     """Synthesize (or reuse) the dataset, execute the notebooks, write ``report/index.html``."""
     from data_synth import preset as make_preset
     from data_synth import synthesize
+    from data_synth.studio import code_digest
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -92,7 +108,8 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
         cfg = make_preset(preset, seed=seed)
         ds_dir = out / "dataset"
         info = ds_dir / "truth" / "studio.json"
-        if not (info.is_file() and json.loads(info.read_text()).get("digest") == cfg.digest()):
+        have = json.loads(info.read_text()) if info.is_file() else {}
+        if (have.get("digest"), have.get("code")) != (cfg.digest(), code_digest()):
             print(f"synthesizing the {preset} studio dataset into {ds_dir} ...", flush=True)
             synthesize(ds_dir, cfg, overwrite=True)
         ds = Dataset(ds_dir)
