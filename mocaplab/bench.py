@@ -139,8 +139,243 @@ def bench_synth(dataset: Dataset | None) -> list[Figure]:
     return figs
 
 
+# -- calib ------------------------------------------------------------------------------
+def _check_bars(rig, obs, sigma_px):
+    """Triangulated check targets (P, 2, 3), their covariances and bar lengths."""
+    from .geometry import intersect
+
+    C = len(rig)
+    res = intersect(rig, obs.xy.reshape(C, -1, 2), sigma_px=sigma_px)
+    X = res.xyz.reshape(-1, 2, 3)
+    cov = res.cov.reshape(-1, 2, 3, 3)
+    L = np.linalg.norm(X[:, 0] - X[:, 1], axis=1)
+    return X, cov, L
+
+
+def _similarity_rms(X, truth) -> float:
+    """3-D RMS of bar targets (P, 2, 3) after a similarity transform to the truth.
+
+    Which target of a bar is "0" is a free choice of the matcher, so each bar's
+    labelling is fitted too: first a similarity of the bar centres (they do
+    not depend on it), then the nearer labelling per bar, then all targets.
+    """
+    from .geometry import similarity_transform
+
+    ok = np.isfinite(X).all(axis=(1, 2)) & np.isfinite(truth).all(axis=(1, 2))
+    a, b = X[ok], truth[ok]
+    s, R, t = similarity_transform(a.mean(1), b.mean(1))
+    moved = s * a @ R.T + t
+    keep = np.linalg.norm(moved - b, axis=2).sum(1)
+    swap = np.linalg.norm(moved[:, ::-1] - b, axis=2).sum(1)
+    a = np.where((swap < keep)[:, None, None], a[:, ::-1], a)
+    s, R, t = similarity_transform(a.reshape(-1, 3), b.reshape(-1, 3))
+    d = s * a.reshape(-1, 3) @ R.T + t - b.reshape(-1, 3)
+    return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+
+
+def _distortion_rms(est, true) -> float:
+    """RMS over an image grid of the difference between two lenses' distortion displacements."""
+    x, y = np.meshgrid(np.linspace(0, true.width - 1, 24), np.linspace(0, true.height - 1, 18))
+    px = np.stack([x.ravel(), y.ravel()], 1)
+
+    def shift(cam):
+        return px - cam.undistort_pixels(px)
+
+    d = shift(est) - shift(true)
+    return float(np.sqrt(np.mean(np.sum(d**2, 1))))
+
+
+def _anipose_peer(initial, obs, length):
+    """aniposelib's iterative bundle adjustment from the same start, scaled by the bar."""
+    try:
+        from aniposelib.cameras import Camera as ACamera
+        from aniposelib.cameras import CameraGroup
+    except ImportError as e:
+        return None, f"aniposelib not importable ({e}); pip install --no-deps aniposelib"
+    from .camera import Camera, Rig
+
+    cams = [ACamera(matrix=np.array(c.K), dist=np.zeros(5), size=c.size,
+                    rvec=np.array(c.rotvec), tvec=np.array(c.tvec), name=c.name) for c in initial]
+    group = CameraGroup(cams)
+    C = len(initial)
+    p2d = obs.xy.reshape(C, -1, 2).copy()
+    np.random.seed(0)  # aniposelib samples points with numpy's global generator
+    err = group.bundle_adjust_iter(p2d, verbose=False)
+    p3 = group.triangulate(p2d).reshape(-1, 2, 3)
+    L = np.linalg.norm(p3[:, 0] - p3[:, 1], axis=1)
+    scale = length / np.nanmean(L)
+    rig = Rig(tuple(Camera.from_matrices(c.get_name(), initial[i].size, c.get_camera_matrix(),
+                                         np.asarray(c.get_distortions(), float).ravel()[:5],
+                                         cv2_rodrigues(c.get_rotation()),
+                                         np.asarray(c.get_translation(), float) * scale)
+                    for i, c in enumerate(group.cameras)))
+    return rig, float(err)
+
+
+def cv2_rodrigues(rvec):
+    from .geometry import matrix_from_rotvec
+
+    return matrix_from_rotvec(np.asarray(rvec, dtype=np.float64).ravel())
+
+
+def bench_calib(dataset: Dataset | None) -> list[Figure]:
+    """Reference-bar calibration against the studio's true rig, and aniposelib beside it."""
+    from .calibration import (
+        CalibrationConfig,
+        bar_observations,
+        calibrate_bar,
+        detect_targets,
+        perturbed_rig,
+    )
+    from .dataset import read_rig
+
+    ds = dataset or default_dataset(progress=False)
+    meta = ds.load_meta()
+    images = ds.load_frames(kind="calibration")
+    bar = ds.load_arrays("truth/bar")
+    true = read_rig(ds.root / "truth" / "rig.json")
+    P, C = images.shape[:2]
+    focal = float(meta.extra.get("focal_guess", true[0].fx))
+    figs = []
+
+    # 1. the detector's own noise
+    det = [[detect_targets(images[p, c]) for c in range(C)] for p in range(P)]
+    errs = []
+    for p in range(P):
+        for c in range(C):
+            acc = det[p][c].accepted
+            for k in range(2):
+                if bar["state"][c, p, k] == 0 and len(acc):
+                    d = acc - bar["projections"][c, p, k]
+                    j = np.argmin(np.hypot(*d.T))
+                    if np.hypot(*d[j]) < 1.5:
+                        errs.append(d[j])
+    errs = np.array(errs)
+    sigma_px = float(np.sqrt(np.mean(errs**2)))  # per coordinate
+    figs.append(Figure("detector_centroid_rms_px", float(np.sqrt(np.mean(np.sum(errs**2, 1)))),
+                       "px", note=f"2-D error of {len(errs)} visible targets vs true projections; "
+                                  f"per coordinate {sigma_px:.4f} px is the a-priori sigma"))
+
+    # 2. calibrate on 80 % of the positions, hold out every fifth
+    check = np.arange(P) % 5 == 2
+    train = ~check
+    cfg = CalibrationConfig(sigma_px=sigma_px)
+    t0 = time.perf_counter()
+    out = calibrate_bar(images[train], meta.bar_length, meta.cameras, focal=focal, config=cfg)
+    t_train = time.perf_counter() - t0
+    cal = out.calibration
+    figs.append(Figure("sigma0", cal.sigma0, "", "0.8-1.2",
+                       note=f"a-priori sigma {sigma_px:.4f} px; {int(cal.rejected.sum())} "
+                            "observations rejected by data snooping"))
+    rms = cal.reprojection_rms()
+    figs.append(Figure("reprojection_rms_px", float(np.sqrt(np.mean(np.square(list(rms.values()))))),
+                       "px", note=", ".join(f"{k} {v:.4f}" for k, v in rms.items())))
+
+    # 3. interior orientation against the truth
+    f_pct, f_ratio, pp, pp_ratio, dist_rms, dist_ratio = [], [], [], [], [], []
+    for c, name in enumerate(meta.cameras):
+        est, tru = cal.rig[name], true[name]
+        ef = est.fx - tru.fx
+        f_pct.append(abs(ef) / tru.fx * 100)
+        f_ratio.append(abs(ef) / cal.std_of(name, "f"))
+        for q in ("cx", "cy"):
+            e = getattr(est, q) - getattr(tru, q)
+            pp.append(abs(e))
+            pp_ratio.append(abs(e) / cal.std_of(name, q))
+        dist_rms.append(_distortion_rms(est, tru))
+        for i, q in enumerate(("k1", "k2", "p1", "p2")):
+            if f"{name}.{q}" in cal.param_names:
+                dist_ratio.append(abs(est.dist[i] - tru.dist[i]) / cal.std_of(name, q))
+    figs += [
+        Figure("focal_error_pct_max", max(f_pct), "%", "<= 0.1"),
+        Figure("focal_error_over_sigma_max", max(f_ratio), "sigma", "<= 3"),
+        Figure("principal_point_error_px_max", max(pp), "px", "<= 0.5"),
+        Figure("principal_point_error_over_sigma_max", max(pp_ratio), "sigma", "<= 3"),
+        Figure("distortion_difference_rms_px_max", max(dist_rms), "px", "<= 0.1",
+               note="difference of the distortion displacement over a 24x18 grid, worst camera"),
+        Figure("distortion_error_over_sigma_max", max(dist_ratio), "sigma", "<= 3",
+               note="k1, k2, p1, p2 of every camera"),
+    ]
+
+    # 4. check positions: calibrated rig vs true rig on the same detections
+    acc = [[d.accepted for d in det[p]] for p in np.nonzero(check)[0]]
+    obs_c = bar_observations(acc, meta.bar_length, meta.cameras, rig=cal.rig)
+    truth_X = bar["targets"][check]
+    X_ours, _, L_ours = _check_bars(cal.rig, obs_c, sigma_px)
+    # the true rig lives in world coordinates; same matching, same detections
+    obs_t = bar_observations(acc, meta.bar_length, meta.cameras, rig=true)
+    X_lim, _, L_lim = _check_bars(true, obs_t, sigma_px)
+    ok = np.isfinite(L_ours)
+    okl = np.isfinite(L_lim)
+    bar_rms = float(np.sqrt(np.mean((L_ours[ok] - meta.bar_length) ** 2)))
+    lim_rms = float(np.sqrt(np.mean((L_lim[okl] - meta.bar_length) ** 2)))
+    figs += [
+        Figure("check_3d_rms_mm", 1000 * _similarity_rms(X_ours, truth_X), "mm",
+               note=f"{ok.sum()} check positions after a similarity transform to the truth"),
+        Figure("check_bar_length_rms_mm", 1000 * bar_rms, "mm"),
+        Figure("check_wand_score", 100 * np.std(L_ours[ok], ddof=1) / np.mean(L_ours[ok]), "%"),
+        Figure("limit_check_3d_rms_mm", 1000 * _similarity_rms(X_lim, truth_X), "mm",
+               note="same detections triangulated with the true rig"),
+        Figure("limit_check_bar_length_rms_mm", 1000 * lim_rms, "mm"),
+        Figure("check_bar_length_rms_over_limit", bar_rms / lim_rms, "x", "<= 1.2"),
+    ]
+
+    # 5. honest precision of the check bar lengths: image noise and camera covariance
+    _, cov, _ = _check_bars(cal.rig, obs_c, sigma_px)
+    u = (X_ours[:, 0] - X_ours[:, 1]) / L_ours[:, None]
+    var_img = np.einsum("pi,pij,pj->p", u, cov[:, 0] + cov[:, 1], u)
+    n = len(cal.param_names)
+    dL = np.zeros((len(L_ours), n))
+    for j in range(n):
+        h = np.zeros(n)
+        h[j] = 0.1 * cal.param_std[j]
+        Lp = _check_bars(perturbed_rig(cal, h), obs_c, sigma_px)[2]
+        Lm = _check_bars(perturbed_rig(cal, -h), obs_c, sigma_px)[2]
+        dL[:, j] = (Lp - Lm) / (2 * h[j])
+    var_cam = np.einsum("pi,ij,pj->p", dL, cal.cov_cameras, dL)
+    predicted = np.sqrt(np.mean((var_img + var_cam)[ok]))
+    empirical = float(np.sqrt(np.mean((L_ours[ok] - meta.bar_length) ** 2)))
+    figs.append(Figure("check_bar_length_empirical_over_predicted", empirical / predicted, "x",
+                       "0.7-1.4", note=f"predicted {1000 * predicted:.3f} mm "
+                                       f"(cameras {1000 * np.sqrt(np.mean(var_cam[ok])):.3f} mm), "
+                                       f"empirical {1000 * empirical:.3f} mm"))
+
+    # 6. the peer, from the same starting cameras on the same observations
+    peer_rig, peer_err = _anipose_peer(out.initial, out.observations, meta.bar_length)
+    if peer_rig is None:
+        figs.append(Figure("peer_check_3d_rms_mm", None, "mm", note=peer_err))
+    else:
+        X_peer, _, L_peer = _check_bars(peer_rig, bar_observations(
+            acc, meta.bar_length, meta.cameras, rig=peer_rig), sigma_px)
+        peer3d = 1000 * _similarity_rms(X_peer, truth_X)
+        ours3d = figs[[f.name for f in figs].index("check_3d_rms_mm")].value
+        from .geometry import intersect
+
+        res = intersect(peer_rig, out.observations.xy.reshape(C, -1, 2))
+        peer_rep = float(np.sqrt(np.nanmean(np.sum(res.residuals**2, -1))))
+        figs.append(Figure("check_3d_rms_mm_vs_peer", ours3d, "mm", f"< {peer3d:.6g}",
+                           peer={"name": "aniposelib bundle_adjust_iter", "value": peer3d},
+                           note="ours beside aniposelib's, same detections and starting cameras"))
+        figs.append(Figure("reprojection_rms_px_vs_peer",
+                           figs[[f.name for f in figs].index("reprojection_rms_px")].value, "px",
+                           f"< {peer_rep:.6g}",
+                           peer={"name": "aniposelib bundle_adjust_iter", "value": peer_rep}))
+        Lp = L_peer[np.isfinite(L_peer)]
+        figs.append(Figure("peer_check_bar_length_rms_mm",
+                           1000 * np.sqrt(np.mean((Lp - meta.bar_length) ** 2)), "mm"))
+
+    # 7. speed: all positions, detection to adjustment
+    t0 = time.perf_counter()
+    calibrate_bar(images, meta.bar_length, meta.cameras, focal=focal, config=cfg)
+    figs.append(Figure("wall_time_s", time.perf_counter() - t0, "s", "<= 10",
+                       note=f"{C} cameras x {P} positions, detection to adjustment "
+                            f"(training run: {t_train:.2f} s)"))
+    return figs
+
+
 BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "synth": bench_synth,
+    "calib": bench_calib,
 }
 
 

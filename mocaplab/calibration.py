@@ -23,6 +23,7 @@ world frame of the result is therefore that camera's frame.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -45,6 +46,7 @@ __all__ = [
     "calibrate_bar",
     "detect_targets",
     "initial_rig",
+    "perturbed_rig",
 ]
 
 
@@ -746,15 +748,34 @@ def _lm(obs, cams, X0, use, usable, lay, cfg):
                                        "v_img": v_img}
 
 
+class BarCalibration(NamedTuple):
+    """What :func:`calibrate_bar` found: the adjustment and every step before it."""
+
+    calibration: Calibration
+    observations: BarObservations
+    detections: list
+    initial: Rig
+
+
+def perturbed_rig(cal: Calibration, delta) -> Rig:
+    """The calibrated rig with its free parameters (``cal.param_names``) moved by ``delta``."""
+    ref = len(cal.rig) // 2 if cal.config.reference is None else cal.config.reference
+    lay = _Layout(cal.rig, cal.config, ref)
+    full = lay.M @ np.asarray(delta, dtype=np.float64)
+    return Rig(tuple(_camera_from_vector(cm, _camera_vector(cm) + full[c * 15:(c + 1) * 15])
+                     for c, cm in enumerate(cal.rig)), cal.rig.meta)
+
+
 def calibrate_bar(images, length: float, names, *, focal: float, config: CalibrationConfig =
-                  CalibrationConfig(), targets: TargetConfig = TargetConfig()):
+                  CalibrationConfig(), targets: TargetConfig = TargetConfig()) -> BarCalibration:
     """From bar images (P, C, H, W) to a calibrated rig: detection, matching, orientation, adjustment.
 
     Returns
     -------
-    calibration : Calibration
-    observations : BarObservations
-    detections : list over positions of lists over cameras of Targets
+    BarCalibration
+        ``calibration`` (the adjustment), ``observations``, ``detections``
+        (per position and camera, every candidate with its quality) and the
+        ``initial`` rig of the relative orientation.
     """
     images = np.asarray(images)
     if images.ndim != 4:
@@ -776,4 +797,4 @@ def calibrate_bar(images, length: float, names, *, focal: float, config: Calibra
     # re-match with the better rig (distortion still unknown: generous tolerance)
     obs = bar_observations(acc, length, names, rig=first.rig, reference=config.reference)
     cal = bundle_adjust(obs, first.rig, config)
-    return cal, obs, det
+    return BarCalibration(cal, obs, det, rig0)

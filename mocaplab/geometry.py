@@ -26,6 +26,7 @@ __all__ = [
     "intersect",
     "matrix_from_rotvec",
     "rotvec_from_matrix",
+    "similarity_transform",
     "skew",
 ]
 
@@ -269,6 +270,33 @@ def _reprojection(rig: Rig, X):
         out.append(p)
         jac.append(J)
     return np.stack(out), np.stack(jac)
+
+
+def similarity_transform(src, dst):
+    """Least squares similarity ``dst ~ s R src + t`` (Umeyama 1991).
+
+    Parameters
+    ----------
+    src, dst : array_like, shape (N, 3)
+
+    Returns
+    -------
+    s : float
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,)
+    """
+    a = np.asarray(src, dtype=np.float64)
+    b = np.asarray(dst, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise ShapeError(f"src, dst: expected equal shapes (N, 3), got {a.shape} and {b.shape}")
+    ma, mb = a.mean(0), b.mean(0)
+    A, B = a - ma, b - mb
+    U, S, Vt = np.linalg.svd(B.T @ A / len(a))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (A**2).sum(1).mean())
+    return s, R, mb - s * R @ ma
 
 
 def fundamental_from_cameras(cam_a, cam_b):
