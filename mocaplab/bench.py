@@ -199,7 +199,7 @@ def _anipose_peer(initial, obs, length):
     group = CameraGroup(cams)
     C = len(initial)
     p2d = obs.xy.reshape(C, -1, 2).copy()
-    np.random.seed(0)  # aniposelib samples points with numpy's global generator
+    np.random.seed(0)  # noqa: NPY002 (aniposelib samples points with numpy's global generator)
     err = group.bundle_adjust_iter(p2d, verbose=False)
     p3 = group.triangulate(p2d).reshape(-1, 2, 3)
     L = np.linalg.norm(p3[:, 0] - p3[:, 1], axis=1)
@@ -273,7 +273,7 @@ def bench_calib(dataset: Dataset | None) -> list[Figure]:
 
     # 3. interior orientation against the truth
     f_pct, f_ratio, pp, pp_ratio, dist_rms, dist_ratio = [], [], [], [], [], []
-    for c, name in enumerate(meta.cameras):
+    for name in meta.cameras:
         est, tru = cal.rig[name], true[name]
         ef = est.fx - tru.fx
         f_pct.append(abs(ef) / tru.fx * 100)

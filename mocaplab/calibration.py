@@ -607,6 +607,11 @@ def bundle_adjust(obs: BarObservations, rig: Rig, config: CalibrationConfig = Ca
     vals = np.array([_camera_vector(cams[rig.index(name.split(".")[0])])[
         6 if name.endswith(".f") else PARAM_NAMES.index(name.split(".")[1])]
         for name in lay.names])
+    if lin["sigma0"] > 3.0 or not ok:
+        warnings.append(
+            f"sigma0 = {lin['sigma0']:.2f} ({message}): the adjustment does not explain the "
+            f"observations down to the a-priori sigma of {cfg.sigma_px} px; check the focal "
+            "length guess, the bar length, the target detections and sigma_px")
     big = np.argwhere(np.triu(np.abs(corr) > 0.95, 1))
     for i, j in big[:10]:
         warnings.append(f"high correlation {corr[i, j]:+.3f} between {lay.names[i]} and "
@@ -642,7 +647,6 @@ def _lm(obs, cams, X0, use, usable, lay, cfg):
     pt_index[up] = np.arange(2 * len(up)).reshape(-1, 2)
     n_cam = lay.n
     n = n_cam + 3 * 2 * len(up)
-    sp2, sl2 = cfg.sigma_px**2, cfg.sigma_length**2
 
     def build(cams, X):
         rows, cols, vals, r = [], [], [], []
@@ -698,7 +702,8 @@ def _lm(obs, cams, X0, use, usable, lay, cfg):
     cost = r @ r
     lam = 1e-3
     ok, message, it = False, "iteration limit", 0
-    for it in range(1, cfg.max_iterations + 1):
+    while it < cfg.max_iterations:
+        it += 1
         N = (J.T @ J).tocsc()
         g = J.T @ r
         diag = N.diagonal()
@@ -797,4 +802,12 @@ def calibrate_bar(images, length: float, names, *, focal: float, config: Calibra
     # re-match with the better rig (distortion still unknown: generous tolerance)
     obs = bar_observations(acc, length, names, rig=first.rig, reference=config.reference)
     cal = bundle_adjust(obs, first.rig, config)
+    for cam in cal.rig:
+        if abs(cam.fx / focal - 1) > 0.3:
+            cal.warnings.append(f"camera {cam.name!r}: the adjusted focal length {cam.fx:.1f} px is "
+                                f"far from the guess {focal:.1f} px; if the rig looks wrong, "
+                                "calibrate again with a better guess")
+    if cal.sigma0 > 3.0:
+        raise CalibrationError(f"the bundle adjustment does not fit (sigma0 = {cal.sigma0:.2f}): "
+                               "check the focal length guess, the bar length and sigma_px")
     return BarCalibration(cal, obs, det, rig0)

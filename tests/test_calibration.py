@@ -1,0 +1,211 @@
+import numpy as np
+import pytest
+
+from data_synth.bar import bar_positions
+from data_synth.cameras import studio_rig
+from data_synth.config import BarConfig, CameraConfig
+from mocaplab.calibration import (
+    ACCEPTED,
+    BarObservations,
+    CalibrationConfig,
+    CalibrationError,
+    bar_observations,
+    bundle_adjust,
+    detect_targets,
+    initial_rig,
+    project_camera_jacobian,
+)
+from mocaplab.camera import Camera
+from mocaplab.dataset import read_rig
+from mocaplab.geometry import intersect
+from mocaplab.stages import CalibrationStageConfig, run_calibration
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A studio rig and 80 bar positions, projected exactly."""
+    rng = np.random.default_rng(7)
+    rig, _, _ = studio_rig(CameraConfig(), rng)
+    X = bar_positions(BarConfig(positions=80), rig, rng)
+    xy = np.stack([c.project(X.reshape(-1, 3)).reshape(-1, 2, 2) for c in rig])
+    return rig, X, xy
+
+
+def noisy_obs(scene, sigma, rng):
+    rig, X, xy = scene
+    out = xy + rng.normal(0, sigma, xy.shape)
+    return BarObservations(out, 1.0, tuple(rig.names))
+
+
+def test_camera_jacobian_matches_finite_differences(rng):
+    cam = Camera("c", 768, 576, 910.0, 905.0, 380.0, 290.0, (-0.1, 0.05, 3e-4, -2e-4, 0.01),
+                 (0.1, -0.2, 0.05), (0.3, -0.1, 3.2))
+    X = rng.uniform(-0.8, 0.8, (40, 3))
+    _, J, JX = project_camera_jacobian(cam, X)
+    from mocaplab.calibration import _camera_from_vector, _camera_vector
+
+    v = _camera_vector(cam)
+    for k in range(15):
+        h = 1e-7 * max(1.0, abs(v[k]))
+        d = np.zeros(15)
+        d[k] = h
+        num = (_camera_from_vector(cam, v + d).project(X)
+               - _camera_from_vector(cam, v - d).project(X)) / (2 * h)
+        assert np.allclose(J[:, :, k], num, rtol=1e-5, atol=1e-5 * np.abs(num).max() + 1e-9), k
+    _, JXref = cam.project_with_jacobian(X)
+    assert np.allclose(JX, JXref)
+
+
+def test_bundle_adjustment_recovers_the_rig(scene, rng):
+    rig, X, _ = scene
+    sigma = 0.05
+    obs = noisy_obs(scene, sigma, rng)
+    init = initial_rig(obs, [c.size for c in rig], 880.0)
+    cal = bundle_adjust(obs, init, CalibrationConfig(sigma_px=sigma, sigma_length=1e-4))
+    assert cal.success
+    assert 0.85 < cal.sigma0 < 1.15  # the model explains the data down to the noise
+    for name in rig.names:
+        est, tru = cal.rig[name], rig[name]
+        assert abs(est.fx - tru.fx) < 3.5 * cal.std_of(name, "f")
+        assert abs(est.fx - tru.fx) / tru.fx < 1.5e-3
+        assert abs(est.cx - tru.cx) < 3.5 * cal.std_of(name, "cx")
+        assert abs(est.dist[0] - tru.dist[0]) < 3.5 * cal.std_of(name, "k1")
+    # the rig measures: fresh points, triangulated, match the truth up to a similarity
+    from mocaplab.geometry import similarity_transform
+
+    P = rng.uniform([-1, -0.5, 0.2], [1, 0.5, 1.8], (200, 3))
+    xy = rig.project(P) + rng.normal(0, sigma, (3, 200, 2))
+    Q = intersect(cal.rig, xy).xyz
+    s, R, t = similarity_transform(Q, P)
+    err = np.linalg.norm(s * Q @ R.T + t - P, axis=1)
+    assert 1e-5 < np.sqrt(np.mean(err**2)) < 1e-3
+    assert abs(s - 1) < 1e-3  # the bar gave the scale
+    L = cal.bar_lengths[np.isfinite(cal.bar_lengths)]
+    assert abs(L.mean() - 1.0) < 1e-4 and 1e-6 < L.std() < 1e-3
+    rms = cal.reprojection_rms()
+    assert all(0.03 < v < 0.08 for v in rms.values())  # noise was there, and explained
+
+
+def test_data_snooping_finds_gross_errors(scene, rng):
+    rig, _, _ = scene
+    obs = noisy_obs(scene, 0.05, rng)
+    bad = [(0, 3, 0), (1, 10, 1), (2, 22, 0), (0, 40, 1), (1, 55, 0)]
+    xy = obs.xy.copy()
+    for c, p, k in bad:
+        xy[c, p, k] += [2.5, -1.5]
+    obs = BarObservations(xy, 1.0, obs.names)
+    init = initial_rig(obs, [c.size for c in rig], 900.0)
+    cal = bundle_adjust(obs, init, CalibrationConfig(sigma_px=0.05))
+    for c, p, k in bad:
+        assert cal.rejected[c, p, k]
+    assert cal.rejected.sum() <= len(bad) + 3
+    assert 0.8 < cal.sigma0 < 1.2
+    none = bundle_adjust(obs, init, CalibrationConfig(sigma_px=0.05, snooping=False))
+    assert none.sigma0 > 2.0  # without snooping the outliers spoil the fit
+
+
+def test_positions_seen_by_two_cameras_are_used(scene, rng):
+    rig, _, _ = scene
+    obs = noisy_obs(scene, 0.05, rng)
+    xy = obs.xy.copy()
+    xy[0, :20] = np.nan  # the left camera misses a quarter of the positions
+    obs = BarObservations(xy, 1.0, obs.names)
+    init = initial_rig(obs, [c.size for c in rig], 900.0)
+    cal = bundle_adjust(obs, init, CalibrationConfig(sigma_px=0.05))
+    assert np.isfinite(cal.bar_lengths).sum() >= 78
+    assert np.isnan(cal.residuals[0, :20]).all()
+    assert np.isfinite(cal.residuals[1, :20]).all(axis=-1).mean() >= 0.9
+
+
+def test_matching_with_approximate_cameras_orders_targets_and_drops_strays(scene, rng):
+    rig, _, xy = scene
+    dets = []
+    for p in range(xy.shape[1]):
+        per = []
+        for c in range(3):
+            d = xy[c, p][rng.permutation(2)]
+            if p % 7 == 0:
+                d = np.concatenate([d, rng.uniform(0, 500, (1, 2))])  # a stray reflection
+            per.append(d)
+        dets.append(per)
+    obs = bar_observations(dets, 1.0, rig.names, rig=rig)
+    X = intersect(rig, obs.xy.reshape(3, -1, 2)).xyz.reshape(-1, 2, 3)
+    L = np.linalg.norm(X[:, 0] - X[:, 1], axis=1)
+    assert np.nanmax(np.abs(L - 1.0)) < 1e-6  # every pair consistent across cameras
+    assert np.isfinite(L).mean() > 0.95
+
+
+def test_degenerate_input_gives_clear_errors(scene, rng):
+    rig, _, _ = scene
+    obs = noisy_obs(scene, 0.05, rng)
+    with pytest.raises(CalibrationError, match="need 6"):
+        bundle_adjust(obs.subset(np.arange(4)), rig)
+    xy = obs.xy.copy()
+    xy[0, :, 1] = np.nan  # the left camera never sees both targets
+    with pytest.raises(CalibrationError, match=r"camera 'left' sees both targets .* only 0"):
+        initial_rig(BarObservations(xy, 1.0, obs.names), [c.size for c in rig], 900.0)
+
+
+def test_planar_bar_positions_are_warned_about(scene, rng):
+    rig, X, _ = scene
+    Xp = X.copy()
+    centre = Xp.mean(axis=1, keepdims=True)
+    centre[..., 1] = 0.0  # all bar centres in one vertical plane
+    Xp = Xp - Xp.mean(axis=1, keepdims=True) + centre
+    xy = np.stack([c.project(Xp.reshape(-1, 3)).reshape(-1, 2, 2) for c in rig])
+    obs = BarObservations(xy + rng.normal(0, 0.05, xy.shape), 1.0, tuple(rig.names))
+    cal = bundle_adjust(obs, rig, CalibrationConfig(sigma_px=0.05))
+    assert any("plane" in w for w in cal.warnings)
+
+
+def test_wrong_focal_guess_is_never_a_silent_bad_rig(scene, rng):
+    rig, _, _ = scene
+    obs = noisy_obs(scene, 0.05, rng)
+    try:
+        init = initial_rig(obs, [c.size for c in rig], 300.0)
+        cal = bundle_adjust(obs, init, CalibrationConfig(sigma_px=0.05))
+    except CalibrationError as e:
+        assert "focal" in str(e)
+        return
+    # a third of the true focal length: the adjustment still finds the rig
+    good = abs(cal.rig["center"].fx / rig["center"].fx - 1) < 3e-3 and cal.sigma0 < 1.5
+    assert good or any("focal" in w or "sigma0" in w for w in cal.warnings)
+
+
+def test_detector_on_studio_images(small_dataset):
+    imgs = small_dataset.load_frames(kind="calibration")
+    bar = small_dataset.load_arrays("truth/bar")
+    strays = bar["strays"]
+    errs, false = [], 0
+    rejected_strays = 0
+    for p in range(imgs.shape[0]):
+        for c in range(3):
+            t = detect_targets(imgs[p, c])
+            for q, why in zip(t.xy, t.reason, strict=True):
+                d = np.linalg.norm(bar["projections"][c, p] - q, axis=1)
+                k = int(np.argmin(d))
+                if why == ACCEPTED:
+                    near_stray = np.any((strays[:, 0] == c) & (strays[:, 1] == p) & (
+                        np.hypot(strays[:, 2] - q[0], strays[:, 3] - q[1]) < 4))
+                    if d[k] > 2 and not near_stray:
+                        false += 1  # neither a target nor a (target-like) stray speck
+                    elif bar["state"][c, p, k] == 0:
+                        errs.append(d[k])
+                elif d[k] > 5:
+                    rejected_strays += 1
+    assert 0.005 < np.median(errs) < 0.06
+    assert false == 0
+    assert rejected_strays > 5  # stray reflections were there, and refused
+
+
+def test_calibration_stage(small_dataset):
+    rep = run_calibration(small_dataset, CalibrationStageConfig(force=True))
+    true = read_rig(small_dataset.root / "truth" / "rig.json")
+    est = small_dataset.load_rig()
+    for a, b in zip(est, true, strict=True):
+        assert abs(a.fx / b.fx - 1) < 2e-3
+    assert rep["positions_used"] > 40 and rep["sigma0"] > 0
+    again = run_calibration(small_dataset)
+    assert again["key"] == rep["key"] and again["seconds"] == rep["seconds"]  # not recomputed
+    saved = small_dataset.load_report("calibration")
+    assert saved["wand_score"] == rep["wand_score"]
