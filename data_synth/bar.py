@@ -158,7 +158,7 @@ def render_bar_image(cfg: BarConfig, rig: Rig, c: int, targets, states, gain, of
     img = (18.0 + 6.0 * (xx / W) + 4.0 * (yy / H)).astype(np.float64)
     a, b = targets
     rod_width = 0.006 * cam.fx / max(np.linalg.norm(cam.world_to_camera(0.5 * (a + b))), 1e-3)
-    _rod(img, cam, a, b, max(rod_width, 0.8), 22.0)
+    _rod(img, cam, a, b, max(rod_width, 0.8), 9.0)  # a dark, matt bar
     for k in range(2):
         if states[k] in (OCCLUDED, OUTSIDE):
             continue

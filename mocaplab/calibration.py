@@ -120,7 +120,7 @@ def detect_targets(image, config: TargetConfig = TargetConfig()) -> Targets:
     resid = small.astype(np.float32) - bg_small
     # averaging 4x4 pixels divides the noise by 4
     sigma = 4.0 * 1.4826 * float(np.median(np.abs(resid - np.median(resid)))) + 0.5
-    lift = max(config.k_sigma * sigma, 0.25 * config.min_contrast)
+    lift = max(config.k_sigma * sigma, 0.5 * config.min_contrast)
     bg = cv2.resize(bg_small, (W, H), interpolation=cv2.INTER_LINEAR)
     t = bg + lift
     g = img.astype(np.float32)
@@ -368,6 +368,7 @@ class CalibrationConfig:
     critical_w: float = 3.29         # normalised-residual threshold (alpha = 0.001)
     max_rejections: int = 200
     reference: int | None = None     # datum camera (default: the middle one)
+    estimate_sigma: bool = False     # rescale sigma_px by the a-posteriori sigma0 and readjust
 
 
 @dataclass
@@ -802,6 +803,10 @@ def calibrate_bar(images, length: float, names, *, focal: float, config: Calibra
     # re-match with the better rig (distortion still unknown: generous tolerance)
     obs = bar_observations(acc, length, names, rig=first.rig, reference=config.reference)
     cal = bundle_adjust(obs, first.rig, config)
+    if config.estimate_sigma and not 0.8 < cal.sigma0 < 1.25:
+        # variance component estimation: the image sigma the data show, one more adjustment
+        config = replace(config, sigma_px=config.sigma_px * cal.sigma0)
+        cal = bundle_adjust(obs, cal.rig, config, points=cal.points)
     for cam in cal.rig:
         if abs(cam.fx / focal - 1) > 0.3:
             cal.warnings.append(f"camera {cam.name!r}: the adjusted focal length {cam.fx:.1f} px is "

@@ -25,7 +25,9 @@ __all__ = ["CalibrationStageConfig", "run_calibration"]
 class CalibrationStageConfig:
     focal: float | None = None    # focal length guess, pixels (default: dataset.json extra.focal_guess)
     bar_length: float | None = None  # metres (default: dataset.json bar_length)
-    adjustment: CalibrationConfig = field(default_factory=CalibrationConfig)
+    # the image sigma is estimated from the data unless given (variance component estimation)
+    adjustment: CalibrationConfig = field(
+        default_factory=lambda: CalibrationConfig(estimate_sigma=True))
     targets: TargetConfig = field(default_factory=TargetConfig)
     force: bool = False           # recompute even when the saved result is up to date
 

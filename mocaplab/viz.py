@@ -18,9 +18,11 @@ __all__ = [
     "bar_figure",
     "cloud_trace",
     "mesh_trace",
+    "residual_figure",
     "rig_traces",
     "scene_figure",
     "setup_notebook",
+    "show_detections",
     "show_images",
 ]
 
@@ -151,3 +153,49 @@ def bar_figure(targets: np.ndarray, rig: Rig | None = None, *, title: str = "Bar
     if rig is not None:
         traces += rig_traces(rig)
     return scene_figure(traces, title=title)
+
+
+def show_detections(images, detections, titles=(), *, true_xy=None, vmax=120, width=15.0):
+    """Bar images with target candidates: accepted (green circles), rejected (red crosses).
+
+    ``detections`` holds one :class:`~mocaplab.calibration.Targets` per image;
+    ``true_xy`` optionally one (K, 2) array of true positions per image (blue dots).
+    """
+    fig = show_images(images, titles, vmax=vmax, width=width)
+    for i, (ax, t) in enumerate(zip(fig.axes, detections, strict=True)):
+        ok = t.reason == 0
+        ax.scatter(t.xy[ok, 0], t.xy[ok, 1], s=90, facecolors="none", edgecolors="#2ca02c",
+                   linewidths=1.5, label="accepted")
+        ax.scatter(t.xy[~ok, 0], t.xy[~ok, 1], s=60, marker="x", c="#d62728", label="rejected")
+        if true_xy is not None:
+            ax.scatter(true_xy[i][:, 0], true_xy[i][:, 1], s=6, c="#1f77b4", label="truth")
+    fig.axes[0].legend(loc="lower left", fontsize=8)
+    return fig
+
+
+def residual_figure(xy, residuals, rig: Rig, *, scale: float = 2000.0, rejected=None):
+    """Image residual vectors per camera, magnified ``scale`` times.
+
+    ``xy`` and ``residuals`` are (C, P, 2, 2) as in :class:`~mocaplab.calibration.Calibration`.
+    """
+    import matplotlib.pyplot as plt
+
+    C = len(rig)
+    fig, axes = plt.subplots(1, C, figsize=(5 * C, 4.2), squeeze=False)
+    for c, ax in enumerate(axes[0]):
+        cam = rig[c]
+        p = xy[c].reshape(-1, 2)
+        r = residuals[c].reshape(-1, 2)
+        ok = np.isfinite(r).all(1)
+        ax.quiver(p[ok, 0], p[ok, 1], r[ok, 0] * scale, r[ok, 1] * scale, angles="xy",
+                  scale_units="xy", scale=1, width=0.004, color="#1f77b4")
+        if rejected is not None:
+            bad = rejected[c].reshape(-1)
+            ax.scatter(p[bad, 0], p[bad, 1], marker="x", c="#d62728", s=40, label="rejected")
+        rms = np.sqrt(np.mean(np.sum(r[ok] ** 2, 1))) if ok.any() else np.nan
+        ax.set_title(f"{cam.name}: RMS {rms:.4f} px (arrows x{scale:g})")
+        ax.set_xlim(0, cam.width)
+        ax.set_ylim(cam.height, 0)
+        ax.set_aspect("equal")
+    fig.tight_layout()
+    return fig
