@@ -32,7 +32,7 @@ def scene():
 
 
 def noisy_obs(scene, sigma, rng):
-    rig, X, xy = scene
+    rig, _, xy = scene
     out = xy + rng.normal(0, sigma, xy.shape)
     return BarObservations(out, 1.0, tuple(rig.names))
 
@@ -57,7 +57,7 @@ def test_camera_jacobian_matches_finite_differences(rng):
 
 
 def test_bundle_adjustment_recovers_the_rig(scene, rng):
-    rig, X, _ = scene
+    rig = scene[0]
     sigma = 0.05
     obs = noisy_obs(scene, sigma, rng)
     init = initial_rig(obs, [c.size for c in rig], 880.0)
