@@ -1,0 +1,435 @@
+"""Least squares matching (Gruen 1985), batched and compiled.
+
+For every point a template patch around ``template_xy`` is matched into the
+search image by an affine geometric transformation (shift, rotation, shear,
+scale: 6 parameters) and a radiometric one (offset and gain: 2 parameters),
+minimising the sum of squared grey-value differences.  In Gruen's notation,
+for each template pixel (x, y) of the patch, relative to its centre::
+
+    g_T(x, y) - e(x, y) = r0 + r1 g_S(a0 + a1 x + a2 y, b0 + b1 x + b2 y)
+
+Iterations use the inverse compositional formulation (Baker & Matthews 2004,
+"Lucas-Kanade 20 years on") with the radiometric parameters projected out of
+the steepest-descent images (their Part 3, linear appearance variation): the
+Hessian is computed once per point from the template and each iteration
+resamples only the search patch.  The minimum is that of the least squares
+problem above; at convergence one forward Gauss-Newton linearisation
+(Gruen's eq. with the search-image gradients) gives the quality measures:
+``sigma0^2 = v^T v / (n - 8)`` and the shift standard deviations
+``sigma0 sqrt(Q_a0a0)``, ``sigma0 sqrt(Q_b0b0)`` with ``Q = (A^T A)^-1``.
+
+Resampling is cubic spline interpolation in float64 (Unser 1999: the images
+are prefiltered once into B-spline coefficients, then each sample costs 16
+taps), with the spline's exact derivative for the gradients.  Texture close to
+the Nyquist frequency, as sharp video has, needs it: cubic convolution (Keys)
+or bilinear interpolation shift such texture by hundredths of a pixel.
+
+Nothing raises for a bad point: each gets a reason code (:data:`REASONS`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from .errors import ShapeError
+
+__all__ = ["LSMConfig", "LSMResult", "REASONS", "match", "prefilter"]
+
+OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
+REASONS = ("converged", "iteration limit", "scale out of range", "shift beyond the search radius",
+           "patch left the image", "singular normal equations", "template without texture")
+
+
+@dataclass(frozen=True)
+class LSMConfig:
+    patch: int = 13              # patch side in pixels (odd)
+    max_iter: int = 30           # iteration cap
+    tol: float = 0.01            # convergence: shift update below this many pixels
+    max_shift: float = 6.0       # divergence: position moved farther than this from the start
+    min_scale: float = 0.5       # divergence: singular values of the affine part leave [min, max]
+    max_scale: float = 2.0
+    min_contrast: float = 1.0    # template standard deviation (grey levels) below which it is flat
+
+
+class LSMResult(NamedTuple):
+    """Per point results of :func:`match` (N points).
+
+    xy : (N, 2) matched position in the search image (the template centre mapped)
+    params : (N, 8) ``a0, a1, a2, b0, b1, b2, r0, r1`` in Gruen's form
+    sigma0 : (N,) a-posteriori standard deviation of unit weight (grey levels)
+    std_xy : (N, 2) standard deviations of the shifts a0, b0 (pixels)
+    ncc : (N,) normalised cross-correlation of template and matched patch
+    iterations : (N,)
+    reason : (N,) 0 converged, else an index into REASONS
+    """
+
+    xy: np.ndarray
+    params: np.ndarray
+    sigma0: np.ndarray
+    std_xy: np.ndarray
+    ncc: np.ndarray
+    iterations: np.ndarray
+    reason: np.ndarray
+
+    @property
+    def success(self) -> np.ndarray:
+        return self.reason == OK
+
+
+@numba.njit(inline="always")
+def _keys(t):
+    """Cubic B-spline weights and derivatives for fractional offset t (on spline coefficients)."""
+    s = 1.0 - t
+    t2 = t * t
+    t3 = t2 * t
+    w0 = s * s * s / 6.0
+    w1 = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0
+    w2 = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0
+    w3 = t3 / 6.0
+    d0 = -0.5 * s * s
+    d1 = 1.5 * t2 - 2.0 * t
+    d2 = -1.5 * t2 + t + 0.5
+    d3 = 0.5 * t2
+    return w0, w1, w2, w3, d0, d1, d2, d3
+
+
+@numba.njit(inline="always")
+def _sample(img, x, y, grad):
+    """Value (and gradient when grad) of the cubic interpolant at (x, y); caller checks bounds."""
+    ix = int(np.floor(x))
+    iy = int(np.floor(y))
+    wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _keys(x - ix)
+    wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _keys(y - iy)
+    v = 0.0
+    gx = 0.0
+    gy = 0.0
+    for j in range(4):
+        r = iy - 1 + j
+        a0 = img[r, ix - 1]
+        a1 = img[r, ix]
+        a2 = img[r, ix + 1]
+        a3 = img[r, ix + 2]
+        row = wx0 * a0 + wx1 * a1 + wx2 * a2 + wx3 * a3
+        if j == 0:
+            wy, dy = wy0, dy0
+        elif j == 1:
+            wy, dy = wy1, dy1
+        elif j == 2:
+            wy, dy = wy2, dy2
+        else:
+            wy, dy = wy3, dy3
+        v += wy * row
+        if grad:
+            gx += wy * (dx0 * a0 + dx1 * a1 + dx2 * a2 + dx3 * a3)
+            gy += dy * row
+    return v, gx, gy
+
+
+@numba.njit(inline="always")
+def _inside(H, W, x, y):
+    return x >= 1.0 and y >= 1.0 and x < W - 3.0 and y < H - 3.0
+
+
+@numba.njit(parallel=True, cache=True)
+def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
+         out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason):
+    N = txy.shape[0]
+    H, W = S.shape
+    HT, WT = T.shape
+    n = (2 * half + 1) * (2 * half + 1)
+    for i in numba.prange(N):
+        t = np.empty(n)
+        tgx = np.empty(n)
+        tgy = np.empty(n)
+        px = np.empty(n)
+        py = np.empty(n)
+        sd = np.empty((n, 6))
+        gs = np.empty(n)
+        out_reason[i] = OK
+        out_it[i] = 0
+        tx, ty = txy[i, 0], txy[i, 1]
+        if not (_inside(HT, WT, tx - half, ty - half) and _inside(HT, WT, tx + half, ty + half)):
+            out_reason[i] = OUTSIDE
+            continue
+        # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
+        k = 0
+        mean = 0.0
+        for yy in range(-half, half + 1):
+            for xx in range(-half, half + 1):
+                v, gx, gy = _sample(T, tx + xx, ty + yy, True)
+                t[k] = v
+                tgx[k] = gx
+                tgy[k] = gy
+                px[k] = xx
+                py[k] = yy
+                mean += v
+                k += 1
+        mean /= n
+        var = 0.0
+        for k in range(n):
+            var += (t[k] - mean) ** 2
+        if np.sqrt(var / n) < min_contrast:
+            out_reason[i] = FLAT
+            continue
+        for k in range(n):
+            sd[k, 0] = tgx[k] * px[k]
+            sd[k, 1] = tgy[k] * px[k]
+            sd[k, 2] = tgx[k] * py[k]
+            sd[k, 3] = tgy[k] * py[k]
+            sd[k, 4] = tgx[k]
+            sd[k, 5] = tgy[k]
+        # project out the appearance subspace span{1, T}: orthonormal basis e1, e2
+        e1 = 1.0 / np.sqrt(n)
+        e2 = np.empty(n)
+        nrm = np.sqrt(var)
+        for k in range(n):
+            e2[k] = (t[k] - mean) / nrm
+        for c in range(6):
+            s1 = 0.0
+            s2 = 0.0
+            for k in range(n):
+                s1 += sd[k, c] * e1
+                s2 += sd[k, c] * e2[k]
+            for k in range(n):
+                sd[k, c] -= s1 * e1 + s2 * e2[k]
+        Hm = np.zeros((6, 6))
+        for k in range(n):
+            for a in range(6):
+                for b in range(a, 6):
+                    Hm[a, b] += sd[k, a] * sd[k, b]
+        for a in range(6):
+            for b in range(a):
+                Hm[a, b] = Hm[b, a]
+        if np.linalg.cond(Hm) > 1e12:
+            out_reason[i] = SINGULAR
+            continue
+        Hinv = np.linalg.inv(Hm)
+        # warp: search = A @ [x, y] + c, A = [[a1, a2], [b1, b2]]
+        A11, A12, A21, A22 = aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3]
+        cx, cy = sxy[i, 0], sxy[i, 1]
+        x0, y0 = cx, cy
+        reason = NOT_CONVERGED
+        it = 0
+        while it < max_iter:
+            it += 1
+            # resample the search patch at the current warp
+            bad = False
+            for k in range(n):
+                X = A11 * px[k] + A12 * py[k] + cx
+                Y = A21 * px[k] + A22 * py[k] + cy
+                if not _inside(H, W, X, Y):
+                    bad = True
+                    break
+                gs[k] = _sample(S, X, Y, False)[0]
+            if bad:
+                reason = OUTSIDE
+                break
+            # error image with the appearance projected out: E = S(W) - T
+            g = np.zeros(6)
+            for k in range(n):
+                e = gs[k] - t[k]
+                for c in range(6):
+                    g[c] += sd[k, c] * e
+            dp = Hinv @ g
+            # inverse composition W <- W o W(dp)^-1
+            m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
+            det = m11 * m22 - m12 * m21
+            if abs(det) < 1e-12:
+                reason = SINGULAR
+                break
+            i11, i12, i21, i22 = m22 / det, -m12 / det, -m21 / det, m11 / det
+            itx = -(i11 * dp[4] + i12 * dp[5])
+            ity = -(i21 * dp[4] + i22 * dp[5])
+            nA11 = A11 * i11 + A12 * i21
+            nA12 = A11 * i12 + A12 * i22
+            nA21 = A21 * i11 + A22 * i21
+            nA22 = A21 * i12 + A22 * i22
+            ncx = A11 * itx + A12 * ity + cx
+            ncy = A21 * itx + A22 * ity + cy
+            step = np.sqrt((ncx - cx) ** 2 + (ncy - cy) ** 2)
+            A11, A12, A21, A22, cx, cy = nA11, nA12, nA21, nA22, ncx, ncy
+            # scale: singular values of A
+            sa = A11 * A11 + A12 * A12 + A21 * A21 + A22 * A22
+            dA = abs(A11 * A22 - A12 * A21)
+            disc = np.sqrt(max(sa * sa / 4.0 - dA * dA, 0.0))
+            smax2 = sa / 2.0 + disc
+            smin2 = sa / 2.0 - disc
+            if smin2 < smin * smin or smax2 > smax * smax:
+                reason = SCALE
+                break
+            if (cx - x0) ** 2 + (cy - y0) ** 2 > max_shift * max_shift:
+                reason = SHIFT
+                break
+            if step < tol:
+                reason = OK
+                break
+        out_it[i] = it
+        out_reason[i] = reason
+        out_xy[i, 0] = cx
+        out_xy[i, 1] = cy
+        # quality: one forward (Gruen) linearisation at the solution
+        ok = True
+        for k in range(n):
+            X = A11 * px[k] + A12 * py[k] + cx
+            Y = A21 * px[k] + A22 * py[k] + cy
+            if not _inside(H, W, X, Y):
+                ok = False
+                break
+        if not ok:
+            if reason == OK:
+                out_reason[i] = OUTSIDE
+            continue
+        sx = np.empty(n)
+        sy = np.empty(n)
+        ms = 0.0
+        for k in range(n):
+            X = A11 * px[k] + A12 * py[k] + cx
+            Y = A21 * px[k] + A22 * py[k] + cy
+            v, gx, gy = _sample(S, X, Y, True)
+            gs[k] = v
+            sx[k] = gx
+            sy[k] = gy
+            ms += v
+        ms /= n
+        # radiometry by regression of T on S(W): T = r0 + r1 S
+        sss = 0.0
+        sst = 0.0
+        stt = 0.0
+        for k in range(n):
+            sss += (gs[k] - ms) ** 2
+            sst += (gs[k] - ms) * (t[k] - mean)
+            stt += (t[k] - mean) ** 2
+        r1 = sst / sss if sss > 0 else 1.0
+        r0 = mean - r1 * ms
+        out_ncc[i] = sst / np.sqrt(sss * stt) if sss > 0 and stt > 0 else 0.0
+        N8 = np.zeros((8, 8))
+        vtv = 0.0
+        row = np.empty(8)
+        for k in range(n):
+            row[0] = r1 * sx[k]
+            row[1] = r1 * sx[k] * px[k]
+            row[2] = r1 * sx[k] * py[k]
+            row[3] = r1 * sy[k]
+            row[4] = r1 * sy[k] * px[k]
+            row[5] = r1 * sy[k] * py[k]
+            row[6] = 1.0
+            row[7] = gs[k]
+            for a in range(8):
+                for b in range(a, 8):
+                    N8[a, b] += row[a] * row[b]
+            v = t[k] - (r0 + r1 * gs[k])
+            vtv += v * v
+        for a in range(8):
+            for b in range(a):
+                N8[a, b] = N8[b, a]
+        s0 = np.sqrt(vtv / (n - 8))
+        out_s0[i] = s0
+        out_p[i, 0] = cx
+        out_p[i, 1] = A11
+        out_p[i, 2] = A12
+        out_p[i, 3] = cy
+        out_p[i, 4] = A21
+        out_p[i, 5] = A22
+        out_p[i, 6] = r0
+        out_p[i, 7] = r1
+        if np.linalg.cond(N8) > 1e14:
+            out_std[i, 0] = np.inf
+            out_std[i, 1] = np.inf
+            if out_reason[i] == OK:
+                out_reason[i] = SINGULAR
+            continue
+        Q = np.linalg.inv(N8)
+        out_std[i, 0] = s0 * np.sqrt(max(Q[0, 0], 0.0))
+        out_std[i, 1] = s0 * np.sqrt(max(Q[3, 3], 0.0))
+
+
+def prefilter(image) -> np.ndarray:
+    """Cubic B-spline coefficients of an image (float64), the form :func:`match` samples.
+
+    Pass the result as ``template`` or ``search`` with ``prefiltered=True`` to
+    reuse it across calls (tracking matches one frame many times).
+    """
+    from scipy.ndimage import spline_filter
+
+    a = np.asarray(image, dtype=np.float64)
+    if a.ndim != 2:
+        raise ShapeError(f"image: expected a 2-D image, got shape {a.shape}")
+    return np.ascontiguousarray(spline_filter(a, order=3, mode="mirror"))
+
+
+def match(template, search, template_xy, search_xy, *, affine=None,
+          config: LSMConfig = LSMConfig(), prefiltered: bool = False) -> LSMResult:
+    """Match N template points into the search image by least squares.
+
+    Parameters
+    ----------
+    template, search : ndarray, shape (H, W)
+        Grey images (any real dtype; converted to float64 once).
+    template_xy : array_like, shape (N, 2)
+        Patch centres in the template image (sub-pixel allowed).
+    search_xy : array_like, shape (N, 2)
+        Approximate positions in the search image.
+    affine : array_like, shape (N, 4), optional
+        Approximate linear part ``(a1, a2, b1, b2)`` (default identity), e.g.
+        from a matched neighbour.
+    config : LSMConfig
+    prefiltered : bool
+        The images are already :func:`prefilter` output.
+
+    Returns
+    -------
+    LSMResult
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> from scipy.ndimage import gaussian_filter, shift
+    >>> img = gaussian_filter(rng.normal(128, 40, (80, 80)), 1.5)
+    >>> moved = shift(img, (0.3, -0.7), order=3)  # content moves by (-0.7, +0.3) in (x, y)
+    >>> r = match(img, moved, [[40.0, 40.0]], [[40.0, 40.0]])
+    >>> bool(r.success[0]), np.round(r.xy[0] - 40.0, 1).tolist()
+    (True, [-0.7, 0.3])
+    """
+    if prefiltered:
+        T = np.ascontiguousarray(template, dtype=np.float64)
+        S = np.ascontiguousarray(search, dtype=np.float64)
+    else:
+        T = prefilter(template)
+        S = T if search is template else prefilter(search)
+    if T.ndim != 2 or S.ndim != 2:
+        raise ShapeError(f"template, search: expected 2-D images, got {T.shape} and {S.shape}")
+    txy = np.ascontiguousarray(template_xy, dtype=np.float64).reshape(-1, 2)
+    sxy = np.ascontiguousarray(search_xy, dtype=np.float64).reshape(-1, 2)
+    if txy.shape != sxy.shape:
+        raise ShapeError(f"template_xy, search_xy: expected equal shapes (N, 2), got "
+                         f"{txy.shape} and {sxy.shape}")
+    N = len(txy)
+    if affine is None:
+        aff = np.tile([1.0, 0.0, 0.0, 1.0], (N, 1))
+    else:
+        aff = np.ascontiguousarray(affine, dtype=np.float64).reshape(-1, 4)
+        if len(aff) != N:
+            raise ShapeError(f"affine: expected shape ({N}, 4), got {aff.shape}")
+    if config.patch % 2 != 1 or config.patch < 5:
+        raise ValueError(f"config.patch: expected an odd size >= 5, got {config.patch}")
+    finite = np.isfinite(txy).all(1) & np.isfinite(sxy).all(1) & np.isfinite(aff).all(1)
+    out_xy = np.full((N, 2), np.nan)
+    out_p = np.full((N, 8), np.nan)
+    out_s0 = np.full(N, np.nan)
+    out_std = np.full((N, 2), np.nan)
+    out_ncc = np.full(N, np.nan)
+    out_it = np.zeros(N, np.int32)
+    out_reason = np.full(N, OUTSIDE, np.int32)
+    idx = np.nonzero(finite)[0]
+    if len(idx):
+        o = [a[idx] for a in (out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)]
+        _lsm(T, S, txy[idx], sxy[idx], aff[idx], config.patch // 2, config.max_iter, config.tol,
+             config.max_shift, config.min_scale, config.max_scale, config.min_contrast, *o)
+        for full, part in zip((out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason), o,
+                              strict=True):
+            full[idx] = part
+    return LSMResult(out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)

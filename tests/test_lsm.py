@@ -1,0 +1,152 @@
+"""The LSM kernel against truth and against a slow, plain Gauss-Newton reference (Gruen 1985)."""
+
+import numpy as np
+import pytest
+
+from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match
+
+
+def waves(rng, k=40, fmax=0.22):
+    """A band-limited random texture f(x, y): a sum of plane waves (below Nyquist)."""
+    f = rng.uniform(0.02, fmax, k)
+    th = rng.uniform(0, np.pi, k)
+    ph = rng.uniform(0, 2 * np.pi, k)
+    amp = rng.uniform(5, 15, k)
+
+    def tex(x, y):
+        arg = 2 * np.pi * f * (np.cos(th) * x[..., None] + np.sin(th) * y[..., None]) + ph
+        return 128 + np.sum(amp * np.cos(arg), axis=-1)
+
+    return tex
+
+
+def pair(rng, A, c, gain=1.0, offset=0.0, noise=0.0, size=(120, 140)):
+    """Template T(x) = f(x) and search S(x') = gain f(A^-1 (x' - c)) + offset, plus noise."""
+    tex = waves(rng)
+    H, W = size
+    y, x = np.mgrid[0:H, 0:W].astype(float)
+    Ai = np.linalg.inv(A)
+    u = Ai[0, 0] * (x - c[0]) + Ai[0, 1] * (y - c[1])
+    v = Ai[1, 0] * (x - c[0]) + Ai[1, 1] * (y - c[1])
+    T = tex(x, y) + rng.normal(0, noise, (H, W))
+    S = gain * tex(u, v) + offset + rng.normal(0, noise, (H, W))
+    return T, S
+
+
+def bspline(t):
+    t = np.abs(t)
+    return np.where(t <= 1, 2 / 3 - t**2 + t**3 / 2, np.where(t < 2, (2 - t) ** 3 / 6, 0.0))
+
+
+def sample(img, x, y):
+    """Cubic spline interpolation, written plainly: the B-spline over 4x4 coefficients."""
+    from scipy.ndimage import spline_filter
+
+    coef = spline_filter(img, order=3, mode="mirror")
+    ix, iy = np.floor(x).astype(int), np.floor(y).astype(int)
+    out = np.zeros_like(x)
+    for j in range(-1, 3):
+        for i in range(-1, 3):
+            out += coef[iy + j, ix + i] * bspline(x - (ix + i)) * bspline(y - (iy + j))
+    return out
+
+
+def reference_lsm(T, S, t, s0, half=6, iters=50):
+    """Gruen's forward-additive Gauss-Newton with 8 parameters, numerical gradients."""
+    d = np.arange(-half, half + 1, dtype=float)
+    py, px = np.meshgrid(d, d, indexing="ij")
+    px, py = px.ravel(), py.ravel()
+    gT = sample(T, t[0] + px, t[1] + py)
+    p = np.array([s0[0], 1.0, 0.0, s0[1], 0.0, 1.0, 0.0, 1.0])
+    h = 1e-4
+    for _ in range(iters):
+        X = p[0] + p[1] * px + p[2] * py
+        Y = p[3] + p[4] * px + p[5] * py
+        g = sample(S, X, Y)
+        gx = (sample(S, X + h, Y) - sample(S, X - h, Y)) / (2 * h)
+        gy = (sample(S, X, Y + h) - sample(S, X, Y - h)) / (2 * h)
+        r1 = p[7]
+        A = np.stack([r1 * gx, r1 * gx * px, r1 * gx * py, r1 * gy, r1 * gy * px, r1 * gy * py,
+                      np.ones_like(g), g], 1)
+        v = gT - (p[6] + r1 * g)
+        dp = np.linalg.lstsq(A, v, rcond=None)[0]
+        p += dp
+        if np.hypot(dp[0], dp[3]) < 1e-7:
+            break
+    return p
+
+
+A0 = np.array([[1.06, 0.05], [-0.04, 0.95]])
+C0 = np.array([2.3, -1.4])
+
+
+def test_kernel_agrees_with_the_plain_reference(rng):
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0)
+    t = np.stack([rng.uniform(30, 110, 25), rng.uniform(30, 90, 25)], 1)
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    fast = match(T, S, t, start, config=LSMConfig(tol=1e-6, max_iter=100))
+    assert fast.success.all()
+    for i in range(len(t)):
+        ref = reference_lsm(T, S, t[i], start[i])
+        assert np.allclose(fast.params[i, [0, 3]], ref[[0, 3]], atol=2e-4)
+        assert np.allclose(fast.params[i, [1, 2, 4, 5]], ref[[1, 2, 4, 5]], atol=2e-4)
+        assert np.allclose(fast.params[i, 6:], ref[6:], rtol=2e-3, atol=0.05)
+
+
+def test_recovers_affine_and_radiometry_without_noise(rng):
+    T, S = pair(rng, A0, C0, gain=1.15, offset=-9.0)
+    t = np.stack([rng.uniform(30, 110, 200), rng.uniform(30, 90, 200)], 1)
+    truth = t @ A0.T + C0
+    r = match(T, S, t, truth + rng.uniform(-1.5, 1.5, truth.shape))
+    assert r.success.mean() > 0.98
+    ok = r.success
+    assert np.max(np.abs(r.xy[ok] - truth[ok])) < 5e-3
+    assert np.median(np.abs(r.xy[ok] - truth[ok])) < 5e-4
+    aff = np.abs(r.params[ok][:, [1, 2, 4, 5]] - A0.ravel())
+    assert np.median(aff) < 3e-4 and aff.max() < 5e-3
+    # T = r0 + r1 S: the inverse of the search image's gain and offset
+    assert np.allclose(r.params[ok, 7], 1 / 1.15, atol=2e-3)
+    assert np.allclose(r.params[ok, 6], 9.0 / 1.15, atol=0.5)
+    assert np.all(r.ncc[ok] > 0.999)
+
+
+def test_precision_and_honest_standard_deviations(rng):
+    sigma = 2.0
+    T, S = pair(rng, A0, C0, noise=sigma, size=(400, 400))
+    t = np.stack([rng.uniform(20, 380, 2000), rng.uniform(20, 380, 2000)], 1)
+    t = t[np.all((t @ A0.T + C0 > 20) & (t @ A0.T + C0 < 380), axis=1)]
+    truth = t @ A0.T + C0
+    r = match(T, S, t, truth + rng.uniform(-1, 1, truth.shape))
+    ok = r.success
+    assert ok.mean() > 0.98
+    err = r.xy[ok] - truth[ok]
+    emp = np.sqrt(np.mean(err**2))
+    pred = np.sqrt(np.mean(r.std_xy[ok] ** 2))
+    assert 0.005 < emp < 0.05  # noise was there; LSM is sub-pixel precise
+    assert 0.7 < emp / pred < 1.5  # the reported precision is honest
+    # sigma0 estimates the noise of the difference (template and search both noisy)
+    assert 0.8 * sigma * np.sqrt(2) < np.median(r.sigma0[ok]) < 1.25 * sigma * np.sqrt(2)
+
+
+def test_failures_are_reasons_not_exceptions(rng):
+    T, S = pair(rng, A0, C0)
+    flat = np.full_like(T, 100.0)
+    pts = np.array([[60.0, 60.0], [2.0, 3.0], [60.0, 60.0], [np.nan, 5.0]])
+    r = match(np.stack([T, flat])[[0, 0, 1, 0]][0], S, pts, pts)
+    assert r.reason[1] == OUTSIDE and r.reason[3] == OUTSIDE
+    r = match(flat, S, pts[:1], pts[:1])
+    assert r.reason[0] == FLAT and not r.success[0]
+    # a search area of a very different scale drives the affine out of range or off the texture
+    big = pair(rng, 3.0 * np.eye(2), np.zeros(2))[1]
+    r = match(T, big, pts[:1], pts[:1] * 3.0, config=LSMConfig(max_scale=1.5))
+    assert not r.success[0]
+    assert r.reason[0] in (SCALE, OUTSIDE, 1, 3)
+
+
+def test_shapes_are_checked():
+    with pytest.raises(ValueError, match="patch"):
+        match(np.zeros((30, 30)), np.zeros((30, 30)), [[15, 15]], [[15, 15]],
+              config=LSMConfig(patch=12))
+    with pytest.raises(ValueError, match="equal shapes"):
+        match(np.zeros((30, 30)), np.zeros((30, 30)), [[15, 15]], [[15, 15], [3, 3]])
