@@ -373,9 +373,121 @@ def bench_calib(dataset: Dataset | None) -> list[Figure]:
     return figs
 
 
+# -- lsm --------------------------------------------------------------------------------
+def _lk(T, S, txy, start, max_level):
+    """OpenCV's pyramidal Lucas-Kanade, 13x13, translation only, from the same starts."""
+    import cv2
+
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(
+        T, S, txy.astype(np.float32).reshape(-1, 1, 2), start.astype(np.float32).reshape(-1, 1, 2),
+        winSize=(13, 13), maxLevel=max_level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    return p1.reshape(-1, 2).astype(np.float64), st.ravel() == 1
+
+
+def bench_lsm(dataset: Dataset | None) -> list[Figure]:
+    """LSM on true correspondences (center field to left and right), on synthetic patches,
+    and its speed beside OpenCV's Lucas-Kanade on the same points and starts."""
+    from data_synth import StudioTruth
+    from data_synth.truth import ViewKey
+
+    from .lsm import LSMConfig, match, prefilter
+    from .testing import warped_pair
+
+    ds = dataset or default_dataset(progress=False)
+    truth = StudioTruth.load(ds)
+    meta = truth.meta
+    parity = meta.parity if meta.interlaced else None
+    fields = (ds.load_field() if meta.interlaced else ds.load_frames())[0]
+    rng = np.random.default_rng(0)
+    centre = meta.cameras.index("center") if "center" in meta.cameras else len(meta.cameras) // 2
+    src = ViewKey(meta.cameras[centre], 0, parity)
+    ys, xs = np.nonzero(truth.body_mask(src))
+    pick = rng.choice(len(xs), min(6000, len(xs)), replace=False)
+    txy = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
+    cfg = LSMConfig()
+    errs, oks, emp, pred, t_ours, t_lk0, t_lk3, lk_err, n_pts = [], [], [], [], 0.0, 0.0, 0.0, [], 0
+    T8 = fields[centre]
+    match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
+    for c, name in enumerate(meta.cameras):
+        if c == centre:
+            continue
+        co = truth.correspond(src, txy, ViewKey(name, 0, parity))
+        v = co.visible
+        t, gt = txy[v], co.xy[v]
+        start = gt + rng.uniform(-1.0, 1.0, gt.shape)
+        S8 = fields[c]
+        t0 = time.perf_counter()
+        r = match(prefilter(T8), prefilter(S8), t, start, config=cfg, prefiltered=True)
+        t_ours += time.perf_counter() - t0
+        e = np.linalg.norm(r.xy - gt, axis=1)
+        errs.append(e)
+        oks.append(r.success)
+        emp.append((r.xy - gt)[r.success])
+        pred.append(r.std_xy[r.success])
+        t0 = time.perf_counter()
+        p_lk, ok_lk = _lk(T8, S8, t, start, 0)
+        t_lk0 += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        _lk(T8, S8, t, start, 3)
+        t_lk3 += time.perf_counter() - t0
+        lk_err.append(np.linalg.norm(p_lk - gt, axis=1)[ok_lk])
+        n_pts += len(t)
+    e = np.concatenate(errs)
+    ok = np.concatenate(oks)
+    emp = np.concatenate(emp)
+    pred = np.concatenate(pred)
+    lk_err = np.concatenate(lk_err)
+    note = (f"{n_pts} body points of the center field, frame 0, to left and right; starts "
+            "within +-1 px of the truth; 13x13")
+    figs = [
+        Figure("true_median_px", np.median(e[ok]), "px", "<= 0.03", note=note),
+        Figure("true_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10"),
+        Figure("true_converged_fraction", ok.mean(), ""),
+        Figure("true_empirical_over_predicted", np.sqrt(np.mean(emp**2)) / np.sqrt(np.mean(pred**2)),
+               "x", "0.7-1.5", note="RMS position error over RMS of the reported shift sigmas"),
+    ]
+    # synthetic patches: known affine and radiometric distortion, noise 2 grey levels
+    A = np.array([[1.06, 0.05], [-0.04, 0.95]])
+    cvec = np.array([2.3, -1.4])
+    Ts, Ss = warped_pair(rng, A, cvec, gain=0.9, offset=12.0, noise=2.0, size=(400, 400))
+    ts = np.stack([rng.uniform(20, 370, 4000), rng.uniform(20, 370, 4000)], 1)
+    gt = ts @ A.T + cvec
+    keep = np.all((gt > 20) & (gt < 380), axis=1)
+    ts, gt = ts[keep], gt[keep]
+    r = match(Ts, Ss, ts, gt + rng.uniform(-1, 1, gt.shape), config=cfg)
+    es = np.linalg.norm(r.xy - gt, axis=1)[r.success]
+    d = (r.xy - gt)[r.success]
+    figs += [
+        Figure("synthetic_median_px", np.median(es), "px",
+               note=f"band-limited texture, affine 6 %, gain 0.9, offset 12, noise 2, {len(ts)} points"),
+        Figure("synthetic_p90_px", np.percentile(es, 90), "px"),
+        Figure("synthetic_converged_fraction", r.success.mean(), ""),
+        Figure("synthetic_empirical_over_predicted",
+               np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(r.std_xy[r.success] ** 2)), "x", "0.7-1.5"),
+    ]
+    us = 1e6 * t_ours / n_pts
+    lk0 = 1e6 * t_lk0 / n_pts
+    lk3 = 1e6 * t_lk3 / n_pts
+    figs += [
+        Figure("time_per_point_us", us, "us", f"<= {4 * lk0:.4g}",
+               peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=0", "value": lk0},
+               note="goal: at most 4x OpenCV's time; ours includes the spline prefilter of "
+                    "both images, 8-parameter affine+radiometric LSM with precision; 2 threads"),
+        Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
+        Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
+               peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
+        Figure("lk_true_median_px", np.median(lk_err), "px",
+               note="OpenCV LK on the same points and starts (its precision)"),
+        Figure("lk_true_p90_px", np.percentile(lk_err, 90), "px"),
+    ]
+    return figs
+
+
 BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "synth": bench_synth,
     "calib": bench_calib,
+    "lsm": bench_lsm,
 }
 
 

@@ -13,10 +13,12 @@ Iterations use the inverse compositional formulation (Baker & Matthews 2004,
 the steepest-descent images (their Part 3, linear appearance variation): the
 Hessian is computed once per point from the template and each iteration
 resamples only the search patch.  The minimum is that of the least squares
-problem above; at convergence one forward Gauss-Newton linearisation
-(Gruen's eq. with the search-image gradients) gives the quality measures:
-``sigma0^2 = v^T v / (n - 8)`` and the shift standard deviations
-``sigma0 sqrt(Q_a0a0)``, ``sigma0 sqrt(Q_b0b0)`` with ``Q = (A^T A)^-1``.
+problem above.  Quality measures at the solution: the residuals
+``v = g_T - (r0 + r1 g_S)`` give ``sigma0^2 = v^T v / (n - 8)``, and the
+shift standard deviations are ``sigma0 sqrt(Q)`` of the normal equations with
+the radiometric parameters eliminated (``Q = H^-1`` of the projected
+problem, its translation block mapped by the affine part into the search
+image), Gruen's ``sigma0 sqrt(Q_a0a0)`` written with template gradients.
 
 Resampling is cubic spline interpolation in float64 (Unser 1999: the images
 are prefiltered once into B-spline coefficients, then each sample costs 16
@@ -134,231 +136,278 @@ def _inside(H, W, x, y):
     return x >= 1.0 and y >= 1.0 and x < W - 3.0 and y < H - 3.0
 
 
-@numba.njit(parallel=True, cache=True)
-def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
-         out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason):
-    N = txy.shape[0]
+@numba.njit(inline="always")
+def _cholesky6(Hm, L):
+    """Cholesky factor of a 6x6 SPD matrix into L; False when not positive definite enough."""
+    tr = 0.0
+    for a in range(6):
+        tr += Hm[a, a]
+    for j in range(6):
+        d = Hm[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if d <= 1e-12 * tr:
+            return False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, 6):
+            v = Hm[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return True
+
+
+@numba.njit(inline="always")
+def _solve6(L, g, x):
+    for i in range(6):
+        v = g[i]
+        for k in range(i):
+            v -= L[i, k] * x[k]
+        x[i] = v / L[i, i]
+    for i in range(5, -1, -1):
+        v = x[i]
+        for k in range(i + 1, 6):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+
+
+@numba.njit(cache=True)
+def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
+               smin, smax, min_contrast, t, px, py, sd, gs, Hm, L, g, dp, e4, e5, out, i):
+    """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
+    out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason = out
+    n = t.shape[0]
     H, W = S.shape
     HT, WT = T.shape
-    n = (2 * half + 1) * (2 * half + 1)
-    for i in numba.prange(N):
-        t = np.empty(n)
-        tgx = np.empty(n)
-        tgy = np.empty(n)
-        px = np.empty(n)
-        py = np.empty(n)
-        sd = np.empty((n, 6))
-        gs = np.empty(n)
-        out_reason[i] = OK
-        out_it[i] = 0
-        tx, ty = txy[i, 0], txy[i, 1]
-        if not (_inside(HT, WT, tx - half, ty - half) and _inside(HT, WT, tx + half, ty + half)):
-            out_reason[i] = OUTSIDE
-            continue
-        # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
-        k = 0
-        mean = 0.0
-        for yy in range(-half, half + 1):
-            for xx in range(-half, half + 1):
-                v, gx, gy = _sample(T, tx + xx, ty + yy, True)
-                t[k] = v
-                tgx[k] = gx
-                tgy[k] = gy
-                px[k] = xx
-                py[k] = yy
-                mean += v
-                k += 1
-        mean /= n
-        var = 0.0
+    out_it[i] = 0
+    if not (_inside(HT, WT, tx - half, ty - half) and _inside(HT, WT, tx + half, ty + half)):
+        out_reason[i] = OUTSIDE
+        return
+    # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
+    k = 0
+    mean = 0.0
+    for yy in range(-half, half + 1):
+        for xx in range(-half, half + 1):
+            v, gx, gy = _sample(T, tx + xx, ty + yy, True)
+            t[k] = v
+            px[k] = xx
+            py[k] = yy
+            sd[k, 0] = gx * xx
+            sd[k, 1] = gy * xx
+            sd[k, 2] = gx * yy
+            sd[k, 3] = gy * yy
+            sd[k, 4] = gx
+            sd[k, 5] = gy
+            mean += v
+            k += 1
+    mean /= n
+    var = 0.0
+    for k in range(n):
+        var += (t[k] - mean) ** 2
+    if np.sqrt(var / n) < min_contrast:
+        out_reason[i] = FLAT
+        return
+    # project the appearance subspace span{1, T} out of the steepest-descent images
+    nrm = 1.0 / np.sqrt(var)
+    for c in range(6):
+        s1 = 0.0
+        s2 = 0.0
         for k in range(n):
-            var += (t[k] - mean) ** 2
-        if np.sqrt(var / n) < min_contrast:
-            out_reason[i] = FLAT
-            continue
+            s1 += sd[k, c]
+            s2 += sd[k, c] * (t[k] - mean)
+        s1 /= n
+        s2 *= nrm * nrm
         for k in range(n):
-            sd[k, 0] = tgx[k] * px[k]
-            sd[k, 1] = tgy[k] * px[k]
-            sd[k, 2] = tgx[k] * py[k]
-            sd[k, 3] = tgy[k] * py[k]
-            sd[k, 4] = tgx[k]
-            sd[k, 5] = tgy[k]
-        # project out the appearance subspace span{1, T}: orthonormal basis e1, e2
-        e1 = 1.0 / np.sqrt(n)
-        e2 = np.empty(n)
-        nrm = np.sqrt(var)
-        for k in range(n):
-            e2[k] = (t[k] - mean) / nrm
+            sd[k, c] -= s1 + s2 * (t[k] - mean)
+    for a in range(6):
+        for b in range(a, 6):
+            acc = 0.0
+            for k in range(n):
+                acc += sd[k, a] * sd[k, b]
+            Hm[a, b] = acc
+            Hm[b, a] = acc
+    if not _cholesky6(Hm, L):
+        out_reason[i] = SINGULAR
+        return
+    x0, y0 = cx, cy
+    reason = NOT_CONVERGED
+    it = 0
+    while it < max_iter:
+        it += 1
+        bad = False
         for c in range(6):
-            s1 = 0.0
-            s2 = 0.0
-            for k in range(n):
-                s1 += sd[k, c] * e1
-                s2 += sd[k, c] * e2[k]
-            for k in range(n):
-                sd[k, c] -= s1 * e1 + s2 * e2[k]
-        Hm = np.zeros((6, 6))
-        for k in range(n):
-            for a in range(6):
-                for b in range(a, 6):
-                    Hm[a, b] += sd[k, a] * sd[k, b]
-        for a in range(6):
-            for b in range(a):
-                Hm[a, b] = Hm[b, a]
-        if np.linalg.cond(Hm) > 1e12:
-            out_reason[i] = SINGULAR
-            continue
-        Hinv = np.linalg.inv(Hm)
-        # warp: search = A @ [x, y] + c, A = [[a1, a2], [b1, b2]]
-        A11, A12, A21, A22 = aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3]
-        cx, cy = sxy[i, 0], sxy[i, 1]
-        x0, y0 = cx, cy
-        reason = NOT_CONVERGED
-        it = 0
-        while it < max_iter:
-            it += 1
-            # resample the search patch at the current warp
-            bad = False
-            for k in range(n):
-                X = A11 * px[k] + A12 * py[k] + cx
-                Y = A21 * px[k] + A22 * py[k] + cy
-                if not _inside(H, W, X, Y):
-                    bad = True
-                    break
-                gs[k] = _sample(S, X, Y, False)[0]
-            if bad:
-                reason = OUTSIDE
-                break
-            # error image with the appearance projected out: E = S(W) - T
-            g = np.zeros(6)
-            for k in range(n):
-                e = gs[k] - t[k]
-                for c in range(6):
-                    g[c] += sd[k, c] * e
-            dp = Hinv @ g
-            # inverse composition W <- W o W(dp)^-1
-            m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
-            det = m11 * m22 - m12 * m21
-            if abs(det) < 1e-12:
-                reason = SINGULAR
-                break
-            i11, i12, i21, i22 = m22 / det, -m12 / det, -m21 / det, m11 / det
-            itx = -(i11 * dp[4] + i12 * dp[5])
-            ity = -(i21 * dp[4] + i22 * dp[5])
-            nA11 = A11 * i11 + A12 * i21
-            nA12 = A11 * i12 + A12 * i22
-            nA21 = A21 * i11 + A22 * i21
-            nA22 = A21 * i12 + A22 * i22
-            ncx = A11 * itx + A12 * ity + cx
-            ncy = A21 * itx + A22 * ity + cy
-            step = np.sqrt((ncx - cx) ** 2 + (ncy - cy) ** 2)
-            A11, A12, A21, A22, cx, cy = nA11, nA12, nA21, nA22, ncx, ncy
-            # scale: singular values of A
-            sa = A11 * A11 + A12 * A12 + A21 * A21 + A22 * A22
-            dA = abs(A11 * A22 - A12 * A21)
-            disc = np.sqrt(max(sa * sa / 4.0 - dA * dA, 0.0))
-            smax2 = sa / 2.0 + disc
-            smin2 = sa / 2.0 - disc
-            if smin2 < smin * smin or smax2 > smax * smax:
-                reason = SCALE
-                break
-            if (cx - x0) ** 2 + (cy - y0) ** 2 > max_shift * max_shift:
-                reason = SHIFT
-                break
-            if step < tol:
-                reason = OK
-                break
-        out_it[i] = it
-        out_reason[i] = reason
-        out_xy[i, 0] = cx
-        out_xy[i, 1] = cy
-        # quality: one forward (Gruen) linearisation at the solution
-        ok = True
+            g[c] = 0.0
         for k in range(n):
             X = A11 * px[k] + A12 * py[k] + cx
             Y = A21 * px[k] + A22 * py[k] + cy
             if not _inside(H, W, X, Y):
-                ok = False
+                bad = True
                 break
-        if not ok:
-            if reason == OK:
-                out_reason[i] = OUTSIDE
-            continue
-        sx = np.empty(n)
-        sy = np.empty(n)
-        ms = 0.0
-        for k in range(n):
-            X = A11 * px[k] + A12 * py[k] + cx
-            Y = A21 * px[k] + A22 * py[k] + cy
-            v, gx, gy = _sample(S, X, Y, True)
-            gs[k] = v
-            sx[k] = gx
-            sy[k] = gy
-            ms += v
-        ms /= n
-        # radiometry by regression of T on S(W): T = r0 + r1 S
-        sss = 0.0
-        sst = 0.0
-        stt = 0.0
-        for k in range(n):
-            sss += (gs[k] - ms) ** 2
-            sst += (gs[k] - ms) * (t[k] - mean)
-            stt += (t[k] - mean) ** 2
-        r1 = sst / sss if sss > 0 else 1.0
-        r0 = mean - r1 * ms
-        out_ncc[i] = sst / np.sqrt(sss * stt) if sss > 0 and stt > 0 else 0.0
-        N8 = np.zeros((8, 8))
-        vtv = 0.0
-        row = np.empty(8)
-        for k in range(n):
-            row[0] = r1 * sx[k]
-            row[1] = r1 * sx[k] * px[k]
-            row[2] = r1 * sx[k] * py[k]
-            row[3] = r1 * sy[k]
-            row[4] = r1 * sy[k] * px[k]
-            row[5] = r1 * sy[k] * py[k]
-            row[6] = 1.0
-            row[7] = gs[k]
-            for a in range(8):
-                for b in range(a, 8):
-                    N8[a, b] += row[a] * row[b]
-            v = t[k] - (r0 + r1 * gs[k])
-            vtv += v * v
-        for a in range(8):
-            for b in range(a):
-                N8[a, b] = N8[b, a]
-        s0 = np.sqrt(vtv / (n - 8))
-        out_s0[i] = s0
-        out_p[i, 0] = cx
-        out_p[i, 1] = A11
-        out_p[i, 2] = A12
-        out_p[i, 3] = cy
-        out_p[i, 4] = A21
-        out_p[i, 5] = A22
-        out_p[i, 6] = r0
-        out_p[i, 7] = r1
-        if np.linalg.cond(N8) > 1e14:
-            out_std[i, 0] = np.inf
-            out_std[i, 1] = np.inf
-            if out_reason[i] == OK:
-                out_reason[i] = SINGULAR
-            continue
-        Q = np.linalg.inv(N8)
-        out_std[i, 0] = s0 * np.sqrt(max(Q[0, 0], 0.0))
-        out_std[i, 1] = s0 * np.sqrt(max(Q[3, 3], 0.0))
+            e = _sample(S, X, Y, False)[0] - t[k]
+            for c in range(6):
+                g[c] += sd[k, c] * e
+        if bad:
+            reason = OUTSIDE
+            break
+        _solve6(L, g, dp)
+        # inverse composition W <- W o W(dp)^-1
+        m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
+        det = m11 * m22 - m12 * m21
+        if abs(det) < 1e-12:
+            reason = SINGULAR
+            break
+        i11, i12, i21, i22 = m22 / det, -m12 / det, -m21 / det, m11 / det
+        itx = -(i11 * dp[4] + i12 * dp[5])
+        ity = -(i21 * dp[4] + i22 * dp[5])
+        nA11 = A11 * i11 + A12 * i21
+        nA12 = A11 * i12 + A12 * i22
+        nA21 = A21 * i11 + A22 * i21
+        nA22 = A21 * i12 + A22 * i22
+        ncx = A11 * itx + A12 * ity + cx
+        ncy = A21 * itx + A22 * ity + cy
+        step2 = (ncx - cx) ** 2 + (ncy - cy) ** 2
+        A11, A12, A21, A22, cx, cy = nA11, nA12, nA21, nA22, ncx, ncy
+        sa = A11 * A11 + A12 * A12 + A21 * A21 + A22 * A22
+        dA = abs(A11 * A22 - A12 * A21)
+        disc = np.sqrt(max(sa * sa / 4.0 - dA * dA, 0.0))
+        if sa / 2.0 - disc < smin * smin or sa / 2.0 + disc > smax * smax:
+            reason = SCALE
+            break
+        if (cx - x0) ** 2 + (cy - y0) ** 2 > max_shift * max_shift:
+            reason = SHIFT
+            break
+        if step2 < tol * tol:
+            reason = OK
+            break
+    out_it[i] = it
+    out_reason[i] = reason
+    out_xy[i, 0] = cx
+    out_xy[i, 1] = cy
+    out_p[i, 0] = cx
+    out_p[i, 1] = A11
+    out_p[i, 2] = A12
+    out_p[i, 3] = cy
+    out_p[i, 4] = A21
+    out_p[i, 5] = A22
+    if reason == OUTSIDE:
+        return
+    # quality at the solution: resample once more, radiometry by regression (T = r0 + r1 S)
+    ms = 0.0
+    for k in range(n):
+        X = A11 * px[k] + A12 * py[k] + cx
+        Y = A21 * px[k] + A22 * py[k] + cy
+        if not _inside(H, W, X, Y):
+            out_reason[i] = OUTSIDE
+            return
+        gs[k] = _sample(S, X, Y, False)[0]
+        ms += gs[k]
+    ms /= n
+    sss = 0.0
+    sst = 0.0
+    for k in range(n):
+        sss += (gs[k] - ms) ** 2
+        sst += (gs[k] - ms) * (t[k] - mean)
+    r1 = sst / sss if sss > 0 else 1.0
+    r0 = mean - r1 * ms
+    out_p[i, 6] = r0
+    out_p[i, 7] = r1
+    out_ncc[i] = sst / np.sqrt(sss * var) if sss > 0 else 0.0
+    vtv = 0.0
+    for k in range(n):
+        v = t[k] - (r0 + r1 * gs[k])
+        vtv += v * v
+    s0 = np.sqrt(vtv / (n - 8))
+    out_s0[i] = s0
+    # shift covariance: sigma0^2 H^-1 of the projected-out problem (the radiometric
+    # parameters eliminated), template-patch translation mapped by A into the search image
+    for c in range(6):
+        g[c] = 1.0 if c == 4 else 0.0
+    _solve6(L, g, e4)
+    for c in range(6):
+        g[c] = 1.0 if c == 5 else 0.0
+    _solve6(L, g, e5)
+    q44, q45, q55 = e4[4], e4[5], e5[5]
+    vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
+    vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
+    out_std[i, 0] = s0 * np.sqrt(max(vxx, 0.0))
+    out_std[i, 1] = s0 * np.sqrt(max(vyy, 0.0))
+
+
+@numba.njit(parallel=True, cache=True)
+def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
+         out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason):
+    N = txy.shape[0]
+    n = (2 * half + 1) * (2 * half + 1)
+    chunks = min(N, 64)
+    out = (out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)
+    for ch in numba.prange(chunks):
+        # scratch space once per chunk, not per point
+        t = np.empty(n)
+        px = np.empty(n)
+        py = np.empty(n)
+        sd = np.empty((n, 6))
+        gs = np.empty(n)
+        Hm = np.empty((6, 6))
+        L = np.zeros((6, 6))
+        g = np.empty(6)
+        dp = np.empty(6)
+        e4 = np.empty(6)
+        e5 = np.empty(6)
+        for i in range(ch, N, chunks):
+            _lsm_point(T, S, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3],
+                       sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin, smax,
+                       min_contrast, t, px, py, sd, gs, Hm, L, g, dp, e4, e5, out, i)
+
+
+@numba.njit(cache=True)
+def _spline_line(line, z, horizon):
+    """In place: cubic B-spline coefficients of one line, mirror boundaries (Unser 1999)."""
+    n = line.shape[0]
+    if n == 1:
+        return
+    # causal initialisation over the mirrored signal
+    zk = z
+    c0 = line[0]
+    for k in range(1, min(horizon, n)):
+        c0 += zk * line[k]
+        zk *= z
+    line[0] = c0
+    for k in range(1, n):
+        line[k] += z * line[k - 1]
+    line[n - 1] = (z / (z * z - 1.0)) * (line[n - 1] + z * line[n - 2])
+    for k in range(n - 2, -1, -1):
+        line[k] = z * (line[k + 1] - line[k])
+    for k in range(n):
+        line[k] *= 6.0
+
+
+@numba.njit(parallel=True, cache=True)
+def _spline_filter(a):
+    z = np.sqrt(3.0) - 2.0
+    horizon = int(np.ceil(np.log(1e-12) / np.log(abs(z))))
+    H, W = a.shape
+    for r in numba.prange(H):
+        _spline_line(a[r], z, horizon)
+    for c in numba.prange(W):
+        col = a[:, c].copy()
+        _spline_line(col, z, horizon)
+        a[:, c] = col
 
 
 def prefilter(image) -> np.ndarray:
     """Cubic B-spline coefficients of an image (float64), the form :func:`match` samples.
 
-    Pass the result as ``template`` or ``search`` with ``prefiltered=True`` to
-    reuse it across calls (tracking matches one frame many times).
+    Separable recursive filtering (Unser, "Splines: a perfect fit for signal
+    and image processing", 1999) with mirror boundaries, as
+    ``scipy.ndimage.spline_filter(image, 3, mode="mirror")`` computes it.
+    Pass the result with ``prefiltered=True`` to reuse it across calls
+    (tracking matches one frame many times).
     """
-    from scipy.ndimage import spline_filter
-
-    a = np.asarray(image, dtype=np.float64)
+    a = np.array(image, dtype=np.float64, order="C", copy=True)
     if a.ndim != 2:
         raise ShapeError(f"image: expected a 2-D image, got shape {a.shape}")
-    return np.ascontiguousarray(spline_filter(a, order=3, mode="mirror"))
+    _spline_filter(a)
+    return a
 
 
 def match(template, search, template_xy, search_xy, *, affine=None,

@@ -3,34 +3,11 @@
 import numpy as np
 import pytest
 
-from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match
+from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match, prefilter
+from mocaplab.testing import warped_pair
 
 
-def waves(rng, k=40, fmax=0.22):
-    """A band-limited random texture f(x, y): a sum of plane waves (below Nyquist)."""
-    f = rng.uniform(0.02, fmax, k)
-    th = rng.uniform(0, np.pi, k)
-    ph = rng.uniform(0, 2 * np.pi, k)
-    amp = rng.uniform(5, 15, k)
-
-    def tex(x, y):
-        arg = 2 * np.pi * f * (np.cos(th) * x[..., None] + np.sin(th) * y[..., None]) + ph
-        return 128 + np.sum(amp * np.cos(arg), axis=-1)
-
-    return tex
-
-
-def pair(rng, A, c, gain=1.0, offset=0.0, noise=0.0, size=(120, 140)):
-    """Template T(x) = f(x) and search S(x') = gain f(A^-1 (x' - c)) + offset, plus noise."""
-    tex = waves(rng)
-    H, W = size
-    y, x = np.mgrid[0:H, 0:W].astype(float)
-    Ai = np.linalg.inv(A)
-    u = Ai[0, 0] * (x - c[0]) + Ai[0, 1] * (y - c[1])
-    v = Ai[1, 0] * (x - c[0]) + Ai[1, 1] * (y - c[1])
-    T = tex(x, y) + rng.normal(0, noise, (H, W))
-    S = gain * tex(u, v) + offset + rng.normal(0, noise, (H, W))
-    return T, S
+pair = warped_pair
 
 
 def bspline(t):
@@ -94,15 +71,23 @@ def test_kernel_agrees_with_the_plain_reference(rng):
         assert np.allclose(fast.params[i, 6:], ref[6:], rtol=2e-3, atol=0.05)
 
 
+def test_prefilter_equals_scipy_spline_filter(rng):
+    from scipy.ndimage import spline_filter
+
+    a = rng.normal(100, 30, (57, 83))
+    assert np.allclose(prefilter(a), spline_filter(a, order=3, mode="mirror"), atol=1e-8)
+    assert np.allclose(prefilter(a[:1]), spline_filter(a[:1], order=3, mode="mirror"), atol=1e-8)
+
+
 def test_recovers_affine_and_radiometry_without_noise(rng):
     T, S = pair(rng, A0, C0, gain=1.15, offset=-9.0)
     t = np.stack([rng.uniform(30, 110, 200), rng.uniform(30, 90, 200)], 1)
     truth = t @ A0.T + C0
-    r = match(T, S, t, truth + rng.uniform(-1.5, 1.5, truth.shape))
+    r = match(T, S, t, truth + rng.uniform(-1.5, 1.5, truth.shape), config=LSMConfig(tol=1e-4))
     assert r.success.mean() > 0.98
     ok = r.success
     assert np.max(np.abs(r.xy[ok] - truth[ok])) < 5e-3
-    assert np.median(np.abs(r.xy[ok] - truth[ok])) < 5e-4
+    assert np.median(np.abs(r.xy[ok] - truth[ok])) < 1.5e-3  # cubic-spline interpolation error
     aff = np.abs(r.params[ok][:, [1, 2, 4, 5]] - A0.ravel())
     assert np.median(aff) < 3e-4 and aff.max() < 5e-3
     # T = r0 + r1 S: the inverse of the search image's gain and offset

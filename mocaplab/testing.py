@@ -1,0 +1,47 @@
+"""Helpers shared by the tests and the benchmarks: synthetic data with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["wave_texture", "warped_pair"]
+
+
+def wave_texture(rng: np.random.Generator, *, waves: int = 40, fmax: float = 0.22,
+                 mean: float = 128.0):
+    """A band-limited random texture ``f(x, y)``: a sum of plane waves below ``fmax`` cycles/px.
+
+    Being a closed-form function, it can be sampled exactly at warped
+    coordinates, so a warped copy has no interpolation error in it.
+    """
+    f = rng.uniform(0.02, fmax, waves)
+    th = rng.uniform(0, np.pi, waves)
+    ph = rng.uniform(0, 2 * np.pi, waves)
+    amp = rng.uniform(5, 15, waves)
+
+    def tex(x, y):
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        arg = 2 * np.pi * f * (np.cos(th) * x[..., None] + np.sin(th) * y[..., None]) + ph
+        return mean + np.sum(amp * np.cos(arg), axis=-1)
+
+    return tex
+
+
+def warped_pair(rng: np.random.Generator, A, c, *, gain: float = 1.0, offset: float = 0.0,
+                noise: float = 0.0, size=(120, 140)):
+    """Template ``T(x) = f(x)`` and search ``S(x') = gain f(A^-1 (x' - c)) + offset``, plus noise.
+
+    A template point ``x`` corresponds to ``A x + c`` in the search image.
+    Returns float64 images ``(T, S)`` of shape ``size``.
+    """
+    tex = wave_texture(rng)
+    A = np.asarray(A, dtype=np.float64)
+    H, W = size
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    Ai = np.linalg.inv(A)
+    u = Ai[0, 0] * (x - c[0]) + Ai[0, 1] * (y - c[1])
+    v = Ai[1, 0] * (x - c[0]) + Ai[1, 1] * (y - c[1])
+    T = tex(x, y) + rng.normal(0, noise, (H, W))
+    S = gain * tex(u, v) + offset + rng.normal(0, noise, (H, W))
+    return T, S
