@@ -406,9 +406,13 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     pick = rng.choice(len(xs), min(6000, len(xs)), replace=False)
     txy = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
     cfg = LSMConfig()
-    errs, oks, emp, pred, t_ours, t_lk0, t_lk3, lk_err, n_pts = [], [], [], [], 0.0, 0.0, 0.0, [], 0
     T8 = fields[centre]
     match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
+    match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "t": 0.0} for m in
+            ("affine", "quadratic")}
+    t_lk0 = t_lk3 = 0.0
+    lk_err, n_pts = [], 0
     for c, name in enumerate(meta.cameras):
         if c == centre:
             continue
@@ -417,14 +421,15 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         t, gt = txy[v], co.xy[v]
         start = gt + rng.uniform(-1.0, 1.0, gt.shape)
         S8 = fields[c]
-        t0 = time.perf_counter()
-        r = match(prefilter(T8), prefilter(S8), t, start, config=cfg, prefiltered=True)
-        t_ours += time.perf_counter() - t0
-        e = np.linalg.norm(r.xy - gt, axis=1)
-        errs.append(e)
-        oks.append(r.success)
-        emp.append((r.xy - gt)[r.success])
-        pred.append(r.std_xy[r.success])
+        for model, acc in runs.items():
+            t0 = time.perf_counter()
+            r = match(prefilter(T8), prefilter(S8), t, start, prefiltered=True,
+                      config=LSMConfig(model=model))
+            acc["t"] += time.perf_counter() - t0
+            acc["err"].append(np.linalg.norm(r.xy - gt, axis=1))
+            acc["ok"].append(r.success)
+            acc["emp"].append((r.xy - gt)[r.success])
+            acc["pred"].append(r.std_xy[r.success])
         t0 = time.perf_counter()
         p_lk, ok_lk = _lk(T8, S8, t, start, 0)
         t_lk0 += time.perf_counter() - t0
@@ -433,20 +438,30 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         t_lk3 += time.perf_counter() - t0
         lk_err.append(np.linalg.norm(p_lk - gt, axis=1)[ok_lk])
         n_pts += len(t)
-    e = np.concatenate(errs)
-    ok = np.concatenate(oks)
-    emp = np.concatenate(emp)
-    pred = np.concatenate(pred)
     lk_err = np.concatenate(lk_err)
     note = (f"{n_pts} body points of the center field, frame 0, to left and right; starts "
             "within +-1 px of the truth; 13x13")
-    figs = [
-        Figure("true_median_px", np.median(e[ok]), "px", "<= 0.03", note=note),
-        Figure("true_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10"),
-        Figure("true_converged_fraction", ok.mean(), ""),
-        Figure("true_empirical_over_predicted", np.sqrt(np.mean(emp**2)) / np.sqrt(np.mean(pred**2)),
-               "x", "0.7-1.5", note="RMS position error over RMS of the reported shift sigmas"),
-    ]
+    figs = []
+    for model, acc in runs.items():
+        e = np.concatenate(acc["err"])
+        ok = np.concatenate(acc["ok"])
+        emp = np.concatenate(acc["emp"])
+        pred = np.concatenate(acc["pred"])
+        pre = "true" if model == "affine" else "quadratic_true"
+        goals = model == "affine"
+        figs += [
+            Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
+                   note=note + (" (the paper's affine model)" if goals else
+                                " (second-order geometric model)")),
+            Figure(f"{pre}_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10" if goals else None),
+            Figure(f"{pre}_converged_fraction", ok.mean(), ""),
+            Figure(f"{pre}_empirical_over_predicted",
+                   np.sqrt(np.mean(emp**2)) / np.sqrt(np.mean(pred**2)), "x",
+                   "0.7-1.5" if goals else None,
+                   note="RMS position error over RMS of the reported shift sigmas"),
+        ]
+    t_ours = runs["affine"]["t"]
+    t_quad = runs["quadratic"]["t"]
     # synthetic patches: known affine and radiometric distortion, noise 2 grey levels
     A = np.array([[1.06, 0.05], [-0.04, 0.95]])
     cvec = np.array([2.3, -1.4])
@@ -477,6 +492,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
         Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
+        Figure("quadratic_time_per_point_us", 1e6 * t_quad / n_pts, "us"),
         Figure("lk_true_median_px", np.median(lk_err), "px",
                note="OpenCV LK on the same points and starts (its precision)"),
         Figure("lk_true_p90_px", np.percentile(lk_err, 90), "px"),

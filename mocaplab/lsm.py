@@ -39,7 +39,7 @@ import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["LSMConfig", "LSMResult", "REASONS", "match", "prefilter"]
+__all__ = ["REASONS", "LSMConfig", "LSMResult", "match", "prefilter"]
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
 REASONS = ("converged", "iteration limit", "scale out of range", "shift beyond the search radius",
@@ -55,6 +55,10 @@ class LSMConfig:
     min_scale: float = 0.5       # divergence: singular values of the affine part leave [min, max]
     max_scale: float = 2.0
     min_contrast: float = 1.0    # template standard deviation (grey levels) below which it is flat
+    # "affine" (Gruen 1985, 6 geometric parameters) or "quadratic": after the affine
+    # solution, Gauss-Newton with second-order terms (12 geometric parameters), which
+    # removes the bias of an affine patch on a curved surface
+    model: str = "affine"
 
 
 class LSMResult(NamedTuple):
@@ -62,6 +66,8 @@ class LSMResult(NamedTuple):
 
     xy : (N, 2) matched position in the search image (the template centre mapped)
     params : (N, 8) ``a0, a1, a2, b0, b1, b2, r0, r1`` in Gruen's form
+    quadratic : (N, 6) second-order terms ``a3, a4, a5, b3, b4, b5`` of x^2, x y, y^2
+        (zero for the affine model)
     sigma0 : (N,) a-posteriori standard deviation of unit weight (grey levels)
     std_xy : (N, 2) standard deviations of the shifts a0, b0 (pixels)
     ncc : (N,) normalised cross-correlation of template and matched patch
@@ -71,6 +77,7 @@ class LSMResult(NamedTuple):
 
     xy: np.ndarray
     params: np.ndarray
+    quadratic: np.ndarray
     sigma0: np.ndarray
     std_xy: np.ndarray
     ncc: np.ndarray
@@ -171,11 +178,121 @@ def _solve6(L, g, x):
         x[i] = v / L[i, i]
 
 
+@numba.njit(inline="always")
+def _cholesky(Hm, L, m):
+    """Cholesky factor of the leading m x m block of Hm into L; False if not positive definite."""
+    tr = 0.0
+    for a in range(m):
+        tr += Hm[a, a]
+    for j in range(m):
+        d = Hm[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if d <= 1e-13 * tr:
+            return False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, m):
+            v = Hm[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return True
+
+
+@numba.njit(inline="always")
+def _solve(L, g, x, m):
+    for i in range(m):
+        v = g[i]
+        for k in range(i):
+            v -= L[i, k] * x[k]
+        x[i] = v / L[i, i]
+    for i in range(m - 1, -1, -1):
+        v = x[i]
+        for k in range(i + 1, m):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+
+
+@numba.njit(cache=True)
+def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
+    """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
+
+    ``q`` (14,) holds ``a0..a5, b0..b5, r0, r1`` with ``x' = a0 + a1 x + a2 y + a3 x^2
+    + a4 x y + a5 y^2`` (likewise y'); returns (ok, sigma0, var_a0, var_b0).
+    """
+    n = t.shape[0]
+    H, W = S.shape
+    m = 14
+    s0 = np.nan
+    for it in range(iters + 1):
+        for a in range(m):
+            rhs[a] = 0.0
+            for b in range(m):
+                N14[a, b] = 0.0
+        vtv = 0.0
+        r0, r1 = q[12], q[13]
+        for k in range(n):
+            x, y = px[k], py[k]
+            X = q[0] + q[1] * x + q[2] * y + q[3] * x * x + q[4] * x * y + q[5] * y * y
+            Y = q[6] + q[7] * x + q[8] * y + q[9] * x * x + q[10] * x * y + q[11] * y * y
+            if not _inside(H, W, X, Y):
+                return False, s0, np.nan, np.nan
+            v, gx, gy = _sample(S, X, Y, True)
+            b0 = r1 * gx
+            b1 = r1 * gy
+            row[0] = b0
+            row[1] = b0 * x
+            row[2] = b0 * y
+            row[3] = b0 * x * x
+            row[4] = b0 * x * y
+            row[5] = b0 * y * y
+            row[6] = b1
+            row[7] = b1 * x
+            row[8] = b1 * y
+            row[9] = b1 * x * x
+            row[10] = b1 * x * y
+            row[11] = b1 * y * y
+            row[12] = 1.0
+            row[13] = v
+            res = t[k] - (r0 + r1 * v)
+            vtv += res * res
+            for a in range(m):
+                ra = row[a]
+                rhs[a] += ra * res
+                for b in range(a, m):
+                    N14[a, b] += ra * row[b]
+        for a in range(m):
+            for b in range(a):
+                N14[a, b] = N14[b, a]
+        s0 = np.sqrt(vtv / (n - m))
+        if not _cholesky(N14, L14, m):
+            return False, s0, np.nan, np.nan
+        if it == iters:
+            break
+        _solve(L14, rhs, sol, m)
+        for a in range(m):
+            q[a] += sol[a]
+        if sol[0] * sol[0] + sol[6] * sol[6] < tol * tol:
+            # one more pass for the residuals and the normal matrix at the solution
+            iters = it + 1
+    # variances of the shifts a0, b0 from Q = N^-1
+    for a in range(m):
+        rhs[a] = 1.0 if a == 0 else 0.0
+    _solve(L14, rhs, sol, m)
+    qa = sol[0]
+    for a in range(m):
+        rhs[a] = 1.0 if a == 6 else 0.0
+    _solve(L14, rhs, sol, m)
+    qb = sol[6]
+    return True, s0, s0 * s0 * qa, s0 * s0 * qb
+
+
 @numba.njit(cache=True)
 def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
-               smin, smax, min_contrast, t, px, py, sd, gs, Hm, L, g, dp, e4, e5, out, i):
+               smin, smax, min_contrast, quadratic, t, px, py, sd, gs, Hm, L, g, dp, e4, e5,
+               N14, L14, rhs, sol, row, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
-    out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason = out
+    out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
     H, W = S.shape
     HT, WT = T.shape
@@ -331,15 +448,37 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
     out_std[i, 0] = s0 * np.sqrt(max(vxx, 0.0))
     out_std[i, 1] = s0 * np.sqrt(max(vyy, 0.0))
+    if quadratic and reason == OK:
+        q = np.zeros(14)
+        q[0], q[1], q[2] = cx, A11, A12
+        q[6], q[7], q[8] = cy, A21, A22
+        q[12], q[13] = r0, r1
+        ok2, s0q, va, vb = _quadratic(S, t, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol, row)
+        if not ok2:
+            out_reason[i] = SINGULAR if np.isfinite(s0q) else OUTSIDE
+            return
+        if (q[0] - x0) ** 2 + (q[6] - y0) ** 2 > max_shift * max_shift:
+            out_reason[i] = SHIFT
+            return
+        out_xy[i, 0] = q[0]
+        out_xy[i, 1] = q[6]
+        out_p[i, 0], out_p[i, 1], out_p[i, 2] = q[0], q[1], q[2]
+        out_p[i, 3], out_p[i, 4], out_p[i, 5] = q[6], q[7], q[8]
+        out_p[i, 6], out_p[i, 7] = q[12], q[13]
+        out_q[i, 0], out_q[i, 1], out_q[i, 2] = q[3], q[4], q[5]
+        out_q[i, 3], out_q[i, 4], out_q[i, 5] = q[9], q[10], q[11]
+        out_s0[i] = s0q
+        out_std[i, 0] = np.sqrt(max(va, 0.0))
+        out_std[i, 1] = np.sqrt(max(vb, 0.0))
 
 
 @numba.njit(parallel=True, cache=True)
 def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
-         out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason):
+         quadratic, out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason):
     N = txy.shape[0]
     n = (2 * half + 1) * (2 * half + 1)
     chunks = min(N, 64)
-    out = (out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)
+    out = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
     for ch in numba.prange(chunks):
         # scratch space once per chunk, not per point
         t = np.empty(n)
@@ -353,10 +492,16 @@ def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_co
         dp = np.empty(6)
         e4 = np.empty(6)
         e5 = np.empty(6)
+        N14 = np.empty((14, 14))
+        L14 = np.zeros((14, 14))
+        rhs = np.empty(14)
+        sol = np.empty(14)
+        row = np.empty(14)
         for i in range(ch, N, chunks):
             _lsm_point(T, S, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3],
                        sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin, smax,
-                       min_contrast, t, px, py, sd, gs, Hm, L, g, dp, e4, e5, out, i)
+                       min_contrast, quadratic, t, px, py, sd, gs, Hm, L, g, dp, e4, e5,
+                       N14, L14, rhs, sol, row, out, i)
 
 
 @numba.njit(cache=True)
@@ -468,17 +613,21 @@ def match(template, search, template_xy, search_xy, *, affine=None,
     finite = np.isfinite(txy).all(1) & np.isfinite(sxy).all(1) & np.isfinite(aff).all(1)
     out_xy = np.full((N, 2), np.nan)
     out_p = np.full((N, 8), np.nan)
+    out_q = np.zeros((N, 6))
     out_s0 = np.full(N, np.nan)
     out_std = np.full((N, 2), np.nan)
     out_ncc = np.full(N, np.nan)
     out_it = np.zeros(N, np.int32)
     out_reason = np.full(N, OUTSIDE, np.int32)
+    if config.model not in ("affine", "quadratic"):
+        raise ValueError(f"config.model: expected 'affine' or 'quadratic', got {config.model!r}")
     idx = np.nonzero(finite)[0]
+    outs = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
     if len(idx):
-        o = [a[idx] for a in (out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)]
+        o = [a[idx] for a in outs]
         _lsm(T, S, txy[idx], sxy[idx], aff[idx], config.patch // 2, config.max_iter, config.tol,
-             config.max_shift, config.min_scale, config.max_scale, config.min_contrast, *o)
-        for full, part in zip((out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason), o,
-                              strict=True):
+             config.max_shift, config.min_scale, config.max_scale, config.min_contrast,
+             config.model == "quadratic", *o)
+        for full, part in zip(outs, o, strict=True):
             full[idx] = part
-    return LSMResult(out_xy, out_p, out_s0, out_std, out_ncc, out_it, out_reason)
+    return LSMResult(*outs)

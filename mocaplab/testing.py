@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["wave_texture", "warped_pair"]
+__all__ = ["curved_pair", "warped_pair", "wave_texture"]
 
 
 def wave_texture(rng: np.random.Generator, *, waves: int = 40, fmax: float = 0.22,
@@ -45,3 +45,40 @@ def warped_pair(rng: np.random.Generator, A, c, *, gain: float = 1.0, offset: fl
     T = tex(x, y) + rng.normal(0, noise, (H, W))
     S = gain * tex(u, v) + offset + rng.normal(0, noise, (H, W))
     return T, S
+
+
+def curved_pair(rng: np.random.Generator, *, bend: float = 0.004, noise: float = 0.0,
+                size=(200, 200)):
+    """A search image bent by a second-order mapping, as a curved surface seen from two views.
+
+    ``S(x', y') = f(x' - bend x'^2 + ..., y')`` about the image centre; returns
+    ``(T, S, correspond)`` where ``correspond(xy)`` gives the exact search
+    position (N, 2) of template points (Newton's method on the mapping).
+    """
+    tex = wave_texture(rng)
+    H, W = size
+    cx, cy = (W - 1) / 2, (H - 1) / 2
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+
+    def inverse(xs, ys):  # search -> template
+        u = xs - cx
+        return xs - bend * u * u, ys + 0.5 * bend * u * (ys - cy) * 0.2
+
+    u, v = inverse(x, y)
+    T = tex(x, y) + rng.normal(0, noise, (H, W))
+    S = tex(u, v) + rng.normal(0, noise, (H, W))
+
+    def correspond(xy):
+        xy = np.asarray(xy, dtype=np.float64)
+        p = xy.copy()
+        for _ in range(50):
+            gu, gv = inverse(p[:, 0], p[:, 1])
+            r = np.stack([gu, gv], 1) - xy
+            h = 1e-6
+            ju = (np.stack(inverse(p[:, 0] + h, p[:, 1]), 1) - np.stack([gu, gv], 1)) / h
+            jv = (np.stack(inverse(p[:, 0], p[:, 1] + h), 1) - np.stack([gu, gv], 1)) / h
+            J = np.stack([ju, jv], 2)
+            p = p - np.linalg.solve(J, r[..., None])[..., 0]
+        return p
+
+    return T, S, correspond

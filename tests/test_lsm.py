@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match, prefilter
-from mocaplab.testing import warped_pair
-
+from mocaplab.testing import curved_pair, warped_pair
 
 pair = warped_pair
 
@@ -112,6 +111,25 @@ def test_precision_and_honest_standard_deviations(rng):
     assert 0.7 < emp / pred < 1.5  # the reported precision is honest
     # sigma0 estimates the noise of the difference (template and search both noisy)
     assert 0.8 * sigma * np.sqrt(2) < np.median(r.sigma0[ok]) < 1.25 * sigma * np.sqrt(2)
+
+
+def test_quadratic_model_removes_the_curvature_bias(rng):
+    T, S, correspond = curved_pair(rng, bend=0.002, noise=0.5)
+    t = np.stack([rng.uniform(40, 160, 400), rng.uniform(40, 160, 400)], 1)
+    truth = correspond(t)
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    aff = match(T, S, t, start)
+    quad = match(T, S, t, start, config=LSMConfig(model="quadratic"))
+    ea = np.linalg.norm(aff.xy - truth, axis=1)[aff.success]
+    eq = np.linalg.norm(quad.xy - truth, axis=1)[quad.success]
+    assert quad.success.mean() > 0.95
+    # an affine 13x13 patch is biased on the bend by about bend * E[x^2] = 0.002 * 14 px
+    assert 0.015 < np.median(ea) < 0.05
+    assert np.median(eq) < 0.01  # the second-order terms take the bend up
+    assert np.allclose(np.median(quad.quadratic[quad.success, 0]), 0.002, atol=3e-4)
+    assert np.all(aff.quadratic == 0)
+    d = (quad.xy - truth)[quad.success]
+    assert 0.6 < np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(quad.std_xy[quad.success] ** 2)) < 1.6
 
 
 def test_failures_are_reasons_not_exceptions(rng):
