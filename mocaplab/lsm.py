@@ -213,7 +213,7 @@ def _solve(L, g, x, m):
         x[i] = v / L[i, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
     """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
 
@@ -287,7 +287,7 @@ def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
     return True, s0, s0 * s0 * qa, s0 * s0 * qb
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, t, px, py, sd, gs, Hm, L, g, dp, e4, e5,
                N14, L14, rhs, sol, row, out, i):
@@ -303,18 +303,33 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
     k = 0
     mean = 0.0
+    on_grid = tx == np.floor(tx) and ty == np.floor(ty)
+    itx = int(tx)
+    ity = int(ty)
     for yy in range(-half, half + 1):
         for xx in range(-half, half + 1):
-            v, gx, gy = _sample(T, tx + xx, ty + yy, True)
+            if on_grid:
+                # at whole pixels the spline weights are (1, 4, 1) / 6 and (-1, 0, 1) / 2
+                r = ity + yy
+                c = itx + xx
+                a0 = T[r - 1, c - 1] + 4.0 * T[r - 1, c] + T[r - 1, c + 1]
+                a1 = T[r, c - 1] + 4.0 * T[r, c] + T[r, c + 1]
+                a2 = T[r + 1, c - 1] + 4.0 * T[r + 1, c] + T[r + 1, c + 1]
+                v = (a0 + 4.0 * a1 + a2) / 36.0
+                gx = ((T[r - 1, c + 1] - T[r - 1, c - 1]) + 4.0 * (T[r, c + 1] - T[r, c - 1])
+                      + (T[r + 1, c + 1] - T[r + 1, c - 1])) / 12.0
+                gy = (a2 - a0) / 12.0
+            else:
+                v, gx, gy = _sample(T, tx + xx, ty + yy, True)
             t[k] = v
             px[k] = xx
             py[k] = yy
-            sd[k, 0] = gx * xx
-            sd[k, 1] = gy * xx
-            sd[k, 2] = gx * yy
-            sd[k, 3] = gy * yy
-            sd[k, 4] = gx
-            sd[k, 5] = gy
+            sd[0, k] = gx * xx
+            sd[1, k] = gy * xx
+            sd[2, k] = gx * yy
+            sd[3, k] = gy * yy
+            sd[4, k] = gx
+            sd[5, k] = gy
             mean += v
             k += 1
     mean /= n
@@ -325,22 +340,24 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         out_reason[i] = FLAT
         return
     # project the appearance subspace span{1, T} out of the steepest-descent images
-    nrm = 1.0 / np.sqrt(var)
+    for k in range(n):
+        gs[k] = t[k] - mean  # centred template, reused below
+    inv_var = 1.0 / var
     for c in range(6):
         s1 = 0.0
         s2 = 0.0
         for k in range(n):
-            s1 += sd[k, c]
-            s2 += sd[k, c] * (t[k] - mean)
+            s1 += sd[c, k]
+            s2 += sd[c, k] * gs[k]
         s1 /= n
-        s2 *= nrm * nrm
+        s2 *= inv_var
         for k in range(n):
-            sd[k, c] -= s1 + s2 * (t[k] - mean)
+            sd[c, k] -= s1 + s2 * gs[k]
     for a in range(6):
         for b in range(a, 6):
             acc = 0.0
             for k in range(n):
-                acc += sd[k, a] * sd[k, b]
+                acc += sd[a, k] * sd[b, k]
             Hm[a, b] = acc
             Hm[b, a] = acc
     if not _cholesky6(Hm, L):
@@ -352,20 +369,21 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     while it < max_iter:
         it += 1
         bad = False
-        for c in range(6):
-            g[c] = 0.0
         for k in range(n):
             X = A11 * px[k] + A12 * py[k] + cx
             Y = A21 * px[k] + A22 * py[k] + cy
             if not _inside(H, W, X, Y):
                 bad = True
                 break
-            e = _sample(S, X, Y, False)[0] - t[k]
-            for c in range(6):
-                g[c] += sd[k, c] * e
+            gs[k] = _sample(S, X, Y, False)[0] - t[k]
         if bad:
             reason = OUTSIDE
             break
+        for c in range(6):
+            acc = 0.0
+            for k in range(n):
+                acc += sd[c, k] * gs[k]
+            g[c] = acc
         _solve6(L, g, dp)
         # inverse composition W <- W o W(dp)^-1
         m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
@@ -472,7 +490,7 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         out_std[i, 1] = np.sqrt(max(vb, 0.0))
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath=True)
 def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
          quadratic, out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason):
     N = txy.shape[0]
@@ -484,7 +502,7 @@ def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_co
         t = np.empty(n)
         px = np.empty(n)
         py = np.empty(n)
-        sd = np.empty((n, 6))
+        sd = np.empty((6, n))
         gs = np.empty(n)
         Hm = np.empty((6, 6))
         L = np.zeros((6, 6))
