@@ -410,7 +410,10 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
     runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "t": 0.0} for m in
-            ("affine", "quadratic")}
+            ("affine", "quadratic", "epipolar")}
+    from .geometry import epipolar_tangents
+
+    frig = truth.rig.field(meta.parity) if meta.interlaced else truth.rig
     t_lk0 = t_lk3 = 0.0
     lk_err, n_pts = [], 0
     for c, name in enumerate(meta.cameras):
@@ -421,10 +424,12 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         t, gt = txy[v], co.xy[v]
         start = gt + rng.uniform(-1.0, 1.0, gt.shape)
         S8 = fields[c]
+        lines = epipolar_tangents(frig[centre], frig[c], t, start)
         for model, acc in runs.items():
             t0 = time.perf_counter()
             r = match(prefilter(T8), prefilter(S8), t, start, prefiltered=True,
-                      config=LSMConfig(model=model))
+                      config=LSMConfig(model="quadratic" if model == "quadratic" else "affine"),
+                      epipolar=lines if model == "epipolar" else None)
             acc["t"] += time.perf_counter() - t0
             acc["err"].append(np.linalg.norm(r.xy - gt, axis=1))
             acc["ok"].append(r.success)
@@ -447,12 +452,14 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         ok = np.concatenate(acc["ok"])
         emp = np.concatenate(acc["emp"])
         pred = np.concatenate(acc["pred"])
-        pre = "true" if model == "affine" else "quadratic_true"
+        pre = "true" if model == "affine" else f"{model}_true"
         goals = model == "affine"
+        what = {"affine": " (the paper's affine model)",
+                "quadratic": " (second-order geometric model)",
+                "epipolar": " (affine, constrained to the true rig's epipolar lines)"}[model]
         figs += [
             Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
-                   note=note + (" (the paper's affine model)" if goals else
-                                " (second-order geometric model)")),
+                   note=note + what),
             Figure(f"{pre}_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10" if goals else None),
             Figure(f"{pre}_converged_fraction", ok.mean(), ""),
             Figure(f"{pre}_empirical_over_predicted",

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "Intersection",
+    "epipolar_tangents",
     "fundamental_from_cameras",
     "intersect",
     "matrix_from_rotvec",
@@ -297,6 +298,44 @@ def similarity_transform(src, dst):
     R = U @ D @ Vt
     s = float(np.trace(np.diag(S) @ D) / (A**2).sum(1).mean())
     return s, R, mb - s * R @ ma
+
+
+def epipolar_tangents(cam_src, cam_dst, xy_src, xy_dst):
+    """Local epipolar lines in ``cam_dst`` of pixels of ``cam_src``, near approximate matches.
+
+    With lens distortion an epipolar line is a curve; this returns its
+    tangent at the point of the curve nearest to each approximation, as
+    normalised lines ``(a, b, c)`` with ``a x + b y + c = 0`` and
+    ``a^2 + b^2 = 1`` in ``cam_dst`` pixels.
+
+    Parameters
+    ----------
+    cam_src, cam_dst : Camera
+    xy_src, xy_dst : array_like, shape (N, 2)
+        Pixels in the source camera and approximate matches in the other.
+
+    Returns
+    -------
+    lines : ndarray, shape (N, 3)
+    """
+    from .camera import Rig
+
+    a = np.asarray(xy_src, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(xy_dst, dtype=np.float64).reshape(-1, 2)
+    X = intersect(Rig((cam_src, cam_dst)), np.stack([a, b])).xyz
+    o = cam_src.centre
+    xn = cam_src.pixel_to_normalized(a)
+    d = np.concatenate([xn, np.ones((len(a), 1))], 1) @ cam_src.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    depth = np.einsum("ij,ij->i", X - o, d)
+    h = 1e-3 * depth
+    p0 = cam_dst.project(o + (depth - h)[:, None] * d)
+    p1 = cam_dst.project(o + (depth + h)[:, None] * d)
+    pm = cam_dst.project(o + depth[:, None] * d)
+    t = p1 - p0
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    n = np.stack([-t[:, 1], t[:, 0]], 1)
+    return np.concatenate([n, -np.einsum("ij,ij->i", n, pm)[:, None]], 1)
 
 
 def fundamental_from_cameras(cam_a, cam_b):

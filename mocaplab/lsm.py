@@ -289,8 +289,8 @@ def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
 
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
-               smin, smax, min_contrast, quadratic, t, px, py, sd, gs, Hm, L, g, dp, e4, e5,
-               N14, L14, rhs, sol, row, out, i):
+               smin, smax, min_contrast, quadratic, la, lb, lc, t, px, py, sd, gs, Hm, L, g, dp,
+               e4, e5, N14, L14, rhs, sol, row, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -363,6 +363,11 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     if not _cholesky6(Hm, L):
         out_reason[i] = SINGULAR
         return
+    constrained = la * la + lb * lb > 0.5
+    if constrained:  # start on the epipolar line
+        dist = la * cx + lb * cy + lc
+        cx -= la * dist
+        cy -= lb * dist
     x0, y0 = cx, cy
     reason = NOT_CONVERGED
     it = 0
@@ -400,6 +405,12 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         nA22 = A21 * i12 + A22 * i22
         ncx = A11 * itx + A12 * ity + cx
         ncy = A21 * itx + A22 * ity + cy
+        if constrained:
+            # multiphoto geometric constraint (Gruen & Baltsavias 1988): the match
+            # stays on the epipolar line; the update moves it along the line only
+            dist = la * ncx + lb * ncy + lc
+            ncx -= la * dist
+            ncy -= lb * dist
         step2 = (ncx - cx) ** 2 + (ncy - cy) ** 2
         A11, A12, A21, A22, cx, cy = nA11, nA12, nA21, nA22, ncx, ncy
         sa = A11 * A11 + A12 * A12 + A21 * A21 + A22 * A22
@@ -464,9 +475,16 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     q44, q45, q55 = e4[4], e4[5], e5[5]
     vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
+    vxy = A11 * A21 * q44 + (A11 * A22 + A12 * A21) * q45 + A12 * A22 * q55
+    if constrained:
+        # only the component along the line is estimated: project the covariance
+        tx_, ty_ = -lb, la
+        along = tx_ * tx_ * vxx + 2 * tx_ * ty_ * vxy + ty_ * ty_ * vyy
+        vxx = tx_ * tx_ * along
+        vyy = ty_ * ty_ * along
     out_std[i, 0] = s0 * np.sqrt(max(vxx, 0.0))
     out_std[i, 1] = s0 * np.sqrt(max(vyy, 0.0))
-    if quadratic and reason == OK:
+    if quadratic and reason == OK and not constrained:
         q = np.zeros(14)
         q[0], q[1], q[2] = cx, A11, A12
         q[6], q[7], q[8] = cy, A21, A22
@@ -491,7 +509,7 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_contrast,
+def _lsm(T, S, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, smax, min_contrast,
          quadratic, out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason):
     N = txy.shape[0]
     n = (2 * half + 1) * (2 * half + 1)
@@ -518,8 +536,8 @@ def _lsm(T, S, txy, sxy, aff, half, max_iter, tol, max_shift, smin, smax, min_co
         for i in range(ch, N, chunks):
             _lsm_point(T, S, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3],
                        sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin, smax,
-                       min_contrast, quadratic, t, px, py, sd, gs, Hm, L, g, dp, e4, e5,
-                       N14, L14, rhs, sol, row, out, i)
+                       min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t, px, py,
+                       sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
 
 
 @numba.njit(cache=True)
@@ -573,7 +591,7 @@ def prefilter(image) -> np.ndarray:
     return a
 
 
-def match(template, search, template_xy, search_xy, *, affine=None,
+def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
           config: LSMConfig = LSMConfig(), prefiltered: bool = False) -> LSMResult:
     """Match N template points into the search image by least squares.
 
@@ -588,6 +606,12 @@ def match(template, search, template_xy, search_xy, *, affine=None,
     affine : array_like, shape (N, 4), optional
         Approximate linear part ``(a1, a2, b1, b2)`` (default identity), e.g.
         from a matched neighbour.
+    epipolar : array_like, shape (N, 3), optional
+        Lines ``a x + b y + c = 0`` (``a^2 + b^2 = 1``) in the search image
+        that the matches must lie on (the multiphoto geometric constraint of
+        Gruen & Baltsavias 1988; :func:`mocaplab.geometry.epipolar_tangents`
+        computes them from a rig).  Constrained matches use the affine model
+        and report the shift precision along the line only.
     config : LSMConfig
     prefiltered : bool
         The images are already :func:`prefilter` output.
@@ -637,13 +661,22 @@ def match(template, search, template_xy, search_xy, *, affine=None,
     out_ncc = np.full(N, np.nan)
     out_it = np.zeros(N, np.int32)
     out_reason = np.full(N, OUTSIDE, np.int32)
+    if epipolar is None:
+        lines = np.zeros((N, 3))
+    else:
+        lines = np.ascontiguousarray(epipolar, dtype=np.float64).reshape(-1, 3)
+        if len(lines) != N:
+            raise ShapeError(f"epipolar: expected shape ({N}, 3), got {lines.shape}")
+        norm = np.hypot(lines[:, 0], lines[:, 1])
+        finite &= np.isfinite(lines).all(1) & (norm > 0)
+        lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
     if config.model not in ("affine", "quadratic"):
         raise ValueError(f"config.model: expected 'affine' or 'quadratic', got {config.model!r}")
     idx = np.nonzero(finite)[0]
     outs = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
     if len(idx):
         o = [a[idx] for a in outs]
-        _lsm(T, S, txy[idx], sxy[idx], aff[idx], config.patch // 2, config.max_iter, config.tol,
+        _lsm(T, S, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2, config.max_iter, config.tol,
              config.max_shift, config.min_scale, config.max_scale, config.min_contrast,
              config.model == "quadratic", *o)
         for full, part in zip(outs, o, strict=True):

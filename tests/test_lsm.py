@@ -153,3 +153,43 @@ def test_shapes_are_checked():
               config=LSMConfig(patch=12))
     with pytest.raises(ValueError, match="equal shapes"):
         match(np.zeros((30, 30)), np.zeros((30, 30)), [[15, 15]], [[15, 15], [3, 3]])
+
+
+def test_epipolar_constraint_keeps_matches_on_the_line(rng):
+    from mocaplab.lsm import OK
+
+    T, S = pair(rng, A0, C0, noise=1.0, size=(200, 200))
+    t = np.stack([rng.uniform(40, 160, 300), rng.uniform(40, 160, 300)], 1)
+    truth = t @ A0.T + C0
+    ang = rng.uniform(0, np.pi, len(t))
+    n = np.stack([-np.sin(ang), np.cos(ang)], 1)  # line normals; lines through the truth
+    lines = np.concatenate([n, -np.sum(n * truth, 1, keepdims=True)], 1)
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    free = match(T, S, t, start)
+    con = match(T, S, t, start, epipolar=lines)
+    ok = con.reason == OK
+    assert ok.mean() > 0.95
+    dist = np.abs(np.sum(con.xy[ok] * lines[ok, :2], 1) + lines[ok, 2])
+    assert dist.max() < 1e-9  # exactly on the line
+    e_con = np.linalg.norm(con.xy[ok] - truth[ok], axis=1)
+    e_free = np.linalg.norm(free.xy[ok] - truth[ok], axis=1)
+    assert np.median(e_con) < np.median(e_free)  # one unknown less, less error
+    # the reported precision is along the line only: (|t_x|, |t_y|) times one sigma
+    tx, ty = np.abs(lines[ok, 1]), np.abs(lines[ok, 0])
+    assert np.allclose(con.std_xy[ok, 0] * ty, con.std_xy[ok, 1] * tx, rtol=1e-6, atol=1e-12)
+    assert np.all(con.std_xy[ok] > 0)
+
+
+def test_epipolar_tangents_from_cameras(rng):
+    from mocaplab.camera import Camera
+    from mocaplab.geometry import epipolar_tangents, matrix_from_rotvec
+
+    a = Camera("a", 640, 480, 800, 800, 320, 240, (-0.1, 0.05, 0, 0, 0))
+    R = matrix_from_rotvec([0, -0.15, 0])
+    b = Camera.from_matrices("b", (640, 480), a.K, (-0.08, 0.04, 1e-4, 0, 0), R, [-0.6, 0, 0.05])
+    X = rng.uniform([-0.5, -0.4, 2.5], [0.5, 0.4, 4.0], (50, 3))
+    pa, pb = a.project(X), b.project(X)
+    lines = epipolar_tangents(a, b, pa, pb + rng.normal(0, 0.5, pb.shape))
+    d = np.abs(np.sum(lines[:, :2] * pb, 1) + lines[:, 2])
+    assert d.max() < 0.05  # the true match lies on the local tangent of the epipolar curve
+    assert np.allclose(np.hypot(lines[:, 0], lines[:, 1]), 1.0)
