@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+
+from data_synth import StudioTruth
+from data_synth.truth import ViewKey, _point_triangle_distance
+from mocaplab.lsm import LSMConfig
+from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, measure, voronoi_regions
+
+
+def test_point_triangle_distance_against_sampling(rng):
+    tri = rng.normal(size=(50, 3, 3))
+    p = rng.normal(size=(50, 3)) * 2
+    d = _point_triangle_distance(p, tri)
+    # slow reference: dense barycentric sampling of each triangle
+    u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
+    keep = u + v <= 1
+    u, v = u[keep], v[keep]
+    for i in range(50):
+        a, b, c = tri[i]
+        pts = a + np.outer(u, b - a) + np.outer(v, c - a)
+        ref = np.min(np.linalg.norm(pts - p[i], axis=1))
+        # sampling can only overestimate, by less than its spacing
+        assert d[i] <= ref + 1e-12
+        assert ref - d[i] < 0.01 * np.linalg.norm(tri[i, 1] - tri[i, 0]) + 0.01
+
+
+def test_distance_to_the_posed_mesh(small_dataset, rng):
+    tr = StudioTruth.load(small_dataset)
+    V = tr.posed_vertices(1, 0)
+    tri = V[tr.faces]
+    on = tri[:300].mean(axis=1)  # centroids lie on the surface
+    assert np.max(tr.distance_to_mesh(on, 1, 0)) < 1e-9
+    n = np.cross(tri[:300, 1] - tri[:300, 0], tri[:300, 2] - tri[:300, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    off = on + 0.002 * n
+    d = tr.distance_to_mesh(off, 1, 0)
+    assert np.all(d <= 0.002 + 1e-9) and np.median(d) > 0.0015
+
+
+def test_voronoi_regions_are_nearest_seed(rng):
+    seeds = rng.uniform([0, 0], [44, 29], (7, 2))
+    lab = voronoi_regions((30, 45), seeds)
+    y, x = np.mgrid[0:30, 0:45]
+    s = np.rint(seeds)
+    d = (x[..., None] - s[:, 0]) ** 2 + (y[..., None] - s[:, 1]) ** 2
+    ref = np.argmin(d, axis=-1)
+    assert np.mean(lab == ref) > 0.97  # ties may go either way
+    mask = x < 20
+    assert (voronoi_regions((30, 45), seeds, mask)[~mask] == -1).all()
+
+
+@pytest.fixture(scope="module")
+def small_cloud(small_dataset):
+    tr = StudioTruth.load(small_dataset)
+    fields = small_dataset.load_field()[0]
+    rig = tr.rig.field(0)
+    mask = tr.body_mask(ViewKey("center", 0, 0))
+    # half-size images: a 9x9 patch covers what 13x13 does at full size, roughly
+    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9), retry_patch=15)
+    seeds = auto_seeds(list(fields), rig, mask, config=cfg)
+    return tr, mask, seeds, measure(list(fields), rig, mask=mask, seeds=seeds, config=cfg)
+
+
+def test_automatic_seeds_are_true_matches(small_cloud):
+    tr, _, seeds, _ = small_cloud
+    assert len(seeds.template) >= 8
+    for j, name in enumerate(("left", "right")):
+        co = tr.correspond(ViewKey("center", 0, 0), seeds.template, ViewKey(name, 0, 0))
+        err = np.linalg.norm(seeds.search[j] - co.xy, axis=1)[co.visible]
+        assert np.median(err) < 0.5
+
+
+def test_dense_surface_of_the_small_studio(small_cloud):
+    tr, mask, _, cloud = small_cloud
+    assert len(cloud) > 0.7 * mask.sum()
+    assert (cloud.n_views == 3).mean() > 0.6
+    d = tr.distance_to_mesh(cloud.xyz, 0, 0)
+    trip = cloud.n_views == 3
+    assert 0.5e-3 < np.median(d[trip]) < 8e-3  # half-size images: a few millimetres
+    assert np.mean(d[trip] > 0.03) < 0.05
+    again = Cloud.from_arrays(cloud.to_arrays())
+    assert np.array_equal(again.xyz, cloud.xyz)
