@@ -11,8 +11,8 @@ import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["field", "field_row_to_frame", "frame_row_to_field", "gradients", "ncc", "sample_patches",
-           "to_grey"]
+__all__ = ["field", "field_row_to_frame", "foreground_mask", "frame_row_to_field", "gradients", "ncc",
+           "sample_patches", "to_grey"]
 
 
 def to_grey(image, *, order: str = "rgb") -> np.ndarray:
@@ -122,3 +122,46 @@ def ncc(a, b) -> np.ndarray:
     den = np.sqrt((a * a).sum(axis=(-2, -1)) * (b * b).sum(axis=(-2, -1)))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, (a * b).sum(axis=(-2, -1)) / den, np.nan)
+
+
+def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: int = 200
+                    ) -> np.ndarray:
+    """The moving person in one image of a sequence, by background subtraction.
+
+    The background is the temporal median of the sequence (the person walks
+    across, so every background pixel is free in most frames); pixels that
+    differ from it by more than ``threshold`` grey levels, cleaned by a
+    morphological opening and closing, with holes filled and specks smaller
+    than ``min_area`` dropped.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+        One camera's images (fields, for interlaced video).
+    index : int
+        Which image to segment.
+
+    Returns
+    -------
+    mask : ndarray of bool, shape (H, W)
+    """
+    import cv2
+    from scipy import ndimage
+
+    f = np.asarray(frames)
+    if f.ndim != 3:
+        raise ShapeError(f"frames: expected shape (T, H, W), got {f.shape}")
+    bg = np.median(f, axis=0)
+    diff = np.abs(f[index].astype(np.float64) - bg)
+    m = (cv2.GaussianBlur(diff, (0, 0), 1.0) > threshold).astype(np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    m = ndimage.binary_fill_holes(m)
+    lab, n = ndimage.label(m)
+    if n:
+        area = np.bincount(lab.ravel())
+        keep = area >= min_area
+        keep[0] = False
+        m = keep[lab]
+    return m

@@ -15,10 +15,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
+from .surface import SurfaceConfig, auto_seeds, measure
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
 
-__all__ = ["CalibrationStageConfig", "run_calibration"]
+__all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
 
 
 @dataclass(frozen=True)
@@ -76,4 +77,65 @@ def run_calibration(dataset: Dataset, config: CalibrationStageConfig = Calibrati
     report = {"stage": "calibration", "key": key, "seconds": round(time.perf_counter() - t0, 2),
               **cal.summary()}
     dataset.save_report("calibration", report)
+    return report
+
+
+@dataclass(frozen=True)
+class SurfaceStageConfig:
+    frames: tuple = (0,)          # which frames to measure
+    matching: SurfaceConfig = field(default_factory=SurfaceConfig)
+    mask_threshold: float = 12.0  # background subtraction, grey levels (None: match everywhere)
+    rig: str = "rig.json"         # the calibrated rig to intersect with
+    force: bool = False
+
+
+def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
+                *, progress: bool = False) -> dict:
+    """Measure the dense surface of the chosen frames; save one cloud per frame.
+
+    Uses the processed images (the field of interlaced video) and the rig of
+    the calibration stage in their coordinates; the person is found by
+    background subtraction over the sequence; seeds are automatic.  Frames
+    already measured with the same config are not measured again, so an
+    interrupted run resumes where it stopped.
+
+    Returns the report (also saved as ``results/reports/surface.json``).
+    """
+    from .images import foreground_mask
+
+    meta = dataset.load_meta()
+    if not dataset.has_rig(config.rig):
+        raise DatasetError(f"{config.rig} not found: run the calibration stage first "
+                           "(run_calibration) or save a rig")
+    rig = dataset.load_field_rig(dataset.load_rig(config.rig))
+    images = dataset.load_field()  # (T, C, H, W)
+    key = _key({"matching": asdict(config.matching), "mask": config.mask_threshold,
+                "rig": rig.names, "source": meta.source,
+                "rig_values": [list(c.rotvec) + list(c.tvec) + [c.fx] for c in rig]})
+    tpl = len(rig) // 2
+    frames = []
+    for k in config.frames:
+        if not 0 <= k < len(images):
+            raise ConfigError(f"frames: frame {k} is not in the dataset (0..{len(images) - 1})")
+        name = f"frame{k:06d}"
+        if not config.force and dataset.has_arrays(f"results/surface/{name}"):
+            old = dataset.load_result("surface", name)
+            if str(old.get("key", "")) == key:
+                frames.append({"frame": k, "points": int(len(old["xyz"])), "cached": True})
+                continue
+        t0 = time.perf_counter()
+        mask = None if config.mask_threshold is None else foreground_mask(
+            images[:, tpl], k, threshold=config.mask_threshold)
+        seeds = auto_seeds(list(images[k]), rig, mask, config=config.matching)
+        cloud = measure(list(images[k]), rig, mask=mask, seeds=seeds, config=config.matching,
+                        progress=progress)
+        dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
+                                              "seeds": seeds.template, "mask": mask})
+        frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds.template),
+                       "triplets": float(np.mean(cloud.n_views == 3)) if len(cloud) else 0.0,
+                       "median_residual_px": float(np.median(cloud.residual)) if len(cloud)
+                       else None,
+                       "seconds": round(time.perf_counter() - t0, 2)})
+    report = {"stage": "surface", "key": key, "frames": frames}
+    dataset.save_report("surface", report)
     return report
