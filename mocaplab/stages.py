@@ -15,9 +15,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
-from .surface import SurfaceConfig, auto_seeds, measure
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
+from .surface import SurfaceConfig, auto_seeds, measure
 
 __all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
 
