@@ -507,10 +507,146 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     return figs
 
 
+# -- surface ------------------------------------------------------------------------------
+def _sgbm_cloud(rig, images, left: int, centre: int):
+    """OpenCV StereoSGBM on the rectified left-center pair, as world points (N, 3)."""
+    import cv2
+
+    cl, cc = rig[left], rig[centre]
+    R = cc.R @ cl.R.T  # left camera -> center camera
+    T = cc.t - R @ cl.t
+    size = (cl.width, cl.height)
+    # fields have pixels twice as tall as wide: rectify to square pixels of the
+    # horizontal resolution (the frame's size), as one would for SGBM
+    out_size = (cl.width, int(round(cl.height * cl.fx / cl.fy)))
+    K1, K2 = np.array(cl.K), np.array(cc.K)
+    D1, D2 = np.array(cl.dist).reshape(1, 5), np.array(cc.dist).reshape(1, 5)
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K1, D1, K2, D2, size, np.array(R),
+                                                np.array(T).reshape(3, 1), alpha=0,
+                                                newImageSize=out_size)
+    m1 = cv2.initUndistortRectifyMap(K1, D1, R1, P1, out_size, cv2.CV_32FC1)
+    m2 = cv2.initUndistortRectifyMap(K2, D2, R2, P2, out_size, cv2.CV_32FC1)
+    a = cv2.remap(images[left], *m1, cv2.INTER_LINEAR)
+    b = cv2.remap(images[centre], *m2, cv2.INTER_LINEAR)
+    # disparities of the walking volume: f B / Z for Z in 2..6 m
+    f = P1[0, 0]
+    B = np.linalg.norm(T)
+    dmin = int(np.floor(f * B / 6.0 / 16)) * 16
+    num = int(np.ceil((f * B / 2.0 - dmin) / 16)) * 16
+    block = 5
+    sgbm = cv2.StereoSGBM_create(minDisparity=dmin, numDisparities=num, blockSize=block,
+                                 P1=8 * block * block, P2=32 * block * block,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_HH)
+    # SGBM leaves a left border of min + num disparities unmatched: pad it away
+    pad = dmin + num
+    a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    disp = sgbm.compute(a, b).astype(np.float32)[:, pad:] / 16.0
+    pts = cv2.reprojectImageTo3D(disp, Q)
+    valid = disp > dmin
+    Xr = pts[valid].astype(np.float64)  # rectified left-camera frame
+    Xl = Xr @ R1  # R1^T applied to row vectors: back to the left camera frame
+    return (Xl - cl.t) @ cl.R  # R^T (X - t): world
+
+
+def bench_surface(dataset: Dataset | None) -> list[Figure]:
+    """Dense surface of frame 0 (processed field) against the true mesh, and SGBM beside it."""
+    from data_synth import StudioTruth
+    from data_synth.truth import ViewKey
+
+    from .images import foreground_mask
+    from .lsm import match
+    from .surface import SurfaceConfig, auto_seeds, measure
+
+    ds = dataset or default_dataset(progress=False)
+    truth = StudioTruth.load(ds)
+    meta = truth.meta
+    parity = meta.parity if meta.interlaced else None
+    images = ds.load_field() if meta.interlaced else ds.load_frames()
+    rig = truth.rig.field(meta.parity) if meta.interlaced else truth.rig
+    C = len(rig)
+    centre = C // 2
+    left = 0
+    src = ViewKey(meta.cameras[centre], 0, parity)
+    fields = list(images[0])
+    match(fields[centre], fields[centre], np.zeros((1, 2)) + 50, np.zeros((1, 2)) + 50)
+
+    # ground truth: center-field body pixels seen by every camera
+    body = truth.body_mask(src)
+    ys, xs = np.nonzero(body)
+    seen = np.ones(len(xs), bool)
+    for c, name in enumerate(meta.cameras):
+        if c != centre:
+            seen &= truth.correspond(src, np.stack([xs, ys], 1).astype(float),
+                                     ViewKey(name, 0, parity)).visible
+    H, W = body.shape
+    all3 = np.zeros((H, W), bool)
+    all3[ys[seen], xs[seen]] = True
+
+    def coverage(points_xy):
+        hit = np.zeros((H, W), bool)
+        p = np.rint(points_xy[np.isfinite(points_xy).all(1)]).astype(int)
+        p = p[(p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)]
+        hit[p[:, 1], p[:, 0]] = True
+        return float((hit & all3).sum() / max(all3.sum(), 1))
+
+    tpl_parity = meta.parity if meta.interlaced else 0
+    cfg = SurfaceConfig()
+    t0 = time.perf_counter()
+    mask = foreground_mask(images[:, centre], 0)
+    seeds = auto_seeds(fields, rig, mask, config=cfg)
+    cloud = measure(fields, rig, mask=mask, seeds=seeds, config=cfg)
+    seconds = time.perf_counter() - t0
+    d = truth.distance_to_mesh(cloud.xyz, 0, tpl_parity)
+    cov = coverage(cloud.xy[centre])
+
+    sg = _sgbm_cloud(rig, fields, left, centre)
+    pc = rig[centre].project(sg)
+    ins = np.isfinite(pc).all(1)
+    pi = np.rint(pc[ins]).astype(int)
+    okp = (pi[:, 0] >= 0) & (pi[:, 0] < W) & (pi[:, 1] >= 0) & (pi[:, 1] < H)
+    idx = np.nonzero(ins)[0][okp]
+    on_body = all3[pi[okp, 1], pi[okp, 0]]
+    sg_body = sg[idx[on_body]]
+    d_sg = truth.distance_to_mesh(sg_body, 0, tpl_parity)
+    cov_sg = coverage(pc[idx[on_body]])
+
+    def rms(x):
+        return float(np.sqrt(np.mean(x**2))) * 1000
+
+    trip = cloud.n_views == 3
+    note = (f"frame 0, center field, {len(seeds.template)} automatic seeds, background-"
+            f"subtraction mask, the true rig; {int(all3.sum())} body pixels seen by all cameras")
+    return [
+        Figure("points", len(cloud), "", note=note),
+        Figure("triplet_fraction", trip.mean(), ""),
+        Figure("coverage", cov, "", ">= 0.9", peer={"name": "opencv_sgbm", "value": cov_sg},
+               note="fraction of body pixels seen by every camera with a point there"),
+        Figure("rms_to_truth_mm", rms(d), "mm", "<= 1.5", peer={"name": "opencv_sgbm",
+                                                                "value": rms(d_sg)}),
+        Figure("p99_to_truth_mm", 1000 * np.percentile(d, 99), "mm",
+               peer={"name": "opencv_sgbm", "value": 1000 * np.percentile(d_sg, 99)}),
+        Figure("median_to_truth_mm", 1000 * np.median(d), "mm",
+               peer={"name": "opencv_sgbm", "value": 1000 * np.median(d_sg)}),
+        Figure("outliers_10mm_fraction", np.mean(d > 0.01), "", "<= 0.005",
+               peer={"name": "opencv_sgbm", "value": float(np.mean(d_sg > 0.01))}),
+        Figure("triplets_rms_to_truth_mm", rms(d[trip]), "mm",
+               note="triplets only (pairs are flagged in the cloud)"),
+        Figure("triplets_outliers_10mm_fraction", np.mean(d[trip] > 0.01), ""),
+        Figure("rms_over_sgbm", rms(d) / rms(d_sg), "x", "<= 0.5",
+               note="at no less coverage: see coverage and its peer"),
+        Figure("wall_time_s", seconds, "s", "<= 10",
+               note=f"seeds, mask and matching of one triplet at a 1-pixel grid, {len(cloud)} "
+                    "points, 2 threads"),
+    ]
+
+
 BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "synth": bench_synth,
     "calib": bench_calib,
     "lsm": bench_lsm,
+    "surface": bench_surface,
 }
 
 

@@ -214,7 +214,7 @@ def _solve(L, g, x, m):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
+def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc):
     """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
 
     ``q`` (14,) holds ``a0..a5, b0..b5, r0, r1`` with ``x' = a0 + a1 x + a2 y + a3 x^2
@@ -272,6 +272,10 @@ def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row):
         _solve(L14, rhs, sol, m)
         for a in range(m):
             q[a] += sol[a]
+        if la * la + lb * lb > 0.5:  # keep the centre on the epipolar line
+            dist = la * q[0] + lb * q[6] + lc
+            q[0] -= la * dist
+            q[6] -= lb * dist
         if sol[0] * sol[0] + sol[6] * sol[6] < tol * tol:
             # one more pass for the residuals and the normal matrix at the solution
             iters = it + 1
@@ -484,12 +488,13 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         vyy = ty_ * ty_ * along
     out_std[i, 0] = s0 * np.sqrt(max(vxx, 0.0))
     out_std[i, 1] = s0 * np.sqrt(max(vyy, 0.0))
-    if quadratic and reason == OK and not constrained:
+    if quadratic and reason == OK:
         q = np.zeros(14)
         q[0], q[1], q[2] = cx, A11, A12
         q[6], q[7], q[8] = cy, A21, A22
         q[12], q[13] = r0, r1
-        ok2, s0q, va, vb = _quadratic(S, t, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol, row)
+        ok2, s0q, va, vb = _quadratic(S, t, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol, row,
+                                      la, lb, lc)
         if not ok2:
             out_reason[i] = SINGULAR if np.isfinite(s0q) else OUTSIDE
             return
@@ -504,8 +509,9 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         out_q[i, 0], out_q[i, 1], out_q[i, 2] = q[3], q[4], q[5]
         out_q[i, 3], out_q[i, 4], out_q[i, 5] = q[9], q[10], q[11]
         out_s0[i] = s0q
-        out_std[i, 0] = np.sqrt(max(va, 0.0))
-        out_std[i, 1] = np.sqrt(max(vb, 0.0))
+        if not constrained:
+            out_std[i, 0] = np.sqrt(max(va, 0.0))
+            out_std[i, 1] = np.sqrt(max(vb, 0.0))
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
@@ -610,8 +616,8 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         Lines ``a x + b y + c = 0`` (``a^2 + b^2 = 1``) in the search image
         that the matches must lie on (the multiphoto geometric constraint of
         Gruen & Baltsavias 1988; :func:`mocaplab.geometry.epipolar_tangents`
-        computes them from a rig).  Constrained matches use the affine model
-        and report the shift precision along the line only.
+        computes them from a rig).  Constrained matches report the shift
+        precision along the line only.
     config : LSMConfig
     prefiltered : bool
         The images are already :func:`prefilter` output.

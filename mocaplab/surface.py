@@ -19,6 +19,7 @@ NaN where a camera has no match.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -38,12 +39,15 @@ __all__ = ["Cloud", "Seeds", "SurfaceConfig", "auto_seeds", "grow", "measure",
 @dataclass(frozen=True)
 class SurfaceConfig:
     grid: int = 1                # spacing of the matching grid in the template image, pixels
-    lsm: LSMConfig = field(default_factory=LSMConfig)
+    # second-order patches: on a curved body an affine patch is biased (see mocaplab.lsm)
+    lsm: LSMConfig = field(default_factory=lambda: LSMConfig(model="quadratic"))
     retry_patch: int = 19        # adaptive step: a failed point is tried with this patch
     min_ncc: float = 0.85        # a match is good when its NCC and precision pass
     max_std_px: float = 0.25     # largest accepted shift standard deviation
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
+    max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
+    #                                from the median depth of their 5x5 grid neighbours
     n_seeds: int = 20            # automatic seeds
     depth_range: tuple = (1.5, 7.0)  # metres from the template camera, for the seed search
     seed_min_ncc: float = 0.9
@@ -422,6 +426,17 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     res = intersect(rig, xy_all)
     resid = np.nanmax(res.residual_norm, axis=0)
     ok = res.success & (resid <= config.max_residual_px)
+    if config.max_depth_jump is not None and ok.any():
+        # local consistency: a point must sit on the surface its neighbours describe
+        z = np.full((Hg, Wg), np.nan)
+        z[ki[ok], kj[ok]] = rig[tpl].world_to_camera(res.xyz[ok])[:, 2]
+        zp = np.pad(z, 2, constant_values=np.nan)
+        d = np.arange(-2, 3)
+        nb = zp[(ki + 2)[:, None, None] + d[None, :, None], (kj + 2)[:, None, None] + d[None, None, :]]
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # lone points: all-NaN windows
+            med = np.nanmedian(nb.reshape(len(ki), -1), axis=1)
+        ok &= ~(np.abs(z[ki, kj] - med) > config.max_depth_jump)
     ncc_min = np.nanmin(np.stack([n[ki, kj] for n in nccs]), axis=0)
     grey = np.asarray(images[tpl])[ki * g, kj * g].astype(np.float64)
     n_views = np.isfinite(xy_all[..., 0]).sum(0)

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -56,7 +58,9 @@ def small_cloud(small_dataset):
     rig = tr.rig.field(0)
     mask = tr.body_mask(ViewKey("center", 0, 0))
     # half-size images: a 9x9 patch covers what 13x13 does at full size, roughly
-    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9), retry_patch=15)
+    # and the depth noise is larger: the consistency filter gets a wider band
+    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
+                        max_depth_jump=0.02)
     seeds = auto_seeds(list(fields), rig, mask, config=cfg)
     return tr, mask, seeds, measure(list(fields), rig, mask=mask, seeds=seeds, config=cfg)
 
@@ -80,3 +84,26 @@ def test_dense_surface_of_the_small_studio(small_cloud):
     assert np.mean(d[trip] > 0.03) < 0.05
     again = Cloud.from_arrays(cloud.to_arrays())
     assert np.array_equal(again.xyz, cloud.xyz)
+
+
+def test_surface_stage_resumes(small_dataset):
+    from mocaplab.stages import (
+        CalibrationStageConfig,
+        SurfaceStageConfig,
+        run_calibration,
+        run_surface,
+    )
+
+    run_calibration(small_dataset, CalibrationStageConfig())
+    cfg = SurfaceStageConfig(frames=(0, 1), matching=SurfaceConfig(
+        n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
+        max_depth_jump=0.02))
+    rep = run_surface(small_dataset, replace(cfg, force=True))
+    assert [f["frame"] for f in rep["frames"]] == [0, 1]
+    assert all(f["points"] > 1000 and not f.get("cached") for f in rep["frames"])
+    again = run_surface(small_dataset, cfg)
+    assert all(f.get("cached") for f in again["frames"])
+    cloud = Cloud.from_arrays(small_dataset.load_result("surface", "frame000001"))
+    assert len(cloud) == again["frames"][1]["points"]
+    # the calibrated rig's world frame is the center camera's: z is the depth, 3.5 m away
+    assert np.all(np.isfinite(cloud.xyz)) and 3.0 < np.median(cloud.xyz[:, 2]) < 4.2
