@@ -38,10 +38,11 @@ class SeedPicker:
     """
 
     def __init__(self, images, rig: Rig | None = None, *, template: int | None = None,
-                 config: SurfaceConfig = SurfaceConfig()):
+                 config: SurfaceConfig | None = None):
         self.images = [np.asarray(im) for im in images]
         self.rig = rig
         self.template = len(self.images) // 2 if template is None else template
+        config = config or SurfaceConfig()
         self.config = config if rig is not None else replace(config, epipolar=False)
         self.clicks: list[list[tuple[float, float]]] = [[] for _ in self.images]
         self.refined: dict[int, np.ndarray] = {}  # seed -> (C, 2), NaN where not matched
@@ -87,7 +88,7 @@ class SeedPicker:
                     out[c] = r.xy[0]
             self.refined[k] = out
             return
-        seeds, good = refine_seeds(self.images, self.rig, t, approx, template=self.template,
+        seeds, _ = refine_seeds(self.images, self.rig, t, approx, template=self.template,
                                    config=self.config)
         out = np.full((self.n_cameras, 2), np.nan)
         out[self.template] = t[0]
