@@ -128,7 +128,8 @@ class SeedPickerWidget:
             self.output = None
         C = picker.n_cameras
         h, w = picker.images[0].shape
-        self.fig, axes = plt.subplots(1, C, figsize=(width, width / C * h * aspect / w + 0.5))
+        with plt.ioff():  # shown once, by show(), not also by pyplot's automatic display
+            self.fig, axes = plt.subplots(1, C, figsize=(width, width / C * h * aspect / w + 0.5))
         self.axes = list(np.atleast_1d(axes))
         titles = titles or [f"camera {c}" for c in range(C)]
         for ax, img, title in zip(self.axes, picker.images, titles, strict=True):
