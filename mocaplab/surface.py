@@ -46,6 +46,8 @@ class SurfaceConfig:
     max_std_px: float = 0.25     # largest accepted shift standard deviation
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
+    back_check_px: float | None = None  # match back from each search image: reject points
+    #                                     that do not return within this many pixels
     max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
     #                                from the median depth of their 5x5 grid neighbours
     n_seeds: int = 20            # automatic seeds
@@ -423,6 +425,21 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     xy_all[tpl] = np.stack([kj * g, ki * g], 1).astype(np.float64)
     for j, c in enumerate(others):
         xy_all[c] = grids[j][ki, kj]
+    if config.back_check_px is not None:
+        # left-right consistency: the match, matched back into the template, must come home
+        back_cfg = replace(config.lsm, model="affine")
+        for c in others:
+            seen = np.isfinite(xy_all[c, :, 0])
+            if not seen.any():
+                continue
+            r = match(images[c], images[tpl], xy_all[c, seen], xy_all[tpl, seen],
+                      config=back_cfg)
+            home = r.success & (np.linalg.norm(r.xy - xy_all[tpl, seen], axis=1)
+                                <= config.back_check_px)
+            idx = np.nonzero(seen)[0]
+            xy_all[c, idx[~home]] = np.nan
+        two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
+        xy_all, ki, kj = xy_all[:, two], ki[two], kj[two]
     res = intersect(rig, xy_all)
     resid = np.nanmax(res.residual_norm, axis=0)
     ok = res.success & (resid <= config.max_residual_px)
