@@ -214,7 +214,7 @@ def _solve(L, g, x, m):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc):
+def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc):
     """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
 
     ``q`` (14,) holds ``a0..a5, b0..b5, r0, r1`` with ``x' = a0 + a1 x + a2 y + a3 x^2
@@ -255,16 +255,17 @@ def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc)
             row[12] = 1.0
             row[13] = v
             res = t[k] - (r0 + r1 * v)
-            vtv += res * res
+            w = wk[k]
+            vtv += w * res * res
             for a in range(m):
-                ra = row[a]
+                ra = w * row[a]
                 rhs[a] += ra * res
                 for b in range(a, m):
                     N14[a, b] += ra * row[b]
         for a in range(m):
             for b in range(a):
                 N14[a, b] = N14[b, a]
-        s0 = np.sqrt(vtv / (n - m))
+        s0 = np.sqrt(vtv / (sw - m))
         if not _cholesky(N14, L14, m):
             return False, s0, np.nan, np.nan
         if it == iters:
@@ -292,9 +293,9 @@ def _quadratic(S, t, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc)
 
 
 @numba.njit(cache=True, fastmath=True)
-def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
-               smin, smax, min_contrast, quadratic, la, lb, lc, t, px, py, sd, gs, Hm, L, g, dp,
-               e4, e5, N14, L14, rhs, sol, row, out, i):
+def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
+               smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
+               dp, e4, e5, N14, L14, rhs, sol, row, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -307,6 +308,8 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
     k = 0
     mean = 0.0
+    sw = 0.0
+    weighted = Wt.shape[0] > 1
     on_grid = tx == np.floor(tx) and ty == np.floor(ty)
     itx = int(tx)
     ity = int(ty)
@@ -326,6 +329,10 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
             else:
                 v, gx, gy = _sample(T, tx + xx, ty + yy, True)
             t[k] = v
+            if weighted:
+                wk[k] = Wt[int(np.floor(ty + yy + 0.5)), int(np.floor(tx + xx + 0.5))]
+            else:
+                wk[k] = 1.0
             px[k] = xx
             py[k] = yy
             sd[0, k] = gx * xx
@@ -334,13 +341,17 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
             sd[3, k] = gy * yy
             sd[4, k] = gx
             sd[5, k] = gy
-            mean += v
+            mean += wk[k] * v
+            sw += wk[k]
             k += 1
-    mean /= n
+    if sw < max(24.0, 0.3 * n):  # too little of the patch is where matching is allowed
+        out_reason[i] = FLAT
+        return
+    mean /= sw
     var = 0.0
     for k in range(n):
-        var += (t[k] - mean) ** 2
-    if np.sqrt(var / n) < min_contrast:
+        var += wk[k] * (t[k] - mean) ** 2
+    if np.sqrt(var / sw) < min_contrast:
         out_reason[i] = FLAT
         return
     # project the appearance subspace span{1, T} out of the steepest-descent images
@@ -351,9 +362,9 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         s1 = 0.0
         s2 = 0.0
         for k in range(n):
-            s1 += sd[c, k]
-            s2 += sd[c, k] * gs[k]
-        s1 /= n
+            s1 += wk[k] * sd[c, k]
+            s2 += wk[k] * sd[c, k] * gs[k]
+        s1 /= sw
         s2 *= inv_var
         for k in range(n):
             sd[c, k] -= s1 + s2 * gs[k]
@@ -361,7 +372,7 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         for b in range(a, 6):
             acc = 0.0
             for k in range(n):
-                acc += sd[a, k] * sd[b, k]
+                acc += wk[k] * sd[a, k] * sd[b, k]
             Hm[a, b] = acc
             Hm[b, a] = acc
     if not _cholesky6(Hm, L):
@@ -391,7 +402,7 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         for c in range(6):
             acc = 0.0
             for k in range(n):
-                acc += sd[c, k] * gs[k]
+                acc += wk[k] * sd[c, k] * gs[k]
             g[c] = acc
         _solve6(L, g, dp)
         # inverse composition W <- W o W(dp)^-1
@@ -450,13 +461,13 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
             out_reason[i] = OUTSIDE
             return
         gs[k] = _sample(S, X, Y, False)[0]
-        ms += gs[k]
-    ms /= n
+        ms += wk[k] * gs[k]
+    ms /= sw
     sss = 0.0
     sst = 0.0
     for k in range(n):
-        sss += (gs[k] - ms) ** 2
-        sst += (gs[k] - ms) * (t[k] - mean)
+        sss += wk[k] * (gs[k] - ms) ** 2
+        sst += wk[k] * (gs[k] - ms) * (t[k] - mean)
     r1 = sst / sss if sss > 0 else 1.0
     r0 = mean - r1 * ms
     out_p[i, 6] = r0
@@ -465,8 +476,8 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
     vtv = 0.0
     for k in range(n):
         v = t[k] - (r0 + r1 * gs[k])
-        vtv += v * v
-    s0 = np.sqrt(vtv / (n - 8))
+        vtv += wk[k] * v * v
+    s0 = np.sqrt(vtv / (sw - 8))
     out_s0[i] = s0
     # shift covariance: sigma0^2 H^-1 of the projected-out problem (the radiometric
     # parameters eliminated), template-patch translation mapped by A into the search image
@@ -493,8 +504,8 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
         q[0], q[1], q[2] = cx, A11, A12
         q[6], q[7], q[8] = cy, A21, A22
         q[12], q[13] = r0, r1
-        ok2, s0q, va, vb = _quadratic(S, t, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol, row,
-                                      la, lb, lc)
+        ok2, s0q, va, vb = _quadratic(S, t, wk, sw, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol,
+                                      row, la, lb, lc)
         if not ok2:
             out_reason[i] = SINGULAR if np.isfinite(s0q) else OUTSIDE
             return
@@ -515,8 +526,8 @@ def _lsm_point(T, S, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, ma
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _lsm(T, S, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, smax, min_contrast,
-         quadratic, out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason):
+def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, smax,
+         min_contrast, quadratic, out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason):
     N = txy.shape[0]
     n = (2 * half + 1) * (2 * half + 1)
     chunks = min(N, 64)
@@ -524,6 +535,7 @@ def _lsm(T, S, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, smax,
     for ch in numba.prange(chunks):
         # scratch space once per chunk, not per point
         t = np.empty(n)
+        wk = np.empty(n)
         px = np.empty(n)
         py = np.empty(n)
         sd = np.empty((6, n))
@@ -540,10 +552,10 @@ def _lsm(T, S, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, smax,
         sol = np.empty(14)
         row = np.empty(14)
         for i in range(ch, N, chunks):
-            _lsm_point(T, S, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3],
-                       sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin, smax,
-                       min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t, px, py,
-                       sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
+            _lsm_point(T, S, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
+                       aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
+                       smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
+                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
 
 
 @numba.njit(cache=True)
@@ -598,7 +610,8 @@ def prefilter(image) -> np.ndarray:
 
 
 def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
-          config: LSMConfig = LSMConfig(), prefiltered: bool = False) -> LSMResult:
+          template_mask=None, config: LSMConfig = LSMConfig(),
+          prefiltered: bool = False) -> LSMResult:
     """Match N template points into the search image by least squares.
 
     Parameters
@@ -618,6 +631,10 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         Gruen & Baltsavias 1988; :func:`mocaplab.geometry.epipolar_tangents`
         computes them from a rig).  Constrained matches report the shift
         precision along the line only.
+    template_mask : ndarray of bool, shape (H, W), optional
+        Template pixels that may take part in matching (e.g. the person): a
+        patch that straddles the silhouette is matched on the person alone
+        (weighted least squares with weights 0 outside the mask).
     config : LSMConfig
     prefiltered : bool
         The images are already :func:`prefilter` output.
@@ -676,13 +693,19 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         norm = np.hypot(lines[:, 0], lines[:, 1])
         finite &= np.isfinite(lines).all(1) & (norm > 0)
         lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
+    if template_mask is None:
+        Wt = np.ones((1, 1))
+    else:
+        Wt = np.ascontiguousarray(template_mask, dtype=np.float64)
+        if Wt.shape != T.shape:
+            raise ShapeError(f"template_mask: expected shape {T.shape}, got {Wt.shape}")
     if config.model not in ("affine", "quadratic"):
         raise ValueError(f"config.model: expected 'affine' or 'quadratic', got {config.model!r}")
     idx = np.nonzero(finite)[0]
     outs = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
     if len(idx):
         o = [a[idx] for a in outs]
-        _lsm(T, S, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2, config.max_iter, config.tol,
+        _lsm(T, S, Wt, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2, config.max_iter, config.tol,
              config.max_shift, config.min_scale, config.max_scale, config.min_contrast,
              config.model == "quadratic", *o)
         for full, part in zip(outs, o, strict=True):

@@ -46,6 +46,7 @@ class SurfaceConfig:
     max_std_px: float = 0.25     # largest accepted shift standard deviation
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
+    mask_patches: bool = False   # match only the masked (person) part of each template patch
     back_check_px: float | None = None  # match back from each search image: reject points
     #                                     that do not return within this many pixels
     max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
@@ -288,10 +289,13 @@ def grow(template, search, seeds_t, seeds_s, regions, *, rig: Rig | None = None,
     cam_t, cam_s = cameras
     use_epi = config.epipolar and cam_t is not None and cam_s is not None
 
+    weights = regions >= 0 if config.mask_patches else None
+
     def run(pts, start, a, cfg):
         txy = pts[:, ::-1].astype(np.float64) * g
         lines = epipolar_tangents(cam_t, cam_s, txy, start) if use_epi else None
-        return match(T, S, txy, start, affine=a, epipolar=lines, config=cfg, prefiltered=True)
+        return match(T, S, txy, start, affine=a, epipolar=lines, template_mask=weights,
+                     config=cfg, prefiltered=True)
 
     # seeds: match at their grid point from the seed's search position
     si = np.rint(np.asarray(seeds_t) / g).astype(int)[:, ::-1]

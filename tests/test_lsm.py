@@ -193,3 +193,27 @@ def test_epipolar_tangents_from_cameras(rng):
     d = np.abs(np.sum(lines[:, :2] * pb, 1) + lines[:, 2])
     assert d.max() < 0.05  # the true match lies on the local tangent of the epipolar curve
     assert np.allclose(np.hypot(lines[:, 0], lines[:, 1]), 1.0)
+
+
+def test_template_mask_keeps_the_patch_on_the_object(rng):
+    from mocaplab.testing import wave_texture
+
+    f, g = wave_texture(rng), wave_texture(rng)
+    y, x = np.mgrid[0:100, 0:120].astype(float)
+    edge = 60.0
+    T = np.where(x < edge, f(x, y), g(x, y))  # an object (f) in front of a background (g)
+    S = np.where(x < edge + 2, f(x - 2.0, y), g(x, y))  # the object moved by 2 px, not the rest
+    t = np.stack([np.full(30, 55.0), np.linspace(20, 80, 30)], 1)  # patches straddle the edge
+    truth = t + [2.0, 0.0]
+    mask = x < edge
+    plain = match(T, S, t, truth + 0.5)
+    masked = match(T, S, t, truth + 0.5, template_mask=mask)
+    ok = masked.success
+    assert ok.mean() > 0.9
+    e_masked = np.linalg.norm(masked.xy[ok] - truth[ok], axis=1)
+    e_plain = np.linalg.norm(plain.xy - truth, axis=1)[plain.success]
+    assert np.median(e_masked) < 0.02
+    assert len(e_plain) == 0 or np.median(e_plain) > 5 * np.median(e_masked)
+    # a patch almost entirely outside the mask is refused
+    far = match(T, S, [[75.0, 50.0]], [[75.0, 50.0]], template_mask=mask)
+    assert far.reason[0] == FLAT
