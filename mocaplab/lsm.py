@@ -705,9 +705,9 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     outs = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
     if len(idx):
         o = [a[idx] for a in outs]
-        _lsm(T, S, Wt, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2, config.max_iter, config.tol,
-             config.max_shift, config.min_scale, config.max_scale, config.min_contrast,
-             config.model == "quadratic", *o)
+        _lsm(T, S, Wt, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2,
+             config.max_iter, config.tol, config.max_shift, config.min_scale,
+             config.max_scale, config.min_contrast, config.model == "quadratic", *o)
         for full, part in zip(outs, o, strict=True):
             full[idx] = part
     return LSMResult(*outs)
