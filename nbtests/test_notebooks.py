@@ -34,7 +34,7 @@ def test_notebook_is_stripped_and_portable(path):
 @pytest.fixture(scope="module")
 def demo_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return run_demo(out, preset="small")
+    return run_demo(out, preset="small", timeout=600)
 
 
 @pytest.mark.slow
@@ -54,5 +54,5 @@ def test_demo_writes_a_report_with_figures(demo_report):
 
 @pytest.mark.slow
 def test_demo_rerun_skips_what_is_up_to_date(demo_report, capsys):
-    run_demo(Path(demo_report).parent.parent, preset="small")
+    run_demo(Path(demo_report).parent.parent, preset="small", timeout=600)
     assert "01_synthetic_data.ipynb: up to date" in capsys.readouterr().out

@@ -25,7 +25,7 @@ def browser():
 
 
 def test_plotly_figures_render_offline(browser, tmp_path):
-    report = run_demo(tmp_path, preset="small")
+    report = run_demo(tmp_path, preset="small", timeout=600)
     page = browser.new_page()
     failed = []
     page.on("requestfailed", lambda r: failed.append(r.url))
