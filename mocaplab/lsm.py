@@ -144,43 +144,12 @@ def _inside(H, W, x, y):
 
 
 @numba.njit(inline="always")
-def _cholesky6(Hm, L):
-    """Cholesky factor of a 6x6 SPD matrix into L; False when not positive definite enough."""
-    tr = 0.0
-    for a in range(6):
-        tr += Hm[a, a]
-    for j in range(6):
-        d = Hm[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if d <= 1e-12 * tr:
-            return False
-        L[j, j] = np.sqrt(d)
-        for i in range(j + 1, 6):
-            v = Hm[i, j]
-            for k in range(j):
-                v -= L[i, k] * L[j, k]
-            L[i, j] = v / L[j, j]
-    return True
+def _cholesky(Hm, L, m, rtol):
+    """Cholesky factor of the leading m x m block of Hm into L.
 
-
-@numba.njit(inline="always")
-def _solve6(L, g, x):
-    for i in range(6):
-        v = g[i]
-        for k in range(i):
-            v -= L[i, k] * x[k]
-        x[i] = v / L[i, i]
-    for i in range(5, -1, -1):
-        v = x[i]
-        for k in range(i + 1, 6):
-            v -= L[k, i] * x[k]
-        x[i] = v / L[i, i]
-
-
-@numba.njit(inline="always")
-def _cholesky(Hm, L, m):
-    """Cholesky factor of the leading m x m block of Hm into L; False if not positive definite."""
+    False when a pivot falls below ``rtol`` times the trace (not positive
+    definite enough to trust).
+    """
     tr = 0.0
     for a in range(m):
         tr += Hm[a, a]
@@ -188,7 +157,7 @@ def _cholesky(Hm, L, m):
         d = Hm[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
-        if d <= 1e-13 * tr:
+        if d <= rtol * tr:
             return False
         L[j, j] = np.sqrt(d)
         for i in range(j + 1, m):
@@ -266,7 +235,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
             for b in range(a):
                 N14[a, b] = N14[b, a]
         s0 = np.sqrt(vtv / (sw - m))
-        if not _cholesky(N14, L14, m):
+        if not _cholesky(N14, L14, m, 1e-13):
             return False, s0, np.nan, np.nan
         if it == iters:
             break
@@ -375,7 +344,7 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
                 acc += wk[k] * sd[a, k] * sd[b, k]
             Hm[a, b] = acc
             Hm[b, a] = acc
-    if not _cholesky6(Hm, L):
+    if not _cholesky(Hm, L, 6, 1e-12):
         out_reason[i] = SINGULAR
         return
     constrained = la * la + lb * lb > 0.5
@@ -404,7 +373,7 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
             for k in range(n):
                 acc += wk[k] * sd[c, k] * gs[k]
             g[c] = acc
-        _solve6(L, g, dp)
+        _solve(L, g, dp, 6)
         # inverse composition W <- W o W(dp)^-1
         m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
         det = m11 * m22 - m12 * m21
@@ -483,10 +452,10 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
     # parameters eliminated), template-patch translation mapped by A into the search image
     for c in range(6):
         g[c] = 1.0 if c == 4 else 0.0
-    _solve6(L, g, e4)
+    _solve(L, g, e4, 6)
     for c in range(6):
         g[c] = 1.0 if c == 5 else 0.0
-    _solve6(L, g, e5)
+    _solve(L, g, e5, 6)
     q44, q45, q55 = e4[4], e4[5], e5[5]
     vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
