@@ -193,6 +193,7 @@ def _anipose_peer(initial, obs, length):
     except ImportError as e:
         return None, f"aniposelib not importable ({e}); pip install --no-deps aniposelib"
     from .camera import Camera, Rig
+    from .geometry import matrix_from_rotvec
 
     cams = [ACamera(matrix=np.array(c.K), dist=np.zeros(5), size=c.size,
                     rvec=np.array(c.rotvec), tvec=np.array(c.tvec), name=c.name) for c in initial]
@@ -206,16 +207,10 @@ def _anipose_peer(initial, obs, length):
     scale = length / np.nanmean(L)
     rig = Rig(tuple(Camera.from_matrices(c.get_name(), initial[i].size, c.get_camera_matrix(),
                                          np.asarray(c.get_distortions(), float).ravel()[:5],
-                                         cv2_rodrigues(c.get_rotation()),
+                                         matrix_from_rotvec(np.ravel(c.get_rotation())),
                                          np.asarray(c.get_translation(), float) * scale)
                     for i, c in enumerate(group.cameras)))
     return rig, float(err)
-
-
-def cv2_rodrigues(rvec):
-    from .geometry import matrix_from_rotvec
-
-    return matrix_from_rotvec(np.asarray(rvec, dtype=np.float64).ravel())
 
 
 def bench_calib(dataset: Dataset | None) -> list[Figure]:
