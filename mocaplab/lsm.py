@@ -520,7 +520,9 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         rhs = np.empty(14)
         sol = np.empty(14)
         row = np.empty(14)
-        for i in range(ch, N, chunks):
+        # contiguous blocks: neighbouring points share cache lines of the images
+        block = (N + chunks - 1) // chunks
+        for i in range(ch * block, min(N, (ch + 1) * block)):
             _lsm_point(T, S, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
