@@ -51,3 +51,31 @@ def test_malformed_skeleton_data():
     with pytest.raises(ConfigError, match=r"dof\[0\].axis"):
         skeleton_from_dict({"dof": [{"name": "a", "axis": [1, 1, 0]}],
                             "part": [{"name": "p", "node": "a", "bone": [0, 0, 1]}]})
+
+
+def test_point_jacobians_match_finite_differences(rng):
+    sk = default_skeleton()
+    theta = rng.uniform(-0.6, 0.6, sk.n_dofs)
+    theta[:3] = [0.3, -0.2, 0.95]
+    scales = rng.uniform(0.9, 1.1, len(sk.parts))
+    for part in ("hand_l", "foot_r", "head", "pelvis"):
+        node = sk.parts[sk.part_index(part)].node
+        pts = rng.normal(0, 0.05, (7, 3))
+        _, Jt, Js = sk.point_jacobian(theta, node, pts, scales)
+        h = 1e-6
+        for i in range(sk.n_dofs):
+            d = np.zeros(sk.n_dofs)
+            d[i] = h
+            num = (sk.point_jacobian(theta + d, node, pts, scales)[0]
+                   - sk.point_jacobian(theta - d, node, pts, scales)[0]) / (2 * h)
+            assert np.allclose(Jt[:, :, i], num, atol=1e-7), (part, sk.dof_names[i])
+        for k in range(len(sk.parts)):
+            d = np.zeros(len(sk.parts))
+            d[k] = h
+            num = (sk.point_jacobian(theta, node, pts, scales + d)[0]
+                   - sk.point_jacobian(theta, node, pts, scales - d)[0]) / (2 * h)
+            assert np.allclose(Js[:, :, k], num, atol=1e-7), (part, k)
+        # the chain really moves the point: non-zero columns exactly for its ancestors
+        moving = np.abs(Jt).sum(axis=(0, 1)) > 0
+        assert set(np.nonzero(moving)[0]) <= set(sk.ancestors(node))
+        assert moving[sk.dof_index("root_tx")]

@@ -193,6 +193,58 @@ class Skeleton:
         distal = np.einsum("...ij,...j->...i", T[..., :3, :3], bones) + T[..., :3, 3]
         return np.stack([T[..., :3, 3], distal], axis=-2)
 
+    def ancestors(self, node: int) -> list[int]:
+        """The chain of nodes from the root down to ``node`` (inclusive)."""
+        chain = []
+        while node >= 0:
+            chain.append(node)
+            node = self.dofs[node].parent
+        return chain[::-1]
+
+    def point_jacobian(self, theta, node: int, points, scales=None):
+        """World positions of node-local points and their analytic Jacobians.
+
+        Parameters
+        ----------
+        theta : array_like, shape (D,)
+            ``S_motion``.
+        node : int
+            The node the points are attached to (e.g. ``Part.node``).
+        points : array_like, shape (N, 3)
+            Coordinates in that node's frame (metres).
+        scales : array_like, shape (P,), optional
+            ``S_skel``.
+
+        Returns
+        -------
+        X : ndarray, shape (N, 3)
+        J_theta : ndarray, shape (N, 3, D)
+            ``dX / d theta``: for a rotation DoF ``omega x (X - o)`` with its
+            world axis ``omega`` and pivot ``o``; for a translation DoF its
+            world axis; zero for DoFs outside the chain.
+        J_scale : ndarray, shape (N, 3, P)
+            ``dX / d s``: the world direction of every chain offset scaled by
+            that coefficient.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
+        W = self.forward(theta, s)
+        X = P @ W[node, :3, :3].T + W[node, :3, 3]
+        Jt = np.zeros((len(P), 3, self.n_dofs))
+        Js = np.zeros((len(P), 3, len(self.parts)))
+        for i in self.ancestors(node):
+            d = self.dofs[i]
+            Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
+            axis = Rp @ np.array(d.axis)
+            if d.kind == "translation":
+                Jt[:, :, i] = axis
+            else:
+                Jt[:, :, i] = np.cross(axis, X - W[i, :3, 3])
+            if d.scale >= 0:
+                Js[:, :, d.scale] += Rp @ np.array(d.offset)
+        return X, Jt, Js
+
     def bone_lengths(self, scales=None) -> np.ndarray:
         """Length of every part's bone in metres, shape (P,)."""
         s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
