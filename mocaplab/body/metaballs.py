@@ -1,0 +1,159 @@
+"""Ellipsoidal metaballs: field, gradients and derivatives (the paper, section 3.4).
+
+Each primitive i has a centre ``c_i``, an orientation ``R_i`` (primitive axes
+as columns, in the frame of its body part), radii ``L_i = (Lx, Ly, Lz)`` and a
+weight ``w_i``.  For a point with primitive coordinates ``(x, y, z)``::
+
+    d_i = (x / Lx)^2 + (y / Ly)^2 + (z / Lz)^2          (eq. 7)
+    f_i = w_i exp(-2 d_i)                                (eq. 8)
+    F   = sum_i f_i,   surface S = {F = T}               (eq. 4-5)
+
+(The printed eq. 8 reads ``w (1/d)^2``; the exponential is the form the text
+describes and the PAMI paper of Plänkers & Fua uses.)  An isolated primitive
+of weight w has its surface at ``d = ln(w / T) / 2``.
+
+Derivatives: ``df_i/dL_k = f_i * 4 x_k^2 / L_k^3`` and
+``df_i/dx = -4 f_i R_i (x_k / L_k^2)`` (chained with the pose Jacobian of the
+body part for derivatives wrt the state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..errors import ShapeError
+
+__all__ = ["Metaballs", "field"]
+
+
+@dataclass(frozen=True)
+class Metaballs:
+    """M primitives attached to body parts.
+
+    Attributes
+    ----------
+    part : ndarray of int, shape (M,)
+        Body part of each primitive.
+    centre : ndarray, shape (M, 3)
+        Centres in the part's frame (metres).
+    axes : ndarray, shape (M, 3, 3)
+        Primitive axes as columns, in the part's frame.
+    radii : ndarray, shape (M, 3)
+    weight : ndarray, shape (M,)
+    """
+
+    part: np.ndarray
+    centre: np.ndarray
+    axes: np.ndarray
+    radii: np.ndarray
+    weight: np.ndarray
+
+    def __post_init__(self):
+        M = len(self.part)
+        for name, shape in (("centre", (M, 3)), ("axes", (M, 3, 3)), ("radii", (M, 3)),
+                            ("weight", (M,))):
+            a = np.asarray(getattr(self, name))
+            if a.shape != shape:
+                raise ShapeError(f"Metaballs.{name}: expected shape {shape}, got {a.shape}")
+
+    def __len__(self) -> int:
+        return len(self.part)
+
+    def with_radii(self, radii) -> Metaballs:
+        return Metaballs(self.part, self.centre, self.axes, np.asarray(radii, np.float64),
+                         self.weight)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
+    N = X.shape[0]
+    m = Rw.shape[0]
+    for n in numba.prange(N):
+        acc = 0.0
+        g0 = 0.0
+        g1 = 0.0
+        g2 = 0.0
+        x0 = X[n, 0]
+        x1 = X[n, 1]
+        x2 = X[n, 2]
+        for i in range(m):
+            dx = x0 - cw[i, 0]
+            dy = x1 - cw[i, 1]
+            dz = x2 - cw[i, 2]
+            # primitive coordinates q = R^T (X - c)
+            q0 = Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz
+            q1 = Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz
+            q2 = Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz
+            u0 = q0 / L[i, 0]
+            u1 = q1 / L[i, 1]
+            u2 = q2 / L[i, 2]
+            d = u0 * u0 + u1 * u1 + u2 * u2
+            f = w[i] * np.exp(-2.0 * d)
+            acc += f
+            if want_g:
+                l0 = -4.0 * f * u0 / L[i, 0]
+                l1 = -4.0 * f * u1 / L[i, 1]
+                l2 = -4.0 * f * u2 / L[i, 2]
+                g0 += Rw[i, 0, 0] * l0 + Rw[i, 0, 1] * l1 + Rw[i, 0, 2] * l2
+                g1 += Rw[i, 1, 0] * l0 + Rw[i, 1, 1] * l1 + Rw[i, 1, 2] * l2
+                g2 += Rw[i, 2, 0] * l0 + Rw[i, 2, 1] * l1 + Rw[i, 2, 2] * l2
+            if want_d:
+                j = use[i]
+                D[n, j, 0] = 4.0 * f * u0 * u0 / L[i, 0]
+                D[n, j, 1] = 4.0 * f * u1 * u1 / L[i, 1]
+                D[n, j, 2] = 4.0 * f * u2 * u2 / L[i, 2]
+        F[n] = acc
+        if want_g:
+            G[n, 0] = g0
+            G[n, 1] = g1
+            G[n, 2] = g2
+
+
+def field(balls: Metaballs, points, part_transforms, *, parts=None, gradient: bool = False,
+          radius_derivatives: bool = False):
+    """The global field F at world points, with optional derivatives.
+
+    Parameters
+    ----------
+    balls : Metaballs
+    points : array_like, shape (N, 3)
+        World coordinates.
+    part_transforms : array_like, shape (P, 4, 4)
+        World-from-part transforms (``Skeleton.part_transforms``).
+    parts : sequence of int, optional
+        Use only the primitives of these parts (the observation's body part,
+        as in the paper's eq. 14-15); default all.
+    gradient : bool
+        Also return ``dF/dX`` (N, 3).
+    radius_derivatives : bool
+        Also return ``dF/dL`` (N, M, 3) (zero for primitives not used).
+
+    Returns
+    -------
+    F : ndarray, shape (N,)
+    grad : ndarray, shape (N, 3), when ``gradient``
+    dL : ndarray, shape (N, M, 3), when ``radius_derivatives``
+    """
+    X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(part_transforms, dtype=np.float64)
+    use = np.arange(len(balls)) if parts is None else np.nonzero(np.isin(balls.part, parts))[0]
+    # world-from-primitive rotation and centre, per primitive
+    Rw = np.ascontiguousarray(T[balls.part[use], :3, :3] @ balls.axes[use])
+    cw = np.ascontiguousarray(np.einsum("mij,mj->mi", T[balls.part[use], :3, :3],
+                                        balls.centre[use]) + T[balls.part[use], :3, 3])
+    L = np.ascontiguousarray(balls.radii[use], dtype=np.float64)
+    w = np.ascontiguousarray(balls.weight[use], dtype=np.float64)
+    N = len(X)
+    F = np.zeros(N)
+    G = np.zeros((N, 3) if gradient else (1, 3))
+    D = np.zeros((N, len(balls), 3) if radius_derivatives else (1, 1, 3))
+    _field(X, Rw, cw, L, w, use.astype(np.int64), gradient, radius_derivatives, F, G, D)
+    out = [F]
+    if gradient:
+        out.append(G)
+    if radius_derivatives:
+        out.append(D)
+    return out[0] if len(out) == 1 else tuple(out)
