@@ -49,6 +49,7 @@ def test_gradient_and_radius_derivatives_match_finite_differences(rng):
     balls, T = random_balls(rng), transforms(rng)
     X = rng.normal(0, 0.2, (25, 3))
     F, G, D = field(balls, X, T, gradient=True, radius_derivatives=True)
+    assert np.allclose(F, field(balls, X, T))  # the same field with or without derivatives
     h = 1e-6
     for k in range(3):
         e = np.zeros(3)
