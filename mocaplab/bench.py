@@ -637,11 +637,49 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
     ]
 
 
+# -- body ---------------------------------------------------------------------------------
+def bench_body(dataset: Dataset | None) -> list[Figure]:
+    """The body model's kernels (the dataset is not needed)."""
+    from .body.metaballs import Metaballs, field
+    from .body.skeleton import default_skeleton
+
+    sk = default_skeleton()
+    rng = np.random.default_rng(0)
+    P = len(sk.parts)
+    # three primitives per part along its bone, as the simplified model has
+    part = np.repeat(np.arange(P), 3)
+    frac = np.tile([0.2, 0.5, 0.8], P)
+    bones = np.array([p.bone for p in sk.parts])[part]
+    balls = Metaballs(part, bones * frac[:, None], np.tile(np.eye(3), (3 * P, 1, 1)),
+                      rng.uniform(0.03, 0.1, (3 * P, 3)), np.where(frac == 0.5, 1.0, 0.5))
+    T = sk.part_transforms(sk.rest_state())
+    X = rng.uniform([-0.4, -0.4, -1.0], [0.4, 0.4, 0.8], (100_000, 3))
+    field(balls, X[:10], T, gradient=True, radius_derivatives=True)  # compile
+    times = {}
+    for key, kw in (("field", {}), ("gradient", {"gradient": True}),
+                    ("jacobian", {"gradient": True, "radius_derivatives": True})):
+        t0 = time.perf_counter()
+        field(balls, X, T, **kw)
+        times[key] = time.perf_counter() - t0
+    note = f"100,000 points, {len(balls)} primitives, 2 threads"
+    missing = "not built yet (the isosurface, the layered skin and the default model come next)"
+    return [
+        Figure("field_s", times["field"], "s", note=note),
+        Figure("field_gradient_s", times["gradient"], "s"),
+        Figure("field_with_jacobian_s", times["jacobian"], "s", "<= 0.2",
+               note="field, gradient and radius derivatives"),
+        Figure("isosurface_5mm_s", None, "s", "<= 1", note=missing),
+        Figure("layered_skin_s", None, "s", "<= 2", note=missing),
+        Figure("model_to_studio_mean_distance_mm", None, "mm", note=missing),
+    ]
+
+
 BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "synth": bench_synth,
     "calib": bench_calib,
     "lsm": bench_lsm,
     "surface": bench_surface,
+    "body": bench_body,
 }
 
 
@@ -656,7 +694,8 @@ def run_bench(stage: str, dataset: str | Path | Dataset | None = None) -> list[d
     for s in stages:
         t0 = time.perf_counter()
         figs = BENCHES[s](ds)
-        name = (ds or default_dataset(progress=False)).load_meta().name
+        name = ds.load_meta().name if ds is not None else (
+            "none" if s == "body" else default_dataset(progress=False).load_meta().name)
         out.append({"bench": s, "dataset": name,
                     "machine": {"cores": os.cpu_count(), "python": platform.python_version()},
                     "seconds": round(time.perf_counter() - t0, 2),

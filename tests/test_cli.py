@@ -26,3 +26,11 @@ def test_bad_config_is_a_clear_error(tmp_path, capsys):
     cfg.write_text("[studio]\nx = 1\n")
     assert main(["synth", str(tmp_path / "d"), "--preset", "small", "--config", str(cfg)]) == 2
     assert "unknown section or key 'studio'" in capsys.readouterr().err
+
+
+def test_bench_body_marks_what_is_not_built(capsys):
+    assert main(["bench", "body", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    figs = {f["name"]: f for f in res["figures"]}
+    assert figs["field_with_jacobian_s"]["value"] > 0
+    assert figs["isosurface_5mm_s"]["value"] is None and figs["isosurface_5mm_s"]["met"] is False
