@@ -363,7 +363,7 @@ def _point_triangle_distance(p, tri):
         ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[..., None]),
         ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + (c - b) * t_bc[..., None]),
     ]
-    done = np.zeros(p.shape[:-1] if p.shape[:-1] == q.shape[:-1] else q.shape[:-1], bool)
+    done = np.zeros(q.shape[:-1], bool)
     out = q.copy()
     for cond, val in cases:
         sel = cond & ~done

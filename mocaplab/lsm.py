@@ -90,7 +90,7 @@ class LSMResult(NamedTuple):
 
 
 @numba.njit(inline="always")
-def _keys(t):
+def _bspline(t):
     """Cubic B-spline weights and derivatives for fractional offset t (on spline coefficients)."""
     s = 1.0 - t
     t2 = t * t
@@ -111,8 +111,8 @@ def _sample(img, x, y, grad):
     """Value (and gradient when grad) of the cubic interpolant at (x, y); caller checks bounds."""
     ix = int(np.floor(x))
     iy = int(np.floor(y))
-    wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _keys(x - ix)
-    wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _keys(y - iy)
+    wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _bspline(x - ix)
+    wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _bspline(y - iy)
     v = 0.0
     gx = 0.0
     gy = 0.0

@@ -29,6 +29,7 @@ from scipy import ndimage
 from .camera import Rig
 from .errors import ShapeError
 from .geometry import epipolar_tangents, intersect
+from .images import ncc as patch_ncc
 from .lsm import LSMConfig, match, prefilter
 from .progress import progress_bar
 
@@ -113,13 +114,15 @@ def _good(r, cfg: SurfaceConfig) -> np.ndarray:
     return r.success & (r.ncc >= cfg.min_ncc) & (np.max(r.std_xy, axis=1) <= cfg.max_std_px)
 
 
-def refine_seeds(images, rig: Rig, template_xy, search_xy, *, template: int | None = None,
+def refine_seeds(images, rig: Rig | None, template_xy, search_xy, *, template: int | None = None,
                  config: SurfaceConfig = SurfaceConfig()) -> tuple[Seeds, np.ndarray]:
     """Refine approximate seed positions (clicked or detected) by LSM.
 
     Parameters
     ----------
     images : sequence of C images (H, W)
+    rig : Rig or None
+        Cameras for the epipolar constraint (``config.epipolar``); None matches freely.
     template_xy : array_like, shape (K, 2)
     search_xy : array_like, shape (C - 1, K, 2)
         Approximations in the other cameras, in camera order without the template.
@@ -140,7 +143,8 @@ def refine_seeds(images, rig: Rig, template_xy, search_xy, *, template: int | No
     good = np.ones(len(t), bool)
     T = prefilter(images[tpl])
     for j, c in enumerate(others):
-        lines = epipolar_tangents(rig[tpl], rig[c], t, s[j]) if config.epipolar else None
+        lines = (epipolar_tangents(rig[tpl], rig[c], t, s[j])
+                 if config.epipolar and rig is not None else None)
         r = match(T, prefilter(images[c]), t, s[j], epipolar=lines, prefiltered=True,
                   config=config.lsm)
         ok = _good(r, config) & (r.ncc >= config.seed_min_ncc)
@@ -197,7 +201,7 @@ def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
             if not ok.any():
                 continue
             val = np.full(len(t), -1.0)
-            val[ok] = _ncc(tmpl[ok], _patches(sc, q[ok], half))
+            val[ok] = np.nan_to_num(patch_ncc(tmpl[ok], _patches(sc, q[ok], half)), nan=-1.0)
             better = val > score
             score[better] = val[better]
             best[better] = q[better]
@@ -222,13 +226,6 @@ def _patches(img, xy, half):
     d = np.arange(-half, half + 1)
     return np.asarray(img, np.float64)[xi[:, 1, None, None] + d[None, :, None],
                                         xi[:, 0, None, None] + d[None, None, :]]
-
-
-def _ncc(a, b):
-    a = a - a.mean(axis=(1, 2), keepdims=True)
-    b = b - b.mean(axis=(1, 2), keepdims=True)
-    den = np.sqrt((a * a).sum((1, 2)) * (b * b).sum((1, 2))) + 1e-9
-    return (a * b).sum((1, 2)) / den
 
 
 def _farthest(xy, k, rng):
@@ -265,8 +262,8 @@ def voronoi_regions(shape, seeds_xy, mask=None) -> np.ndarray:
 _STEPS = ((0, 1), (0, -1), (1, 0), (-1, 0))  # (dy, dx) in grid units: horizontal first
 
 
-def grow(template, search, seeds_t, seeds_s, regions, *, rig: Rig | None = None,
-         cameras=(None, None), config: SurfaceConfig = SurfaceConfig(), progress=False):
+def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
+         config: SurfaceConfig = SurfaceConfig(), progress=False):
     """Match the template grid into one search image by region growing from the seeds.
 
     Returns

@@ -10,8 +10,6 @@ does can be done from Python with :meth:`SeedPicker.click`.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from .camera import Rig
@@ -42,8 +40,7 @@ class SeedPicker:
         self.images = [np.asarray(im) for im in images]
         self.rig = rig
         self.template = len(self.images) // 2 if template is None else template
-        config = config or SurfaceConfig()
-        self.config = config if rig is not None else replace(config, epipolar=False)
+        self.config = config or SurfaceConfig()
         self.clicks: list[list[tuple[float, float]]] = [[] for _ in self.images]
         self.refined: dict[int, np.ndarray] = {}  # seed -> (C, 2), NaN where not matched
         self.history: list[int] = []
@@ -76,20 +73,8 @@ class SeedPicker:
         t = np.array([self.clicks[self.template][k]])
         others = [c for c in range(self.n_cameras) if c != self.template]
         approx = np.array([[self.clicks[c][k]] for c in others])
-        if self.rig is None:
-            from .lsm import match
-
-            out = np.full((self.n_cameras, 2), np.nan)
-            out[self.template] = t[0]
-            for j, c in enumerate(others):
-                r = match(self.images[self.template], self.images[c], t, approx[j],
-                          config=self.config.lsm)
-                if r.success[0]:
-                    out[c] = r.xy[0]
-            self.refined[k] = out
-            return
         seeds, _ = refine_seeds(self.images, self.rig, t, approx, template=self.template,
-                                   config=self.config)
+                                config=self.config)
         out = np.full((self.n_cameras, 2), np.nan)
         out[self.template] = t[0]
         for j, c in enumerate(others):
