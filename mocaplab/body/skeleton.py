@@ -63,11 +63,15 @@ class Dof:
 
 @dataclass(frozen=True)
 class Part:
-    """A body part: rigidly attached to ``node``, spanning ``bone`` from the node's origin."""
+    """A body part: rigidly attached to ``node``, spanning ``bone`` from the node's origin.
+
+    ``bvh`` is the name of the part's joint in BVH and glTF exports.
+    """
 
     name: str
     node: int
     bone: tuple[float, float, float]
+    bvh: str = ""
 
 
 @dataclass(frozen=True)
@@ -245,6 +249,32 @@ class Skeleton:
                 Js[:, :, d.scale] += Rp @ np.array(d.offset)
         return X, Jt, Js
 
+    @property
+    def part_parents(self) -> np.ndarray:
+        """Parent part of every part (-1 for the root part), shape (P,).
+
+        The parent is the part carried by the nearest ancestor node that
+        carries a part.
+        """
+        owner = {p.node: j for j, p in enumerate(self.parts)}
+        out = np.full(len(self.parts), -1)
+        for j, p in enumerate(self.parts):
+            node = self.dofs[p.node].parent
+            while node >= 0 and node not in owner:
+                node = self.dofs[node].parent
+            out[j] = owner.get(node, -1) if node >= 0 else -1
+        return out
+
+    def part_dofs(self, part: int) -> list[int]:
+        """The DoFs that move ``part`` relative to its parent part, root first.
+
+        For the default model these are the single-DoF nodes of one location
+        (a hip's flexion, abduction and rotation).
+        """
+        parent = self.part_parents[part]
+        stop = set(self.ancestors(self.parts[parent].node)) if parent >= 0 else set()
+        return [i for i in self.ancestors(self.parts[part].node) if i not in stop]
+
     def bone_lengths(self, scales=None) -> np.ndarray:
         """Length of every part's bone in metres, shape (P,)."""
         s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
@@ -298,7 +328,10 @@ def skeleton_from_dict(d: Mapping, *, source: str = "skeleton") -> Skeleton:
         bone = np.asarray(e.get("bone"), dtype=np.float64)
         if bone.shape != (3,):
             raise ConfigError(f"{where}.bone: expected 3 numbers, got {e.get('bone')!r}")
-        parts.append(Part(str(e.get("name")), dof_names.index(node), tuple(bone)))
+        bvh = e.get("bvh", e.get("name"))
+        if not isinstance(bvh, str) or not bvh.isidentifier():
+            raise ConfigError(f"{where}.bvh: expected a joint name (letters, digits, _), got {bvh!r}")
+        parts.append(Part(str(e.get("name")), dof_names.index(node), tuple(bone), bvh))
     return Skeleton(str(model.get("name", "skeleton")), tuple(dofs), tuple(parts),
                     float(model.get("height", 1.75)))
 
