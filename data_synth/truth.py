@@ -19,6 +19,7 @@ import numpy as np
 from mocaplab.camera import Rig
 from mocaplab.dataset import Dataset, DatasetMeta, read_rig
 from mocaplab.errors import DatasetError
+from mocaplab.geometry import point_mesh_distance
 
 __all__ = ["Correspondence", "StudioTruth", "ViewKey"]
 
@@ -266,19 +267,12 @@ class StudioTruth:
         centroids are nearest (ample for points within a few centimetres of
         this finely meshed surface; farther points get an upper bound).
         """
-        from scipy.spatial import cKDTree
-
         P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         out = np.full(len(P), np.nan)
         ok = np.isfinite(P).all(1)
         if not ok.any():
             return out
-        V = self.posed_vertices(frame, parity)
-        tri = V[self.faces]
-        tree = cKDTree(tri.mean(axis=1))
-        _, idx = tree.query(P[ok], k=k)
-        d = _point_triangle_distance(P[ok][:, None, :], tri[idx])
-        out[ok] = d.min(axis=1)
+        out[ok] = point_mesh_distance(P[ok], self.posed_vertices(frame, parity), self.faces, k=k)
         return out
 
     def correspond(self, src: ViewKey, xy, dst: ViewKey, *, tol: float = 1e-4
@@ -329,44 +323,3 @@ class StudioTruth:
         if dst.parity is not None:
             out[:, 1] = (out[:, 1] - dst.parity) / 2.0
         return Correspondence(out, visible & (tri >= 0), X, depth)
-
-
-def _point_triangle_distance(p, tri):
-    """Distances from points p (..., 3) to triangles tri (..., 3, 3) (Ericson, RTCD 5.1.5)."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.sum(ab * ap, -1)
-    d2 = np.sum(ac * ap, -1)
-    bp = p - b
-    d3 = np.sum(ab * bp, -1)
-    d4 = np.sum(ac * bp, -1)
-    cp = p - c
-    d5 = np.sum(ab * cp, -1)
-    d6 = np.sum(ac * cp, -1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        den = va + vb + vc
-        v = np.where(den != 0, vb / den, 0.0)
-        w = np.where(den != 0, vc / den, 0.0)
-        q = a + ab * v[..., None] + ac * w[..., None]  # interior
-        # edges and vertices
-        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
-        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
-        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
-    cases = [
-        ((d1 <= 0) & (d2 <= 0), a),
-        ((d3 >= 0) & (d4 <= d3), b),
-        ((d6 >= 0) & (d5 <= d6), c),
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[..., None]),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[..., None]),
-        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + (c - b) * t_bc[..., None]),
-    ]
-    done = np.zeros(q.shape[:-1], bool)
-    out = q.copy()
-    for cond, val in cases:
-        sel = cond & ~done
-        out = np.where(sel[..., None], np.broadcast_to(val, out.shape), out)
-        done |= sel
-    return np.linalg.norm(np.broadcast_to(p, out.shape) - out, axis=-1)

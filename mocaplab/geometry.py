@@ -26,6 +26,8 @@ __all__ = [
     "fundamental_from_cameras",
     "intersect",
     "matrix_from_rotvec",
+    "point_mesh_distance",
+    "point_triangle_distance",
     "rotvec_from_matrix",
     "similarity_transform",
     "skew",
@@ -348,3 +350,61 @@ def fundamental_from_cameras(cam_a, cam_b):
     t_ab = cam_b.t - R_ab @ cam_a.t
     E = skew(t_ab) @ R_ab
     return np.linalg.inv(cam_b.K).T @ E @ np.linalg.inv(cam_a.K)
+
+
+def point_triangle_distance(p, tri):
+    """Distances from points p (..., 3) to triangles tri (..., 3, 3) (Ericson, RTCD 5.1.5)."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.sum(ab * ap, -1)
+    d2 = np.sum(ac * ap, -1)
+    bp = p - b
+    d3 = np.sum(ab * bp, -1)
+    d4 = np.sum(ac * bp, -1)
+    cp = p - c
+    d5 = np.sum(ab * cp, -1)
+    d6 = np.sum(ac * cp, -1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        den = va + vb + vc
+        v = np.where(den != 0, vb / den, 0.0)
+        w = np.where(den != 0, vc / den, 0.0)
+        q = a + ab * v[..., None] + ac * w[..., None]  # interior
+        # edges and vertices
+        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+    cases = [
+        ((d1 <= 0) & (d2 <= 0), a),
+        ((d3 >= 0) & (d4 <= d3), b),
+        ((d6 >= 0) & (d5 <= d6), c),
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[..., None]),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[..., None]),
+        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + (c - b) * t_bc[..., None]),
+    ]
+    done = np.zeros(q.shape[:-1], bool)
+    out = q.copy()
+    for cond, val in cases:
+        sel = cond & ~done
+        out = np.where(sel[..., None], np.broadcast_to(val, out.shape), out)
+        done |= sel
+    return np.linalg.norm(np.broadcast_to(p, out.shape) - out, axis=-1)
+
+
+def point_mesh_distance(points, vertices, faces, *, k: int = 12) -> np.ndarray:
+    """Distance (N,) of points (N, 3) to a triangle mesh.
+
+    The exact point-to-triangle distance over the ``k`` triangles whose
+    centroids are nearest: exact for points near a mesh whose triangles are
+    small against the distance to the next sheet of surface; farther points
+    get an upper bound.
+    """
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    _, idx = cKDTree(tri.mean(axis=1)).query(P, k=min(k, len(tri)))
+    idx = idx.reshape(len(P), -1)
+    return point_triangle_distance(P[:, None, :], tri[idx]).min(axis=1)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from data_synth import StudioTruth
-from data_synth.truth import ViewKey, _point_triangle_distance
+from data_synth.truth import ViewKey
+from mocaplab.geometry import point_triangle_distance
 from mocaplab.lsm import LSMConfig
 from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, measure, voronoi_regions
 
@@ -12,7 +13,7 @@ from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, measure, voronoi_
 def test_point_triangle_distance_against_sampling(rng):
     tri = rng.normal(size=(50, 3, 3))
     p = rng.normal(size=(50, 3)) * 2
-    d = _point_triangle_distance(p, tri)
+    d = point_triangle_distance(p, tri)
     # slow reference: dense barycentric sampling of each triangle
     u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
     keep = u + v <= 1

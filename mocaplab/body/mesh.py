@@ -1,0 +1,208 @@
+"""Triangle meshes of the metaball surface: the isosurface by marching cubes.
+
+The implicit surface ``S = {F = T}`` of eq. 5 is polygonised on a voxel grid
+(Lorensen & Cline 1987, in the topologically consistent form of Lewiner et al.
+2003 that scikit-image implements).  The field is not evaluated at every
+voxel against every primitive: each primitive adds its contribution to the
+voxels of the box outside which it is below ``cutoff * T`` (the exponential
+field never reaches zero, eq. 8), so the cost is proportional to the body's
+volume, not to the number of primitives times the grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..errors import ShapeError
+from .metaballs import Metaballs, field
+
+__all__ = ["Mesh", "isosurface"]
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A triangle mesh.
+
+    Attributes
+    ----------
+    vertices : ndarray, shape (V, 3)
+        World coordinates (metres).
+    faces : ndarray of int, shape (F, 3)
+        Counter-clockwise seen from outside.
+    normals : ndarray, shape (V, 3)
+        Outward unit normals.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+
+    def __post_init__(self):
+        V = len(self.vertices)
+        if np.shape(self.vertices) != (V, 3) or np.shape(self.normals) != (V, 3):
+            raise ShapeError(f"Mesh: expected vertices and normals of shape (V, 3), got "
+                             f"{np.shape(self.vertices)} and {np.shape(self.normals)}")
+        if np.ndim(self.faces) != 2 or np.shape(self.faces)[1] != 3:
+            raise ShapeError(f"Mesh.faces: expected shape (F, 3), got {np.shape(self.faces)}")
+
+    def area(self) -> float:
+        a, b, c = (self.vertices[self.faces[:, k]] for k in range(3))
+        return 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+
+    def volume(self) -> float:
+        """Signed enclosed volume (positive for an outward-oriented closed mesh)."""
+        a, b, c = (self.vertices[self.faces[:, k]] for k in range(3))
+        return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _world_primitives(balls: Metaballs, part_transforms):
+    T = np.asarray(part_transforms, dtype=np.float64)
+    R = T[balls.part, :3, :3] @ balls.axes
+    c = np.einsum("mij,mj->mi", T[balls.part, :3, :3], balls.centre) + T[balls.part, :3, 3]
+    return np.ascontiguousarray(R), np.ascontiguousarray(c)
+
+
+def support_boxes(balls: Metaballs, part_transforms, threshold: float, cutoff: float):
+    """World axis-aligned boxes (M, 2, 3) outside which each primitive's field is below
+    ``cutoff * threshold``."""
+    R, c = _world_primitives(balls, part_transforms)
+    dmax = np.log(np.maximum(balls.weight / (cutoff * threshold), 1.0)) / 2.0
+    half = np.sqrt(dmax)[:, None] * np.sqrt(((R * balls.radii[:, None, :]) ** 2).sum(axis=2))
+    return np.stack([c - half, c + half], axis=1)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _splat(vol, origin, h, R, c, L, w, dmax, lo, hi):
+    """Add every primitive's field to the voxels where its ``d < dmax``.
+
+    Along a grid row (k) the primitive coordinates are linear, ``u = a + k b``,
+    so ``d`` is quadratic in k: the row is cut to the interval where
+    ``d < dmax`` and ``exp(-2 d)`` follows by the Gaussian recurrence
+    ``e[k+1] = e[k] r[k]``, ``r[k+1] = r[k] exp(-4 |b|^2)`` (no exp per voxel).
+    """
+    for m in range(R.shape[0]):
+        b0 = h * R[m, 2, 0] / L[m, 0]
+        b1 = h * R[m, 2, 1] / L[m, 1]
+        b2 = h * R[m, 2, 2] / L[m, 2]
+        bb = b0 * b0 + b1 * b1 + b2 * b2
+        q = np.exp(-4.0 * bb)
+        for i in numba.prange(lo[m, 0], hi[m, 0]):
+            x = origin[0] + i * h - c[m, 0]
+            for j in range(lo[m, 1], hi[m, 1]):
+                y = origin[1] + j * h - c[m, 1]
+                z = origin[2] - c[m, 2]
+                # u at k = 0 of the grid
+                a0 = (R[m, 0, 0] * x + R[m, 1, 0] * y + R[m, 2, 0] * z) / L[m, 0]
+                a1 = (R[m, 0, 1] * x + R[m, 1, 1] * y + R[m, 2, 1] * z) / L[m, 1]
+                a2 = (R[m, 0, 2] * x + R[m, 1, 2] * y + R[m, 2, 2] * z) / L[m, 2]
+                ab = a0 * b0 + a1 * b1 + a2 * b2
+                aa = a0 * a0 + a1 * a1 + a2 * a2
+                disc = ab * ab - bb * (aa - dmax[m])
+                if disc <= 0.0:
+                    continue
+                root = np.sqrt(disc)
+                k0 = max(lo[m, 2], int(np.ceil((-ab - root) / bb)))
+                k1 = min(hi[m, 2], int(np.floor((-ab + root) / bb)) + 1)
+                if k1 <= k0:
+                    continue
+                d = aa + 2.0 * k0 * ab + k0 * k0 * bb
+                e = w[m] * np.exp(-2.0 * d)
+                r = np.exp(-2.0 * (2.0 * ab + (2.0 * k0 + 1.0) * bb))
+                for k in range(k0, k1):
+                    vol[i, j, k] += e
+                    e *= r
+                    r *= q
+
+
+def _splat_grid(R, c, L, w, dmax, boxes, origin, shape, voxel):
+    lo = np.clip(np.floor((boxes[:, 0] - origin) / voxel).astype(np.int64), 0, shape)
+    hi = np.clip(np.ceil((boxes[:, 1] - origin) / voxel).astype(np.int64) + 1, 0, shape)
+    vol = np.zeros(tuple(shape), dtype=np.float32)
+    _splat(vol, origin, float(voxel), R, c, L, w, dmax, lo, hi)
+    return vol
+
+
+def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: float = 0.005,
+               cutoff: float = 1e-3):
+    """The global field sampled on a voxel grid that covers the surface.
+
+    A grid four times coarser first finds where ``F`` exceeds ``T / 2``; the
+    fine grid covers that region with a margin of one coarse voxel.
+
+    Returns
+    -------
+    volume : ndarray, shape (I, J, K), float32
+        ``F`` at ``origin + voxel * (i, j, k)``; each primitive is truncated
+        where it falls below ``cutoff * threshold``.
+    origin : ndarray, shape (3,)
+    """
+    boxes = support_boxes(balls, part_transforms, threshold, cutoff)
+    R, c = _world_primitives(balls, part_transforms)
+    L = np.ascontiguousarray(balls.radii, np.float64)
+    w = np.ascontiguousarray(balls.weight, np.float64)
+    dmax = np.log(np.maximum(w / (cutoff * threshold), 1.0)) / 2.0
+    coarse = 4 * voxel
+    origin = boxes[:, 0].min(axis=0)
+    shape = np.ceil((boxes[:, 1].max(axis=0) - origin) / coarse).astype(np.int64) + 1
+    vol = _splat_grid(R, c, L, w, dmax, boxes, origin, shape, coarse)
+    inside = np.argwhere(vol > 0.5 * threshold)
+    if len(inside):
+        lo_c = origin + (inside.min(axis=0) - 1) * coarse
+        hi_c = origin + (inside.max(axis=0) + 1) * coarse
+    else:
+        lo_c, hi_c = origin, origin + shape * coarse
+    origin = lo_c - voxel
+    shape = np.ceil((hi_c + voxel - origin) / voxel).astype(np.int64) + 1
+    return _splat_grid(R, c, L, w, dmax, boxes, origin, shape, voxel), origin
+
+
+def isosurface(balls: Metaballs, part_transforms, threshold: float = 0.5, *,
+               voxel: float = 0.005, cutoff: float = 1e-3) -> Mesh:
+    """The surface ``F = T`` (eq. 5) of the global field (eq. 4) as a triangle mesh.
+
+    Parameters
+    ----------
+    balls : Metaballs
+        Primitives in their parts' frames (``BodyModel.metaballs``).
+    part_transforms : array_like, shape (P, 4, 4)
+        World-from-part transforms of the pose.
+    threshold : float
+        ``T``.
+    voxel : float
+        Grid spacing in metres.
+    cutoff : float
+        Primitives are ignored where their field is below ``cutoff * T``; the
+        surface moves by less than about ``cutoff * T / |grad F|`` (0.03 mm
+        for the default model at 1e-3).
+
+    Returns
+    -------
+    Mesh
+        Normals are the normalised negative field gradient, evaluated exactly
+        at the vertices.
+
+    Notes
+    -----
+    The global field blends every primitive with every other, so body parts
+    that come close (an arm hanging against the torso) merge, as the paper's
+    eq. 4 defines; fitting uses per-part fields (eq. 14-15) instead.
+    """
+    from skimage.measure import marching_cubes
+
+    vol, origin = field_grid(balls, part_transforms, threshold, voxel=voxel, cutoff=cutoff)
+    if vol.max() <= threshold:
+        raise ValueError(f"threshold: the field never reaches T = {threshold} (maximum "
+                         f"{vol.max():.3g}); the model has no surface")
+    verts, faces, _, _ = marching_cubes(vol, level=threshold, spacing=(voxel,) * 3,
+                                        allow_degenerate=False)
+    verts = verts.astype(np.float64) + origin
+    _, g = field(balls, verts, part_transforms, gradient=True)
+    n = -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    faces = faces.astype(np.int64)
+    a, b, c = (verts[faces[:, k]] for k in range(3))
+    if np.einsum("ij,ij->i", np.cross(b - a, c - a), n[faces].sum(axis=1)).sum() < 0:
+        faces = faces[:, ::-1].copy()
+    return Mesh(verts, faces, n)

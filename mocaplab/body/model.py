@@ -1,0 +1,227 @@
+"""The simplified body model for fitting: a skeleton carrying ellipsoidal metaballs.
+
+Section 3.3 of the paper: every limb carries three metaballs, rigidly
+attached to its bone, at fixed positions relative to the limb's length and
+with a fixed orientation; only their radii change in fitting, directly or
+through higher-level shape parameters ("upper arm width") that scale the
+radii of a whole region.  The default adult comes from
+``mocaplab/body/data/human.toml`` (tables ``[metaballs]``, ``[[limb]]`` and
+``[[shape]]``).
+
+Convention
+----------
+A primitive's frame has its z axis along its part's bone and its x axis the
+part's forward direction made perpendicular to the bone (the part's up
+direction for bones that point forward, the feet).  Its centre is
+``at * s * bone + offset`` in the part's frame, with ``s`` the part's length
+coefficient of ``S_skel``; its radius along the bone scales with ``s`` too,
+so a longer limb keeps its three primitives blended.  Radii are the
+*effective* radii ``L`` of eq. 7: an isolated primitive of weight 1 shows its
+surface at ``0.589 L`` for the default threshold 0.5.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError, ShapeError
+from .metaballs import Metaballs, field
+from .skeleton import Skeleton, skeleton_from_dict
+
+__all__ = ["BodyModel", "default_model", "load_model", "model_from_dict"]
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _bone_frame(bone: np.ndarray) -> np.ndarray:
+    """Primitive axes (columns) for a bone: z along it, x forward (or up) across it."""
+    z = bone / np.linalg.norm(bone)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.7 else np.array([0.0, 0.0, 1.0])
+    x = ref - (ref @ z) * z
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+@dataclass(frozen=True)
+class BodyModel:
+    """A skeleton with M ellipsoidal metaballs and S shape parameters.
+
+    Attributes
+    ----------
+    skeleton : Skeleton
+    part : ndarray of int, shape (M,)
+        Body part of each primitive.
+    at : ndarray, shape (M,)
+        Position along the part's bone, as a fraction of its length.
+    offset : ndarray, shape (M, 3)
+        Extra displacement in the part's frame (metres).
+    axes : ndarray, shape (M, 3, 3)
+        Primitive axes as columns, in the part's frame.
+    radii : ndarray, shape (M, 3)
+        Effective radii ``(Lx, Ly, Lz)`` at unit length and shape coefficients.
+    weight : ndarray, shape (M,)
+        ``w`` of eq. 8 (1 for a limb's middle primitive, 0.5 for its ends).
+    threshold : float
+        ``T`` of eq. 5.
+    shape_names : tuple of str
+        The higher-level shape parameters.
+    shape_of : ndarray of int, shape (M, 3)
+        Which shape parameter scales each radius (-1: none).
+    """
+
+    skeleton: Skeleton
+    part: np.ndarray
+    at: np.ndarray
+    offset: np.ndarray
+    axes: np.ndarray
+    radii: np.ndarray
+    weight: np.ndarray
+    threshold: float
+    shape_names: tuple[str, ...]
+    shape_of: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.part)
+
+    @property
+    def n_shape(self) -> int:
+        return len(self.shape_names)
+
+    def unit_shape(self) -> np.ndarray:
+        """Shape parameters of the default adult: shape (S,) of ones."""
+        return np.ones(self.n_shape)
+
+    def shape_from_dict(self, values: Mapping[str, float]) -> np.ndarray:
+        """Shape parameters (S,) from ``{name: factor}``; unnamed ones are 1."""
+        out = self.unit_shape()
+        for k, v in values.items():
+            if k not in self.shape_names:
+                raise KeyError(f"no shape parameter {k!r}; they are {list(self.shape_names)}")
+            out[self.shape_names.index(k)] = v
+        return out
+
+    def _check(self, scales, shape):
+        s = self.skeleton.unit_scales() if scales is None else np.asarray(scales, np.float64)
+        g = self.unit_shape() if shape is None else np.asarray(shape, np.float64)
+        if s.shape != (len(self.skeleton.parts),):
+            raise ShapeError(f"scales: expected shape ({len(self.skeleton.parts)},), got {s.shape}")
+        if g.shape != (self.n_shape,):
+            raise ShapeError(f"shape: expected shape ({self.n_shape},), got {g.shape}")
+        return s, g
+
+    def shaped_radii(self, scales=None, shape=None) -> np.ndarray:
+        """Radii (M, 3) after the shape parameters and the length coefficients."""
+        s, g = self._check(scales, shape)
+        factor = np.where(self.shape_of >= 0, g[np.maximum(self.shape_of, 0)], 1.0)
+        r = self.radii * factor
+        r[:, 2] *= s[self.part]
+        return r
+
+    def metaballs(self, scales=None, shape=None, radii=None) -> Metaballs:
+        """The primitives in their parts' frames for ``S_skel`` and the shape.
+
+        ``radii`` (M, 3), when given, replaces the shaped radii (a fitted model).
+        """
+        s, _ = self._check(scales, shape)
+        bones = np.array([p.bone for p in self.skeleton.parts])[self.part]
+        centre = self.at[:, None] * s[self.part, None] * bones + self.offset
+        r = self.shaped_radii(scales, shape) if radii is None else np.asarray(radii, np.float64)
+        if r.shape != (len(self), 3):
+            raise ShapeError(f"radii: expected shape ({len(self)}, 3), got {r.shape}")
+        return Metaballs(self.part, centre, self.axes, r, self.weight)
+
+    def part_transforms(self, theta, scales=None) -> np.ndarray:
+        """World-from-part transforms (P, 4, 4) of a pose (``Skeleton.part_transforms``)."""
+        return self.skeleton.part_transforms(theta, scales)
+
+    def field(self, points, theta, scales=None, shape=None, **kwargs):
+        """The global field F (eq. 4) at world points for a pose; see :func:`metaballs.field`."""
+        return field(self.metaballs(scales, shape), points, self.part_transforms(theta, scales),
+                     **kwargs)
+
+
+def _limb_balls(entry: Mapping, where: str, part_names: list[str]):
+    parts = entry.get("parts")
+    if not parts or any(p not in part_names for p in parts):
+        raise ConfigError(f"{where}.parts: expected names of parts, got {parts!r}")
+    balls = entry.get("balls")
+    if not balls:
+        raise ConfigError(f"{where}.balls: expected a list of {{at, radii, weight}} tables")
+    out = []
+    for k, b in enumerate(balls):
+        r = np.asarray(b.get("radii"), dtype=np.float64)
+        if r.shape != (3,) or np.any(r <= 0):
+            raise ConfigError(f"{where}.balls[{k}].radii: expected 3 positive numbers, "
+                              f"got {b.get('radii')!r}")
+        off = np.asarray(b.get("offset", (0.0, 0.0, 0.0)), dtype=np.float64)
+        if off.shape != (3,):
+            raise ConfigError(f"{where}.balls[{k}].offset: expected 3 numbers, got {off.tolist()}")
+        w = float(b.get("weight", 1.0))
+        if w <= 0:
+            raise ConfigError(f"{where}.balls[{k}].weight: expected > 0, got {w}")
+        out.append((float(b.get("at", 0.5)), off, r, w))
+    return parts, out
+
+
+def model_from_dict(d: Mapping, *, source: str = "model") -> BodyModel:
+    """Build and validate a :class:`BodyModel` from the layout of ``human.toml``."""
+    sk = skeleton_from_dict(d, source=source)
+    names = sk.part_names
+    meta = d.get("metaballs", {})
+    T = float(meta.get("threshold", 0.5))
+    if not 0 < T < 1:
+        raise ConfigError(f"{source}: metaballs.threshold: expected 0 < T < 1, got {T}")
+    rows = []
+    for i, e in enumerate(d.get("limb", [])):
+        parts, balls = _limb_balls(e, f"{source}: limb[{i}]", names)
+        for p in parts:
+            rows += [(names.index(p), *b) for b in balls]
+    if not rows:
+        raise ConfigError(f"{source}: expected [[limb]] tables with metaballs")
+    part = np.array([r[0] for r in rows])
+    bones = np.array([p.bone for p in sk.parts])
+    shape_names, shape_of = [], np.full((len(rows), 3), -1)
+    for i, e in enumerate(d.get("shape", [])):
+        where = f"{source}: shape[{i}]"
+        name, axes = e.get("name"), e.get("axes", "")
+        if not isinstance(name, str) or name in shape_names:
+            raise ConfigError(f"{where}.name: expected a new name, got {name!r}")
+        if not axes or any(a not in _AXES for a in axes):
+            raise ConfigError(f"{where}.axes: expected letters of 'xyz', got {axes!r}")
+        ps = e.get("parts", [])
+        if not ps or any(p not in names for p in ps):
+            raise ConfigError(f"{where}.parts: expected names of parts, got {ps!r}")
+        sel = np.isin(part, [names.index(p) for p in ps])
+        for a in axes:
+            if np.any(shape_of[sel, _AXES[a]] >= 0):
+                raise ConfigError(f"{where}: a radius is already scaled by another shape parameter")
+            shape_of[sel, _AXES[a]] = len(shape_names)
+        shape_names.append(name)
+    return BodyModel(
+        skeleton=sk, part=part, at=np.array([r[1] for r in rows]),
+        offset=np.array([r[2] for r in rows]),
+        axes=np.array([_bone_frame(bones[p]) for p in part]),
+        radii=np.array([r[3] for r in rows]), weight=np.array([r[4] for r in rows]),
+        threshold=T, shape_names=tuple(shape_names), shape_of=shape_of)
+
+
+def load_model(path: str | Path) -> BodyModel:
+    """Read a body model TOML file (the layout of ``mocaplab/body/data/human.toml``)."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read body model ({e})") from None
+    return model_from_dict(d, source=str(path))
+
+
+def default_model() -> BodyModel:
+    """The default adult: 17 parts, three metaballs each, from ``human.toml``."""
+    text = resources.files("mocaplab.body").joinpath("data/human.toml").read_text()
+    return model_from_dict(tomllib.loads(text), source="human.toml")
