@@ -117,26 +117,47 @@ def _splat(vol, origin, h, R, c, L, w, dmax, lo, hi):
                     r *= q
 
 
-def _splat_grid(R, c, L, w, dmax, boxes, origin, shape, voxel):
+def _splat_groups(R, c, L, w, dmax, boxes, groups, origin, shape, voxel):
+    """Each group's summed field on the grid; the grid keeps the largest (a union)."""
+    vol = np.zeros(tuple(shape), dtype=np.float32)
     lo = np.clip(np.floor((boxes[:, 0] - origin) / voxel).astype(np.int64), 0, shape)
     hi = np.clip(np.ceil((boxes[:, 1] - origin) / voxel).astype(np.int64) + 1, 0, shape)
-    vol = np.zeros(tuple(shape), dtype=np.float32)
-    _splat(vol, origin, float(voxel), R, c, L, w, dmax, lo, hi)
+    for g in groups:
+        g0, g1 = lo[g].min(axis=0), hi[g].max(axis=0)
+        if np.any(g1 <= g0):
+            continue
+        tmp = np.zeros(tuple(g1 - g0), dtype=np.float32)
+        _splat(tmp, origin + g0 * voxel, float(voxel), R[g], c[g], L[g], w[g], dmax[g],
+               lo[g] - g0, hi[g] - g0)
+        box = tuple(slice(a, b) for a, b in zip(g0, g1, strict=True))
+        np.maximum(vol[box], tmp, out=vol[box])
     return vol
 
 
-def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: float = 0.005,
-               cutoff: float = 1e-3):
-    """The global field sampled on a voxel grid that covers the surface.
+def ball_groups(balls: Metaballs, part_groups) -> list[np.ndarray]:
+    """Primitive indices of each group of parts."""
+    return [np.nonzero(np.isin(balls.part, g))[0] for g in part_groups]
 
-    A grid four times coarser first finds where ``F`` exceeds ``T / 2``; the
-    fine grid covers that region with a margin of one coarse voxel.
+
+def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: float = 0.005,
+               cutoff: float = 1e-3, groups=None):
+    """The field sampled on a voxel grid that covers the surface.
+
+    Parameters
+    ----------
+    groups : sequence of sequences of int, optional
+        Groups of parts: the field is summed within a group and the largest
+        group value is kept (the union of the groups' surfaces).  Default one
+        group of every part, the global field of eq. 4.
+
+    A grid four times coarser first finds where the field exceeds ``T / 2``;
+    the fine grid covers that region with a margin of one coarse voxel.
 
     Returns
     -------
     volume : ndarray, shape (I, J, K), float32
-        ``F`` at ``origin + voxel * (i, j, k)``; each primitive is truncated
-        where it falls below ``cutoff * threshold``.
+        The field at ``origin + voxel * (i, j, k)``; each primitive is
+        truncated where it falls below ``cutoff * threshold``.
     origin : ndarray, shape (3,)
     """
     boxes = support_boxes(balls, part_transforms, threshold, cutoff)
@@ -144,10 +165,11 @@ def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: fl
     L = np.ascontiguousarray(balls.radii, np.float64)
     w = np.ascontiguousarray(balls.weight, np.float64)
     dmax = np.log(np.maximum(w / (cutoff * threshold), 1.0)) / 2.0
+    groups = [np.arange(len(balls))] if groups is None else ball_groups(balls, groups)
     coarse = 4 * voxel
     origin = boxes[:, 0].min(axis=0)
     shape = np.ceil((boxes[:, 1].max(axis=0) - origin) / coarse).astype(np.int64) + 1
-    vol = _splat_grid(R, c, L, w, dmax, boxes, origin, shape, coarse)
+    vol = _splat_groups(R, c, L, w, dmax, boxes, groups, origin, shape, coarse)
     inside = np.argwhere(vol > 0.5 * threshold)
     if len(inside):
         lo_c = origin + (inside.min(axis=0) - 1) * coarse
@@ -156,12 +178,12 @@ def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: fl
         lo_c, hi_c = origin, origin + shape * coarse
     origin = lo_c - voxel
     shape = np.ceil((hi_c + voxel - origin) / voxel).astype(np.int64) + 1
-    return _splat_grid(R, c, L, w, dmax, boxes, origin, shape, voxel), origin
+    return _splat_groups(R, c, L, w, dmax, boxes, groups, origin, shape, voxel), origin
 
 
 def isosurface(balls: Metaballs, part_transforms, threshold: float = 0.5, *,
-               voxel: float = 0.005, cutoff: float = 1e-3) -> Mesh:
-    """The surface ``F = T`` (eq. 5) of the global field (eq. 4) as a triangle mesh.
+               voxel: float = 0.005, cutoff: float = 1e-3, groups=None) -> Mesh:
+    """The surface ``F = T`` (eq. 5) of the metaballs as a triangle mesh.
 
     Parameters
     ----------
@@ -175,34 +197,47 @@ def isosurface(balls: Metaballs, part_transforms, threshold: float = 0.5, *,
         Grid spacing in metres.
     cutoff : float
         Primitives are ignored where their field is below ``cutoff * T``; the
-        surface moves by less than about ``cutoff * T / |grad F|`` (0.03 mm
-        for the default model at 1e-3).
+        surface moves by less than about ``cutoff * T / |grad F|`` per
+        ignored primitive (a few hundredths of a millimetre at 1e-3).
+    groups : sequence of sequences of int, optional
+        Groups of parts whose fields are summed; the surface is the union of
+        the groups' surfaces.  ``None`` sums all primitives (the global
+        field of eq. 4, where an arm hanging against the torso merges with
+        it); one group per part is the surface the fitting sees (eq. 14-15);
+        :func:`skin.chains` gives the surface the layered skin samples.
 
     Returns
     -------
     Mesh
-        Normals are the normalised negative field gradient, evaluated exactly
-        at the vertices.
-
-    Notes
-    -----
-    The global field blends every primitive with every other, so body parts
-    that come close (an arm hanging against the torso) merge, as the paper's
-    eq. 4 defines; fitting uses per-part fields (eq. 14-15) instead.
+        Normals are the normalised negative gradient of the group field that
+        is largest at each vertex, evaluated exactly there.
     """
     from skimage.measure import marching_cubes
 
-    vol, origin = field_grid(balls, part_transforms, threshold, voxel=voxel, cutoff=cutoff)
+    vol, origin = field_grid(balls, part_transforms, threshold, voxel=voxel, cutoff=cutoff,
+                             groups=groups)
     if vol.max() <= threshold:
         raise ValueError(f"threshold: the field never reaches T = {threshold} (maximum "
                          f"{vol.max():.3g}); the model has no surface")
     verts, faces, _, _ = marching_cubes(vol, level=threshold, spacing=(voxel,) * 3,
                                         allow_degenerate=False)
     verts = verts.astype(np.float64) + origin
-    _, g = field(balls, verts, part_transforms, gradient=True)
-    n = -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    n = _normals(balls, part_transforms, verts, groups)
     faces = faces.astype(np.int64)
     a, b, c = (verts[faces[:, k]] for k in range(3))
     if np.einsum("ij,ij->i", np.cross(b - a, c - a), n[faces].sum(axis=1)).sum() < 0:
         faces = faces[:, ::-1].copy()
     return Mesh(verts, faces, n)
+
+
+def _normals(balls, part_transforms, X, groups):
+    if groups is None:
+        _, g = field(balls, X, part_transforms, gradient=True)
+    else:
+        best = np.full(len(X), -np.inf)
+        g = np.zeros((len(X), 3))
+        for parts in groups:
+            F, G = field(balls, X, part_transforms, parts=parts, gradient=True)
+            take = F > best
+            best[take], g[take] = F[take], G[take]
+    return -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)

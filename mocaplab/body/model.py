@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
@@ -144,6 +145,124 @@ class BodyModel:
         """The global field F (eq. 4) at world points for a pose; see :func:`metaballs.field`."""
         return field(self.metaballs(scales, shape), points, self.part_transforms(theta, scales),
                      **kwargs)
+
+    def field_jacobian(self, points, theta, scales=None, shape=None, *, parts=None,
+                       radii=None, radius_derivatives: bool = True):
+        """The field and its derivatives with respect to the pose and the radii.
+
+        Parameters
+        ----------
+        points : array_like, shape (N, 3)
+            World points (observations).
+        theta : array_like, shape (D,)
+            ``S_motion``.
+        scales, shape, radii
+            As for :meth:`metaballs`.
+        parts : sequence of int, optional
+            Use only these parts' primitives (the observation's body part, eq. 15).
+        radius_derivatives : bool
+            Also return ``dF/dL``.
+
+        Returns
+        -------
+        F : ndarray, shape (N,)
+        dF_dtheta : ndarray, shape (N, D)
+            A primitive moves rigidly with its part, so its field at a fixed
+            world point changes as if the point moved the other way:
+            ``dF/dtheta_k = -sum_p grad F_p . dX_p/dtheta_k`` over the parts p
+            that DoF k moves, with ``dX/dtheta_k = omega_k x (X - o_k)`` for a
+            rotation about the world axis ``omega_k`` through ``o_k``, and
+            ``omega_k`` for a translation (eq. 2-3).
+        dF_dL : ndarray, shape (N, M, 3), when ``radius_derivatives``
+            Zero for primitives not used.
+        """
+        sk = self.skeleton
+        theta = np.asarray(theta, dtype=np.float64)
+        balls = self.metaballs(scales, shape, radii)
+        W = sk.forward(theta, scales)
+        T = W[[p.node for p in sk.parts]]
+        X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        use = np.arange(len(self)) if parts is None else np.nonzero(np.isin(self.part, parts))[0]
+        R = np.ascontiguousarray(T[balls.part[use], :3, :3] @ balls.axes[use])
+        c = np.ascontiguousarray(np.einsum("mij,mj->mi", T[balls.part[use], :3, :3],
+                                           balls.centre[use]) + T[balls.part[use], :3, 3])
+        axis, pivot, kind = _dof_axes(sk, W)
+        anc = _part_ancestors(sk)
+        N, D = len(X), sk.n_dofs
+        F, J = np.zeros(N), np.zeros((N, D))
+        dL = np.zeros((N, len(self), 3) if radius_derivatives else (1, 1, 3))
+        _pose_kernel(X, R, c, np.ascontiguousarray(balls.radii[use]),
+                     np.ascontiguousarray(balls.weight[use]), self.part[use].astype(np.int64),
+                     use.astype(np.int64), len(sk.parts), anc, axis, pivot, kind,
+                     radius_derivatives, F, J, dL)
+        return (F, J, dL) if radius_derivatives else (F, J)
+
+
+def _dof_axes(sk: Skeleton, W: np.ndarray):
+    """World axis (D, 3), pivot (D, 3) and kind (D,: 0 rotation, 1 translation) of every DoF."""
+    axis = np.empty((sk.n_dofs, 3))
+    for i, d in enumerate(sk.dofs):
+        Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
+        axis[i] = Rp @ np.array(d.axis)
+    kind = np.array([d.kind == "translation" for d in sk.dofs], dtype=np.int64)
+    return axis, np.ascontiguousarray(W[:, :3, 3]), kind
+
+
+def _part_ancestors(sk: Skeleton) -> np.ndarray:
+    """The DoFs that move each part, padded with -1: shape (P, max chain length)."""
+    chains = [sk.ancestors(p.node) for p in sk.parts]
+    out = np.full((len(chains), max(map(len, chains))), -1, dtype=np.int64)
+    for j, ch in enumerate(chains):
+        out[j, :len(ch)] = ch
+    return out
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot, kind, want_d,
+                 F, J, dL):
+    N = X.shape[0]
+    for n in numba.prange(N):
+        G = np.zeros((n_parts, 3))
+        acc = 0.0
+        for i in range(R.shape[0]):
+            dx = X[n, 0] - c[i, 0]
+            dy = X[n, 1] - c[i, 1]
+            dz = X[n, 2] - c[i, 2]
+            u0 = (R[i, 0, 0] * dx + R[i, 1, 0] * dy + R[i, 2, 0] * dz) / L[i, 0]
+            u1 = (R[i, 0, 1] * dx + R[i, 1, 1] * dy + R[i, 2, 1] * dz) / L[i, 1]
+            u2 = (R[i, 0, 2] * dx + R[i, 1, 2] * dy + R[i, 2, 2] * dz) / L[i, 2]
+            f = w[i] * np.exp(-2.0 * (u0 * u0 + u1 * u1 + u2 * u2))
+            acc += f
+            l0 = -4.0 * f * u0 / L[i, 0]
+            l1 = -4.0 * f * u1 / L[i, 1]
+            l2 = -4.0 * f * u2 / L[i, 2]
+            p = ball_part[i]
+            for k in range(3):
+                G[p, k] += R[i, k, 0] * l0 + R[i, k, 1] * l1 + R[i, k, 2] * l2
+            if want_d:
+                m = ball_index[i]
+                dL[n, m, 0] = 4.0 * f * u0 * u0 / L[i, 0]
+                dL[n, m, 1] = 4.0 * f * u1 * u1 / L[i, 1]
+                dL[n, m, 2] = 4.0 * f * u2 * u2 / L[i, 2]
+        F[n] = acc
+        for p in range(n_parts):
+            g0, g1, g2 = G[p, 0], G[p, 1], G[p, 2]
+            if g0 == 0.0 and g1 == 0.0 and g2 == 0.0:
+                continue
+            for a in range(anc.shape[1]):
+                k = anc[p, a]
+                if k < 0:
+                    break
+                w0, w1, w2 = axis[k, 0], axis[k, 1], axis[k, 2]
+                if kind[k] == 1:
+                    J[n, k] -= g0 * w0 + g1 * w1 + g2 * w2
+                else:
+                    r0 = X[n, 0] - pivot[k, 0]
+                    r1 = X[n, 1] - pivot[k, 1]
+                    r2 = X[n, 2] - pivot[k, 2]
+                    # (omega x r) . g
+                    J[n, k] -= (w1 * r2 - w2 * r1) * g0 + (w2 * r0 - w0 * r2) * g1 + \
+                        (w0 * r1 - w1 * r0) * g2
 
 
 def _limb_balls(entry: Mapping, where: str, part_names: list[str]):
