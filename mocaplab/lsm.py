@@ -144,6 +144,70 @@ def _inside(H, W, x, y):
 
 
 @numba.njit(inline="always")
+def _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
+    """All samples of the patch are :func:`_inside` (the warp is affine: its corners decide).
+
+    A margin of 1e-9 px keeps the interior samples inside against rounding.
+    """
+    for sx in (-half, half):
+        for sy in (-half, half):
+            X = A11 * sx + A12 * sy + cx
+            Y = A21 * sx + A22 * sy + cy
+            if not (X >= 1.0 + 1e-9 and Y >= 1.0 + 1e-9 and X < W - 3.0 - 1e-9 and Y < H - 3.0 - 1e-9):
+                return False
+    return True
+
+
+@numba.njit(inline="always")
+def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
+    """Values of the cubic spline at the affinely warped patch, row by row into ``out``.
+
+    ``f`` is the coefficient image flattened (width W); the caller checks
+    :func:`_patch_inside`.  Unsigned offsets spare numba's negative-index
+    wraparound, which otherwise costs a compare and a select per tap.
+    """
+    Wq = np.uint64(W)
+    o1 = np.uint64(1)
+    o2 = np.uint64(2)
+    o3 = np.uint64(3)
+    k = 0
+    for yy in range(-half, half + 1):
+        xr = A12 * yy + cx
+        yr = A22 * yy + cy
+        for xx in range(-half, half + 1):
+            X = A11 * xx + xr
+            Y = A21 * xx + yr
+            fx = np.floor(X)
+            fy = np.floor(Y)
+            u = X - fx
+            v = Y - fy
+            b0 = np.uint64((int(fy) - 1) * W + int(fx) - 1)
+            b1 = b0 + Wq
+            b2 = b1 + Wq
+            b3 = b2 + Wq
+            u2 = u * u
+            u3 = u2 * u
+            s = 1.0 - u
+            wx0 = s * s * s * (1.0 / 6.0)
+            wx1 = 2.0 / 3.0 - u2 + 0.5 * u3
+            wx3 = u3 * (1.0 / 6.0)
+            wx2 = 1.0 - wx0 - wx1 - wx3
+            v2 = v * v
+            v3 = v2 * v
+            s = 1.0 - v
+            wy0 = s * s * s * (1.0 / 6.0)
+            wy1 = 2.0 / 3.0 - v2 + 0.5 * v3
+            wy3 = v3 * (1.0 / 6.0)
+            wy2 = 1.0 - wy0 - wy1 - wy3
+            c0 = wy0 * f[b0] + wy1 * f[b1] + wy2 * f[b2] + wy3 * f[b3]
+            c1 = wy0 * f[b0 + o1] + wy1 * f[b1 + o1] + wy2 * f[b2 + o1] + wy3 * f[b3 + o1]
+            c2 = wy0 * f[b0 + o2] + wy1 * f[b1 + o2] + wy2 * f[b2 + o2] + wy3 * f[b3 + o2]
+            c3 = wy0 * f[b0 + o3] + wy1 * f[b1 + o3] + wy2 * f[b2 + o3] + wy3 * f[b3 + o3]
+            out[k] = wx0 * c0 + wx1 * c1 + wx2 * c2 + wx3 * c3
+            k += 1
+
+
+@numba.njit(inline="always")
 def _cholesky(Hm, L, m, rtol):
     """Cholesky factor of the leading m x m block of Hm into L.
 
@@ -262,7 +326,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
 
 
 @numba.njit(cache=True, fastmath=True)
-def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
+def _lsm_point(T, S, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
                dp, e4, e5, N14, L14, rhs, sol, row, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
@@ -347,6 +411,10 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
     if not _cholesky(Hm, L, 6, 1e-12):
         out_reason[i] = SINGULAR
         return
+    if weighted:
+        for c in range(6):
+            for k in range(n):
+                sd[c, k] *= wk[k]
     constrained = la * la + lb * lb > 0.5
     if constrained:  # start on the epipolar line
         dist = la * cx + lb * cy + lc
@@ -357,21 +425,14 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
     it = 0
     while it < max_iter:
         it += 1
-        bad = False
-        for k in range(n):
-            X = A11 * px[k] + A12 * py[k] + cx
-            Y = A21 * px[k] + A22 * py[k] + cy
-            if not _inside(H, W, X, Y):
-                bad = True
-                break
-            gs[k] = _sample(S, X, Y, False)[0] - t[k]
-        if bad:
+        if not _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
             reason = OUTSIDE
             break
+        _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
         for c in range(6):
             acc = 0.0
             for k in range(n):
-                acc += wk[k] * sd[c, k] * gs[k]
+                acc += sd[c, k] * (gs[k] - t[k])
             g[c] = acc
         _solve(L, g, dp, 6)
         # inverse composition W <- W o W(dp)^-1
@@ -422,14 +483,12 @@ def _lsm_point(T, S, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol
     if reason == OUTSIDE:
         return
     # quality at the solution: resample once more, radiometry by regression (T = r0 + r1 S)
+    if not _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
+        out_reason[i] = OUTSIDE
+        return
+    _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
     ms = 0.0
     for k in range(n):
-        X = A11 * px[k] + A12 * py[k] + cx
-        Y = A21 * px[k] + A22 * py[k] + cy
-        if not _inside(H, W, X, Y):
-            out_reason[i] = OUTSIDE
-            return
-        gs[k] = _sample(S, X, Y, False)[0]
         ms += wk[k] * gs[k]
     ms /= sw
     sss = 0.0
@@ -501,6 +560,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
     n = (2 * half + 1) * (2 * half + 1)
     chunks = min(N, 64)
     out = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
+    f = S.reshape(S.size)
     for ch in numba.prange(chunks):
         # scratch space once per chunk, not per point
         t = np.empty(n)
@@ -523,7 +583,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         # contiguous blocks: neighbouring points share cache lines of the images
         block = (N + chunks - 1) // chunks
         for i in range(ch * block, min(N, (ch + 1) * block)):
-            _lsm_point(T, S, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
+            _lsm_point(T, S, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
                        wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
