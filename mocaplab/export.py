@@ -9,7 +9,7 @@ frame is reached by the proper rotation :data:`YUP_FROM_ZUP` (a cyclic
 permutation, det +1), ``X_file = C @ X_ours``: ``(x, y, z)_ours -> (y, z, x)``.
 Transforms are conjugated, ``C @ T @ C.T``, so a rotation about our z is a
 rotation about the file's Y, about our x one about Z, about our y one about X.
-Every glTF export uses it (glTF 2.0 spec, section 3.4 "Coordinate System and
+Every glTF export uses it (glTF 2.0 specification, "Coordinate System and
 Units": Y up, +Z forward, metres); BVH uses it for ``up="y"`` and keeps our
 frame for ``up="z"``.
 """
@@ -126,8 +126,9 @@ def euler_zxy_from_matrix(R) -> np.ndarray:
 
     Examples
     --------
-    >>> a = euler_zxy_from_matrix(_rot(2, 0.3) @ _rot(0, -0.2) @ _rot(1, 1.1))
-    >>> np.round(a, 12).tolist()
+    >>> from scipy.spatial.transform import Rotation
+    >>> R = Rotation.from_euler("ZXY", [0.3, -0.2, 1.1]).as_matrix()  # upper case: intrinsic
+    >>> np.round(euler_zxy_from_matrix(R), 12).tolist()
     [0.3, -0.2, 1.1]
     """
     R = np.asarray(R, dtype=np.float64)
@@ -322,10 +323,10 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
 class _Buffer:
-    """The GLB's one buffer, with its buffer views and accessors (glTF 2.0 spec, 5.11, 5.1).
+    """The GLB's one buffer, with its buffer views and accessors (glTF 2.0, "Binary Data Storage").
 
-    Every buffer view starts at a multiple of 4 bytes (spec 3.6.2.4 "Data
-    Alignment"), so every accessor's components are aligned.
+    Every buffer view starts at a multiple of 4 bytes ("Data Alignment"), so
+    every accessor's components are aligned.
     """
 
     def __init__(self):
@@ -336,9 +337,9 @@ class _Buffer:
     def add(self, array: np.ndarray, *, target: int | None = None, bounds: bool = False) -> int:
         """Store ``array`` (N, ...) as one buffer view and one accessor; return the accessor index.
 
-        MAT4 elements are written column-major (spec 3.6.2.1); ``bounds`` adds
-        per-component ``min``/``max`` (spec 5.1.7: required for POSITION and
-        for animation inputs), taken from the stored values themselves.
+        MAT4 elements are written column-major ("Accessor Data Types");
+        ``bounds`` adds per-component ``min``/``max`` ("Accessors Bounds":
+        required for POSITION and for animation inputs), taken from the stored values themselves.
         """
         elems = array.shape[1:]
         flat = np.swapaxes(array, -1, -2) if elems == (4, 4) else array
@@ -358,7 +359,7 @@ class _Buffer:
 
 
 def _glb_container(gltf: dict, binary: bytes) -> bytes:
-    """The GLB file (spec 4.4 "Binary glTF Layout"): a 12-byte header, then a JSON
+    """The GLB file (glTF 2.0, "GLB File Format Specification"): a 12-byte header, then a JSON
     chunk padded with spaces and a BIN chunk padded with zeros, both to 4 bytes."""
     text = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
     text += b" " * (-len(text) % 4)
@@ -379,7 +380,7 @@ def _quaternions(R: np.ndarray) -> np.ndarray:
 
 
 def _influences(skin: Skin, n_parts: int) -> tuple[np.ndarray, np.ndarray]:
-    """JOINTS_0 and WEIGHTS_0 as glTF wants them (spec 3.7.3.3 "Skinned Mesh Attributes"):
+    """JOINTS_0 and WEIGHTS_0 as glTF wants them (glTF 2.0, "Skinned Mesh Attributes"):
     no joint twice in a vertex (duplicates are summed), index 0 in unused slots,
     float weights summing to 1."""
     joints = np.asarray(skin.joints, dtype=np.int64).copy()
@@ -400,7 +401,7 @@ def _influences(skin: Skin, n_parts: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _mesh_accessors(buf: _Buffer, skin: Skin, n_parts: int) -> dict:
-    """The primitive (spec 5.24) of the skin in glTF's frame."""
+    """The mesh primitive of the skin in glTF's frame (glTF 2.0, "Meshes")."""
     C = np.asarray(YUP_FROM_ZUP)
     v = (np.asarray(skin.vertices, dtype=np.float64) @ C.T).astype(np.float32)
     n = np.asarray(skin.normals, dtype=np.float64) @ C.T
@@ -417,7 +418,8 @@ def _mesh_accessors(buf: _Buffer, skin: Skin, n_parts: int) -> dict:
 
 
 def _joint_nodes(skeleton: Skeleton, local: np.ndarray) -> list[dict]:
-    """One node per part (spec 5.25) with the TRS of its parent-from-part ``local`` (P, 4, 4)."""
+    """One node per part ("Nodes and Hierarchy") holding the translation and rotation
+    ("Transformations") of its parent-from-part transform ``local`` (P, 4, 4)."""
     q = Rotation.from_matrix(local[:, :3, :3]).as_quat()
     parents = skeleton.part_parents
     nodes = []
@@ -431,7 +433,7 @@ def _joint_nodes(skeleton: Skeleton, local: np.ndarray) -> list[dict]:
 
 
 def _animation(buf: _Buffer, local: np.ndarray, fps: float) -> dict:
-    """Translation and rotation channels of every joint node (spec 5.2, 3.11 "Animations"),
+    """Translation and rotation channels of every joint node (glTF 2.0, "Animations"),
     LINEAR, keyed at ``k / fps`` from parent-from-part transforms ``local`` (T, P, 4, 4)."""
     times = (np.arange(len(local)) / fps).astype(np.float32)
     t_acc = buf.add(times, bounds=True)
@@ -468,20 +470,22 @@ def glb_bytes(skin: Skin, skeleton: Skeleton, thetas=None, scales=None, *, fps: 
 
     Notes
     -----
-    Follows the glTF 2.0 specification (Khronos Group, version 2.0.1): one
-    mesh with one triangle primitive carrying POSITION (with min/max),
-    NORMAL, JOINTS_0 (unsigned byte, unsigned short beyond 256 parts) and
-    WEIGHTS_0 (float) (section 3.7.2.1 "Overview" of mesh attributes and
-    3.7.3.3 "Skinned Mesh Attributes"); a skin (3.8) whose joints are one node
-    per part, each node's TRS being ``parent_from_part`` of the bind pose
+    Follows the glTF 2.0 specification (Khronos Group, version 2.0.1; section
+    names in quotes): one mesh with one triangle primitive carrying POSITION
+    (with min/max), NORMAL, JOINTS_0 (unsigned byte, unsigned short beyond
+    256 parts) and WEIGHTS_0 (float) ("Meshes", "Skinned Mesh Attributes");
+    a skin ("Skins") whose joints are one node per part, each node's
+    translation and rotation being ``parent_from_part`` of the bind pose
     ``skin.bind``, with ``inverseBindMatrices`` the inverses of the bind
-    transforms; and, with ``thetas``, one animation (3.11) with LINEAR
-    translation and rotation (unit quaternions, x y z w) channels for every
-    joint.  Everything is converted to glTF's Y-up frame with
-    :data:`YUP_FROM_ZUP` (3.4).  A vertex of the file skinned at frame ``k``
-    (3.7.3 "Skins": ``sum_i w_i world(joint_i) IBM_i v``) is
-    ``C @ skin.posed(skeleton.part_transforms(thetas[k], scales))``.  The
-    skinned mesh's node is a root node without a transform (3.7.3.1).
+    transforms ("Joint Hierarchy"); and, with ``thetas``, one animation
+    ("Animations") with LINEAR translation and rotation (unit quaternions,
+    x y z w) channels for every joint.  Everything is converted to glTF's
+    Y-up frame with :data:`YUP_FROM_ZUP` ("Coordinate System and Units").
+    A vertex of the file skinned at frame ``k`` (``sum_i w_i world(joint_i)
+    IBM_i v``) is ``C @ skin.posed(skeleton.part_transforms(thetas[k], scales))``.
+    The skinned mesh's node is a root node without a transform, as skinned
+    meshes ignore their node's transform ("Skins").  The binary layout is
+    that of "GLB File Format Specification".
     """
     fps = _check_positive("fps", fps)
     if thetas is not None:

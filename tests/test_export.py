@@ -326,8 +326,18 @@ def gltf_validator():
     return validate
 
 
-@pytest.mark.parametrize("animated", [False, True])
-def test_glb_passes_the_khronos_validator(gltf_validator, skin, skeleton, scales, motions, animated):
+def with_random_influences(skin, n_parts, rng):
+    """Four distinct parts per vertex with random weights."""
+    joints = np.argsort(rng.random((skin.n_vertices, n_parts)), axis=1)[:, :4]
+    weights = rng.dirichlet(np.ones(4), size=skin.n_vertices)
+    return Skin(skin.vertices, skin.faces, skin.normals, joints, weights, skin.bind, skin.piece)
+
+
+@pytest.mark.parametrize(("animated", "influences"), [(False, "tubes"), (True, "tubes"), (True, "random")])
+def test_glb_passes_the_khronos_validator(gltf_validator, skin, skeleton, scales, motions, animated,
+                                          influences):
+    if influences == "random":
+        skin = with_random_influences(skin, len(skeleton.parts), np.random.default_rng(6))
     data = glb_bytes(skin, skeleton, motions["walk"] if animated else None, scales)
     report = gltf_validator(data)
     issues = report["issues"]
