@@ -95,7 +95,11 @@ def leaves(skeleton):
 
 
 def check_fk(tmp_path, skeleton, thetas, scales, up, scale):
-    """Max deviation (metres) of bvhio's joint and End Site positions from the skeleton's."""
+    """Max deviation (metres) of bvhio's joint and End Site positions from the skeleton's.
+
+    bvhio computes in float32: its own rounding is a few 1e-7 m within 2 m of
+    the origin, well above that of the file (9 decimals).
+    """
     R = C if up == "y" else np.eye(3)
     path = tmp_path / "motion.bvh"
     write_bvh(path, skeleton, thetas, scales, up=up, scale=scale)
@@ -118,13 +122,16 @@ def test_bvh_z_up_in_centimetres(tmp_path, skeleton, scales, motions):
     print(f"bvhio FK, z up, cm: max deviation {err:.2e} m")
     assert err < 1e-6
     text = bvh_text(skeleton, motions["walk"][:1], scales, up="z", scale=100.0)
-    spine = text.split("JOINT Spine")[1].splitlines()[2].split()
-    assert np.allclose([float(v) for v in spine[1:]], [0, 0, 100 * 0.08 * scales[0]], atol=1e-9)
+    offset = text.split("JOINT Spine")[1].splitlines()[2].split()
+    T = skeleton.part_transforms(skeleton.rest_state(), scales)
+    hips, spine = skeleton.part_index("pelvis"), skeleton.part_index("abdomen")
+    want = 100.0 * (np.linalg.inv(T[hips]) @ T[spine])[:3, 3]
+    assert offset[0] == "OFFSET" and np.allclose([float(v) for v in offset[1:]], want, atol=1e-9)
 
 
 def channels_of(text):
     """``{joint: [channels]}`` and the motion (T, N) from BVH text, in file order."""
-    out, name, rows = {}, None, []
+    out, name = {}, None
     lines = text.splitlines()
     for line in lines[:lines.index("MOTION")]:
         words = line.split()
@@ -312,6 +319,7 @@ def gltf_validator():
             shutil.rmtree(staging, ignore_errors=True)
             pytest.fail(f"npm install {VALIDATOR} failed:\n{done.stderr[-2000:]}")
         (staging / "validate.js").write_text(NODE_SCRIPT)
+        staging.chmod(0o755)  # mkdtemp makes it private; the cache is an ordinary folder
         try:
             os.replace(staging, home)
         except OSError:  # installed meanwhile by another run
@@ -348,6 +356,13 @@ def test_glb_passes_the_khronos_validator(gltf_validator, skin, skeleton, scales
     assert report["info"]["animationCount"] == int(animated)
     assert report["info"]["totalVertexCount"] == skin.n_vertices
     assert report["info"]["hasSkins"] and report["info"]["totalTriangleCount"] == len(skin.faces)
+
+
+def test_the_validator_reports_a_broken_file(gltf_validator, skin, skeleton):
+    data = glb_bytes(skin, skeleton)
+    assert data.count(b'"mode":4') == 1
+    issues = gltf_validator(data.replace(b'"mode":4', b'"mode":9'))["issues"]
+    assert issues["numErrors"] >= 1
 
 
 def read_glb(data):
