@@ -286,6 +286,13 @@ def bvh_text(skeleton: Skeleton, thetas, scales=None, *, fps: float = 25.0, up: 
     0, so readers that add OFFSET to position channels and readers that
     replace it read the same motion.  Leaf parts end in an ``End Site`` at the
     distal end of their bone.  Values are written with 9 decimals.
+
+    Examples
+    --------
+    >>> from mocaplab.body.skeleton import default_skeleton
+    >>> sk = default_skeleton()
+    >>> print(bvh_text(sk, sk.rest_state()[None]).splitlines()[4].strip())
+    CHANNELS 6 Xposition Yposition Zposition Yrotation Xrotation Zrotation
     """
     R = _frame(up)
     fps, scale = _check_positive("fps", fps), _check_positive("scale", scale)
