@@ -326,7 +326,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
 
 
 @numba.njit(cache=True, fastmath=True)
-def _lsm_point(T, S, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
+def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
                dp, e4, e5, N14, L14, rhs, sol, row, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
@@ -338,45 +338,45 @@ def _lsm_point(T, S, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, 
     if not (_inside(HT, WT, tx - half, ty - half) and _inside(HT, WT, tx + half, ty + half)):
         out_reason[i] = OUTSIDE
         return
-    # template patch, gradients and steepest-descent images (Baker & Matthews, IC)
-    k = 0
-    mean = 0.0
-    sw = 0.0
+    # template patch, gradients and steepest-descent images (Baker & Matthews, IC);
+    # the gradients wait in sd[4] and sd[5]
     weighted = Wt.shape[0] > 1
     on_grid = tx == np.floor(tx) and ty == np.floor(ty)
     itx = int(tx)
     ity = int(ty)
+    WT1 = np.uint64(WT)
+    o1 = np.uint64(1)
+    o2 = np.uint64(2)
+    k = 0
     for yy in range(-half, half + 1):
         for xx in range(-half, half + 1):
             if on_grid:
                 # at whole pixels the spline weights are (1, 4, 1) / 6 and (-1, 0, 1) / 2
-                r = ity + yy
-                c = itx + xx
-                a0 = T[r - 1, c - 1] + 4.0 * T[r - 1, c] + T[r - 1, c + 1]
-                a1 = T[r, c - 1] + 4.0 * T[r, c] + T[r, c + 1]
-                a2 = T[r + 1, c - 1] + 4.0 * T[r + 1, c] + T[r + 1, c + 1]
-                v = (a0 + 4.0 * a1 + a2) / 36.0
-                gx = ((T[r - 1, c + 1] - T[r - 1, c - 1]) + 4.0 * (T[r, c + 1] - T[r, c - 1])
-                      + (T[r + 1, c + 1] - T[r + 1, c - 1])) / 12.0
-                gy = (a2 - a0) / 12.0
+                b0 = np.uint64((ity + yy - 1) * WT + itx + xx - 1)
+                b1 = b0 + WT1
+                b2 = b1 + WT1
+                l0, m0, r0 = fT[b0], fT[b0 + o1], fT[b0 + o2]
+                l1, m1, r1 = fT[b1], fT[b1 + o1], fT[b1 + o2]
+                l2, m2, r2 = fT[b2], fT[b2 + o1], fT[b2 + o2]
+                a0 = l0 + 4.0 * m0 + r0
+                a1 = l1 + 4.0 * m1 + r1
+                a2 = l2 + 4.0 * m2 + r2
+                v = (a0 + 4.0 * a1 + a2) * (1.0 / 36.0)
+                gx = ((r0 - l0) + 4.0 * (r1 - l1) + (r2 - l2)) * (1.0 / 12.0)
+                gy = (a2 - a0) * (1.0 / 12.0)
             else:
                 v, gx, gy = _sample(T, tx + xx, ty + yy, True)
             t[k] = v
-            if weighted:
-                wk[k] = Wt[int(np.floor(ty + yy + 0.5)), int(np.floor(tx + xx + 0.5))]
-            else:
-                wk[k] = 1.0
-            px[k] = xx
-            py[k] = yy
-            sd[0, k] = gx * xx
-            sd[1, k] = gy * xx
-            sd[2, k] = gx * yy
-            sd[3, k] = gy * yy
             sd[4, k] = gx
             sd[5, k] = gy
-            mean += wk[k] * v
-            sw += wk[k]
+            if weighted:
+                wk[k] = Wt[int(np.floor(ty + yy + 0.5)), int(np.floor(tx + xx + 0.5))]
             k += 1
+    sw = 0.0
+    mean = 0.0
+    for k in range(n):
+        sw += wk[k]
+        mean += wk[k] * t[k]
     if sw < max(24.0, 0.3 * n):  # too little of the patch is where matching is allowed
         out_reason[i] = FLAT
         return
@@ -388,33 +388,89 @@ def _lsm_point(T, S, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, 
         out_reason[i] = FLAT
         return
     # project the appearance subspace span{1, T} out of the steepest-descent images
+    # (gx x, gy x, gx y, gy y, gx, gy): subtract their weighted means m and their
+    # regressions c on the centred template, which is orthogonal to 1
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    c0 = c1 = c2 = c3 = c4 = c5 = 0.0
     for k in range(n):
-        gs[k] = t[k] - mean  # centred template, reused below
-    inv_var = 1.0 / var
-    for c in range(6):
-        s1 = 0.0
-        s2 = 0.0
-        for k in range(n):
-            s1 += wk[k] * sd[c, k]
-            s2 += wk[k] * sd[c, k] * gs[k]
-        s1 /= sw
-        s2 *= inv_var
-        for k in range(n):
-            sd[c, k] -= s1 + s2 * gs[k]
+        w = wk[k]
+        x = px[k]
+        y = py[k]
+        wx = w * sd[4, k]
+        wy = w * sd[5, k]
+        tc = t[k] - mean
+        m0 += wx * x
+        m1 += wy * x
+        m2 += wx * y
+        m3 += wy * y
+        m4 += wx
+        m5 += wy
+        c0 += wx * x * tc
+        c1 += wy * x * tc
+        c2 += wx * y * tc
+        c3 += wy * y * tc
+        c4 += wx * tc
+        c5 += wy * tc
+    isw = 1.0 / sw
+    ivar = 1.0 / var
+    m0, m1, m2, m3, m4, m5 = m0 * isw, m1 * isw, m2 * isw, m3 * isw, m4 * isw, m5 * isw
+    c0, c1, c2, c3, c4, c5 = c0 * ivar, c1 * ivar, c2 * ivar, c3 * ivar, c4 * ivar, c5 * ivar
+    # projected images, their normal matrix in one pass; sd keeps them times the weights
+    h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
+    h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
+    for k in range(n):
+        w = wk[k]
+        x = px[k]
+        y = py[k]
+        gx = sd[4, k]
+        gy = sd[5, k]
+        tc = t[k] - mean
+        s0 = gx * x - m0 - c0 * tc
+        s1 = gy * x - m1 - c1 * tc
+        s2 = gx * y - m2 - c2 * tc
+        s3 = gy * y - m3 - c3 * tc
+        s4 = gx - m4 - c4 * tc
+        s5 = gy - m5 - c5 * tc
+        w0, w1, w2, w3, w4, w5 = w * s0, w * s1, w * s2, w * s3, w * s4, w * s5
+        h00 += w0 * s0
+        h01 += w0 * s1
+        h02 += w0 * s2
+        h03 += w0 * s3
+        h04 += w0 * s4
+        h05 += w0 * s5
+        h11 += w1 * s1
+        h12 += w1 * s2
+        h13 += w1 * s3
+        h14 += w1 * s4
+        h15 += w1 * s5
+        h22 += w2 * s2
+        h23 += w2 * s3
+        h24 += w2 * s4
+        h25 += w2 * s5
+        h33 += w3 * s3
+        h34 += w3 * s4
+        h35 += w3 * s5
+        h44 += w4 * s4
+        h45 += w4 * s5
+        h55 += w5 * s5
+        sd[0, k] = w0
+        sd[1, k] = w1
+        sd[2, k] = w2
+        sd[3, k] = w3
+        sd[4, k] = w4
+        sd[5, k] = w5
+    Hm[0, 0], Hm[0, 1], Hm[0, 2], Hm[0, 3], Hm[0, 4], Hm[0, 5] = h00, h01, h02, h03, h04, h05
+    Hm[1, 1], Hm[1, 2], Hm[1, 3], Hm[1, 4], Hm[1, 5] = h11, h12, h13, h14, h15
+    Hm[2, 2], Hm[2, 3], Hm[2, 4], Hm[2, 5] = h22, h23, h24, h25
+    Hm[3, 3], Hm[3, 4], Hm[3, 5] = h33, h34, h35
+    Hm[4, 4], Hm[4, 5] = h44, h45
+    Hm[5, 5] = h55
     for a in range(6):
-        for b in range(a, 6):
-            acc = 0.0
-            for k in range(n):
-                acc += wk[k] * sd[a, k] * sd[b, k]
-            Hm[a, b] = acc
-            Hm[b, a] = acc
+        for b in range(a):
+            Hm[a, b] = Hm[b, a]
     if not _cholesky(Hm, L, 6, 1e-12):
         out_reason[i] = SINGULAR
         return
-    if weighted:
-        for c in range(6):
-            for k in range(n):
-                sd[c, k] *= wk[k]
     constrained = la * la + lb * lb > 0.5
     if constrained:  # start on the epipolar line
         dist = la * cx + lb * cy + lc
@@ -560,6 +616,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
     n = (2 * half + 1) * (2 * half + 1)
     chunks = min(N, 64)
     out = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
+    fT = T.reshape(T.size)
     f = S.reshape(S.size)
     for ch in numba.prange(chunks):
         # scratch space once per chunk, not per point
@@ -580,10 +637,17 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         rhs = np.empty(14)
         sol = np.empty(14)
         row = np.empty(14)
+        k = 0
+        for yy in range(-half, half + 1):
+            for xx in range(-half, half + 1):
+                px[k] = xx
+                py[k] = yy
+                wk[k] = 1.0  # overwritten per point when there is a mask
+                k += 1
         # contiguous blocks: neighbouring points share cache lines of the images
         block = (N + chunks - 1) // chunks
         for i in range(ch * block, min(N, (ch + 1) * block)):
-            _lsm_point(T, S, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
+            _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
                        wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
