@@ -240,7 +240,7 @@ def test_write_bvh_is_the_text_and_leaves_no_temporary(tmp_path, skeleton, motio
     (lambda D, P: {"up": "x"}, ConfigError, r"up: expected 'y' .* or 'z'"),
     (lambda D, P: {"fps": 0.0}, ConfigError, r"fps: expected a finite number > 0, got 0.0"),
     (lambda D, P: {"scale": np.inf}, ConfigError, r"scale: expected a finite number > 0"),
-])
+], ids=["one-frame-1d", "wrong-D", "no-frames", "nan", "wrong-P", "negative-scales", "up", "fps", "scale"])
 def test_bvh_bad_arguments(skeleton, bad, error, match):
     D, P = skeleton.n_dofs, len(skeleton.parts)
     args = {"thetas": np.zeros((2, D))} | bad(D, P)
