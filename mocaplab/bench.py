@@ -638,39 +638,76 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
 
 
 # -- body ---------------------------------------------------------------------------------
-def bench_body(dataset: Dataset | None) -> list[Figure]:
-    """The body model's kernels (the dataset is not needed)."""
-    from .body.metaballs import Metaballs, field
-    from .body.skeleton import default_skeleton
-
-    sk = default_skeleton()
-    rng = np.random.default_rng(0)
-    P = len(sk.parts)
-    # three primitives per part along its bone, as the simplified model has
-    part = np.repeat(np.arange(P), 3)
-    frac = np.tile([0.2, 0.5, 0.8], P)
-    bones = np.array([p.bone for p in sk.parts])[part]
-    balls = Metaballs(part, bones * frac[:, None], np.tile(np.eye(3), (3 * P, 1, 1)),
-                      rng.uniform(0.03, 0.1, (3 * P, 3)), np.where(frac == 0.5, 1.0, 0.5))
-    T = sk.part_transforms(sk.rest_state())
-    X = rng.uniform([-0.4, -0.4, -1.0], [0.4, 0.4, 0.8], (100_000, 3))
-    field(balls, X[:10], T, gradient=True, radius_derivatives=True)  # compile
-    times = {}
-    for key, kw in (("field", {}), ("gradient", {"gradient": True}),
-                    ("jacobian", {"gradient": True, "radius_derivatives": True})):
+def _timed(fn, repeat: int = 3):
+    """Best wall time of ``repeat`` calls (after one warm-up call) and the last result."""
+    out = fn()
+    best = np.inf
+    for _ in range(repeat):
         t0 = time.perf_counter()
-        field(balls, X, T, **kw)
-        times[key] = time.perf_counter() - t0
-    note = f"100,000 points, {len(balls)} primitives, 2 threads"
-    missing = "not built yet (the isosurface, the layered skin and the default model come next)"
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def bench_body(dataset: Dataset | None) -> list[Figure]:
+    """The body model's kernels and surfaces, and its fidelity to the studio's body."""
+    from data_synth import StudioTruth
+
+    from .body.mesh import isosurface
+    from .body.model import default_model
+    from .body.skin import chains, layered_skin
+    from .geometry import point_mesh_distance
+
+    model = default_model()
+    sk = model.skeleton
+    ds = dataset or default_dataset(progress=False)
+    truth = StudioTruth.load(ds)
+    theta, scales = truth.states[0, 0], truth.scales
+    balls, T = model.metaballs(scales), model.part_transforms(theta, scales)
+    rng = np.random.default_rng(0)
+    lo, hi = T[:, :3, 3].min(axis=0) - 0.15, T[:, :3, 3].max(axis=0) + 0.15
+    X = rng.uniform(lo, hi, (100_000, 3))
+    t_field, _ = _timed(lambda: model.field(X, theta, scales))
+    t_jac, _ = _timed(lambda: model.field_jacobian(X, theta, scales))
+    per_part = [[p] for p in range(len(sk.parts))]
+    t_iso, iso = _timed(lambda: isosurface(balls, T, model.threshold, voxel=0.005))
+    t_iso_part, iso_part = _timed(lambda: isosurface(balls, T, model.threshold, voxel=0.005,
+                                                      groups=per_part))
+    t_skin, skin = _timed(lambda: layered_skin(model, theta, scales))
+    studio = truth.posed_vertices(0, 0)
+
+    def both_ways(V, F):
+        a = point_mesh_distance(studio, V, F)
+        b = truth.distance_to_mesh(V, 0, 0)
+        return 1000 * np.mean(a), 1000 * np.mean(b), 1000 * np.percentile(np.concatenate([a, b]), 90)
+
+    fid = {name: both_ways(m.vertices, m.faces) for name, m in
+           (("part", iso_part), ("global", iso), ("skin", skin))}
+    note_fid = ("frame 0 of the studio walk, the default model at the true states and limb "
+                "lengths, no fitting; mean of studio-to-model and model-to-studio distances")
+    n_chain = len(chains(sk))
     return [
-        Figure("field_s", times["field"], "s", note=note),
-        Figure("field_gradient_s", times["gradient"], "s"),
-        Figure("field_with_jacobian_s", times["jacobian"], "s", "<= 0.2",
-               note="field, gradient and radius derivatives"),
-        Figure("isosurface_5mm_s", None, "s", "<= 1", note=missing),
-        Figure("layered_skin_s", None, "s", "<= 2", note=missing),
-        Figure("model_to_studio_mean_distance_mm", None, "mm", note=missing),
+        Figure("field_s", t_field, "s", note=f"100,000 points, {len(model)} primitives, "
+               f"{os.cpu_count()} threads"),
+        Figure("field_with_jacobian_s", t_jac, "s", "<= 0.2",
+               note=f"field, pose Jacobian (N x {sk.n_dofs}) and radius derivatives (N x "
+                    f"{len(model)} x 3)"),
+        Figure("isosurface_5mm_s", t_iso, "s", "<= 1",
+               note=f"global field (eq. 4), {len(iso.vertices)} vertices"),
+        Figure("isosurface_parts_5mm_s", t_iso_part, "s", "<= 1",
+               note=f"union of the {len(sk.parts)} per-part surfaces (the fitting's eq. 15), "
+                    f"{len(iso_part.vertices)} vertices"),
+        Figure("layered_skin_s", t_skin, "s", "<= 2",
+               note=f"{skin.n_vertices} vertices, {len(skin.faces)} triangles, {n_chain} chains"),
+        Figure("model_to_studio_mean_distance_mm", float(np.mean(fid["part"][:2])), "mm",
+               note=note_fid + f"; per-part surfaces: studio-to-model {fid['part'][0]:.1f}, "
+                    f"model-to-studio {fid['part'][1]:.1f}, p90 {fid['part'][2]:.1f}"),
+        Figure("global_isosurface_to_studio_mean_distance_mm", float(np.mean(fid["global"][:2])),
+               "mm", note=f"studio-to-model {fid['global'][0]:.1f}, model-to-studio "
+                          f"{fid['global'][1]:.1f}, p90 {fid['global'][2]:.1f}"),
+        Figure("skin_to_studio_mean_distance_mm", float(np.mean(fid["skin"][:2])), "mm",
+               note=f"studio-to-skin {fid['skin'][0]:.1f}, skin-to-studio {fid['skin'][1]:.1f} "
+                    f"(a limb's cap inside the trunk counts), p90 {fid['skin'][2]:.1f}"),
     ]
 
 
@@ -695,7 +732,7 @@ def run_bench(stage: str, dataset: str | Path | Dataset | None = None) -> list[d
         t0 = time.perf_counter()
         figs = BENCHES[s](ds)
         name = ds.load_meta().name if ds is not None else (
-            "none" if s == "body" else default_dataset(progress=False).load_meta().name)
+            default_dataset(progress=False).load_meta().name)
         out.append({"bench": s, "dataset": name,
                     "machine": {"cores": os.cpu_count(), "python": platform.python_version()},
                     "seconds": round(time.perf_counter() - t0, 2),

@@ -388,8 +388,8 @@ def _quaternions(R: np.ndarray) -> np.ndarray:
 
 def _influences(skin: Skin, n_parts: int) -> tuple[np.ndarray, np.ndarray]:
     """JOINTS_0 and WEIGHTS_0 as glTF wants them (glTF 2.0, "Skinned Mesh Attributes"):
-    no joint twice in a vertex (duplicates are summed), index 0 in unused slots,
-    float weights summing to 1."""
+    no joint twice in a vertex (duplicates are summed), weights below 1e-7 dropped,
+    index 0 in unused slots, float weights summing to 1."""
     joints = np.asarray(skin.joints, dtype=np.int64).copy()
     weights = np.asarray(skin.weights, dtype=np.float64).copy()
     if joints.min(initial=0) < 0 or joints.max(initial=0) >= n_parts:
@@ -402,8 +402,9 @@ def _influences(skin: Skin, n_parts: int) -> tuple[np.ndarray, np.ndarray]:
             dup = (joints[:, k] == joints[:, m]) & (weights[:, m] > 0)
             weights[dup, m] += weights[dup, k]
             weights[dup, k] = 0.0
-    joints[weights == 0] = 0
+    weights[weights < 1e-7] = 0.0  # below float32's resolution next to the main weight
     weights /= weights.sum(1, keepdims=True)
+    joints[weights == 0] = 0
     return joints.astype(np.uint8 if n_parts <= 256 else np.uint16), weights.astype(np.float32)
 
 

@@ -15,8 +15,10 @@ import numpy as np
 from .camera import Camera, Rig
 
 __all__ = [
+    "animation_figure",
     "bar_figure",
     "cloud_trace",
+    "ellipsoid_trace",
     "mesh_trace",
     "residual_figure",
     "rig_traces",
@@ -24,6 +26,7 @@ __all__ = [
     "setup_notebook",
     "show_detections",
     "show_images",
+    "skeleton_trace",
 ]
 
 
@@ -97,15 +100,20 @@ def _frustum(cam: Camera, scale: float, color: str, go):
 
 
 def mesh_trace(vertices: np.ndarray, faces: np.ndarray, *, intensity=None, color="#c8b49a",
-               name: str = "mesh", max_faces: int = 60000, opacity: float = 1.0):
-    """A plotly Mesh3d of a triangle mesh (faces subsampled to ``max_faces``)."""
+               name: str = "mesh", max_faces: int = 60000, opacity: float = 1.0,
+               colorscale: str = "Gray", showscale: bool = False):
+    """A plotly Mesh3d of a triangle mesh (every k-th face kept beyond ``max_faces``: make
+    coarser meshes for display rather than relying on it)."""
     import plotly.graph_objects as go
 
-    f = np.asarray(faces)
+    f = np.asarray(faces, dtype=np.int32)
     if len(f) > max_faces:
         f = f[:: int(np.ceil(len(f) / max_faces))]
-    kw = dict(intensity=intensity, colorscale="Gray", showscale=False) if intensity is not None \
-        else dict(color=color)
+    vertices = np.asarray(vertices, dtype=np.float32)  # half the bytes in an HTML page
+    if intensity is not None:
+        intensity = np.asarray(intensity, dtype=np.float32)
+    kw = (dict(intensity=intensity, colorscale=colorscale, showscale=showscale)
+          if intensity is not None else dict(color=color))
     return go.Mesh3d(x=vertices[:, 0], y=vertices[:, 1], z=vertices[:, 2], i=f[:, 0], j=f[:, 1],
                      k=f[:, 2], name=name, flatshading=False, opacity=opacity,
                      lighting=dict(ambient=0.4, diffuse=0.8), hoverinfo="skip", **kw)
@@ -198,4 +206,99 @@ def residual_figure(xy, residuals, rig: Rig, *, scale: float = 2000.0, rejected=
         ax.set_ylim(cam.height, 0)
         ax.set_aspect("equal")
     fig.tight_layout()
+    return fig
+
+
+def skeleton_trace(skeleton, theta, scales=None, *, color: str = "#d62728", name: str = "skeleton"):
+    """The skeleton of a pose as one line trace: every bone from its joint to its end."""
+    import plotly.graph_objects as go
+
+    xyz = _bone_polyline(skeleton, theta, scales)
+    return go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="lines+markers", name=name,
+                        line=dict(color=color, width=5), marker=dict(size=2.5, color=color),
+                        hoverinfo="skip")
+
+
+def _bone_polyline(skeleton, theta, scales=None) -> np.ndarray:
+    """Bones (joint to end) separated by NaN rows, float32, for line traces."""
+    ends = skeleton.part_ends(theta, scales)
+    gap = np.full((len(ends), 1, 3), np.nan)
+    return np.concatenate([ends, gap], axis=1).reshape(-1, 3).astype(np.float32)
+
+
+def _unit_sphere(n: int = 10):
+    u, v = np.meshgrid(np.linspace(0, np.pi, n), np.linspace(0, 2 * np.pi, 2 * n, endpoint=False),
+                       indexing="ij")
+    P = np.stack([np.sin(u) * np.cos(v), np.sin(u) * np.sin(v), np.cos(u)], -1).reshape(-1, 3)
+    m = 2 * n
+    faces = [(i * m + j, i * m + (j + 1) % m, (i + 1) * m + j) for i in range(n - 1) for j in range(m)]
+    faces += [(i * m + (j + 1) % m, (i + 1) * m + (j + 1) % m, (i + 1) * m + j)
+              for i in range(n - 1) for j in range(m)]
+    return P, np.array(faces)
+
+
+def ellipsoid_trace(balls, part_transforms, *, level: float = 0.5, color: str = "#9ecae1",
+                    opacity: float = 0.5, name: str = "metaballs"):
+    """Every metaball as an ellipsoid, in one Mesh3d.
+
+    Each is drawn where its own field ``w exp(-2 d)`` would equal ``level``
+    with weight 1 (``d = ln(1 / level) / 2``: 0.59 L for 0.5), so that the
+    primitives show their sizes side by side as in the paper's figure 16;
+    the blended surface is the isosurface.
+    """
+
+    P, F = _unit_sphere()
+    T = np.asarray(part_transforms)
+    k = np.sqrt(np.log(1.0 / level) / 2.0)
+    R = T[balls.part, :3, :3] @ balls.axes
+    c = np.einsum("mij,mj->mi", T[balls.part, :3, :3], balls.centre) + T[balls.part, :3, 3]
+    V = np.einsum("mij,mnj->mni", R, k * P[None] * balls.radii[:, None, :]) + c[:, None]
+    faces = (F[None] + len(P) * np.arange(len(balls))[:, None, None]).reshape(-1, 3)
+    return mesh_trace(V.reshape(-1, 3), faces, color=color, name=name, opacity=opacity)
+
+
+def animation_figure(skeleton, thetas, scales=None, *, skin=None, fps: float = 25.0,
+                     title: str = "", height: int = 600):
+    """A pose sequence with a frame slider and a play button (works in offline HTML).
+
+    Parameters
+    ----------
+    skeleton : Skeleton
+    thetas : array_like, shape (T, D)
+    scales : array_like, shape (P,), optional
+    skin : Skin, optional
+        Posed per frame by linear blend skinning and shown as a mesh; keep it
+        small (a few thousand vertices: every frame carries its vertices).
+    """
+    import plotly.graph_objects as go
+
+    thetas = np.asarray(thetas, dtype=np.float64)
+    transforms = skeleton.part_transforms(thetas, scales)
+
+    def frame_traces(k):
+        out = [skeleton_trace(skeleton, thetas[k], scales)]
+        if skin is not None:
+            V, _ = skin.posed(transforms[k])
+            out.append(mesh_trace(V.astype(np.float32), skin.faces, name="skin", opacity=0.6))
+        return out
+
+    first = frame_traces(0)
+    fig = scene_figure(first, title=title, height=height)
+    ends = skeleton.part_ends(thetas, scales).reshape(-1, 3)
+    lo, hi = ends.min(axis=0) - 0.2, ends.max(axis=0) + 0.2
+    fig.frames = [go.Frame(data=frame_traces(k), name=str(k)) for k in range(len(thetas))]
+    ms = 1000.0 / fps
+    play = dict(label="play", method="animate",
+                args=[None, dict(frame=dict(duration=ms, redraw=True), fromcurrent=True)])
+    ratio = (hi - lo) / (hi - lo).max()
+    fig.update_layout(
+        scene=dict(aspectmode="manual", aspectratio=dict(x=ratio[0], y=ratio[1], z=ratio[2]),
+                   **{f"{a}axis": dict(range=[lo[i], hi[i]], autorange=False)
+                      for i, a in enumerate("xyz")}),
+        updatemenus=[dict(type="buttons", showactive=False, buttons=[play], x=0.05, y=0.05)],
+        sliders=[dict(active=0, currentvalue=dict(prefix="frame "), pad=dict(t=30),
+                      steps=[dict(label=str(k), method="animate",
+                                  args=[[str(k)], dict(mode="immediate",
+                                                       frame=dict(duration=0, redraw=True))])
+                             for k in range(len(thetas))])])
     return fig

@@ -1,4 +1,4 @@
-"""Clicks a person makes: seed points in the camera images.
+"""Clicks a person makes: seed points in the camera images; a pose and shape poser.
 
 The picking logic lives in :class:`SeedPicker`, a plain Python object (which
 camera, which point, LSM refinement, undo); :class:`SeedPickerWidget` is a
@@ -6,6 +6,11 @@ thin adapter that draws the images with matplotlib and forwards clicks.  In
 JupyterLab use ``%matplotlib widget`` (ipympl) before creating it; clicks made
 while a toolbar tool (zoom, pan) is active are ignored.  Everything a click
 does can be done from Python with :meth:`SeedPicker.click`.
+
+:class:`BodyPoser` holds a body model's pose and shape parameters and the
+surface they make; :meth:`BodyPoser.widget` shows sliders for a few of them
+beside a plotly 3-D view that follows (plotly's FigureWidget, which needs
+``anywidget``).  :meth:`BodyPoser.set` does from Python what a slider does.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import numpy as np
 from .camera import Rig
 from .surface import Seeds, SurfaceConfig, refine_seeds
 
-__all__ = ["SeedPicker", "SeedPickerWidget"]
+__all__ = ["BodyPoser", "SeedPicker", "SeedPickerWidget"]
 
 
 class SeedPicker:
@@ -168,3 +173,98 @@ class SeedPickerWidget:
         import ipywidgets
 
         return ipywidgets.VBox([self.fig.canvas, self.output])
+
+
+class BodyPoser:
+    """A body model's pose and shape, and its layered skin, kept in step.
+
+    Parameters
+    ----------
+    model : BodyModel
+    theta : array_like, shape (D,), optional
+        Starting pose (default the rest pose standing on the ground).
+    dofs, shapes : sequence of str
+        The joint angles and shape parameters that get sliders.
+    skin_options : dict, optional
+        Keyword arguments of :func:`mocaplab.body.skin.layered_skin` (the
+        default is a light skin that updates quickly).
+    """
+
+    def __init__(self, model, theta=None, *,
+                 dofs=("shoulder_l_abd", "elbow_l_flex", "hip_r_flex", "knee_r_flex", "lumbar_flex"),
+                 shapes=("upper_arm_width", "thigh_depth", "chest_width"), skin_options=None):
+        sk = model.skeleton
+        self.model = model
+        if theta is None:
+            theta = sk.rest_state()
+            theta[sk.dof_index("root_tz")] = 1.0
+        self.theta = np.array(theta, dtype=np.float64)
+        self.shape = model.unit_shape()
+        for d in dofs:
+            sk.dof_index(d)
+        for g in shapes:
+            if g not in model.shape_names:
+                raise KeyError(f"shapes: no shape parameter {g!r}; they are {list(model.shape_names)}")
+        self.dofs, self.shapes = tuple(dofs), tuple(shapes)
+        self.skin_options = dict(sections=3, around=16, subdivisions=2) | dict(skin_options or {})
+        self._figure = None
+        self.update()
+
+    def set(self, **values) -> None:
+        """Set joint angles (radians) and shape factors by name, then rebuild the skin."""
+        sk = self.model.skeleton
+        for k, v in values.items():
+            if k in self.model.shape_names:
+                self.shape[self.model.shape_names.index(k)] = float(v)
+            else:
+                self.theta[sk.dof_index(k)] = float(v)
+        self.update()
+
+    def update(self) -> None:
+        from .body.skin import layered_skin
+
+        self.skin = layered_skin(self.model, self.theta, shape=self.shape, **self.skin_options)
+        if self._figure is not None:
+            self._draw(self._figure)
+
+    def _draw(self, fig) -> None:
+        from .viz import _bone_polyline
+
+        V = self.skin.vertices.astype(np.float32)
+        f = self.skin.faces
+        bones = _bone_polyline(self.model.skeleton, self.theta)
+        with fig.batch_update():
+            fig.data[0].update(x=V[:, 0], y=V[:, 1], z=V[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2])
+            fig.data[1].update(x=bones[:, 0], y=bones[:, 1], z=bones[:, 2])
+
+    def figure(self):
+        """A plain plotly figure of the current skin and skeleton (for reports)."""
+        from .viz import mesh_trace, scene_figure, skeleton_trace
+
+        return scene_figure([mesh_trace(self.skin.vertices, self.skin.faces, name="skin",
+                                        opacity=0.7),
+                             skeleton_trace(self.model.skeleton, self.theta)], height=550)
+
+    def widget(self):
+        """Sliders beside a live 3-D view (JupyterLab; not kept in offline HTML)."""
+        import ipywidgets as w
+        import plotly.graph_objects as go
+
+        fig = go.FigureWidget(self.figure())
+        self._figure = fig
+        sk = self.model.skeleton
+        sliders = []
+        for d in self.dofs:
+            lo, hi = np.rad2deg(sk.limits[sk.dof_index(d)])
+            s = w.FloatSlider(value=np.rad2deg(self.theta[sk.dof_index(d)]), min=lo, max=hi,
+                              step=1.0, description=d, continuous_update=False,
+                              style={"description_width": "120px"})
+            s.observe(lambda ch, d=d: self.set(**{d: np.deg2rad(ch["new"])}), names="value")
+            sliders.append(s)
+        for g in self.shapes:
+            s = w.FloatSlider(value=1.0, min=0.6, max=1.6, step=0.02, description=g,
+                              continuous_update=False, style={"description_width": "120px"})
+            s.observe(lambda ch, g=g: self.set(**{g: ch["new"]}), names="value")
+            sliders.append(s)
+        self.sliders = sliders
+        return w.HBox([w.VBox(sliders), fig])

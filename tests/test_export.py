@@ -23,8 +23,9 @@ from scipy.spatial.transform import Rotation
 from data_synth.config import MotionConfig
 from data_synth.motion import walk_states
 from data_synth.studio import cache_root
+from mocaplab.body.model import default_model
 from mocaplab.body.skeleton import default_skeleton, skeleton_from_dict
-from mocaplab.body.skin import Skin
+from mocaplab.body.skin import Skin, layered_skin
 from mocaplab.errors import ConfigError, ShapeError
 from mocaplab.export import (
     YUP_FROM_ZUP,
@@ -341,11 +342,22 @@ def with_random_influences(skin, n_parts, rng):
     return Skin(skin.vertices, skin.faces, skin.normals, joints, weights, skin.bind, skin.piece)
 
 
-@pytest.mark.parametrize(("animated", "influences"), [(False, "tubes"), (True, "tubes"), (True, "random")])
+def layered(scales):
+    """The real layered skin of the default model, bound standing at rest."""
+    model = default_model()
+    theta = model.skeleton.rest_state()
+    theta[model.skeleton.dof_index("root_tz")] = 0.95
+    return layered_skin(model, theta, scales, sections=3, around=16, subdivisions=2)
+
+
+@pytest.mark.parametrize(("animated", "influences"),
+                         [(False, "tubes"), (True, "tubes"), (True, "random"), (True, "layered")])
 def test_glb_passes_the_khronos_validator(gltf_validator, skin, skeleton, scales, motions, animated,
                                           influences):
     if influences == "random":
         skin = with_random_influences(skin, len(skeleton.parts), np.random.default_rng(6))
+    if influences == "layered":
+        skin = layered(scales)
     data = glb_bytes(skin, skeleton, motions["walk"] if animated else None, scales)
     report = gltf_validator(data)
     issues = report["issues"]
