@@ -28,9 +28,11 @@ def test_bad_config_is_a_clear_error(tmp_path, capsys):
     assert "unknown section or key 'studio'" in capsys.readouterr().err
 
 
-def test_bench_body_marks_what_is_not_built(capsys):
-    assert main(["bench", "body", "--json"]) == 0
+def test_bench_body_measures_every_figure(small_dataset, capsys):
+    assert main(["bench", "body", "--dataset", str(small_dataset.root), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     figs = {f["name"]: f for f in res["figures"]}
-    assert figs["field_with_jacobian_s"]["value"] > 0
-    assert figs["isosurface_5mm_s"]["value"] is None and figs["isosurface_5mm_s"]["met"] is False
+    assert all(f["value"] is not None for f in figs.values())
+    assert figs["field_with_jacobian_s"]["value"] > 0 and figs["layered_skin_s"]["value"] > 0
+    # the default model at the studio's true states is within centimetres of its body
+    assert 2.0 < figs["model_to_studio_mean_distance_mm"]["value"] < 30.0
