@@ -654,38 +654,70 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
 
 
 @numba.njit(cache=True)
-def _spline_line(line, z, horizon):
-    """In place: cubic B-spline coefficients of one line, mirror boundaries (Unser 1999)."""
-    n = line.shape[0]
-    if n == 1:
+def _spline_columns(a, c0, c1, z, horizon):
+    """In place: cubic B-spline coefficients down columns c0..c1 of a, mirror boundaries.
+
+    The recursive filter of Unser (1999): a causal pass initialised over the
+    mirrored signal, then an anticausal one; the rows are swept as vectors.
+    """
+    H = a.shape[0]
+    if H == 1:
         return
     # causal initialisation over the mirrored signal
     zk = z
-    c0 = line[0]
-    for k in range(1, min(horizon, n)):
-        c0 += zk * line[k]
+    for k in range(1, min(horizon, H)):
+        for j in range(c0, c1):
+            a[0, j] += zk * a[k, j]
         zk *= z
-    line[0] = c0
-    for k in range(1, n):
-        line[k] += z * line[k - 1]
-    line[n - 1] = (z / (z * z - 1.0)) * (line[n - 1] + z * line[n - 2])
-    for k in range(n - 2, -1, -1):
-        line[k] = z * (line[k + 1] - line[k])
-    for k in range(n):
-        line[k] *= 6.0
+    for r in range(1, H):
+        for j in range(c0, c1):
+            a[r, j] += z * a[r - 1, j]
+    end = z / (z * z - 1.0)
+    for j in range(c0, c1):
+        a[H - 1, j] = end * (a[H - 1, j] + z * a[H - 2, j])
+    for r in range(H - 2, -1, -1):
+        for j in range(c0, c1):
+            a[r, j] = z * (a[r + 1, j] - a[r, j])
+    for r in range(H):
+        for j in range(c0, c1):
+            a[r, j] *= 6.0
 
 
 @numba.njit(parallel=True, cache=True)
+def _filter_columns(a, z, horizon):
+    block = 64
+    nb = (a.shape[1] + block - 1) // block
+    for b in numba.prange(nb):
+        _spline_columns(a, b * block, min(a.shape[1], (b + 1) * block), z, horizon)
+
+
+@numba.njit(parallel=True, cache=True)
+def _filter_rows(a, z, horizon):
+    H, W = a.shape
+    block = 8
+    for b in numba.prange((H + block - 1) // block):
+        r0 = b * block
+        m = min(H, r0 + block) - r0
+        t = np.empty((W, m))  # the block transposed: its rows become columns
+        for c in range(W):
+            for r in range(m):
+                t[c, r] = a[r0 + r, c]
+        _spline_columns(t, 0, m, z, horizon)
+        for r in range(m):
+            for c in range(W):
+                a[r0 + r, c] = t[c, r]
+
+
 def _spline_filter(a):
+    """In place: cubic B-spline coefficients of a 2-D float64 array, rows then columns.
+
+    Both passes run the recursion across many lines at once (whole rows for
+    the columns, transposed blocks of 8 rows for the rows).
+    """
     z = np.sqrt(3.0) - 2.0
     horizon = int(np.ceil(np.log(1e-12) / np.log(abs(z))))
-    H, W = a.shape
-    for r in numba.prange(H):
-        _spline_line(a[r], z, horizon)
-    for c in numba.prange(W):
-        col = a[:, c].copy()
-        _spline_line(col, z, horizon)
-        a[:, c] = col
+    _filter_rows(a, z, horizon)
+    _filter_columns(a, z, horizon)
 
 
 def prefilter(image) -> np.ndarray:
