@@ -167,6 +167,7 @@ def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
     wraparound, which otherwise costs a compare and a select per tap.
     """
     Wq = np.uint64(W)
+    Wf = float(W)
     o1 = np.uint64(1)
     o2 = np.uint64(2)
     o3 = np.uint64(3)
@@ -181,29 +182,28 @@ def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
             fy = np.floor(Y)
             u = X - fx
             v = Y - fy
-            b0 = np.uint64((int(fy) - 1) * W + int(fx) - 1)
+            b0 = np.uint64(int(fy * Wf + fx) - W - 1)  # the tap at (fx - 1, fy - 1)
             b1 = b0 + Wq
             b2 = b1 + Wq
             b3 = b2 + Wq
+            # six times the B-spline weights (see _bspline); the 36 comes off at the end
             u2 = u * u
             u3 = u2 * u
             s = 1.0 - u
-            wx0 = s * s * s * (1.0 / 6.0)
-            wx1 = 2.0 / 3.0 - u2 + 0.5 * u3
-            wx3 = u3 * (1.0 / 6.0)
-            wx2 = 1.0 - wx0 - wx1 - wx3
+            wx0 = s * s * s
+            wx1 = 4.0 - 6.0 * u2 + 3.0 * u3
+            wx2 = 6.0 - wx0 - wx1 - u3
             v2 = v * v
             v3 = v2 * v
             s = 1.0 - v
-            wy0 = s * s * s * (1.0 / 6.0)
-            wy1 = 2.0 / 3.0 - v2 + 0.5 * v3
-            wy3 = v3 * (1.0 / 6.0)
-            wy2 = 1.0 - wy0 - wy1 - wy3
-            c0 = wy0 * f[b0] + wy1 * f[b1] + wy2 * f[b2] + wy3 * f[b3]
-            c1 = wy0 * f[b0 + o1] + wy1 * f[b1 + o1] + wy2 * f[b2 + o1] + wy3 * f[b3 + o1]
-            c2 = wy0 * f[b0 + o2] + wy1 * f[b1 + o2] + wy2 * f[b2 + o2] + wy3 * f[b3 + o2]
-            c3 = wy0 * f[b0 + o3] + wy1 * f[b1 + o3] + wy2 * f[b2 + o3] + wy3 * f[b3 + o3]
-            out[k] = wx0 * c0 + wx1 * c1 + wx2 * c2 + wx3 * c3
+            wy0 = s * s * s
+            wy1 = 4.0 - 6.0 * v2 + 3.0 * v3
+            wy2 = 6.0 - wy0 - wy1 - v3
+            c0 = wy0 * f[b0] + wy1 * f[b1] + wy2 * f[b2] + v3 * f[b3]
+            c1 = wy0 * f[b0 + o1] + wy1 * f[b1 + o1] + wy2 * f[b2 + o1] + v3 * f[b3 + o1]
+            c2 = wy0 * f[b0 + o2] + wy1 * f[b1 + o2] + wy2 * f[b2 + o2] + v3 * f[b3 + o2]
+            c3 = wy0 * f[b0 + o3] + wy1 * f[b1 + o3] + wy2 * f[b2 + o3] + v3 * f[b3 + o3]
+            out[k] = (wx0 * c0 + wx1 * c1 + wx2 * c2 + u3 * c3) * (1.0 / 36.0)
             k += 1
 
 
