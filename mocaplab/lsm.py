@@ -328,7 +328,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
-               dp, e4, e5, N14, L14, rhs, sol, row, out, i):
+               dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -344,34 +344,39 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
     on_grid = tx == np.floor(tx) and ty == np.floor(ty)
     itx = int(tx)
     ity = int(ty)
-    WT1 = np.uint64(WT)
-    o1 = np.uint64(1)
-    o2 = np.uint64(2)
-    k = 0
-    for yy in range(-half, half + 1):
-        for xx in range(-half, half + 1):
-            if on_grid:
-                # at whole pixels the spline weights are (1, 4, 1) / 6 and (-1, 0, 1) / 2
-                b0 = np.uint64((ity + yy - 1) * WT + itx + xx - 1)
-                b1 = b0 + WT1
-                b2 = b1 + WT1
-                l0, m0, r0 = fT[b0], fT[b0 + o1], fT[b0 + o2]
-                l1, m1, r1 = fT[b1], fT[b1 + o1], fT[b1 + o2]
-                l2, m2, r2 = fT[b2], fT[b2 + o1], fT[b2 + o2]
-                a0 = l0 + 4.0 * m0 + r0
-                a1 = l1 + 4.0 * m1 + r1
-                a2 = l2 + 4.0 * m2 + r2
-                v = (a0 + 4.0 * a1 + a2) * (1.0 / 36.0)
-                gx = ((r0 - l0) + 4.0 * (r1 - l1) + (r2 - l2)) * (1.0 / 12.0)
-                gy = (a2 - a0) * (1.0 / 12.0)
-            else:
-                v, gx, gy = _sample(T, tx + xx, ty + yy, True)
-            t[k] = v
-            sd[4, k] = gx
-            sd[5, k] = gy
-            if weighted:
+    P = 2 * half + 1
+    if on_grid:
+        # at whole pixels the spline weights are (1, 4, 1) / 6 and (-1, 0, 1) / 2:
+        # along the rows first (hs, hd), then down the columns
+        for j in range(P + 2):
+            b = (ity - half - 1 + j) * WT + itx - half - 1
+            for c in range(P):
+                le = fT[np.uint64(b + c)]
+                mi = fT[np.uint64(b + c + 1)]
+                ri = fT[np.uint64(b + c + 2)]
+                hs[j, c] = le + 4.0 * mi + ri
+                hd[j, c] = ri - le
+        k = 0
+        for j in range(P):
+            for c in range(P):
+                a0 = hs[j, c]
+                a2 = hs[j + 2, c]
+                t[k] = (a0 + 4.0 * hs[j + 1, c] + a2) * (1.0 / 36.0)
+                sd[4, k] = (hd[j, c] + 4.0 * hd[j + 1, c] + hd[j + 2, c]) * (1.0 / 12.0)
+                sd[5, k] = (a2 - a0) * (1.0 / 12.0)
+                k += 1
+    else:
+        k = 0
+        for yy in range(-half, half + 1):
+            for xx in range(-half, half + 1):
+                t[k], sd[4, k], sd[5, k] = _sample(T, tx + xx, ty + yy, True)
+                k += 1
+    if weighted:
+        k = 0
+        for yy in range(-half, half + 1):
+            for xx in range(-half, half + 1):
                 wk[k] = Wt[int(np.floor(ty + yy + 0.5)), int(np.floor(tx + xx + 0.5))]
-            k += 1
+                k += 1
     sw = 0.0
     mean = 0.0
     for k in range(n):
@@ -485,11 +490,16 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
             reason = OUTSIDE
             break
         _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
-        for c in range(6):
-            acc = 0.0
-            for k in range(n):
-                acc += sd[c, k] * (gs[k] - t[k])
-            g[c] = acc
+        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+        for k in range(n):
+            e = gs[k] - t[k]
+            g0 += sd[0, k] * e
+            g1 += sd[1, k] * e
+            g2 += sd[2, k] * e
+            g3 += sd[3, k] * e
+            g4 += sd[4, k] * e
+            g5 += sd[5, k] * e
+        g[0], g[1], g[2], g[3], g[4], g[5] = g0, g1, g2, g3, g4, g5
         _solve(L, g, dp, 6)
         # inverse composition W <- W o W(dp)^-1
         m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
@@ -637,6 +647,8 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         rhs = np.empty(14)
         sol = np.empty(14)
         row = np.empty(14)
+        hs = np.empty((2 * half + 3, 2 * half + 1))
+        hd = np.empty((2 * half + 3, 2 * half + 1))
         k = 0
         for yy in range(-half, half + 1):
             for xx in range(-half, half + 1):
@@ -650,7 +662,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
             _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
-                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, out, i)
+                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, out, i)
 
 
 @numba.njit(cache=True)
