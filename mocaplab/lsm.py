@@ -656,9 +656,10 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
                 py[k] = yy
                 wk[k] = 1.0  # overwritten per point when there is a mask
                 k += 1
-        # contiguous blocks: neighbouring points share cache lines of the images
-        block = (N + chunks - 1) // chunks
-        for i in range(ch * block, min(N, (ch + 1) * block)):
+        # every chunks-th point: each thread gets a sample of the whole batch, so a batch
+        # sorted by position (a growth front, a grid) whose hard points cluster stays
+        # balanced; contiguous blocks measured no faster from shared cache lines
+        for i in range(ch, N, chunks):
             _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
