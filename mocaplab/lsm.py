@@ -208,6 +208,59 @@ def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
 
 
 @numba.njit(inline="always")
+def _resample_axes(f, W, A11, A22, cx, cy, half, wxs, ixs, rows, out):
+    """:func:`_resample` for a warp without rotation or shear (A12 = A21 = 0), separably.
+
+    X depends on the column only and Y on the row only, so the spline is
+    evaluated along the rows of coefficients first, then down the columns:
+    about a quarter of the work.  False (nothing done) when the patch spans
+    more coefficient rows than ``rows`` holds.
+    """
+    P = 2 * half + 1
+    ylo = np.floor(A22 * -half + cy)
+    yhi = np.floor(A22 * half + cy)
+    rmin = int(min(ylo, yhi)) - 1
+    nr = int(max(ylo, yhi)) + 3 - rmin
+    if nr > rows.shape[0]:
+        return False
+    for c in range(P):
+        X = A11 * (c - half) + cx
+        fx = np.floor(X)
+        u = X - fx
+        ixs[c] = int(fx) - 1
+        u2 = u * u
+        u3 = u2 * u
+        s = 1.0 - u
+        wxs[c, 0] = s * s * s
+        wxs[c, 1] = 4.0 - 6.0 * u2 + 3.0 * u3
+        wxs[c, 2] = 6.0 - wxs[c, 0] - wxs[c, 1] - u3
+        wxs[c, 3] = u3
+    for r in range(nr):
+        base = (rmin + r) * W
+        for c in range(P):
+            b = np.uint64(base + ixs[c])
+            rows[r, c] = (wxs[c, 0] * f[b] + wxs[c, 1] * f[b + np.uint64(1)]
+                          + wxs[c, 2] * f[b + np.uint64(2)] + wxs[c, 3] * f[b + np.uint64(3)])
+    k = 0
+    for j in range(P):
+        Y = A22 * (j - half) + cy
+        fy = np.floor(Y)
+        v = Y - fy
+        v2 = v * v
+        v3 = v2 * v
+        s = 1.0 - v
+        wy0 = s * s * s
+        wy1 = 4.0 - 6.0 * v2 + 3.0 * v3
+        wy2 = 6.0 - wy0 - wy1 - v3
+        r0 = int(fy) - 1 - rmin
+        for c in range(P):
+            out[k] = (wy0 * rows[r0, c] + wy1 * rows[r0 + 1, c] + wy2 * rows[r0 + 2, c]
+                      + v3 * rows[r0 + 3, c]) * (1.0 / 36.0)
+            k += 1
+    return True
+
+
+@numba.njit(inline="always")
 def _cholesky(Hm, L, m, rtol):
     """Cholesky factor of the leading m x m block of Hm into L.
 
@@ -328,7 +381,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
-               dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, out, i):
+               dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, wxs, ixs, rows, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -489,7 +542,9 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
         if not _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
             reason = OUTSIDE
             break
-        _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
+        if not (A12 == 0.0 and A21 == 0.0
+                and _resample_axes(f, W, A11, A22, cx, cy, half, wxs, ixs, rows, gs)):
+            _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
         g0 = g1 = g2 = g3 = g4 = g5 = 0.0
         for k in range(n):
             e = gs[k] - t[k]
@@ -649,6 +704,9 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         row = np.empty(14)
         hs = np.empty((2 * half + 3, 2 * half + 1))
         hd = np.empty((2 * half + 3, 2 * half + 1))
+        wxs = np.empty((2 * half + 1, 4))
+        ixs = np.empty(2 * half + 1, np.int64)
+        rows = np.empty((4 * half + 8, 2 * half + 1))
         k = 0
         for yy in range(-half, half + 1):
             for xx in range(-half, half + 1):
@@ -663,7 +721,8 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
             _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
-                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, out, i)
+                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, wxs, ixs,
+                       rows, out, i)
 
 
 @numba.njit(cache=True)

@@ -70,6 +70,21 @@ def test_kernel_agrees_with_the_plain_reference(rng):
         assert np.allclose(fast.params[i, 6:], ref[6:], rtol=2e-3, atol=0.05)
 
 
+def test_separable_resampling_equals_the_general_one(rng):
+    """A start without rotation or shear takes the separable path; a hair of shear does not."""
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=1.0)
+    t = np.stack([rng.uniform(30, 110, 40), rng.uniform(30, 90, 40)], 1)
+    start = t @ A0.T + C0 + rng.uniform(-1, 1, t.shape)
+    diag = np.tile([1.05, 0.0, 0.0, 0.93], (len(t), 1))
+    sheared = diag + [0.0, 1e-13, 0.0, 0.0]
+    a = match(T, S, t, start, affine=diag)
+    b = match(T, S, t, start, affine=sheared)
+    assert a.success.mean() > 0.9
+    assert np.array_equal(a.reason, b.reason) and np.array_equal(a.iterations, b.iterations)
+    assert np.allclose(a.params, b.params, atol=1e-9, rtol=0)
+    assert np.allclose(a.sigma0, b.sigma0, rtol=1e-9)
+
+
 def test_prefilter_equals_scipy_spline_filter(rng):
     from scipy.ndimage import spline_filter
 
