@@ -808,6 +808,14 @@ def prefilter(image) -> np.ndarray:
     return a
 
 
+def _finite_rows(a) -> np.ndarray:
+    """Rows of a (N, k) array free of NaN and inf, column by column (numpy reduces short rows slowly)."""
+    ok = np.isfinite(a[:, 0])
+    for j in range(1, a.shape[1]):
+        ok &= np.isfinite(a[:, j])
+    return ok
+
+
 def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
           template_mask=None, config: LSMConfig = LSMConfig(),
           prefiltered: bool = False) -> LSMResult:
@@ -874,7 +882,7 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
             raise ShapeError(f"affine: expected shape ({N}, 4), got {aff.shape}")
     if config.patch % 2 != 1 or config.patch < 5:
         raise ValueError(f"config.patch: expected an odd size >= 5, got {config.patch}")
-    finite = np.isfinite(txy).all(1) & np.isfinite(sxy).all(1) & np.isfinite(aff).all(1)
+    finite = _finite_rows(txy) & _finite_rows(sxy) & _finite_rows(aff)
     out_xy = np.full((N, 2), np.nan)
     out_p = np.full((N, 8), np.nan)
     out_q = np.zeros((N, 6))
@@ -890,7 +898,7 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         if len(lines) != N:
             raise ShapeError(f"epipolar: expected shape ({N}, 3), got {lines.shape}")
         norm = np.hypot(lines[:, 0], lines[:, 1])
-        finite &= np.isfinite(lines).all(1) & (norm > 0)
+        finite &= _finite_rows(lines) & (norm > 0)
         lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
     if template_mask is None:
         Wt = np.ones((1, 1))
@@ -900,13 +908,15 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
             raise ShapeError(f"template_mask: expected shape {T.shape}, got {Wt.shape}")
     if config.model not in ("affine", "quadratic"):
         raise ValueError(f"config.model: expected 'affine' or 'quadratic', got {config.model!r}")
-    idx = np.nonzero(finite)[0]
     outs = (out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason)
-    if len(idx):
+    args = (config.patch // 2, config.max_iter, config.tol, config.max_shift, config.min_scale,
+            config.max_scale, config.min_contrast, config.model == "quadratic")
+    if finite.all():
+        _lsm(T, S, Wt, txy, sxy, aff, lines, *args, *outs)
+    elif finite.any():
+        idx = np.nonzero(finite)[0]
         o = [a[idx] for a in outs]
-        _lsm(T, S, Wt, txy[idx], sxy[idx], aff[idx], lines[idx], config.patch // 2,
-             config.max_iter, config.tol, config.max_shift, config.min_scale,
-             config.max_scale, config.min_contrast, config.model == "quadratic", *o)
+        _lsm(T, S, Wt, txy[idx], sxy[idx], aff[idx], lines[idx], *args, *o)
         for full, part in zip(outs, o, strict=True):
             full[idx] = part
     return LSMResult(*outs)
