@@ -299,55 +299,145 @@ def _solve(L, g, x, m):
         x[i] = v / L[i, i]
 
 
+@numba.njit(inline="always")
+def _sample_grad(f, W, X, Y):
+    """Value and gradient of the cubic spline at (X, Y), as :func:`_resample` samples."""
+    fx = np.floor(X)
+    fy = np.floor(Y)
+    u = X - fx
+    v = Y - fy
+    b0 = np.uint64(int(fy * float(W) + fx) - W - 1)
+    Wq = np.uint64(W)
+    # six times the weights, twice the derivatives (see _bspline)
+    u2 = u * u
+    u3 = u2 * u
+    s = 1.0 - u
+    wx0 = s * s * s
+    wx1 = 4.0 - 6.0 * u2 + 3.0 * u3
+    wx2 = 6.0 - wx0 - wx1 - u3
+    dx0 = -s * s
+    dx1 = 3.0 * u2 - 4.0 * u
+    dx3 = u2
+    dx2 = -dx0 - dx1 - dx3
+    v2 = v * v
+    v3 = v2 * v
+    s = 1.0 - v
+    wy0 = s * s * s
+    wy1 = 4.0 - 6.0 * v2 + 3.0 * v3
+    wy2 = 6.0 - wy0 - wy1 - v3
+    dy0 = -s * s
+    dy1 = 3.0 * v2 - 4.0 * v
+    dy3 = v2
+    dy2 = -dy0 - dy1 - dy3
+    val = 0.0
+    gx = 0.0
+    gy = 0.0
+    for j in range(4):
+        b = b0 + np.uint64(j) * Wq
+        a0 = f[b]
+        a1 = f[b + np.uint64(1)]
+        a2 = f[b + np.uint64(2)]
+        a3 = f[b + np.uint64(3)]
+        row = wx0 * a0 + wx1 * a1 + wx2 * a2 + u3 * a3
+        drow = dx0 * a0 + dx1 * a1 + dx2 * a2 + dx3 * a3
+        wy = wy0 if j == 0 else (wy1 if j == 1 else (wy2 if j == 2 else v3))
+        dy = dy0 if j == 0 else (dy1 if j == 1 else (dy2 if j == 2 else dy3))
+        val += wy * row
+        gx += wy * drow
+        gy += dy * row
+    return val * (1.0 / 36.0), gx * (1.0 / 12.0), gy * (1.0 / 12.0)
+
+
 @numba.njit(cache=True, fastmath=True)
-def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la, lb, lc):
+def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per, la, lb, lc):
     """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
 
     ``q`` (14,) holds ``a0..a5, b0..b5, r0, r1`` with ``x' = a0 + a1 x + a2 y + a3 x^2
-    + a4 x y + a5 y^2`` (likewise y'); returns (ok, sigma0, var_a0, var_b0).
+    + a4 x y + a5 y^2`` (likewise y'); returns (ok, sigma0, var_a0, var_b0).  ``mono``
+    (15, n) holds the monomials x^a y^b (a + b <= 4) of the patch pixels, row
+    ``(a + b)(a + b + 1) / 2 + b``: the normal matrix is built from their sums
+    weighted by the per-pixel products in ``per`` (14, n), since every entry of
+    the geometric blocks is such a monomial times gx^2, gx gy or gy^2.
     """
     n = t.shape[0]
-    H, W = S.shape
     m = 14
     s0 = np.nan
     for it in range(iters + 1):
-        for a in range(m):
-            rhs[a] = 0.0
-            for b in range(m):
-                N14[a, b] = 0.0
         vtv = 0.0
         r0, r1 = q[12], q[13]
         for k in range(n):
-            x, y = px[k], py[k]
-            X = q[0] + q[1] * x + q[2] * y + q[3] * x * x + q[4] * x * y + q[5] * y * y
-            Y = q[6] + q[7] * x + q[8] * y + q[9] * x * x + q[10] * x * y + q[11] * y * y
+            x, y = mono[1, k], mono[2, k]
+            X = q[0] + q[1] * x + q[2] * y + q[3] * mono[3, k] + q[4] * mono[4, k] + q[5] * mono[5, k]
+            Y = q[6] + q[7] * x + q[8] * y + q[9] * mono[3, k] + q[10] * mono[4, k] + q[11] * mono[5, k]
             if not _inside(H, W, X, Y):
                 return False, s0, np.nan, np.nan
-            v, gx, gy = _sample(S, X, Y, True)
+            v, gx, gy = _sample_grad(f, W, X, Y)
+            w = wk[k]
             b0 = r1 * gx
             b1 = r1 * gy
-            row[0] = b0
-            row[1] = b0 * x
-            row[2] = b0 * y
-            row[3] = b0 * x * x
-            row[4] = b0 * x * y
-            row[5] = b0 * y * y
-            row[6] = b1
-            row[7] = b1 * x
-            row[8] = b1 * y
-            row[9] = b1 * x * x
-            row[10] = b1 * x * y
-            row[11] = b1 * y * y
-            row[12] = 1.0
-            row[13] = v
             res = t[k] - (r0 + r1 * v)
-            w = wk[k]
+            wb0 = w * b0
+            wb1 = w * b1
+            per[0, k] = wb0 * b0
+            per[1, k] = wb0 * b1
+            per[2, k] = wb1 * b1
+            per[3, k] = wb0
+            per[4, k] = wb1
+            per[5, k] = wb0 * v
+            per[6, k] = wb1 * v
+            per[7, k] = w
+            per[8, k] = w * v
+            per[9, k] = w * v * v
+            per[10, k] = wb0 * res
+            per[11, k] = wb1 * res
+            per[12, k] = w * res
+            per[13, k] = w * v * res
             vtv += w * res * res
-            for a in range(m):
-                ra = w * row[a]
-                rhs[a] += ra * res
-                for b in range(a, m):
-                    N14[a, b] += ra * row[b]
+        for a in range(6):
+            ea = (0, 1, 0, 2, 1, 0)[a]
+            fa = (0, 0, 1, 0, 1, 2)[a]
+            for b in range(a, 6):
+                d = ea + fa + (0, 1, 0, 2, 1, 0)[b] + (0, 0, 1, 0, 1, 2)[b]
+                row = d * (d + 1) // 2 + fa + (0, 0, 1, 0, 1, 2)[b]
+                s_aa = 0.0
+                s_ab = 0.0
+                s_bb = 0.0
+                for k in range(n):
+                    mk = mono[row, k]
+                    s_aa += per[0, k] * mk
+                    s_ab += per[1, k] * mk
+                    s_bb += per[2, k] * mk
+                N14[a, b] = s_aa
+                N14[a, 6 + b] = s_ab
+                N14[b, 6 + a] = s_ab
+                N14[6 + a, 6 + b] = s_bb
+            c0 = c1 = c2 = c3 = c4 = c5 = 0.0
+            for k in range(n):
+                mk = mono[a, k]
+                c0 += per[3, k] * mk
+                c1 += per[4, k] * mk
+                c2 += per[5, k] * mk
+                c3 += per[6, k] * mk
+                c4 += per[10, k] * mk
+                c5 += per[11, k] * mk
+            N14[a, 12] = c0
+            N14[6 + a, 12] = c1
+            N14[a, 13] = c2
+            N14[6 + a, 13] = c3
+            rhs[a] = c4
+            rhs[6 + a] = c5
+        c0 = c1 = c2 = c3 = c4 = 0.0
+        for k in range(n):
+            c0 += per[7, k]
+            c1 += per[8, k]
+            c2 += per[9, k]
+            c3 += per[12, k]
+            c4 += per[13, k]
+        N14[12, 12] = c0
+        N14[12, 13] = c1
+        N14[13, 13] = c2
+        rhs[12] = c3
+        rhs[13] = c4
         for a in range(m):
             for b in range(a):
                 N14[a, b] = N14[b, a]
@@ -381,7 +471,7 @@ def _quadratic(S, t, wk, sw, px, py, q, iters, tol, N14, L14, rhs, sol, row, la,
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
-               dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, wxs, ixs, rows, out, i):
+               dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd, wxs, ixs, rows, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -649,12 +739,12 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
     out_std[i, 0] = s0 * np.sqrt(max(vxx, 0.0))
     out_std[i, 1] = s0 * np.sqrt(max(vyy, 0.0))
     if quadratic and reason == OK:
-        q = np.zeros(14)
+        q[:] = 0.0
         q[0], q[1], q[2] = cx, A11, A12
         q[6], q[7], q[8] = cy, A21, A22
         q[12], q[13] = r0, r1
-        ok2, s0q, va, vb = _quadratic(S, t, wk, sw, px, py, q, 4, tol * 0.1, N14, L14, rhs, sol,
-                                      row, la, lb, lc)
+        ok2, s0q, va, vb = _quadratic(f, W, H, t, wk, sw, mono, q, 4, tol * 0.1, N14, L14, rhs, sol,
+                                      per, la, lb, lc)
         if not ok2:
             out_reason[i] = SINGULAR if np.isfinite(s0q) else OUTSIDE
             return
@@ -701,7 +791,9 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         L14 = np.zeros((14, 14))
         rhs = np.empty(14)
         sol = np.empty(14)
-        row = np.empty(14)
+        q = np.empty(14)
+        mono = np.empty((15, n))
+        per = np.empty((14, n))
         hs = np.empty((2 * half + 3, 2 * half + 1))
         hd = np.empty((2 * half + 3, 2 * half + 1))
         wxs = np.empty((2 * half + 1, 4))
@@ -712,6 +804,9 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
             for xx in range(-half, half + 1):
                 px[k] = xx
                 py[k] = yy
+                for d in range(5):
+                    for b in range(d + 1):
+                        mono[d * (d + 1) // 2 + b, k] = float(xx) ** (d - b) * float(yy) ** b
                 wk[k] = 1.0  # overwritten per point when there is a mask
                 k += 1
         # every chunks-th point: each thread gets a sample of the whole batch, so a batch
@@ -721,8 +816,8 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
             _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
-                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, row, hs, hd, wxs, ixs,
-                       rows, out, i)
+                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd,
+                       wxs, ixs, rows, out, i)
 
 
 @numba.njit(cache=True)
