@@ -611,6 +611,13 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
         return float(np.sqrt(np.mean(x**2))) * 1000
 
     trip = cloud.n_views == 3
+    # where the errors are: template pixels within a patch half-width of the body's
+    # silhouette or of a depth discontinuity (an occluding contour inside the body)
+    edge_px = cfg.lsm.patch // 2
+    near = _near_edges(truth, meta.cameras[centre], tpl_parity, edge_px)
+    p = np.clip(np.rint(cloud.xy[centre]).astype(int), 0, [W - 1, H - 1])
+    at_edge = near[p[:, 1], p[:, 0]]
+    out = d > 0.01
     note = (f"frame 0, center field, {len(seeds.template)} automatic seeds, background-"
             f"subtraction mask, the true rig; {int(all3.sum())} body pixels seen by all cameras")
     return [
@@ -629,12 +636,40 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
         Figure("triplets_rms_to_truth_mm", rms(d[trip]), "mm",
                note="triplets only (pairs are flagged in the cloud)"),
         Figure("triplets_outliers_10mm_fraction", np.mean(d[trip] > 0.01), ""),
+        Figure("interior_rms_to_truth_mm", rms(d[~at_edge]), "mm",
+               note=f"{int((~at_edge).sum())} points farther than {edge_px} px (half a patch) from "
+                    "the silhouette and from occluding contours"),
+        Figure("interior_outliers_10mm_fraction", float(np.mean(out[~at_edge])), ""),
+        Figure("outliers_near_edges_share", float(at_edge[out].mean()) if out.any() else 0.0, "",
+               note=f"share of the >10 mm outliers within {edge_px} px of a silhouette or "
+                    f"occluding contour ({int(at_edge.sum())} points are)"),
         Figure("rms_over_sgbm", rms(d) / rms(d_sg), "x", "<= 0.5",
                note="at no less coverage: see coverage and its peer"),
         Figure("wall_time_s", seconds, "s", "<= 10",
                note=f"seeds, mask and matching of one triplet at a 1-pixel grid, {len(cloud)} "
                     "points, 2 threads"),
     ]
+
+
+def _near_edges(truth, camera: str, parity: int, px: int) -> np.ndarray:
+    """Field pixels within ``px`` of the body's silhouette or of a depth jump over 5 cm."""
+    from scipy import ndimage
+
+    maps = truth.maps(camera, 0)
+    tri, depth = maps["tri"][parity::2], maps["depth"][parity::2]
+    body = tri >= 0
+    z = np.where(body, depth, np.nan)
+    jump = np.zeros_like(body)
+    for axis in (0, 1):
+        dz = np.abs(np.diff(z, axis=axis))
+        big = np.nan_to_num(dz, nan=0.0) > 0.05
+        sl = [slice(None)] * 2
+        sl[axis] = slice(1, None)
+        jump[tuple(sl)] |= big
+        sl[axis] = slice(None, -1)
+        jump[tuple(sl)] |= big
+    edge = ~body | jump
+    return ndimage.distance_transform_edt(~edge) <= px
 
 
 # -- body ---------------------------------------------------------------------------------

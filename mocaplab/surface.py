@@ -48,8 +48,15 @@ class SurfaceConfig:
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
     mask_patches: bool = False   # match only the masked (person) part of each template patch
+    patch_mask_erosion: int = 0  # with mask_patches: pixels trimmed off the mask's border for
+    #                              the patches (a background-subtraction mask runs wide)
     back_check_px: float | None = None  # match back from each search image: reject points
     #                                     that do not return within this many pixels
+    occlusion_pass: bool = True  # rematch points whose patch crosses a depth discontinuity or
+    #                              the silhouette, with only their own surface's pixels
+    occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
+    #                                 surfaces, in template pixel footprints (depth / focal)
+    occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
     max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
     #                                from the median depth of their 5x5 grid neighbours
     n_seeds: int = 20            # automatic seeds
@@ -286,7 +293,11 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
     cam_t, cam_s = cameras
     use_epi = config.epipolar and cam_t is not None and cam_s is not None
 
-    weights = regions >= 0 if config.mask_patches else None
+    weights = None
+    if config.mask_patches:
+        weights = regions >= 0
+        if config.patch_mask_erosion > 0:
+            weights = ndimage.binary_erosion(weights, iterations=config.patch_mask_erosion)
 
     def run(pts, start, a, cfg):
         txy = pts[:, ::-1].astype(np.float64) * g
@@ -376,6 +387,100 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
     return xy, ncc
 
 
+
+
+def depth_segments(z: np.ndarray, jump: float) -> np.ndarray:
+    """Label the surfaces of a depth grid: neighbours closer than ``jump`` share a label.
+
+    Parameters
+    ----------
+    z : ndarray, shape (H, W)
+        Depth along the template camera's axis (NaN where nothing was measured).
+    jump : float or ndarray, shape (H, W)
+        Depth difference between 4-neighbours that separates two surfaces (an
+        occluding contour), for each grid point.
+
+    Returns
+    -------
+    labels : ndarray of int, shape (H, W)
+        -1 where ``z`` is NaN.  Grid points next to a jump take the label of
+        the labelled neighbour nearest in depth; a point with a jump to every
+        neighbour is a surface of its own.
+    """
+    valid = np.isfinite(z)
+    zp = np.pad(z, 1, constant_values=np.nan)
+    H, W = z.shape
+    nbrs = [zp[1 + di:1 + di + H, 1 + dj:1 + dj + W] for di, dj in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+    with np.errstate(invalid="ignore"):
+        cut = np.zeros_like(valid)
+        for n in nbrs:
+            cut |= np.abs(n - z) > jump
+    core = valid & ~cut
+    labels, _ = ndimage.label(core)
+    labels -= 1
+    labels[~valid] = -1
+    # cut points join the labelled neighbour nearest in depth, outwards from the cores
+    with np.errstate(invalid="ignore"):
+        steps = [np.abs(n - z) for n in nbrs]
+    for _ in range(H + W):
+        todo = valid & (labels < 0)
+        if not todo.any():
+            break
+        lp = np.pad(labels, 1, constant_values=-1)
+        best = np.full(z.shape, np.inf)
+        new = labels.copy()
+        for (di, dj), dz in zip(((-1, 0), (1, 0), (0, -1), (0, 1)), steps, strict=True):
+            ln = lp[1 + di:1 + di + H, 1 + dj:1 + dj + W]
+            take = todo & (ln >= 0) & (dz < best)
+            new[take] = ln[take]
+            best[take] = dz[take]
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    alone = valid & (labels < 0)  # a jump to every neighbour: a surface of its own
+    labels[alone] = labels.max() + 1 + np.arange(alone.sum())
+    return labels
+
+
+def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shape, config):
+    """Rematch the points whose template patch reaches another surface or the background.
+
+    The first pass's depths split the template grid into surfaces
+    (:func:`depth_segments`); a point whose patch holds grid points of another
+    surface, or none, is matched again from its first-pass position with only
+    its own surface's pixels weighted, so an arm in front of the torso or the
+    background beside a limb no longer pulls the patch.  Points whose new
+    match fails the quality tests lose that camera.
+    """
+    g = config.grid
+    z = np.full(grid_shape, np.nan)
+    z[ki[ok], kj[ok]] = rig[tpl].world_to_camera(xyz[ok])[:, 2]
+    footprint = z * g / rig[tpl].fx  # metres per grid step across the line of sight
+    labels = depth_segments(z, config.occlusion_jump_px * footprint)
+    r = max(config.lsm.patch // 2 // g, 1)
+    size = 2 * r + 1
+    mixed = ndimage.maximum_filter(labels, size) != ndimage.minimum_filter(labels, size)
+    own = labels[ki, kj]
+    redo = ok & mixed[ki, kj] & (own >= 0)
+    full = np.kron(labels, np.ones((g, g), int))[:images[tpl].shape[0], :images[tpl].shape[1]]
+    out = xy_all.copy()
+    T = prefilter(images[tpl])
+    for c in others:
+        S = prefilter(images[c])
+        for lab in np.unique(own[redo]):
+            idx = np.nonzero(redo & (own == lab) & np.isfinite(xy_all[c, :, 0]))[0]
+            if not len(idx):
+                continue
+            txy, start = xy_all[tpl, idx], xy_all[c, idx]
+            lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
+            res = match(T, S, txy, start, epipolar=lines, template_mask=full == lab,
+                        config=config.lsm, prefiltered=True)
+            good = _good(res, replace(config, min_ncc=config.occlusion_min_ncc))
+            out[c, idx[good]] = res.xy[good]
+            out[c, idx[~good]] = np.nan
+    return out
+
+
 def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
             template: int | None = None, config: SurfaceConfig = SurfaceConfig(),
             progress: bool = False) -> Cloud:
@@ -444,6 +549,14 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     res = intersect(rig, xy_all)
     resid = np.nanmax(res.residual_norm, axis=0)
     ok = res.success & (resid <= config.max_residual_px)
+    if config.occlusion_pass and ok.any():
+        xy_all = _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, res.xyz, ok, (Hg, Wg),
+                                 config)
+        two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
+        xy_all, ki, kj = xy_all[:, two], ki[two], kj[two]
+        res = intersect(rig, xy_all)
+        resid = np.nanmax(res.residual_norm, axis=0)
+        ok = res.success & (resid <= config.max_residual_px)
     if config.max_depth_jump is not None and ok.any():
         # local consistency: a point must sit on the surface its neighbours describe
         z = np.full((Hg, Wg), np.nan)

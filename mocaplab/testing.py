@@ -82,3 +82,25 @@ def curved_pair(rng: np.random.Generator, *, bend: float = 0.004, noise: float =
         return p
 
     return T, S, correspond
+
+
+def occlusion_pair(rng: np.random.Generator, *, front=(60, 100), shifts=(2.0, 6.0),
+                   size=(120, 160)):
+    """A textured strip in front of a textured background, seen from two views.
+
+    In the template, columns ``front[0] <= x < front[1]`` show the front
+    surface; the search view sees the background shifted by ``shifts[0]`` and
+    the strip by ``shifts[1]`` pixels along x (the strip, being nearer, has
+    the larger disparity and hides a band of the background).  Returns
+    ``(T, S, labels)``: float64 images and the template's surface label per
+    pixel (0 background, 1 front).
+    """
+    back, strip = wave_texture(rng), wave_texture(rng)
+    H, W = size
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    a, b = front
+    T = np.where((x >= a) & (x < b), strip(x, y), back(x, y))
+    inside = (x - shifts[1] >= a) & (x - shifts[1] < b)
+    S = np.where(inside, strip(x - shifts[1], y), back(x - shifts[0], y))
+    labels = ((x >= a) & (x < b)).astype(int)
+    return T, S, labels

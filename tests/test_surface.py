@@ -6,8 +6,9 @@ import pytest
 from data_synth import StudioTruth
 from data_synth.truth import ViewKey
 from mocaplab.geometry import point_triangle_distance
-from mocaplab.lsm import LSMConfig
-from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, measure, voronoi_regions
+from mocaplab.lsm import LSMConfig, match
+from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, depth_segments, measure, voronoi_regions
+from mocaplab.testing import occlusion_pair
 
 
 def test_point_triangle_distance_against_sampling(rng):
@@ -59,9 +60,11 @@ def small_cloud(small_dataset):
     rig = tr.rig.field(0)
     mask = tr.body_mask(ViewKey("center", 0, 0))
     # half-size images: a 9x9 patch covers what 13x13 does at full size, roughly
-    # and the depth noise is larger: the consistency filter gets a wider band
+    # and the depth noise is larger: the consistency filter gets a wider band; nearly
+    # every patch reaches a silhouette there, and the occlusion pass (made for full-size
+    # fields) would leave too few pixels in them
     cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
-                        max_depth_jump=0.02)
+                        max_depth_jump=0.02, occlusion_pass=False)
     seeds = auto_seeds(list(fields), rig, mask, config=cfg)
     return tr, mask, seeds, measure(list(fields), rig, mask=mask, seeds=seeds, config=cfg)
 
@@ -108,3 +111,34 @@ def test_surface_stage_resumes(small_dataset):
     assert len(cloud) == again["frames"][1]["points"]
     # the calibrated rig's world frame is the center camera's: z is the depth, 3.5 m away
     assert np.all(np.isfinite(cloud.xyz)) and 3.0 < np.median(cloud.xyz[:, 2]) < 4.2
+
+
+def test_depth_segments_split_at_occluding_contours():
+    x = np.mgrid[0:40, 0:60][1].astype(float)
+    z = 3.0 + 0.004 * x              # a slanted surface: small steps, one surface
+    z[10:30, 20:35] = 2.7            # an arm in front of it: a 30 cm step
+    z[:, 50:] = np.nan               # nothing measured
+    lab = depth_segments(z, 0.03)
+    assert set(np.unique(lab)) == {-1, 0, 1}
+    assert np.all(lab[:, 50:] == -1)
+    assert len(np.unique(lab[10:30, 20:35])) == 1 and lab[20, 25] != lab[5, 5]
+    assert len(np.unique(lab[np.isfinite(z) & (lab != lab[20, 25])])) == 1
+    # a per-point threshold: a steep but continuous surface stays in one piece
+    steep = 3.0 + 0.05 * x
+    assert len(np.unique(depth_segments(steep, 0.03))) > 1
+    assert len(np.unique(depth_segments(steep, np.full(steep.shape, 0.06)))) == 1
+
+
+def test_own_surface_pixels_remove_the_occlusion_bias(rng):
+    """Next to an occluding contour a whole patch is pulled; its own surface's pixels are not."""
+    T, S, labels = occlusion_pair(rng)
+    ys = np.arange(20, 100, 4.0)
+    near = np.concatenate([np.stack([np.full_like(ys, x), ys], 1) for x in (55.0, 57.0)])
+    true = near + [2.0, 0.0]             # background points, disparity 2
+    start = near + [2.0, 0.0] + rng.normal(0, 0.3, near.shape)
+    whole = match(T, S, near, start)
+    own = match(T, S, near, start, template_mask=labels == 0)
+    err_whole = np.linalg.norm(whole.xy - true, axis=1)
+    err_own = np.linalg.norm(own.xy - true, axis=1)
+    assert np.median(err_whole[whole.success]) > 0.2   # the strip's parallax drags the patch
+    assert own.success.mean() > 0.9 and np.median(err_own[own.success]) < 0.05
