@@ -404,8 +404,11 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     T8 = fields[centre]
     match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
-    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "t": 0.0} for m in
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in
             ("affine", "quadratic", "epipolar")}
+    near = _near_edges(truth, meta.cameras[centre], meta.parity if meta.interlaced else 0,
+                       LSMConfig().patch // 2)
+    interior = ~near[ys[pick], xs[pick]]
     from .geometry import epipolar_tangents
 
     frig = truth.rig.field(meta.parity) if meta.interlaced else truth.rig
@@ -430,6 +433,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
             acc["ok"].append(r.success)
             acc["emp"].append((r.xy - gt)[r.success])
             acc["pred"].append(r.std_xy[r.success])
+            acc["inner"].append(interior[v])
         t0 = time.perf_counter()
         p_lk, ok_lk = _lk(T8, S8, t, start, 0)
         t_lk0 += time.perf_counter() - t0
@@ -452,6 +456,10 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         what = {"affine": " (the paper's affine model)",
                 "quadratic": " (second-order geometric model)",
                 "epipolar": " (affine, constrained to the true rig's epipolar lines)"}[model]
+        inner = np.concatenate(acc["inner"])
+        ei, oki = e[inner], ok[inner]
+        emp_i = (emp if len(emp) else np.zeros((0, 2)))[inner[ok]]
+        pred_i = pred[inner[ok]]
         figs += [
             Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
                    note=note + what),
@@ -462,6 +470,15 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
                    "0.7-1.5" if goals else None,
                    note="RMS position error over RMS of the reported shift sigmas"),
         ]
+        if model != "epipolar":
+            figs += [
+                Figure(f"{pre}_interior_median_px", np.median(ei[oki]), "px",
+                       note=f"the {int(inner.sum())} of these points farther than half a patch "
+                            "from the silhouette and from occluding contours"),
+                Figure(f"{pre}_interior_p90_px", np.percentile(ei[oki], 90), "px"),
+                Figure(f"{pre}_interior_empirical_over_predicted",
+                       np.sqrt(np.mean(emp_i**2)) / np.sqrt(np.mean(pred_i**2)), "x"),
+            ]
     t_ours = runs["affine"]["t"]
     t_quad = runs["quadratic"]["t"]
     # synthetic patches: known affine and radiometric distortion, noise 2 grey levels
