@@ -90,55 +90,6 @@ class LSMResult(NamedTuple):
 
 
 @numba.njit(inline="always")
-def _bspline(t):
-    """Cubic B-spline weights and derivatives for fractional offset t (on spline coefficients)."""
-    s = 1.0 - t
-    t2 = t * t
-    t3 = t2 * t
-    w0 = s * s * s / 6.0
-    w1 = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0
-    w2 = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0
-    w3 = t3 / 6.0
-    d0 = -0.5 * s * s
-    d1 = 1.5 * t2 - 2.0 * t
-    d2 = -1.5 * t2 + t + 0.5
-    d3 = 0.5 * t2
-    return w0, w1, w2, w3, d0, d1, d2, d3
-
-
-@numba.njit(inline="always")
-def _sample(img, x, y, grad):
-    """Value (and gradient when grad) of the cubic interpolant at (x, y); caller checks bounds."""
-    ix = int(np.floor(x))
-    iy = int(np.floor(y))
-    wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _bspline(x - ix)
-    wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _bspline(y - iy)
-    v = 0.0
-    gx = 0.0
-    gy = 0.0
-    for j in range(4):
-        r = iy - 1 + j
-        a0 = img[r, ix - 1]
-        a1 = img[r, ix]
-        a2 = img[r, ix + 1]
-        a3 = img[r, ix + 2]
-        row = wx0 * a0 + wx1 * a1 + wx2 * a2 + wx3 * a3
-        if j == 0:
-            wy, dy = wy0, dy0
-        elif j == 1:
-            wy, dy = wy1, dy1
-        elif j == 2:
-            wy, dy = wy2, dy2
-        else:
-            wy, dy = wy3, dy3
-        v += wy * row
-        if grad:
-            gx += wy * (dx0 * a0 + dx1 * a1 + dx2 * a2 + dx3 * a3)
-            gy += dy * row
-    return v, gx, gy
-
-
-@numba.njit(inline="always")
 def _inside(H, W, x, y):
     return x >= 1.0 and y >= 1.0 and x < W - 3.0 and y < H - 3.0
 
@@ -186,7 +137,8 @@ def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
             b1 = b0 + Wq
             b2 = b1 + Wq
             b3 = b2 + Wq
-            # six times the B-spline weights (see _bspline); the 36 comes off at the end
+            # six times the cubic B-spline weights (1-u)^3, 4 - 6u^2 + 3u^3, ..., u^3 at the
+            # fractional offset u; the 36 of both directions comes off at the end
             u2 = u * u
             u3 = u2 * u
             s = 1.0 - u
@@ -308,7 +260,7 @@ def _sample_grad(f, W, X, Y):
     v = Y - fy
     b0 = np.uint64(int(fy * float(W) + fx) - W - 1)
     Wq = np.uint64(W)
-    # six times the weights, twice the derivatives (see _bspline)
+    # six times the weights (as in _resample), twice their derivatives
     u2 = u * u
     u3 = u2 * u
     s = 1.0 - u
@@ -512,7 +464,7 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
         k = 0
         for yy in range(-half, half + 1):
             for xx in range(-half, half + 1):
-                t[k], sd[4, k], sd[5, k] = _sample(T, tx + xx, ty + yy, True)
+                t[k], sd[4, k], sd[5, k] = _sample_grad(fT, WT, tx + xx, ty + yy)
                 k += 1
     if weighted:
         k = 0
