@@ -252,6 +252,21 @@ def _solve(L, g, x, m):
 
 
 @numba.njit(inline="always")
+def _solve_reciprocal(L, Ld, g, x, m):
+    """:func:`_solve` with the reciprocals ``Ld`` of L's diagonal: no division on the chain."""
+    for i in range(m):
+        v = g[i]
+        for k in range(i):
+            v -= L[i, k] * x[k]
+        x[i] = v * Ld[i]
+    for i in range(m - 1, -1, -1):
+        v = x[i]
+        for k in range(i + 1, m):
+            v -= L[k, i] * x[k]
+        x[i] = v * Ld[i]
+
+
+@numba.njit(inline="always")
 def _sample_grad(f, W, X, Y):
     """Value and gradient of the cubic spline at (X, Y), as :func:`_resample` samples."""
     fx = np.floor(X)
@@ -423,7 +438,7 @@ def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per,
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
-               dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd, wxs, ixs, rows, out, i):
+               Ld, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd, wxs, ixs, rows, out, i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -571,6 +586,8 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
     if not _cholesky(Hm, L, 6, 1e-12):
         out_reason[i] = SINGULAR
         return
+    for c in range(6):
+        Ld[c] = 1.0 / L[c, c]
     constrained = la * la + lb * lb > 0.5
     if constrained:  # start on the epipolar line
         dist = la * cx + lb * cy + lc
@@ -597,7 +614,7 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
             g4 += sd[4, k] * e
             g5 += sd[5, k] * e
         g[0], g[1], g[2], g[3], g[4], g[5] = g0, g1, g2, g3, g4, g5
-        _solve(L, g, dp, 6)
+        _solve_reciprocal(L, Ld, g, dp, 6)
         # inverse composition W <- W o W(dp)^-1
         m11, m12, m21, m22 = 1.0 + dp[0], dp[2], dp[1], 1.0 + dp[3]
         det = m11 * m22 - m12 * m21
@@ -739,6 +756,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         dp = np.empty(6)
         e4 = np.empty(6)
         e5 = np.empty(6)
+        Ld = np.empty(6)
         N14 = np.empty((14, 14))
         L14 = np.zeros((14, 14))
         rhs = np.empty(14)
@@ -768,8 +786,8 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
             _lsm_point(T, S, fT, f, Wt, txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2],
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
-                       wk, px, py, sd, gs, Hm, L, g, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd,
-                       wxs, ixs, rows, out, i)
+                       wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs,
+                       hd, wxs, ixs, rows, out, i)
 
 
 @numba.njit(cache=True)
