@@ -22,9 +22,11 @@ image), Gruen's ``sigma0 sqrt(Q_a0a0)`` written with template gradients.
 
 Resampling is cubic spline interpolation in float64 (Unser 1999: the images
 are prefiltered once into B-spline coefficients, then each sample costs 16
-taps), with the spline's exact derivative for the gradients.  Texture close to
-the Nyquist frequency, as sharp video has, needs it: cubic convolution (Keys)
-or bilinear interpolation shift such texture by hundredths of a pixel.
+taps; a warp without rotation or shear, as the identity start is, is
+resampled separably), with the spline's exact derivative for the gradients.
+Texture close to the Nyquist frequency, as sharp video has, needs it: cubic
+convolution (Keys) or bilinear interpolation shift such texture by
+hundredths of a pixel.
 
 Nothing raises for a bad point: each gets a reason code (:data:`REASONS`).
 """
