@@ -112,53 +112,60 @@ def _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
 
 
 @numba.njit(inline="always")
-def _resample(f, W, A11, A12, A21, A22, cx, cy, half, out):
-    """Values of the cubic spline at the affinely warped patch, row by row into ``out``.
+def _resample(f, W, A11, A12, A21, A22, cx, cy, px, py, wts, idx, out):
+    """Values of the cubic spline at the affinely warped patch pixels (px, py) into ``out``.
 
     ``f`` is the coefficient image flattened (width W); the caller checks
-    :func:`_patch_inside`.  Unsigned offsets spare numba's negative-index
-    wraparound, which otherwise costs a compare and a select per tap.
+    :func:`_patch_inside`.  Two passes: the positions, tap offsets and
+    weights of all samples first (``idx``, ``wts``: no memory gathers, so the
+    compiler vectorises it), then the 16 taps each.  Unsigned offsets spare
+    numba's negative-index wraparound, a compare and a select per tap.
     """
-    Wq = np.uint64(W)
+    n = px.shape[0]
     Wf = float(W)
+    for k in range(n):
+        X = A11 * px[k] + A12 * py[k] + cx
+        Y = A21 * px[k] + A22 * py[k] + cy
+        fx = np.floor(X)
+        fy = np.floor(Y)
+        u = X - fx
+        v = Y - fy
+        idx[k] = fy * Wf + fx - (Wf + 1.0)  # the tap at (fx - 1, fy - 1)
+        # six times the cubic B-spline weights (1-u)^3, 4 - 6u^2 + 3u^3, ..., u^3 at the
+        # fractional offset u; the 36 of both directions comes off at the end
+        u2 = u * u
+        u3 = u2 * u
+        s = 1.0 - u
+        w0 = s * s * s
+        w1 = 4.0 - 6.0 * u2 + 3.0 * u3
+        wts[0, k] = w0
+        wts[1, k] = w1
+        wts[2, k] = 6.0 - w0 - w1 - u3
+        wts[3, k] = u3
+        v2 = v * v
+        v3 = v2 * v
+        s = 1.0 - v
+        w0 = s * s * s
+        w1 = 4.0 - 6.0 * v2 + 3.0 * v3
+        wts[4, k] = w0
+        wts[5, k] = w1
+        wts[6, k] = 6.0 - w0 - w1 - v3
+        wts[7, k] = v3
+    Wq = np.uint64(W)
     o1 = np.uint64(1)
     o2 = np.uint64(2)
     o3 = np.uint64(3)
-    k = 0
-    for yy in range(-half, half + 1):
-        xr = A12 * yy + cx
-        yr = A22 * yy + cy
-        for xx in range(-half, half + 1):
-            X = A11 * xx + xr
-            Y = A21 * xx + yr
-            fx = np.floor(X)
-            fy = np.floor(Y)
-            u = X - fx
-            v = Y - fy
-            b0 = np.uint64(int(fy * Wf + fx) - W - 1)  # the tap at (fx - 1, fy - 1)
-            b1 = b0 + Wq
-            b2 = b1 + Wq
-            b3 = b2 + Wq
-            # six times the cubic B-spline weights (1-u)^3, 4 - 6u^2 + 3u^3, ..., u^3 at the
-            # fractional offset u; the 36 of both directions comes off at the end
-            u2 = u * u
-            u3 = u2 * u
-            s = 1.0 - u
-            wx0 = s * s * s
-            wx1 = 4.0 - 6.0 * u2 + 3.0 * u3
-            wx2 = 6.0 - wx0 - wx1 - u3
-            v2 = v * v
-            v3 = v2 * v
-            s = 1.0 - v
-            wy0 = s * s * s
-            wy1 = 4.0 - 6.0 * v2 + 3.0 * v3
-            wy2 = 6.0 - wy0 - wy1 - v3
-            c0 = wy0 * f[b0] + wy1 * f[b1] + wy2 * f[b2] + v3 * f[b3]
-            c1 = wy0 * f[b0 + o1] + wy1 * f[b1 + o1] + wy2 * f[b2 + o1] + v3 * f[b3 + o1]
-            c2 = wy0 * f[b0 + o2] + wy1 * f[b1 + o2] + wy2 * f[b2 + o2] + v3 * f[b3 + o2]
-            c3 = wy0 * f[b0 + o3] + wy1 * f[b1 + o3] + wy2 * f[b2 + o3] + v3 * f[b3 + o3]
-            out[k] = (wx0 * c0 + wx1 * c1 + wx2 * c2 + u3 * c3) * (1.0 / 36.0)
-            k += 1
+    for k in range(n):
+        b0 = np.uint64(int(idx[k]))
+        b1 = b0 + Wq
+        b2 = b1 + Wq
+        b3 = b2 + Wq
+        wy0, wy1, wy2, wy3 = wts[4, k], wts[5, k], wts[6, k], wts[7, k]
+        c0 = wy0 * f[b0] + wy1 * f[b1] + wy2 * f[b2] + wy3 * f[b3]
+        c1 = wy0 * f[b0 + o1] + wy1 * f[b1 + o1] + wy2 * f[b2 + o1] + wy3 * f[b3 + o1]
+        c2 = wy0 * f[b0 + o2] + wy1 * f[b1 + o2] + wy2 * f[b2 + o2] + wy3 * f[b3 + o2]
+        c3 = wy0 * f[b0 + o3] + wy1 * f[b1 + o3] + wy2 * f[b2 + o3] + wy3 * f[b3 + o3]
+        out[k] = (wts[0, k] * c0 + wts[1, k] * c1 + wts[2, k] * c2 + wts[3, k] * c3) * (1.0 / 36.0)
 
 
 @numba.njit(inline="always")
@@ -440,7 +447,8 @@ def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per,
 @numba.njit(cache=True, fastmath=True)
 def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_iter, tol, max_shift,
                smin, smax, min_contrast, quadratic, la, lb, lc, t, wk, px, py, sd, gs, Hm, L, g,
-               Ld, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd, wxs, ixs, rows, out, i):
+               Ld, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs, hd, wxs, ixs, rows, wts, idx, out,
+               i):
     """Match one point; writes ``out`` arrays at index i (see :func:`_lsm`)."""
     out_xy, out_p, out_q, out_s0, out_std, out_ncc, out_it, out_reason = out
     n = t.shape[0]
@@ -605,7 +613,7 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
             break
         if not (A12 == 0.0 and A21 == 0.0
                 and _resample_axes(f, W, A11, A22, cx, cy, half, wxs, ixs, rows, gs)):
-            _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
+            _resample(f, W, A11, A12, A21, A22, cx, cy, px, py, wts, idx, gs)
         g0 = g1 = g2 = g3 = g4 = g5 = 0.0
         for k in range(n):
             e = gs[k] - t[k]
@@ -668,7 +676,7 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
     if not _patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
         out_reason[i] = OUTSIDE
         return
-    _resample(f, W, A11, A12, A21, A22, cx, cy, half, gs)
+    _resample(f, W, A11, A12, A21, A22, cx, cy, px, py, wts, idx, gs)
     ms = 0.0
     for k in range(n):
         ms += wk[k] * gs[k]
@@ -771,6 +779,8 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         wxs = np.empty((2 * half + 1, 4))
         ixs = np.empty(2 * half + 1, np.int64)
         rows = np.empty((4 * half + 8, 2 * half + 1))
+        wts = np.empty((8, n))
+        idx = np.empty(n)
         k = 0
         for yy in range(-half, half + 1):
             for xx in range(-half, half + 1):
@@ -789,7 +799,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
                        aff[i, 3], sxy[i, 0], sxy[i, 1], half, max_iter, tol, max_shift, smin,
                        smax, min_contrast, quadratic, lines[i, 0], lines[i, 1], lines[i, 2], t,
                        wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, N14, L14, rhs, sol, q, mono, per, hs,
-                       hd, wxs, ixs, rows, out, i)
+                       hd, wxs, ixs, rows, wts, idx, out, i)
 
 
 @numba.njit(cache=True)
