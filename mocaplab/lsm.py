@@ -276,35 +276,42 @@ def _solve_reciprocal(L, Ld, g, x, m):
 
 
 @numba.njit(inline="always")
-def _sample_grad(f, W, X, Y):
-    """Value and gradient of the cubic spline at (X, Y), as :func:`_resample` samples."""
+def _spline_weights(W, X, Y, wts, idx, k):
+    """Tap offset and weights of the spline at (X, Y) into ``idx[k]`` and ``wts[:, k]``.
+
+    Six times the weights and twice their derivatives, x in rows 0-3 and 8-11,
+    y in rows 4-7 and 12-15 (as :func:`_resample`).
+    """
     fx = np.floor(X)
     fy = np.floor(Y)
     u = X - fx
     v = Y - fy
-    b0 = np.uint64(int(fy * float(W) + fx) - W - 1)
+    Wf = float(W)
+    idx[k] = fy * Wf + fx - (Wf + 1.0)
+    for d in range(2):
+        t = u if d == 0 else v
+        t2 = t * t
+        t3 = t2 * t
+        s = 1.0 - t
+        w0 = s * s * s
+        w1 = 4.0 - 6.0 * t2 + 3.0 * t3
+        wts[4 * d, k] = w0
+        wts[4 * d + 1, k] = w1
+        wts[4 * d + 2, k] = 6.0 - w0 - w1 - t3
+        wts[4 * d + 3, k] = t3
+        d0 = -s * s
+        d1 = 3.0 * t2 - 4.0 * t
+        wts[8 + 4 * d, k] = d0
+        wts[9 + 4 * d, k] = d1
+        wts[10 + 4 * d, k] = -d0 - d1 - t2
+        wts[11 + 4 * d, k] = t2
+
+
+@numba.njit(inline="always")
+def _taps_grad(f, W, wts, idx, k):
+    """Value and gradient of the spline from the taps at ``idx[k]`` (see :func:`_spline_weights`)."""
+    b0 = np.uint64(int(idx[k]))
     Wq = np.uint64(W)
-    # six times the weights (as in _resample), twice their derivatives
-    u2 = u * u
-    u3 = u2 * u
-    s = 1.0 - u
-    wx0 = s * s * s
-    wx1 = 4.0 - 6.0 * u2 + 3.0 * u3
-    wx2 = 6.0 - wx0 - wx1 - u3
-    dx0 = -s * s
-    dx1 = 3.0 * u2 - 4.0 * u
-    dx3 = u2
-    dx2 = -dx0 - dx1 - dx3
-    v2 = v * v
-    v3 = v2 * v
-    s = 1.0 - v
-    wy0 = s * s * s
-    wy1 = 4.0 - 6.0 * v2 + 3.0 * v3
-    wy2 = 6.0 - wy0 - wy1 - v3
-    dy0 = -s * s
-    dy1 = 3.0 * v2 - 4.0 * v
-    dy3 = v2
-    dy2 = -dy0 - dy1 - dy3
     val = 0.0
     gx = 0.0
     gy = 0.0
@@ -314,18 +321,17 @@ def _sample_grad(f, W, X, Y):
         a1 = f[b + np.uint64(1)]
         a2 = f[b + np.uint64(2)]
         a3 = f[b + np.uint64(3)]
-        row = wx0 * a0 + wx1 * a1 + wx2 * a2 + u3 * a3
-        drow = dx0 * a0 + dx1 * a1 + dx2 * a2 + dx3 * a3
-        wy = wy0 if j == 0 else (wy1 if j == 1 else (wy2 if j == 2 else v3))
-        dy = dy0 if j == 0 else (dy1 if j == 1 else (dy2 if j == 2 else dy3))
-        val += wy * row
-        gx += wy * drow
-        gy += dy * row
+        row = wts[0, k] * a0 + wts[1, k] * a1 + wts[2, k] * a2 + wts[3, k] * a3
+        drow = wts[8, k] * a0 + wts[9, k] * a1 + wts[10, k] * a2 + wts[11, k] * a3
+        val += wts[4 + j, k] * row
+        gx += wts[4 + j, k] * drow
+        gy += wts[12 + j, k] * row
     return val * (1.0 / 36.0), gx * (1.0 / 12.0), gy * (1.0 / 12.0)
 
 
 @numba.njit(cache=True, fastmath=True)
-def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per, la, lb, lc):
+def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per, wts, idx, la, lb,
+               lc):
     """Gruen's forward Gauss-Newton with a second-order geometric model, from q's start.
 
     ``q`` (14,) holds ``a0..a5, b0..b5, r0, r1`` with ``x' = a0 + a1 x + a2 y + a3 x^2
@@ -341,13 +347,17 @@ def _quadratic(f, W, H, t, wk, sw, mono, q, iters, tol, N14, L14, rhs, sol, per,
     for it in range(iters + 1):
         vtv = 0.0
         r0, r1 = q[12], q[13]
+        inside = True
         for k in range(n):
             x, y = mono[1, k], mono[2, k]
             X = q[0] + q[1] * x + q[2] * y + q[3] * mono[3, k] + q[4] * mono[4, k] + q[5] * mono[5, k]
             Y = q[6] + q[7] * x + q[8] * y + q[9] * mono[3, k] + q[10] * mono[4, k] + q[11] * mono[5, k]
-            if not _inside(H, W, X, Y):
-                return False, s0, np.nan, np.nan
-            v, gx, gy = _sample_grad(f, W, X, Y)
+            inside &= X >= 1.0 and Y >= 1.0 and X < W - 3.0 and Y < H - 3.0
+            _spline_weights(W, X, Y, wts, idx, k)
+        if not inside:
+            return False, s0, np.nan, np.nan
+        for k in range(n):
+            v, gx, gy = _taps_grad(f, W, wts, idx, k)
             w = wk[k]
             b0 = r1 * gx
             b1 = r1 * gy
@@ -486,11 +496,10 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
                 sd[5, k] = (a2 - a0) * (1.0 / 12.0)
                 k += 1
     else:
-        k = 0
-        for yy in range(-half, half + 1):
-            for xx in range(-half, half + 1):
-                t[k], sd[4, k], sd[5, k] = _sample_grad(fT, WT, tx + xx, ty + yy)
-                k += 1
+        for k in range(n):
+            _spline_weights(WT, tx + px[k], ty + py[k], wts, idx, k)
+        for k in range(n):
+            t[k], sd[4, k], sd[5, k] = _taps_grad(fT, WT, wts, idx, k)
     if weighted:
         k = 0
         for yy in range(-half, half + 1):
@@ -723,7 +732,7 @@ def _lsm_point(T, S, fT, f, Wt, tx, ty, A11, A12, A21, A22, cx, cy, half, max_it
         q[6], q[7], q[8] = cy, A21, A22
         q[12], q[13] = r0, r1
         ok2, s0q, va, vb = _quadratic(f, W, H, t, wk, sw, mono, q, 4, tol * 0.1, N14, L14, rhs, sol,
-                                      per, la, lb, lc)
+                                      per, wts, idx, la, lb, lc)
         if not ok2:
             out_reason[i] = SINGULAR if np.isfinite(s0q) else OUTSIDE
             return
@@ -779,7 +788,7 @@ def _lsm(T, S, Wt, txy, sxy, aff, lines, half, max_iter, tol, max_shift, smin, s
         wxs = np.empty((2 * half + 1, 4))
         ixs = np.empty(2 * half + 1, np.int64)
         rows = np.empty((4 * half + 8, 2 * half + 1))
-        wts = np.empty((8, n))
+        wts = np.empty((16, n))
         idx = np.empty(n)
         k = 0
         for yy in range(-half, half + 1):
