@@ -1,8 +1,5 @@
 """The default body model, its pose Jacobian, the isosurface and the layered skin."""
 
-import tomllib
-from importlib import resources
-
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -10,6 +7,7 @@ from scipy.optimize import brentq
 from mocaplab.body.mesh import field_grid, isosurface
 from mocaplab.body.metaballs import Metaballs, field
 from mocaplab.body.model import default_model, model_from_dict
+from mocaplab.body.skeleton import default_human
 from mocaplab.body.skin import cast_rays, chains, layered_skin
 from mocaplab.errors import ConfigError, ShapeError
 from mocaplab.geometry import point_mesh_distance
@@ -37,7 +35,7 @@ def walking_pose(model, rng):
 
 
 def human_dict():
-    return tomllib.loads(resources.files("mocaplab.body").joinpath("data/human.toml").read_text())
+    return default_human()
 
 
 def test_default_model_has_three_metaballs_per_part(model):
@@ -236,3 +234,17 @@ def test_layered_skin_moves_with_the_skeleton(model, standing, skin, rng):
     head = skin.piece == sk.part_index("head")
     M = skin.skinning_matrices(sk.part_transforms(theta))[sk.part_index("head")]
     assert np.allclose(V[head], skin.vertices[head] @ M[:3, :3].T + M[:3, 3], atol=1e-9)
+
+
+def test_load_model_reads_a_file_and_names_a_bad_one(tmp_path):
+    from importlib import resources
+
+    from mocaplab.body.model import load_model
+
+    good = tmp_path / "me.toml"
+    good.write_text(resources.files("mocaplab.body").joinpath("data/human.toml").read_text())
+    assert len(load_model(good)) == 51
+    bad = tmp_path / "broken.toml"
+    bad.write_text("[metaballs\nthreshold = 0.5\n")
+    with pytest.raises(ConfigError, match="broken.toml: cannot read body model"):
+        load_model(bad)

@@ -22,10 +22,8 @@ surface at ``0.589 L`` for the default threshold 0.5.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numba
@@ -33,7 +31,7 @@ import numpy as np
 
 from ..errors import ConfigError, ShapeError
 from .metaballs import Metaballs, field
-from .skeleton import Skeleton, skeleton_from_dict
+from .skeleton import Skeleton, default_human, read_toml, skeleton_from_dict
 
 __all__ = ["BodyModel", "default_model", "load_model", "model_from_dict"]
 
@@ -332,15 +330,9 @@ def model_from_dict(d: Mapping, *, source: str = "model") -> BodyModel:
 
 def load_model(path: str | Path) -> BodyModel:
     """Read a body model TOML file (the layout of ``mocaplab/body/data/human.toml``)."""
-    path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read body model ({e})") from None
-    return model_from_dict(d, source=str(path))
+    return model_from_dict(read_toml(path, "body model"), source=str(path))
 
 
 def default_model() -> BodyModel:
     """The default adult: 17 parts, three metaballs each, from ``human.toml``."""
-    text = resources.files("mocaplab.body").joinpath("data/human.toml").read_text()
-    return model_from_dict(tomllib.loads(text), source="human.toml")
+    return model_from_dict(default_human(), source="human.toml")

@@ -336,17 +336,25 @@ def skeleton_from_dict(d: Mapping, *, source: str = "skeleton") -> Skeleton:
                     float(model.get("height", 1.75)))
 
 
-def load_skeleton(path: str | Path) -> Skeleton:
-    """Read a skeleton TOML file (see ``mocaplab/body/data/human.toml``)."""
+def read_toml(path: str | Path, what: str) -> dict:
+    """A TOML file as a dict; unreadable or malformed files raise ``ConfigError`` naming ``what``."""
     path = Path(path)
     try:
-        d = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read skeleton ({e})") from None
-    return skeleton_from_dict(d, source=str(path))
+        raise ConfigError(f"{path}: cannot read {what} ({e})") from None
+
+
+def default_human() -> dict:
+    """The packaged ``human.toml`` (skeleton, metaballs and shape parameters) as a dict."""
+    return tomllib.loads(resources.files("mocaplab.body").joinpath("data/human.toml").read_text())
+
+
+def load_skeleton(path: str | Path) -> Skeleton:
+    """Read a skeleton TOML file (see ``mocaplab/body/data/human.toml``)."""
+    return skeleton_from_dict(read_toml(path, "skeleton"), source=str(path))
 
 
 def default_skeleton() -> Skeleton:
-    """The default adult skeleton (17 parts, 38 DoFs), from ``human.toml``."""
-    text = resources.files("mocaplab.body").joinpath("data/human.toml").read_text()
-    return skeleton_from_dict(tomllib.loads(text), source="human.toml")
+    """The default adult skeleton (17 parts, 36 DoFs), from ``human.toml``."""
+    return skeleton_from_dict(default_human(), source="human.toml")
