@@ -22,6 +22,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -380,13 +381,40 @@ def _lk(T, S, txy, start, max_level):
     return p1.reshape(-1, 2).astype(np.float64), st.ravel() == 1
 
 
+def _best_time(fn, *args, repeat: int = 3, settle: bool = False, warm_up: bool = False):
+    """Shortest wall time of ``repeat`` calls ``fn(*args)``, and the last call's result.
+
+    ``settle`` pauses before each call so that the compiled kernels' worker
+    threads, which spin for a while after a parallel region, have gone to
+    sleep and do not take CPU from the function timed (OpenCV's own threads);
+    ``warm_up`` makes one untimed call first.
+    """
+    out = fn(*args) if warm_up else None
+    best = np.inf
+    for _ in range(repeat):
+        if settle:
+            time.sleep(0.5)
+        t0 = time.perf_counter()
+        out = fn(*args)
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _prefiltered_match(T8, S8, template_xy, start, config, epipolar):
+    """LSM as a caller does it: the spline prefilter of both images, then the kernel."""
+    from .lsm import match, prefilter
+
+    return match(prefilter(T8), prefilter(S8), template_xy, start, prefiltered=True,
+                 config=config, epipolar=epipolar)
+
+
 def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     """LSM on true correspondences (center field to left and right), on synthetic patches,
     and its speed beside OpenCV's Lucas-Kanade on the same points and starts."""
     from data_synth import StudioTruth
     from data_synth.truth import ViewKey
 
-    from .lsm import LSMConfig, match, prefilter
+    from .lsm import LSMConfig, match
     from .testing import warped_pair
 
     ds = dataset or default_dataset(progress=False)
@@ -424,22 +452,18 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
         S8 = fields[c]
         lines = epipolar_tangents(frig[centre], frig[c], t, start)
         for model, acc in runs.items():
-            t0 = time.perf_counter()
-            r = match(prefilter(T8), prefilter(S8), t, start, prefiltered=True,
-                      config=LSMConfig(model="quadratic" if model == "quadratic" else "affine"),
-                      epipolar=lines if model == "epipolar" else None)
-            acc["t"] += time.perf_counter() - t0
+            cfg_m = LSMConfig(model="quadratic" if model == "quadratic" else "affine")
+            seconds, r = _best_time(_prefiltered_match, T8, S8, t, start, cfg_m,
+                                    lines if model == "epipolar" else None)
+            acc["t"] += seconds
             acc["err"].append(np.linalg.norm(r.xy - gt, axis=1))
             acc["ok"].append(r.success)
             acc["emp"].append((r.xy - gt)[r.success])
             acc["pred"].append(r.std_xy[r.success])
             acc["inner"].append(interior[v])
-        t0 = time.perf_counter()
-        p_lk, ok_lk = _lk(T8, S8, t, start, 0)
-        t_lk0 += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        _lk(T8, S8, t, start, 3)
-        t_lk3 += time.perf_counter() - t0
+        seconds, (p_lk, ok_lk) = _best_time(_lk, T8, S8, t, start, 0, settle=True)
+        t_lk0 += seconds
+        t_lk3 += _best_time(_lk, T8, S8, t, start, 3, settle=True)[0]
         lk_err.append(np.linalg.norm(p_lk - gt, axis=1)[ok_lk])
         n_pts += len(t)
     lk_err = np.concatenate(lk_err)
@@ -506,8 +530,9 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     figs += [
         Figure("time_per_point_us", us, "us", f"<= {4 * lk0:.4g}",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=0", "value": lk0},
-               note="goal: at most 4x OpenCV's time; ours includes the spline prefilter of "
-                    "both images, 8-parameter affine+radiometric LSM with precision; 2 threads"),
+               note="goal: at most 4x OpenCV's time; best of 3 each, OpenCV timed after our "
+                    "threads went idle; ours includes the spline prefilter of both images, "
+                    "8-parameter affine+radiometric LSM with precision; 2 threads"),
         Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
         Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
@@ -690,17 +715,6 @@ def _near_edges(truth, camera: str, parity: int, px: int) -> np.ndarray:
 
 
 # -- body ---------------------------------------------------------------------------------
-def _timed(fn, repeat: int = 3):
-    """Best wall time of ``repeat`` calls (after one warm-up call) and the last result."""
-    out = fn()
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
-
-
 def bench_body(dataset: Dataset | None) -> list[Figure]:
     """The body model's kernels and surfaces, and its fidelity to the studio's body."""
     from data_synth import StudioTruth
@@ -719,13 +733,13 @@ def bench_body(dataset: Dataset | None) -> list[Figure]:
     rng = np.random.default_rng(0)
     lo, hi = T[:, :3, 3].min(axis=0) - 0.15, T[:, :3, 3].max(axis=0) + 0.15
     X = rng.uniform(lo, hi, (100_000, 3))
-    t_field, _ = _timed(lambda: model.field(X, theta, scales))
-    t_jac, _ = _timed(lambda: model.field_jacobian(X, theta, scales))
+    t_field, _ = _best_time(model.field, X, theta, scales, warm_up=True)
+    t_jac, _ = _best_time(model.field_jacobian, X, theta, scales, warm_up=True)
     per_part = [[p] for p in range(len(sk.parts))]
-    t_iso, iso = _timed(lambda: isosurface(balls, T, model.threshold, voxel=0.005))
-    t_iso_part, iso_part = _timed(lambda: isosurface(balls, T, model.threshold, voxel=0.005,
-                                                      groups=per_part))
-    t_skin, skin = _timed(lambda: layered_skin(model, theta, scales))
+    t_iso, iso = _best_time(isosurface, balls, T, model.threshold, warm_up=True)
+    t_iso_part, iso_part = _best_time(partial(isosurface, groups=per_part), balls, T,
+                                        model.threshold, warm_up=True)
+    t_skin, skin = _best_time(layered_skin, model, theta, scales, warm_up=True)
     studio = truth.posed_vertices(0, 0)
 
     def both_ways(V, F):
