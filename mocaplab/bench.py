@@ -21,7 +21,7 @@ import re
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -637,6 +637,8 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
     seconds = time.perf_counter() - t0
     d = truth.distance_to_mesh(cloud.xyz, 0, tpl_parity)
     cov = coverage(cloud.xy[centre])
+    trim = measure(fields, rig, mask=mask, seeds=seeds, config=replace(cfg, occlusion_trim_px=2))
+    d_trim = truth.distance_to_mesh(trim.xyz, 0, tpl_parity)
 
     sg = _sgbm_cloud(rig, fields, left, centre)
     pc = rig[centre].project(sg)
@@ -685,6 +687,11 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
         Figure("outliers_near_edges_share", float(at_edge[out].mean()) if out.any() else 0.0, "",
                note=f"share of the >10 mm outliers within {edge_px} px of a silhouette or "
                     f"occluding contour ({int(at_edge.sum())} points are)"),
+        Figure("trimmed_coverage", coverage(trim.xy[centre]), "",
+               note="SurfaceConfig(occlusion_trim_px=2): the occlusion pass also leaves out the "
+                    "measured surface's outer 2 px (accuracy before coverage)"),
+        Figure("trimmed_rms_to_truth_mm", rms(d_trim), "mm"),
+        Figure("trimmed_outliers_10mm_fraction", float(np.mean(d_trim > 0.01)), ""),
         Figure("rms_over_sgbm", rms(d) / rms(d_sg), "x", "<= 0.5",
                note="at no less coverage: see coverage and its peer"),
         Figure("wall_time_s", seconds, "s", "<= 10",

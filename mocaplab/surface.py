@@ -57,6 +57,9 @@ class SurfaceConfig:
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in template pixel footprints (depth / focal)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
+    occlusion_trim_px: int = 0   # also leave out this many pixels along the measured surface's
+    #                              border there: fewer points at the silhouette, far fewer
+    #                              outliers (see the README's surface benchmark)
     max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
     #                                from the median depth of their 5x5 grid neighbours
     n_seeds: int = 20            # automatic seeds
@@ -449,8 +452,10 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
     (:func:`depth_segments`); a point whose patch holds grid points of another
     surface, or none, is matched again from its first-pass position with only
     its own surface's pixels weighted, so an arm in front of the torso or the
-    background beside a limb no longer pulls the patch.  Points whose new
-    match fails the quality tests lose that camera.
+    background beside a limb no longer pulls the patch (optionally without the
+    outermost ``occlusion_trim_px`` pixels of the measured surface, where a
+    surface curving away from the camera is seen at grazing angles).  Points
+    whose new match fails the quality tests lose that camera.
     """
     g = config.grid
     z = np.full(grid_shape, np.nan)
@@ -463,6 +468,9 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
     own = labels[ki, kj]
     redo = ok & mixed[ki, kj] & (own >= 0)
     full = np.kron(labels, np.ones((g, g), int))[:images[tpl].shape[0], :images[tpl].shape[1]]
+    inside = full >= 0
+    if config.occlusion_trim_px > 0:
+        inside = ndimage.binary_erosion(inside, iterations=config.occlusion_trim_px)
     out = xy_all.copy()
     T = prefilter(images[tpl])
     for c in others:
@@ -473,7 +481,7 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
                 continue
             txy, start = xy_all[tpl, idx], xy_all[c, idx]
             lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
-            res = match(T, S, txy, start, epipolar=lines, template_mask=full == lab,
+            res = match(T, S, txy, start, epipolar=lines, template_mask=(full == lab) & inside,
                         config=config.lsm, prefiltered=True)
             good = _good(res, replace(config, min_ncc=config.occlusion_min_ncc))
             out[c, idx[good]] = res.xy[good]
