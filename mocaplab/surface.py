@@ -63,6 +63,10 @@ class SurfaceConfig:
     max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
     #                                from the median depth of their 5x5 grid neighbours
     n_seeds: int = 20            # automatic seeds
+    # with more than three cameras: the template camera is matched against these cameras,
+    # or by default against the n_search whose viewing directions are nearest its own
+    search_cameras: tuple | None = None
+    n_search: int = 2
     depth_range: tuple = (1.5, 7.0)  # metres from the template camera, for the seed search
     seed_min_ncc: float = 0.9
     max_waves: int = 10000
@@ -70,7 +74,8 @@ class SurfaceConfig:
 
 @dataclass(frozen=True)
 class Seeds:
-    """Seed points: template positions (K, 2) and per search camera matches (S, K, 2)."""
+    """Seed points: template positions (K, 2) and their matches (C - 1, K, 2) in every other
+    camera, in camera order without the template (NaN in cameras not searched)."""
 
     template: np.ndarray
     search: np.ndarray
@@ -120,6 +125,30 @@ class Cloud:
 
 
 # -- seeds ------------------------------------------------------------------------------------
+def search_cameras(rig: Rig | None, template: int, config: SurfaceConfig = SurfaceConfig(),
+                   n_cameras: int | None = None) -> list[int]:
+    """The cameras the template camera is matched against, in camera order.
+
+    ``config.search_cameras`` when given; otherwise the ``config.n_search``
+    cameras with the smallest angle between their viewing direction and the
+    template camera's (every other camera when there is no rig, or no more
+    than ``n_search`` of them).
+    """
+    C = len(rig) if rig is not None else n_cameras
+    others = [c for c in range(C) if c != template]
+    if config.search_cameras is not None:
+        chosen = sorted(set(int(c) for c in config.search_cameras))
+        if not chosen or any(c not in others for c in chosen):
+            raise ShapeError(f"config.search_cameras: expected camera indices other than the "
+                             f"template {template} among 0..{C - 1}, got {config.search_cameras}")
+        return chosen
+    if rig is None or len(others) <= config.n_search:
+        return others
+    axis = np.array([cam.R[2] for cam in rig])  # viewing directions (camera z in the world)
+    angle = np.arccos(np.clip(axis[others] @ axis[template], -1.0, 1.0))
+    return sorted(others[k] for k in np.argsort(angle, kind="stable")[:config.n_search])
+
+
 def _good(r, cfg: SurfaceConfig) -> np.ndarray:
     return r.success & (r.ncc >= cfg.min_ncc) & (np.max(r.std_xy, axis=1) <= cfg.max_std_px)
 
@@ -140,7 +169,8 @@ def refine_seeds(images, rig: Rig | None, template_xy, search_xy, *, template: i
     Returns
     -------
     seeds : Seeds
-        Refined positions (the template positions are kept).
+        Refined positions (the template positions are kept); NaN for cameras
+        that are not search cameras (:func:`search_cameras`).
     good : ndarray of bool, shape (K,)
         Seeds matched well in every search camera.
     """
@@ -152,7 +182,8 @@ def refine_seeds(images, rig: Rig | None, template_xy, search_xy, *, template: i
     out = np.full_like(s, np.nan)
     good = np.ones(len(t), bool)
     T = prefilter(images[tpl])
-    for j, c in enumerate(others):
+    for c in search_cameras(rig, tpl, config, C):
+        j = others.index(c)
         lines = (epipolar_tangents(rig[tpl], rig[c], t, s[j])
                  if config.epipolar and rig is not None else None)
         r = match(T, prefilter(images[c]), t, s[j], epipolar=lines, prefiltered=True,
@@ -193,8 +224,9 @@ def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
     d = np.concatenate([xn, np.ones((len(t), 1))], 1) @ cam.R
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tmpl = _patches(img, t, half)
-    approx = []
-    for c in others:
+    chosen = search_cameras(rig, tpl, config)
+    approx = np.full((len(others), len(t), 2), np.nan)
+    for c in chosen:
         # candidate positions along the epipolar curve, about one pixel apart
         dmin, dmax = config.depth_range
         n_steps = 400
@@ -215,8 +247,7 @@ def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
             better = val > score
             score[better] = val[better]
             best[better] = q[better]
-        approx.append(best)
-    approx = np.stack(approx)
+        approx[others.index(c)] = best
     seeds, good = refine_seeds(images, rig, t, approx, template=tpl, config=config)
     if good.sum() == 0:
         return Seeds(np.zeros((0, 2)), np.zeros((len(others), 0, 2)))
@@ -504,11 +535,13 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     seeds : Seeds, optional
         Default: :func:`auto_seeds`.
     template : int, optional
-        The template camera (default the middle one).
+        The template camera (default the middle one).  It is matched against
+        :func:`search_cameras` (with three cameras, both others).
 
     Returns
     -------
     Cloud
+        Image coordinates are NaN in cameras that were not searched.
     """
     C = len(images)
     if C != len(rig):
@@ -524,9 +557,11 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     g = config.grid
     grids = []
     nccs = []
-    for j, c in enumerate(others):
-        xy, ncc = grow(images[tpl], images[c], seeds.template, seeds.search[j], regions,
-                       cameras=(rig[tpl], rig[c]), config=config, progress=progress)
+    every = others
+    others = search_cameras(rig, tpl, config)
+    for c in others:
+        xy, ncc = grow(images[tpl], images[c], seeds.template, seeds.search[every.index(c)],
+                       regions, cameras=(rig[tpl], rig[c]), config=config, progress=progress)
         grids.append(xy)
         nccs.append(ncc)
     Hg, Wg = grids[0].shape[:2]

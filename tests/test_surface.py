@@ -142,3 +142,46 @@ def test_own_surface_pixels_remove_the_occlusion_bias(rng):
     err_own = np.linalg.norm(own.xy - true, axis=1)
     assert np.median(err_whole[whole.success]) > 0.2   # the strip's parallax drags the patch
     assert own.success.mean() > 0.9 and np.median(err_own[own.success]) < 0.05
+
+
+def test_search_cameras_are_the_nearest_in_viewing_direction():
+    from data_synth.cameras import studio_rig
+    from data_synth.config import CameraConfig
+    from mocaplab.errors import ShapeError
+    from mocaplab.surface import search_cameras
+
+    rig, _, _ = studio_rig(CameraConfig(count=5, baseline=0.8), np.random.default_rng(0))
+    assert search_cameras(rig, 2) == [1, 3]
+    assert search_cameras(rig, 0) == [1, 2]                      # from the end of the line
+    assert search_cameras(rig, 2, SurfaceConfig(n_search=3)) in ([0, 1, 3], [1, 3, 4])
+    assert search_cameras(rig, 2, SurfaceConfig(search_cameras=(4, 0))) == [0, 4]
+    assert search_cameras(None, 1, n_cameras=3) == [0, 2]        # no rig: every other camera
+    with pytest.raises(ShapeError, match="search_cameras"):
+        search_cameras(rig, 2, SurfaceConfig(search_cameras=(2,)))
+
+
+@pytest.fixture(scope="module")
+def four_cameras():
+    from data_synth import cached_dataset, preset
+
+    cfg = preset("small").with_overrides({
+        "name": "walk-small-four", "motion": {"frames": 1}, "bar": {"positions": 60},
+        "cameras": {"count": 4, "baseline": 0.55}})
+    return cached_dataset(cfg)
+
+
+def test_four_cameras_match_the_template_against_its_neighbours(four_cameras):
+    tr = StudioTruth.load(four_cameras)
+    fields = list(four_cameras.load_field()[0])
+    rig = tr.rig.field(0)
+    names = tr.meta.cameras
+    mask = tr.body_mask(ViewKey(names[2], 0, 0))
+    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
+                        max_depth_jump=0.02, occlusion_pass=False)
+    cloud = measure(fields, rig, mask=mask, config=cfg)  # template: camera 4 // 2 = 2
+    assert len(cloud) > 0.5 * mask.sum()
+    assert np.isnan(cloud.xy[0]).all()                    # the farthest camera is not searched
+    assert np.isfinite(cloud.xy[[1, 3]]).any(axis=2).mean() > 0.7
+    assert np.all(cloud.n_views <= 3) and (cloud.n_views == 3).mean() > 0.5
+    d = tr.distance_to_mesh(cloud.xyz, 0, 0)
+    assert 0.5e-3 < np.median(d[cloud.n_views == 3]) < 8e-3
