@@ -146,6 +146,32 @@ class StudioTruth:
         m = self.maps(view.camera, view.frame)["tri"] >= 0
         return m if view.parity is None else m[view.parity::2]
 
+    def contour_distance(self, view: ViewKey, *, jump: float = 0.05) -> np.ndarray:
+        """Distance in pixels from every pixel to the body's silhouette or to an occluding
+        contour (a depth step over ``jump`` metres between neighbouring pixels), (H, W).
+
+        0 on the background and on both pixels of a depth step; the body's pixels
+        next to the background are at 1.
+        """
+        from scipy import ndimage
+
+        maps = self.maps(view.camera, view.frame)
+        tri, depth = maps["tri"], maps["depth"]
+        if view.parity is not None:
+            tri, depth = tri[view.parity::2], depth[view.parity::2]
+        body = tri >= 0
+        z = np.where(body, depth, np.nan)
+        edge = ~body
+        for axis in (0, 1):
+            with np.errstate(invalid="ignore"):
+                big = np.nan_to_num(np.abs(np.diff(z, axis=axis)), nan=0.0) > jump
+            lo = [slice(None)] * 2
+            hi = [slice(None)] * 2
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            edge[tuple(lo)] |= big
+            edge[tuple(hi)] |= big
+        return ndimage.distance_transform_edt(~edge)
+
     # -- surface points --------------------------------------------------------------
     def _to_frame(self, view: ViewKey, xy):
         xy = np.array(xy, dtype=np.float64).reshape(-1, 2)

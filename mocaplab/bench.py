@@ -434,8 +434,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
     runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in
             ("affine", "quadratic", "epipolar")}
-    near = _near_edges(truth, meta.cameras[centre], meta.parity if meta.interlaced else 0,
-                       LSMConfig().patch // 2)
+    near = truth.contour_distance(src) <= LSMConfig().patch // 2
     interior = ~near[ys[pick], xs[pick]]
     from .geometry import epipolar_tangents
 
@@ -658,7 +657,7 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
     # where the errors are: template pixels within a patch half-width of the body's
     # silhouette or of a depth discontinuity (an occluding contour inside the body)
     edge_px = cfg.lsm.patch // 2
-    near = _near_edges(truth, meta.cameras[centre], tpl_parity, edge_px)
+    near = truth.contour_distance(src) <= edge_px
     p = np.clip(np.rint(cloud.xy[centre]).astype(int), 0, [W - 1, H - 1])
     at_edge = near[p[:, 1], p[:, 0]]
     out = d > 0.01
@@ -698,27 +697,6 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
                note=f"seeds, mask and matching of one triplet at a 1-pixel grid, {len(cloud)} "
                     "points, 2 threads"),
     ]
-
-
-def _near_edges(truth, camera: str, parity: int, px: int) -> np.ndarray:
-    """Field pixels within ``px`` of the body's silhouette or of a depth jump over 5 cm."""
-    from scipy import ndimage
-
-    maps = truth.maps(camera, 0)
-    tri, depth = maps["tri"][parity::2], maps["depth"][parity::2]
-    body = tri >= 0
-    z = np.where(body, depth, np.nan)
-    jump = np.zeros_like(body)
-    for axis in (0, 1):
-        dz = np.abs(np.diff(z, axis=axis))
-        big = np.nan_to_num(dz, nan=0.0) > 0.05
-        sl = [slice(None)] * 2
-        sl[axis] = slice(1, None)
-        jump[tuple(sl)] |= big
-        sl[axis] = slice(None, -1)
-        jump[tuple(sl)] |= big
-    edge = ~body | jump
-    return ndimage.distance_transform_edt(~edge) <= px
 
 
 # -- body ---------------------------------------------------------------------------------

@@ -162,3 +162,25 @@ def test_other_studios_render(tmp_path):
     assert img[~body].std() > 8  # the textured wall and floor
     info = json.loads((ds.root / "truth" / "studio.json").read_text())
     assert info["config"]["subject"]["height"] == 1.6
+
+
+def test_contour_distance_sees_the_silhouette_and_the_arm_over_the_torso(small_dataset):
+    from scipy import ndimage
+
+    tr = StudioTruth.load(small_dataset)
+    view = ViewKey("center", 0, 0)
+    body = tr.body_mask(view)
+    d = tr.contour_distance(view)
+    assert d.shape == body.shape and np.all(d[~body] == 0)
+    silhouette = ndimage.distance_transform_edt(body)
+    assert np.all(d <= silhouette + 1e-9)
+    assert np.mean(d[silhouette == 1] == 1) > 0.9  # the rim of the body, a pixel from outside
+    # an occluding contour inside the body: some pixels far from the silhouette are near one
+    inner = (silhouette > 6) & (d <= 2)
+    assert inner.sum() > 20
+    # the studio walks sideways past the cameras, so arm and torso overlap there
+    part = np.array(tr.part_names)[tr.vertex_part[tr.faces[np.maximum(
+        tr.maps("center", 0)["tri"][0::2], 0), 0]]]
+    assert np.isin(part[inner], ["upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r", "hand_l",
+                                 "hand_r", "chest", "abdomen", "pelvis", "thigh_l", "thigh_r",
+                                 "shank_l", "shank_r"]).mean() > 0.9
