@@ -27,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from .camera import Rig
-from .errors import ShapeError
+from .errors import ConfigError, ShapeError
 from .geometry import epipolar_tangents, intersect
 from .images import ncc as patch_ncc
 from .lsm import LSMConfig, match, prefilter
@@ -55,7 +55,7 @@ class SurfaceConfig:
     occlusion_pass: bool = True  # rematch points whose patch crosses a depth discontinuity or
     #                              the silhouette, with only their own surface's pixels
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
-    #                                 surfaces, in template pixel footprints (depth / focal)
+    #                                 surfaces, in footprints of a grid step (depth * grid / focal)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
     occlusion_trim_px: int = 0   # also leave out this many pixels along the measured surface's
     #                              border there: fewer points at the silhouette, far fewer
@@ -125,7 +125,7 @@ class Cloud:
 
 
 # -- seeds ------------------------------------------------------------------------------------
-def search_cameras(rig: Rig | None, template: int, config: SurfaceConfig = SurfaceConfig(),
+def search_cameras(rig: Rig | None, template: int, *, config: SurfaceConfig = SurfaceConfig(),
                    n_cameras: int | None = None) -> list[int]:
     """The cameras the template camera is matched against, in camera order.
 
@@ -134,14 +134,18 @@ def search_cameras(rig: Rig | None, template: int, config: SurfaceConfig = Surfa
     template camera's (every other camera when there is no rig, or no more
     than ``n_search`` of them).
     """
+    if rig is None and n_cameras is None:
+        raise ConfigError("n_cameras: expected the number of cameras when there is no rig")
     C = len(rig) if rig is not None else n_cameras
     others = [c for c in range(C) if c != template]
     if config.search_cameras is not None:
         chosen = sorted(set(int(c) for c in config.search_cameras))
         if not chosen or any(c not in others for c in chosen):
-            raise ShapeError(f"config.search_cameras: expected camera indices other than the "
-                             f"template {template} among 0..{C - 1}, got {config.search_cameras}")
+            raise ConfigError(f"config.search_cameras: expected camera indices other than the "
+                              f"template {template} among 0..{C - 1}, got {config.search_cameras}")
         return chosen
+    if config.n_search < 1:
+        raise ConfigError(f"config.n_search: expected at least 1 search camera, got {config.n_search}")
     if rig is None or len(others) <= config.n_search:
         return others
     axis = np.array([cam.R[2] for cam in rig])  # viewing directions (camera z in the world)
@@ -182,7 +186,7 @@ def refine_seeds(images, rig: Rig | None, template_xy, search_xy, *, template: i
     out = np.full_like(s, np.nan)
     good = np.ones(len(t), bool)
     T = prefilter(images[tpl])
-    for c in search_cameras(rig, tpl, config, C):
+    for c in search_cameras(rig, tpl, config=config, n_cameras=C):
         j = others.index(c)
         lines = (epipolar_tangents(rig[tpl], rig[c], t, s[j])
                  if config.epipolar and rig is not None else None)
@@ -224,7 +228,7 @@ def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
     d = np.concatenate([xn, np.ones((len(t), 1))], 1) @ cam.R
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tmpl = _patches(img, t, half)
-    chosen = search_cameras(rig, tpl, config)
+    chosen = search_cameras(rig, tpl, config=config)
     approx = np.full((len(others), len(t), 2), np.nan)
     for c in chosen:
         # candidate positions along the epipolar curve, about one pixel apart
@@ -423,8 +427,11 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
 
 
 
-def depth_segments(z: np.ndarray, jump: float) -> np.ndarray:
-    """Label the surfaces of a depth grid: neighbours closer than ``jump`` share a label.
+def depth_segments(z: np.ndarray, jump) -> np.ndarray:
+    """Label the surfaces of a depth grid: the connected pieces of small depth steps.
+
+    Two 4-neighbours belong to one surface when their depths differ by at most
+    ``jump``; a surface is a connected component of that relation.
 
     Parameters
     ----------
@@ -432,51 +439,41 @@ def depth_segments(z: np.ndarray, jump: float) -> np.ndarray:
         Depth along the template camera's axis (NaN where nothing was measured).
     jump : float or ndarray, shape (H, W)
         Depth difference between 4-neighbours that separates two surfaces (an
-        occluding contour), for each grid point.
+        occluding contour); an array gives each grid point its own (a step
+        counts as small when it is within the threshold of either end).
 
     Returns
     -------
     labels : ndarray of int, shape (H, W)
-        -1 where ``z`` is NaN.  Grid points next to a jump take the label of
-        the labelled neighbour nearest in depth; a point with a jump to every
-        neighbour is a surface of its own.
+        0, 1, ... per surface, -1 where ``z`` is NaN.  A point with a jump to
+        every neighbour is a surface of its own.
     """
-    valid = np.isfinite(z)
-    zp = np.pad(z, 1, constant_values=np.nan)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    z = np.asarray(z, dtype=np.float64)
     H, W = z.shape
-    nbrs = [zp[1 + di:1 + di + H, 1 + dj:1 + dj + W] for di, dj in ((-1, 0), (1, 0), (0, -1), (0, 1))]
-    with np.errstate(invalid="ignore"):
-        cut = np.zeros_like(valid)
-        for n in nbrs:
-            cut |= np.abs(n - z) > jump
-    core = valid & ~cut
-    labels, _ = ndimage.label(core)
-    labels -= 1
-    labels[~valid] = -1
-    # cut points join the labelled neighbour nearest in depth, outwards from the cores
-    with np.errstate(invalid="ignore"):
-        steps = [np.abs(n - z) for n in nbrs]
-    for _ in range(H + W):
-        todo = valid & (labels < 0)
-        if not todo.any():
-            break
-        lp = np.pad(labels, 1, constant_values=-1)
-        best = np.full(z.shape, np.inf)
-        new = labels.copy()
-        for (di, dj), dz in zip(((-1, 0), (1, 0), (0, -1), (0, 1)), steps, strict=True):
-            ln = lp[1 + di:1 + di + H, 1 + dj:1 + dj + W]
-            take = todo & (ln >= 0) & (dz < best)
-            new[take] = ln[take]
-            best[take] = dz[take]
-        if np.array_equal(new, labels):
-            break
-        labels = new
-    alone = valid & (labels < 0)  # a jump to every neighbour: a surface of its own
-    labels[alone] = labels.max() + 1 + np.arange(alone.sum())
-    return labels
+    lim = np.broadcast_to(np.asarray(jump, dtype=np.float64), z.shape)
+    idx = np.arange(H * W).reshape(H, W)
+    rows, cols = [], []
+    for a, b, la, lb, ia, ib in ((z[:, :-1], z[:, 1:], lim[:, :-1], lim[:, 1:], idx[:, :-1],
+                                  idx[:, 1:]),
+                                 (z[:-1], z[1:], lim[:-1], lim[1:], idx[:-1], idx[1:])):
+        with np.errstate(invalid="ignore"):
+            near = np.abs(a - b) <= np.maximum(la, lb)  # False where either is NaN
+        rows.append(ia[near])
+        cols.append(ib[near])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), bool), (r, c)), shape=(H * W, H * W))
+    _, comp = connected_components(graph, directed=False)
+    valid = np.isfinite(z).ravel()
+    labels = np.full(H * W, -1)
+    _, labels[valid] = np.unique(comp[valid], return_inverse=True)
+    return labels.reshape(H, W)
 
 
-def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shape, config):
+def _occlusion_pass(images, rig, tpl, others, xy_all, ncc_pts, grid_ij, xyz, ok, grid_shape, *,
+                    config):
     """Rematch the points whose template patch reaches another surface or the background.
 
     The first pass's depths split the template grid into surfaces
@@ -486,8 +483,10 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
     background beside a limb no longer pulls the patch (optionally without the
     outermost ``occlusion_trim_px`` pixels of the measured surface, where a
     surface curving away from the camera is seen at grazing angles).  Points
-    whose new match fails the quality tests lose that camera.
+    whose new match fails the quality tests lose that camera.  Returns the new
+    image coordinates (C, N, 2) and NCCs (search cameras, N).
     """
+    ki, kj = grid_ij
     g = config.grid
     z = np.full(grid_shape, np.nan)
     z[ki[ok], kj[ok]] = rig[tpl].world_to_camera(xyz[ok])[:, 2]
@@ -498,13 +497,16 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
     mixed = ndimage.maximum_filter(labels, size) != ndimage.minimum_filter(labels, size)
     own = labels[ki, kj]
     redo = ok & mixed[ki, kj] & (own >= 0)
-    full = np.kron(labels, np.ones((g, g), int))[:images[tpl].shape[0], :images[tpl].shape[1]]
+    H, W = np.asarray(images[tpl]).shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    full = labels[np.minimum((yy + g // 2) // g, grid_shape[0] - 1),
+                  np.minimum((xx + g // 2) // g, grid_shape[1] - 1)]  # nearest grid point
     inside = full >= 0
     if config.occlusion_trim_px > 0:
         inside = ndimage.binary_erosion(inside, iterations=config.occlusion_trim_px)
-    out = xy_all.copy()
+    out, ncc_out = xy_all.copy(), ncc_pts.copy()
     T = prefilter(images[tpl])
-    for c in others:
+    for j, c in enumerate(others):
         S = prefilter(images[c])
         for lab in np.unique(own[redo]):
             idx = np.nonzero(redo & (own == lab) & np.isfinite(xy_all[c, :, 0]))[0]
@@ -517,7 +519,8 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, xyz, ok, grid_shap
             good = _good(res, replace(config, min_ncc=config.occlusion_min_ncc))
             out[c, idx[good]] = res.xy[good]
             out[c, idx[~good]] = np.nan
-    return out
+            ncc_out[j, idx] = np.where(good, res.ncc, np.nan)
+    return out, ncc_out
 
 
 def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
@@ -558,7 +561,7 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     grids = []
     nccs = []
     every = others
-    others = search_cameras(rig, tpl, config)
+    others = search_cameras(rig, tpl, config=config)
     for c in others:
         xy, ncc = grow(images[tpl], images[c], seeds.template, seeds.search[every.index(c)],
                        regions, cameras=(rig[tpl], rig[c]), config=config, progress=progress)
@@ -589,14 +592,15 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
             xy_all[c, idx[~home]] = np.nan
         two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
         xy_all, ki, kj = xy_all[:, two], ki[two], kj[two]
+    ncc_pts = np.stack([n[ki, kj] for n in nccs])  # (search cameras, N)
     res = intersect(rig, xy_all)
     resid = np.nanmax(res.residual_norm, axis=0)
     ok = res.success & (resid <= config.max_residual_px)
     if config.occlusion_pass and ok.any():
-        xy_all = _occlusion_pass(images, rig, tpl, others, xy_all, ki, kj, res.xyz, ok, (Hg, Wg),
-                                 config)
+        xy_all, ncc_pts = _occlusion_pass(images, rig, tpl, others, xy_all, ncc_pts, (ki, kj),
+                                          res.xyz, ok, (Hg, Wg), config=config)
         two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
-        xy_all, ki, kj = xy_all[:, two], ki[two], kj[two]
+        xy_all, ncc_pts, ki, kj = xy_all[:, two], ncc_pts[:, two], ki[two], kj[two]
         res = intersect(rig, xy_all)
         resid = np.nanmax(res.residual_norm, axis=0)
         ok = res.success & (resid <= config.max_residual_px)
@@ -611,7 +615,8 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
             warnings.simplefilter("ignore", RuntimeWarning)  # lone points: all-NaN windows
             med = np.nanmedian(nb.reshape(len(ki), -1), axis=1)
         ok &= ~(np.abs(z[ki, kj] - med) > config.max_depth_jump)
-    ncc_min = np.nanmin(np.stack([n[ki, kj] for n in nccs]), axis=0)
+    seen = np.isfinite(xy_all[others, :, 0])
+    ncc_min = np.nanmin(np.where(seen, ncc_pts, np.nan), axis=0)  # every point has a camera
     grey = np.asarray(images[tpl])[ki * g, kj * g].astype(np.float64)
     n_views = np.isfinite(xy_all[..., 0]).sum(0)
     return Cloud(res.xyz[ok], xy_all[:, ok], res.std[ok], resid[ok], ncc_min[ok], grey[ok],

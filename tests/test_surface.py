@@ -123,6 +123,15 @@ def test_depth_segments_split_at_occluding_contours():
     assert np.all(lab[:, 50:] == -1)
     assert len(np.unique(lab[10:30, 20:35])) == 1 and lab[20, 25] != lab[5, 5]
     assert len(np.unique(lab[np.isfinite(z) & (lab != lab[20, 25])])) == 1
+    # thin things in front are surfaces of their own, down to a single point
+    z = np.full((12, 12), 3.0)
+    z[4, 4] = 2.5
+    z[:, 8] = 2.5
+    z[:, 10:12] = 2.5
+    lab = depth_segments(z, 0.03)
+    assert lab[4, 4] != lab[0, 0] and lab[4, 4] not in lab[:, 8]
+    assert len(np.unique(lab[:, 8])) == 1 and lab[0, 8] != lab[0, 0]
+    assert len(np.unique(lab[:, 10:12])) == 1 and lab[0, 10] not in (lab[0, 0], lab[0, 8])
     # a per-point threshold: a steep but continuous surface stays in one piece
     steep = 3.0 + 0.05 * x
     assert len(np.unique(depth_segments(steep, 0.03))) > 1
@@ -147,17 +156,21 @@ def test_own_surface_pixels_remove_the_occlusion_bias(rng):
 def test_search_cameras_are_the_nearest_in_viewing_direction():
     from data_synth.cameras import studio_rig
     from data_synth.config import CameraConfig
-    from mocaplab.errors import ShapeError
+    from mocaplab.errors import ConfigError
     from mocaplab.surface import search_cameras
 
     rig, _, _ = studio_rig(CameraConfig(count=5, baseline=0.8), np.random.default_rng(0))
     assert search_cameras(rig, 2) == [1, 3]
     assert search_cameras(rig, 0) == [1, 2]                      # from the end of the line
-    assert search_cameras(rig, 2, SurfaceConfig(n_search=3)) in ([0, 1, 3], [1, 3, 4])
-    assert search_cameras(rig, 2, SurfaceConfig(search_cameras=(4, 0))) == [0, 4]
+    assert search_cameras(rig, 2, config=SurfaceConfig(n_search=3)) in ([0, 1, 3], [1, 3, 4])
+    assert search_cameras(rig, 2, config=SurfaceConfig(search_cameras=(4, 0))) == [0, 4]
     assert search_cameras(None, 1, n_cameras=3) == [0, 2]        # no rig: every other camera
-    with pytest.raises(ShapeError, match="search_cameras"):
-        search_cameras(rig, 2, SurfaceConfig(search_cameras=(2,)))
+    with pytest.raises(ConfigError, match="search_cameras"):
+        search_cameras(rig, 2, config=SurfaceConfig(search_cameras=(2,)))
+    with pytest.raises(ConfigError, match="n_search"):
+        search_cameras(rig, 2, config=SurfaceConfig(n_search=0))
+    with pytest.raises(ConfigError, match="n_cameras"):
+        search_cameras(None, 1)
 
 
 @pytest.fixture(scope="module")
@@ -185,3 +198,44 @@ def test_four_cameras_match_the_template_against_its_neighbours(four_cameras):
     assert np.all(cloud.n_views <= 3) and (cloud.n_views == 3).mean() > 0.5
     d = tr.distance_to_mesh(cloud.xyz, 0, 0)
     assert 0.5e-3 < np.median(d[cloud.n_views == 3]) < 8e-3
+
+
+@pytest.fixture(scope="module")
+def default_field():
+    """Frame 0 of the default studio (full-size interlaced fields), its mask and seeds."""
+    from data_synth import cached_dataset
+
+    ds = cached_dataset("default")
+    tr = StudioTruth.load(ds)
+    seq = ds.load_field()
+    rig = tr.rig.field(tr.meta.parity)
+    fields = list(seq[0])
+    from mocaplab.images import foreground_mask
+
+    mask = foreground_mask(seq[:, 1], 0)
+    seeds = auto_seeds(fields, rig, mask)
+    return tr, fields, rig, mask, seeds
+
+
+def test_occlusion_pass_removes_outliers_at_contours(default_field):
+    tr, fields, rig, mask, seeds = default_field
+    view = ViewKey(tr.meta.cameras[1], 0, tr.meta.parity)
+    near = tr.contour_distance(view) <= SurfaceConfig().lsm.patch // 2
+    out = {}
+    for on in (False, True):
+        cloud = measure(fields, rig, mask=mask, seeds=seeds,
+                        config=SurfaceConfig(occlusion_pass=on))
+        d = tr.distance_to_mesh(cloud.xyz, 0, tr.meta.parity)
+        p = np.rint(cloud.xy[1]).astype(int)
+        out[on] = dict(n=len(cloud), bad=np.mean(d > 0.01), rms=np.sqrt(np.mean(d**2)),
+                       edge=near[p[:, 1], p[:, 0]], d=d, ncc=cloud.ncc)
+    off, on = out[False], out[True]
+    assert off["bad"] > 0.025                      # the contours really do spoil points
+    assert on["bad"] < 0.75 * off["bad"] and on["rms"] < 0.85 * off["rms"]
+    assert on["n"] > 0.97 * off["n"]               # at about the same number of points
+    # nearly all that is left lies at contours; away from them the surface is accurate
+    assert np.mean(on["d"][~on["edge"]] > 0.01) < 0.003
+    assert 0.5e-3 < np.sqrt(np.mean(on["d"][~on["edge"]] ** 2)) < 1.8e-3
+    # rematched points report the NCC of their new match (over their own surface)
+    assert np.all(on["ncc"] >= SurfaceConfig().occlusion_min_ncc)
+    assert np.any(on["ncc"] < SurfaceConfig().min_ncc)
