@@ -10,7 +10,8 @@ does can be done from Python with :meth:`SeedPicker.click`.
 :class:`BodyPoser` holds a body model's pose and shape parameters and the
 surface they make; :meth:`BodyPoser.widget` shows sliders for a few of them
 beside a plotly 3-D view that follows (plotly's FigureWidget, which needs
-``anywidget``).  :meth:`BodyPoser.set` does from Python what a slider does.
+``anywidget``).  :meth:`BodyPoser.set` does from Python what a slider does,
+and moves the slider with it.
 """
 
 from __future__ import annotations
@@ -182,12 +183,19 @@ class BodyPoser:
     ----------
     model : BodyModel
     theta : array_like, shape (D,), optional
-        Starting pose (default the rest pose standing on the ground).
+        Starting pose (default the rest pose standing on the ground: ``root_tz``
+        lifts the body until the lowest vertex of its rest skin is at z = 0).
     dofs, shapes : sequence of str
         The joint angles and shape parameters that get sliders.
     skin_options : dict, optional
         Keyword arguments of :func:`mocaplab.body.skin.layered_skin` (the
         default is a light skin that updates quickly).
+
+    Notes
+    -----
+    The sliders show ``theta`` in degrees and the shape factors as they are;
+    :meth:`set` moves them too, and a slider moved by hand calls :meth:`set`,
+    so the skin is rebuilt once per change whichever side made it.
     """
 
     def __init__(self, model, theta=None, *,
@@ -195,10 +203,6 @@ class BodyPoser:
                  shapes=("upper_arm_width", "thigh_depth", "chest_width"), skin_options=None):
         sk = model.skeleton
         self.model = model
-        if theta is None:
-            theta = sk.rest_state()
-            theta[sk.dof_index("root_tz")] = 1.0
-        self.theta = np.array(theta, dtype=np.float64)
         self.shape = model.unit_shape()
         for d in dofs:
             sk.dof_index(d)
@@ -208,17 +212,42 @@ class BodyPoser:
         self.dofs, self.shapes = tuple(dofs), tuple(shapes)
         self.skin_options = dict(sections=3, around=16, subdivisions=2) | dict(skin_options or {})
         self._figure = None
+        self._sliders: dict = {}  # name -> (slider, model value -> slider value)
+        self._syncing = False
+        self.sliders: list = []
+        self.theta = sk.rest_state() if theta is None else np.array(theta, dtype=np.float64)
         self.update()
+        if theta is None:  # the rest skin, moved up so that its lowest vertex is on the ground
+            self.theta[sk.dof_index("root_tz")] = -self.skin.vertices[:, 2].min()
+            self.update()
 
     def set(self, **values) -> None:
-        """Set joint angles (radians) and shape factors by name, then rebuild the skin."""
+        """Set joint angles (radians) and shape factors by name, move their sliders, rebuild the skin."""
         sk = self.model.skeleton
         for k, v in values.items():
             if k in self.model.shape_names:
                 self.shape[self.model.shape_names.index(k)] = float(v)
             else:
                 self.theta[sk.dof_index(k)] = float(v)
+        self._syncing = True
+        try:
+            for k in values:
+                if k in self._sliders:
+                    slider, to_slider = self._sliders[k]
+                    slider.value = to_slider(self._value(k))
+        finally:
+            self._syncing = False
         self.update()
+
+    def _value(self, name: str) -> float:
+        """The current joint angle (radians) or shape factor called ``name``."""
+        if name in self.model.shape_names:
+            return float(self.shape[self.model.shape_names.index(name)])
+        return float(self.theta[self.model.skeleton.dof_index(name)])
+
+    def _on_slider(self, name: str, value: float) -> None:
+        if not self._syncing:  # a slider moved by set() has nothing more to do
+            self.set(**{name: value})
 
     def update(self) -> None:
         from .body.skin import layered_skin
@@ -246,25 +275,28 @@ class BodyPoser:
                              skeleton_trace(self.model.skeleton, self.theta)], height=550)
 
     def widget(self):
-        """Sliders beside a live 3-D view (JupyterLab; not kept in offline HTML)."""
+        """Sliders beside a live 3-D view (JupyterLab; not kept in offline HTML).
+
+        The sliders start at the current pose and shape; ``self.sliders`` holds them.
+        """
         import ipywidgets as w
         import plotly.graph_objects as go
 
         fig = go.FigureWidget(self.figure())
         self._figure = fig
         sk = self.model.skeleton
-        sliders = []
+        style = {"description_width": "120px"}
+        self._sliders = {}
         for d in self.dofs:
             lo, hi = np.rad2deg(sk.limits[sk.dof_index(d)])
-            s = w.FloatSlider(value=np.rad2deg(self.theta[sk.dof_index(d)]), min=lo, max=hi,
-                              step=1.0, description=d, continuous_update=False,
-                              style={"description_width": "120px"})
-            s.observe(lambda ch, d=d: self.set(**{d: np.deg2rad(ch["new"])}), names="value")
-            sliders.append(s)
+            s = w.FloatSlider(value=np.rad2deg(self._value(d)), min=lo, max=hi, step=1.0,
+                              description=d, continuous_update=False, style=style)
+            s.observe(lambda ch, d=d: self._on_slider(d, np.deg2rad(ch["new"])), names="value")
+            self._sliders[d] = (s, np.rad2deg)
         for g in self.shapes:
-            s = w.FloatSlider(value=1.0, min=0.6, max=1.6, step=0.02, description=g,
-                              continuous_update=False, style={"description_width": "120px"})
-            s.observe(lambda ch, g=g: self.set(**{g: ch["new"]}), names="value")
-            sliders.append(s)
-        self.sliders = sliders
-        return w.HBox([w.VBox(sliders), fig])
+            s = w.FloatSlider(value=self._value(g), min=0.6, max=1.6, step=0.02, description=g,
+                              continuous_update=False, style=style)
+            s.observe(lambda ch, g=g: self._on_slider(g, ch["new"]), names="value")
+            self._sliders[g] = (s, float)
+        self.sliders = [s for s, _ in self._sliders.values()]
+        return w.HBox([w.VBox(self.sliders), fig])

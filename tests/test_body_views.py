@@ -69,3 +69,37 @@ def test_poser_follows_python_and_sliders(model):
         poser.set(tail_wag=1.0)
     with pytest.raises(KeyError, match="shape parameter"):
         BodyPoser(model, shapes=("tail_length",))
+
+
+def test_poser_stands_on_the_ground(model):
+    poser = BodyPoser(model)
+    assert abs(poser.skin.vertices[:, 2].min()) < 1e-9
+    assert 0.9 < poser.theta[model.skeleton.dof_index("root_tz")] < 1.05  # the pelvis at hip height
+
+
+def test_poser_sliders_follow_set(model):
+    poser = BodyPoser(model, skin_options=dict(sections=2, around=8, subdivisions=1))
+    poser.set(shoulder_l_abd=np.deg2rad(40), chest_width=1.3)
+    poser.widget()
+    value = {s.description: s.value for s in poser.sliders}
+    assert np.isclose(value["shoulder_l_abd"], 40.0) and np.isclose(value["chest_width"], 1.3)
+    assert value["elbow_l_flex"] == 0.0 and value["upper_arm_width"] == 1.0
+    poser.set(shoulder_l_abd=np.deg2rad(65), upper_arm_width=0.8)
+    value = {s.description: s.value for s in poser.sliders}
+    assert np.isclose(value["shoulder_l_abd"], 65.0) and np.isclose(value["upper_arm_width"], 0.8)
+    assert np.isclose(value["chest_width"], 1.3)
+
+
+def test_poser_rebuilds_once_per_change(model):
+    poser = BodyPoser(model, skin_options=dict(sections=2, around=8, subdivisions=1))
+    box = poser.widget()
+    rebuild = poser.update
+    calls = []
+    poser.update = lambda: (calls.append(1), rebuild())
+    slider = next(s for s in poser.sliders if s.description == "elbow_l_flex")
+    slider.value = 35.0
+    assert len(calls) == 1
+    assert np.isclose(poser.theta[model.skeleton.dof_index("elbow_l_flex")], np.deg2rad(35.0))
+    poser.set(elbow_l_flex=np.deg2rad(50.0), thigh_depth=1.2)
+    assert len(calls) == 2 and np.isclose(slider.value, 50.0)
+    assert np.allclose(np.asarray(box.children[1].data[0].x), poser.skin.vertices[:, 0], atol=1e-6)
