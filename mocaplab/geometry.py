@@ -353,7 +353,18 @@ def fundamental_from_cameras(cam_a, cam_b):
 
 
 def point_triangle_distance(p, tri):
-    """Distances from points p (..., 3) to triangles tri (..., 3, 3) (Ericson, RTCD 5.1.5)."""
+    """Distances from points to triangles (Ericson, *Real-Time Collision Detection*, 5.1.5).
+
+    Parameters
+    ----------
+    p : ndarray, shape (..., 3)
+    tri : ndarray, shape (..., 3, 3)
+        Triangle corners; broadcast against ``p``.
+
+    Returns
+    -------
+    d : ndarray, shape (...)
+    """
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     ab, ac, ap = b - a, c - a, p - a
     d1 = np.sum(ab * ap, -1)
@@ -399,12 +410,15 @@ def point_mesh_distance(points, vertices, faces, *, k: int = 12) -> np.ndarray:
     The exact point-to-triangle distance over the ``k`` triangles whose
     centroids are nearest: exact for points near a mesh whose triangles are
     small against the distance to the next sheet of surface; farther points
-    get an upper bound.
+    get an upper bound.  Points with a NaN coordinate get NaN.
     """
     from scipy.spatial import cKDTree
 
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
-    _, idx = cKDTree(tri.mean(axis=1)).query(P, k=min(k, len(tri)))
-    idx = idx.reshape(len(P), -1)
-    return point_triangle_distance(P[:, None, :], tri[idx]).min(axis=1)
+    out = np.full(len(P), np.nan)
+    ok = np.isfinite(P).all(axis=1)
+    _, idx = cKDTree(tri.mean(axis=1)).query(P[ok], k=min(k, len(tri)))
+    idx = idx.reshape(int(ok.sum()), -1)
+    out[ok] = point_triangle_distance(P[ok][:, None, :], tri[idx]).min(axis=1)
+    return out

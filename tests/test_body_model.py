@@ -76,6 +76,10 @@ def test_shape_parameters_and_length_coefficients_act_on_their_radii(model):
         model.shape_from_dict({"tail_length": 2.0})
     with pytest.raises(ShapeError, match="shape"):
         model.metaballs(shape=np.ones(3))
+    with pytest.raises(ConfigError, match="shape: expected positive"):
+        model.field(np.zeros((1, 3)), sk.rest_state(), shape=np.zeros(model.n_shape))
+    with pytest.raises(ConfigError, match="radii: expected positive"):
+        model.metaballs(radii=-model.radii)
 
 
 @pytest.mark.parametrize("edit, match", [
@@ -84,6 +88,9 @@ def test_shape_parameters_and_length_coefficients_act_on_their_radii(model):
     (lambda d: d["shape"].append(dict(name="x", parts=["pelvis"], axes="x")), "already scaled"),
     (lambda d: d["shape"][0].update(axes="w"), "axes"),
     (lambda d: d["metaballs"].update(threshold=1.5), "threshold"),
+    (lambda d: d["shape"][0].update(axes="xx"), "distinct letters"),
+    (lambda d: d["part"][1].update(bvh="Hips"), "used twice"),
+    (lambda d: d["part"][4].pop("bvh") and d["part"][4].update(name="the head"), "part\\[4\\].name"),
 ])
 def test_bad_model_data_is_named(edit, match):
     d = human_dict()
@@ -248,3 +255,22 @@ def test_load_model_reads_a_file_and_names_a_bad_one(tmp_path):
     bad.write_text("[metaballs\nthreshold = 0.5\n")
     with pytest.raises(ConfigError, match="broken.toml: cannot read body model"):
         load_model(bad)
+
+
+@pytest.mark.parametrize("kw, match", [(dict(sections=1), "sections"), (dict(around=2), "around"),
+                                       (dict(subdivisions=0), "subdivisions"),
+                                       (dict(rmax=0.0), "rmax")])
+def test_layered_skin_names_a_bad_argument(model, kw, match):
+    with pytest.raises(ConfigError, match=match):
+        layered_skin(model, **kw)
+
+
+def test_layered_skin_follows_longer_limbs(model, standing):
+    """The last part of a chain (here the head) is laid out along its scaled bone."""
+    sk = model.skeleton
+    s = sk.unit_scales()
+    s[sk.part_index("head")] = 1.25
+    a = layered_skin(model, standing, sections=2, around=12, subdivisions=1)
+    b = layered_skin(model, standing, s, sections=2, around=12, subdivisions=1)
+    top = lambda skin: skin.vertices[skin.piece == sk.part_index("head"), 2].max()  # noqa: E731
+    assert 0.03 < top(b) - top(a) < 0.08  # the crown rises with a quarter longer head

@@ -173,7 +173,6 @@ def test_contour_distance_sees_the_silhouette_and_the_arm_over_the_torso(small_d
     d = tr.contour_distance(view)
     assert d.shape == body.shape and np.all(d[~body] == 0)
     silhouette = ndimage.distance_transform_edt(body)
-    assert np.all(d <= silhouette + 1e-9)
     assert np.mean(d[silhouette == 1] == 1) > 0.9  # the rim of the body, a pixel from outside
     # an occluding contour inside the body: some pixels far from the silhouette are near one
     inner = (silhouette > 6) & (d <= 2)

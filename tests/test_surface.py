@@ -11,6 +11,14 @@ from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, depth_segments, m
 from mocaplab.testing import occlusion_pair
 
 
+def test_point_mesh_distance_passes_nan_through():
+    from mocaplab.geometry import point_mesh_distance
+
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    d = point_mesh_distance([[0.2, 0.2, 0.5], [np.nan, 0, 0]], V, [[0, 1, 2]])
+    assert d[0] == pytest.approx(0.5) and np.isnan(d[1])
+
+
 def test_point_triangle_distance_against_sampling(rng):
     tri = rng.normal(size=(50, 3, 3))
     p = rng.normal(size=(50, 3)) * 2

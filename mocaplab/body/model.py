@@ -112,6 +112,9 @@ class BodyModel:
             raise ShapeError(f"scales: expected shape ({len(self.skeleton.parts)},), got {s.shape}")
         if g.shape != (self.n_shape,):
             raise ShapeError(f"shape: expected shape ({self.n_shape},), got {g.shape}")
+        for name, v in (("scales", s), ("shape", g)):
+            if not np.all(np.isfinite(v) & (v > 0)):
+                raise ConfigError(f"{name}: expected positive factors, got {v[~(v > 0)][:3]}")
         return s, g
 
     def shaped_radii(self, scales=None, shape=None) -> np.ndarray:
@@ -133,6 +136,8 @@ class BodyModel:
         r = self.shaped_radii(scales, shape) if radii is None else np.asarray(radii, np.float64)
         if r.shape != (len(self), 3):
             raise ShapeError(f"radii: expected shape ({len(self)}, 3), got {r.shape}")
+        if not np.all(np.isfinite(r) & (r > 0)):
+            raise ConfigError("radii: expected positive lengths in metres")
         return Metaballs(self.part, centre, self.axes, r, self.weight)
 
     def part_transforms(self, theta, scales=None) -> np.ndarray:
@@ -309,8 +314,8 @@ def model_from_dict(d: Mapping, *, source: str = "model") -> BodyModel:
         name, axes = e.get("name"), e.get("axes", "")
         if not isinstance(name, str) or name in shape_names:
             raise ConfigError(f"{where}.name: expected a new name, got {name!r}")
-        if not axes or any(a not in _AXES for a in axes):
-            raise ConfigError(f"{where}.axes: expected letters of 'xyz', got {axes!r}")
+        if not axes or any(a not in _AXES for a in axes) or len(set(axes)) != len(axes):
+            raise ConfigError(f"{where}.axes: expected distinct letters of 'xyz', got {axes!r}")
         ps = e.get("parts", [])
         if not ps or any(p not in names for p in ps):
             raise ConfigError(f"{where}.parts: expected names of parts, got {ps!r}")

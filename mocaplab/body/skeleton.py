@@ -328,9 +328,13 @@ def skeleton_from_dict(d: Mapping, *, source: str = "skeleton") -> Skeleton:
         bone = np.asarray(e.get("bone"), dtype=np.float64)
         if bone.shape != (3,):
             raise ConfigError(f"{where}.bone: expected 3 numbers, got {e.get('bone')!r}")
-        bvh = e.get("bvh", e.get("name"))
+        key = "bvh" if "bvh" in e else "name"  # the part's name stands in for a missing bvh
+        bvh = e.get(key)
         if not isinstance(bvh, str) or not bvh.isidentifier():
-            raise ConfigError(f"{where}.bvh: expected a joint name (letters, digits, _), got {bvh!r}")
+            raise ConfigError(f"{where}.{key}: expected a joint name for BVH and glTF (letters, "
+                              f"digits, _), got {bvh!r}")
+        if bvh in [q.bvh for q in parts]:
+            raise ConfigError(f"{where}.{key}: the joint name {bvh!r} is used twice")
         parts.append(Part(str(e.get("name")), dof_names.index(node), tuple(bone), bvh))
     return Skeleton(str(model.get("name", "skeleton")), tuple(dofs), tuple(parts),
                     float(model.get("height", 1.75)))

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import ShapeError
+from ..errors import ConfigError, ShapeError
 from .metaballs import Metaballs, field
 from .skeleton import Skeleton
 
@@ -95,6 +95,10 @@ class Skin:
 
     def posed(self, part_transforms) -> tuple[np.ndarray, np.ndarray]:
         """Vertices and normals under linear blend skinning.
+
+        Normals are blended with the same matrices as the vertices and
+        renormalised (exact where one part moves a vertex, a close
+        approximation where several blend).
 
         Parameters
         ----------
@@ -174,7 +178,7 @@ def cast_rays(balls: Metaballs, part_transforms, threshold: float, origins, dire
     first = np.where(out.any(axis=1), out.argmax(axis=1), samples)
     r = np.full(len(o), rmax)
     r[first == 0] = 0.0
-    sel = np.nonzero((first > 0) & (first < samples + 1) & out.any(axis=1))[0]
+    sel = np.nonzero((first > 0) & out.any(axis=1))[0]
     if not len(sel):
         return r
     k = first[sel]
@@ -224,7 +228,7 @@ def _cap(point, direction, length, n):
     return [point + length * gk * direction for gk in g]
 
 
-def _chain_rows(balls, T, threshold, skeleton, chain, *, sections: int, cap_rows: int,
+def _chain_rows(balls, T, threshold, skeleton, scales, chain, *, sections: int, cap_rows: int,
                 rmax: float):
     """Cross-section planes along a chain, pole to pole.
 
@@ -233,7 +237,8 @@ def _chain_rows(balls, T, threshold, skeleton, chain, *, sections: int, cap_rows
     row is the last row of one patch and the first of the next).
     """
     heads = [T[p, :3, 3] for p in chain]
-    tail = T[chain[-1], :3, 3] + T[chain[-1], :3, :3] @ np.array(skeleton.parts[chain[-1]].bone)
+    last = chain[-1]
+    tail = T[last, :3, 3] + T[last, :3, :3] @ (scales[last] * np.array(skeleton.parts[last].bone))
     dirs = [(b - a) / np.linalg.norm(b - a) for a, b in zip(heads, heads[1:] + [tail], strict=True)]
     back, reach = cast_rays(balls, T, threshold, np.array([heads[0], heads[-1]]),
                             np.array([-dirs[0], dirs[-1]]), parts=chain, rmax=rmax)
@@ -323,8 +328,15 @@ def layered_skin(model: BodyModel, theta=None, scales=None, shape=None, *, radii
     samples on ``F = T``), so the skin lies slightly inside the implicit
     surface where it is convex: the smoothing the paper calls "blending twice".
     """
+    for name, value, low in (("sections", sections, 2), ("around", around, 3),
+                             ("subdivisions", subdivisions, 1), ("cap_rows", cap_rows, 0)):
+        if int(value) != value or value < low:
+            raise ConfigError(f"{name}: expected an integer >= {low}, got {value!r}")
+    if not rmax > 0:
+        raise ConfigError(f"rmax: expected a positive length in metres, got {rmax!r}")
     sk = model.skeleton
     theta = sk.rest_state() if theta is None else np.asarray(theta, dtype=np.float64)
+    s_skel = sk.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
     balls = model.metaballs(scales, shape, radii)
     T = sk.part_transforms(theta, scales)
     phi = 2 * np.pi * np.arange(around) / around
@@ -332,8 +344,8 @@ def layered_skin(model: BodyModel, theta=None, scales=None, shape=None, *, radii
     verts, piece, rings = [], [], []
     n_v = 0
     for chain in chains(sk):
-        C, N, pole, spans = _chain_rows(balls, T, model.threshold, sk, chain, sections=sections,
-                                        cap_rows=cap_rows, rmax=rmax)
+        C, N, pole, spans = _chain_rows(balls, T, model.threshold, sk, s_skel, chain,
+                                        sections=sections, cap_rows=cap_rows, rmax=rmax)
         x0 = T[chain[0], :3, :3] @ balls.axes[np.nonzero(balls.part == chain[0])[0][0]][:, 0]
         E1 = _ring_frames(N, x0)
         E2 = np.cross(N, E1)
