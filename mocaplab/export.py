@@ -455,6 +455,34 @@ def _animation(buf: _Buffer, local: np.ndarray, fps: float) -> dict:
     return {"name": "motion", "samplers": samplers, "channels": channels}
 
 
+def _check_bind_lengths(skeleton: Skeleton, bind: np.ndarray, scales: np.ndarray, default: bool) -> None:
+    """A clear error when ``skin.bind`` was posed with other limb lengths than ``scales`` give.
+
+    A part whose DoFs are rotations with no offset after the first sits at a
+    fixed translation from its parent part whatever the angles: the offsets'
+    sum, scaled.  Parts with translations, or offsets after a rotation, are not
+    checked (their translation depends on the bind pose's values).
+    """
+    want = _parent_from_part(skeleton, skeleton.part_transforms(skeleton.rest_state(), scales))[:, :3, 3]
+    have = _parent_from_part(skeleton, bind)[:, :3, 3]
+    parents = skeleton.part_parents
+    for j, part in enumerate(skeleton.parts):
+        dofs = [skeleton.dofs[i] for i in skeleton.part_dofs(j)]
+        if parents[j] < 0 or any(d.kind != "rotation" for d in dofs) or any(
+                np.any(np.asarray(d.offset) != 0) for d in dofs[1:]):
+            continue
+        gap = np.linalg.norm(have[j] - want[j])
+        if gap > 1e-6:
+            k = dofs[0].scale
+            by = f", its offset scaled by scales[{k}] ({skeleton.parts[k].name})" if k >= 0 else ""
+            given = "the default scales (ones)" if default else "the scales given"
+            raise ConfigError(
+                f"scales: the skin was bound with other limb lengths than {given}: part "
+                f"{part.name!r} is {np.linalg.norm(have[j]):.4f} m from its parent part "
+                f"{skeleton.parts[parents[j]].name!r} in skin.bind, {np.linalg.norm(want[j]):.4f} m "
+                f"with these scales{by}; pass the scales the skin was built with")
+
+
 def glb_bytes(skin: Skin, skeleton: Skeleton, thetas=None, scales=None, *, fps: float = 25.0) -> bytes:
     """A skinned body, and optionally its motion, as a glTF 2.0 binary (.glb) file.
 
@@ -468,13 +496,25 @@ def glb_bytes(skin: Skin, skeleton: Skeleton, thetas=None, scales=None, *, fps: 
     thetas : array_like, shape (T, D), optional
         ``S_motion`` of every frame; without it the file holds the bind pose only.
     scales : array_like, shape (P,), optional
-        ``S_skel`` for the animation (default ones).
+        ``S_skel`` for the animation (default ones): those the skin was built
+        with, or its limbs stretch as it moves.
     fps : float
         Frames per second: frame ``k`` is keyed at ``k / fps`` seconds.
 
     Returns
     -------
     data : bytes
+
+    Raises
+    ------
+    ConfigError
+        With ``thetas``, when ``skin.bind`` puts a part at another distance
+        from its parent part than ``scales`` do (beyond 1 micrometre): the skin
+        was bound with other limb lengths.  Checked for every part whose DoFs
+        are rotations with no offset after the first (every part of the
+        default skeleton but the root).  A coefficient that scales no offset
+        (a leaf part's) only lengthens its own bone, which the mesh already
+        holds, and need not match.
 
     Notes
     -----
@@ -496,6 +536,7 @@ def glb_bytes(skin: Skin, skeleton: Skeleton, thetas=None, scales=None, *, fps: 
     that of "GLB File Format Specification".
     """
     fps = _check_positive("fps", fps)
+    default_scales = scales is None
     if thetas is not None:
         thetas, scales = _check_motion(skeleton, thetas, scales)
     P = len(skeleton.parts)
@@ -503,6 +544,8 @@ def glb_bytes(skin: Skin, skeleton: Skeleton, thetas=None, scales=None, *, fps: 
     if bind.shape != (P, 4, 4):
         raise ShapeError(f"skin.bind: expected shape ({P}, 4, 4) (one transform per part of "
                          f"{skeleton.name!r}), got {bind.shape}")
+    if thetas is not None:
+        _check_bind_lengths(skeleton, bind, scales, default=default_scales)
     C = np.asarray(YUP_FROM_ZUP)
     buf = _Buffer()
     primitive = _mesh_accessors(buf, skin, P)

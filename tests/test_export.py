@@ -370,6 +370,23 @@ def test_glb_passes_the_khronos_validator(gltf_validator, skin, skeleton, scales
     assert report["info"]["hasSkins"] and report["info"]["totalTriangleCount"] == len(skin.faces)
 
 
+def test_glb_refuses_scales_other_than_the_skins(gltf_validator, skeleton, motions):
+    """A skin bound with a longer left thigh, animated with unit scales, would stretch the
+    thigh as it moves: without its scales the export says so; with them it is valid."""
+    s = skeleton.unit_scales()
+    s[skeleton.part_index("thigh_l")] = 1.1
+    skin = layered(s)
+    with pytest.raises(ConfigError, match=r"scales: the skin was bound with other limb lengths than "
+                       r"the default scales.*'shank_l' is 0.4620 m from its parent part 'thigh_l'.*"
+                       r"0.4200 m"):
+        glb_bytes(skin, skeleton, motions["walk"])
+    with pytest.raises(ConfigError, match=r"other limb lengths than the scales given"):
+        glb_bytes(skin, skeleton, motions["walk"], s * 1.001)
+    issues = gltf_validator(glb_bytes(skin, skeleton, motions["walk"], s))["issues"]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    glb_bytes(skin, skeleton)  # the bind pose alone needs no scales
+
+
 def test_the_validator_reports_a_broken_file(gltf_validator, skin, skeleton):
     data = glb_bytes(skin, skeleton)
     assert data.count(b'"mode":4') == 1
@@ -473,6 +490,20 @@ def test_glb_merges_repeated_joints_and_clears_unused_slots(skin, skeleton):
     prim = gltf.meshes[0].primitives[0]
     assert accessor(prim.attributes.JOINTS_0)[0].tolist() == [3, 0, 7, 0]
     assert accessor(prim.attributes.WEIGHTS_0)[0].tolist() == [0.5, 0.0, 0.5, 0.0]
+
+
+def test_glb_ignores_coefficients_that_scale_no_offset(skeleton, motions):
+    """A longer hand is in the mesh alone: the animation with unit scales is the right one."""
+    s = skeleton.unit_scales()
+    s[skeleton.part_index("hand_l")] = 1.3
+    skin = tube_skin(skeleton, s)
+    gltf, accessor = read_glb(glb_bytes(skin, skeleton, motions["walk"][:2]))
+    anim = gltf.animations[0]
+    ch = next(c for c in anim.channels if c.target.node == skeleton.part_index("hand_l")
+              and c.target.path == "translation")
+    T = skeleton.part_transforms(motions["walk"][1], s)
+    local = np.linalg.inv(T[skeleton.part_index("forearm_l")]) @ T[skeleton.part_index("hand_l")]
+    assert np.allclose(accessor(anim.samplers[ch.sampler].output)[1], C @ local[:3, 3], atol=1e-6)
 
 
 def test_glb_bad_arguments(skin, skeleton):
