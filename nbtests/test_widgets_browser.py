@@ -4,8 +4,9 @@ Starts JupyterLab on 127.0.0.1 with throw-away notebooks: one shows a
 ``SeedPickerWidget`` (ipympl), clicks once in each of the three images and
 runs a cell that prints what the picker received; the other shows a
 ``BodyPoser`` (ipywidgets sliders beside a plotly FigureWidget), types a new
-joint angle into a slider and checks that the model and its 3-D view
-followed.  The server is stopped at the end.
+joint angle into a slider and checks that the model followed and that the
+plot in the page (plotly.js's data, read from the DOM) shows the new skin.
+The server is stopped at the end.
 """
 
 import json
@@ -19,6 +20,7 @@ import time
 import urllib.request
 
 import nbformat
+import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -47,11 +49,21 @@ poser = BodyPoser(default_model(), dofs=("elbow_l_flex",), shapes=("thigh_depth"
 display(poser.widget())""",
     """import json, numpy as np
 sk = poser.model.skeleton
+x = poser.skin.vertices[:, 0].astype(np.float32)
 print("POSER:" + json.dumps({
     "elbow_deg": float(np.rad2deg(poser.theta[sk.dof_index("elbow_l_flex")])),
-    "view_matches_skin": bool(np.allclose(np.asarray(poser._figure.data[0].x),
-                                          poser.skin.vertices[:, 0], atol=1e-5))}))""",
+    "n": len(x), "x_sum": float(x.sum(dtype=np.float64)), "x_samples": x[::97].tolist()}))""",
 ]
+
+# the x of the plotted skin, as plotly.js holds it in the page (a Float32Array)
+PLOTTED_X = """() => { const gd = document.querySelector('.js-plotly-plot');
+                      const full = gd._fullData && gd._fullData[0] && gd._fullData[0].x;
+                      return {x: Array.from(gd.data[0].x), full: full ? Array.from(full) : null}; }"""
+PLOTTED = """() => { const gd = document.querySelector('.js-plotly-plot');
+                    return gd.data && gd.data[0].x && gd.data[0].x.length > 0; }"""
+PLOT_CHANGED = """() => { const x = document.querySelector('.js-plotly-plot').data[0].x;
+                         const b = window.plottedBefore;
+                         return x.length !== b.length || x.some((v, i) => v !== b[i]); }"""
 
 
 def _notebook(path, cells):
@@ -172,6 +184,8 @@ def test_clicks_reach_the_picker(lab, tmp_path):
 
 
 def test_poser_slider_moves_the_model_and_its_view(lab, tmp_path):
+    """The slider's new angle reaches the kernel, and the skin it rebuilds reaches the plot in
+    the page: plotly.js's own data, read from the plot element, not the kernel's FigureWidget."""
     from playwright.sync_api import sync_playwright
 
     chromium, url, token = lab
@@ -179,22 +193,32 @@ def test_poser_slider_moves_the_model_and_its_view(lab, tmp_path):
         browser = _browser(p, chromium)
         try:
             page = _open_and_run(browser, url, token, "poser.ipynb")
-            plot = page.locator(".js-plotly-plot").first
-            plot.wait_for(timeout=90_000)  # the FigureWidget drew its 3-D view
+            page.locator(".js-plotly-plot").first.wait_for(timeout=90_000)
+            page.wait_for_function(PLOTTED, timeout=60_000)  # the FigureWidget drew its 3-D view
+            before = page.evaluate(PLOTTED_X)["x"]
+            page.evaluate("(x) => { window.plottedBefore = x; }", before)
             readout = page.locator(".widget-readout").first
             readout.wait_for(timeout=30_000)
             readout.click()
             page.keyboard.press("Control+A")
             page.keyboard.type("75")
             page.keyboard.press("Enter")
-            page.wait_for_timeout(3000)  # the skin is rebuilt and sent to the view
+            # the kernel rebuilds the skin and sends it to the view, which restyles its plot
+            page.wait_for_function(PLOT_CHANGED, timeout=60_000)
             _run_last_cell(page)
             out = page.locator(".jp-OutputArea-output pre", has_text="POSER:")
             out.wait_for(timeout=60_000)
             text = out.inner_text()
+            after = page.evaluate(PLOTTED_X)
             page.screenshot(path=str(tmp_path / "poser.png"))
         finally:
             browser.close()
     data = json.loads(text.split("POSER:", 1)[1].strip())
     assert abs(data["elbow_deg"] - 75.0) < 1e-6
-    assert data["view_matches_skin"]
+    x, before = np.array(after["x"], dtype=np.float32), np.array(before, dtype=np.float32)
+    assert len(before) == len(x) == data["n"]
+    assert np.abs(x - before).max() > 0.05  # the forearm swung by more than 5 cm
+    assert np.array_equal(x[::97], np.array(data["x_samples"], dtype=np.float32))
+    assert abs(float(x.sum(dtype=np.float64)) - data["x_sum"]) < 1e-9
+    if after["full"] is not None:  # what plotly.js computed its drawing from
+        assert np.array_equal(np.array(after["full"], dtype=np.float32), x)
