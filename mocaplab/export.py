@@ -1,4 +1,5 @@
-"""Export of the body model: BVH motion files and glTF 2.0 binary (.glb) skinned meshes.
+"""Exports: BVH motion files and glTF 2.0 binary (.glb) skinned meshes of the body model,
+PLY files of measured clouds and of meshes.
 
 Convention
 ----------
@@ -29,7 +30,8 @@ from .body.skin import Skin
 from .dataset import atomic_write_bytes, atomic_write_text
 from .errors import ConfigError, ShapeError
 
-__all__ = ["YUP_FROM_ZUP", "bvh_text", "euler_zxy_from_matrix", "glb_bytes", "write_bvh", "write_glb"]
+__all__ = ["YUP_FROM_ZUP", "bvh_text", "euler_zxy_from_matrix", "glb_bytes", "ply_bytes", "write_bvh",
+           "write_cloud_ply", "write_glb", "write_ply"]
 
 YUP_FROM_ZUP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 YUP_FROM_ZUP.flags.writeable = False
@@ -571,3 +573,85 @@ def write_glb(path: str | Path, skin: Skin, skeleton: Skeleton, thetas=None, sca
               fps: float = 25.0) -> None:
     """Write a skinned body as a .glb file (atomically); the arguments are those of :func:`glb_bytes`."""
     atomic_write_bytes(path, glb_bytes(skin, skeleton, thetas, scales, fps=fps))
+
+
+# -- PLY ----------------------------------------------------------------------------------------
+_PLY_TYPES = {np.dtype(np.float32): "float", np.dtype(np.float64): "double",
+              np.dtype(np.uint8): "uchar", np.dtype(np.int32): "int"}
+
+
+def ply_bytes(vertices, *, faces=None, properties=None) -> bytes:
+    """Points or a triangle mesh as a binary little-endian PLY file (Turk's polygon format).
+
+    Parameters
+    ----------
+    vertices : array_like, shape (N, 3)
+        Positions (written as float32 ``x, y, z``; metres in mocaplab's frame).
+    faces : array_like of int, shape (F, 3), optional
+        Triangles (a ``face`` element with a ``vertex_indices`` list).
+    properties : dict of str to array_like of shape (N,), optional
+        More per-vertex properties, e.g. ``{"red": ..., "green": ..., "blue": ...}``
+        (uint8) or ``{"quality": ...}``; float64 and int32 are kept, other
+        floats become float32, bools uint8.
+
+    Returns
+    -------
+    bytes
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise ShapeError(f"vertices: expected shape (N, 3), got {V.shape}")
+    cols = [("x", V[:, 0].astype(np.float32)), ("y", V[:, 1].astype(np.float32)),
+            ("z", V[:, 2].astype(np.float32))]
+    for name, value in (properties or {}).items():
+        a = np.asarray(value)
+        if a.shape != (len(V),):
+            raise ShapeError(f"properties[{name!r}]: expected shape ({len(V)},), got {a.shape}")
+        if not name.isidentifier() or name in "xyz":
+            raise ConfigError(f"properties: {name!r} is not a usable PLY property name")
+        if a.dtype == bool:
+            a = a.astype(np.uint8)
+        elif a.dtype.kind == "f" and a.dtype != np.float64:
+            a = a.astype(np.float32)
+        elif a.dtype.kind in "iu" and a.dtype not in (np.uint8, np.int32):
+            a = a.astype(np.int32)
+        cols.append((name, a))
+    rec = np.empty(len(V), dtype=[(n, a.dtype.newbyteorder("<")) for n, a in cols])
+    for n, a in cols:
+        rec[n] = a
+    head = ["ply", "format binary_little_endian 1.0", "comment written by mocaplab",
+            f"element vertex {len(V)}"]
+    head += [f"property {_PLY_TYPES[np.dtype(a.dtype)]} {n}" for n, a in cols]
+    body = [rec.tobytes()]
+    if faces is not None:
+        F = np.asarray(faces)
+        if F.ndim != 2 or F.shape[1] != 3 or (F.size and (F.min() < 0 or F.max() >= len(V))):
+            raise ShapeError(f"faces: expected shape (F, 3) of vertex indices below {len(V)}, got "
+                             f"shape {F.shape}")
+        tri = np.empty(len(F), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        tri["n"], tri["i"] = 3, F
+        head += [f"element face {len(F)}", "property list uchar int vertex_indices"]
+        body.append(tri.tobytes())
+    return ("\n".join(head + ["end_header"]) + "\n").encode("ascii") + b"".join(body)
+
+
+def write_ply(path: str | Path, vertices, *, faces=None, properties=None) -> None:
+    """Write :func:`ply_bytes` atomically (a mesh: ``Mesh.vertices, faces=Mesh.faces``)."""
+    atomic_write_bytes(path, ply_bytes(vertices, faces=faces, properties=properties))
+
+
+def write_cloud_ply(path: str | Path, cloud) -> None:
+    """A measured surface (:class:`mocaplab.surface.Cloud`) as PLY, for MeshLab or CloudCompare.
+
+    Per point: the grey value (as ``red = green = blue``), ``quality`` (the
+    length of the coordinates' standard deviation vector, metres), the image
+    residual (``residual``, pixels), the smallest NCC (``ncc``) and the number
+    of views (``views``).
+    """
+    grey = np.clip(np.rint(cloud.grey), 0, 255).astype(np.uint8)
+    write_ply(path, cloud.xyz, properties={
+        "red": grey, "green": grey, "blue": grey,
+        "quality": np.linalg.norm(cloud.std, axis=1).astype(np.float32),
+        "residual": np.asarray(cloud.residual, np.float32),
+        "ncc": np.asarray(cloud.ncc, np.float32),
+        "views": np.asarray(cloud.n_views, np.uint8)})

@@ -17,7 +17,7 @@ import numpy as np
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
-from .surface import SurfaceConfig, auto_seeds, measure
+from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 
 __all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
 
@@ -86,7 +86,16 @@ class SurfaceStageConfig:
     matching: SurfaceConfig = field(default_factory=SurfaceConfig)
     mask_threshold: float = 12.0  # background subtraction, grey levels (None: match everywhere)
     rig: str = "rig.json"         # the calibrated rig to intersect with
+    ply: bool = True              # also write exports/surface/frameNNNNNN.ply (MeshLab, CloudCompare)
     force: bool = False
+
+
+def _write_ply(dataset: Dataset, name: str, cloud) -> None:
+    from .export import write_cloud_ply
+
+    out = dataset.root / "exports" / "surface"
+    out.mkdir(parents=True, exist_ok=True)
+    write_cloud_ply(out / f"{name}.ply", cloud)
 
 
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
@@ -122,6 +131,9 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
             old = dataset.load_result("surface", name)
             if str(old.get("key", "")) == key:
                 frames.append({"frame": k, "points": int(len(old["xyz"])), "cached": True})
+                ply = dataset.root / "exports" / "surface" / f"{name}.ply"
+                if config.ply and not ply.exists():
+                    _write_ply(dataset, name, Cloud.from_arrays(old))
                 continue
         t0 = time.perf_counter()
         mask = None if config.mask_threshold is None else foreground_mask(
@@ -131,6 +143,8 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
                         progress=progress)
         dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
                                               "seeds": seeds.template, "mask": mask})
+        if config.ply:
+            _write_ply(dataset, name, cloud)
         frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds.template),
                        "triplets": float(np.mean(cloud.n_views == 3)) if len(cloud) else 0.0,
                        "median_residual_px": float(np.median(cloud.residual)) if len(cloud)

@@ -518,3 +518,57 @@ def test_glb_bad_arguments(skin, skeleton):
         glb_bytes(skin, skeleton, np.zeros(D))
     with pytest.raises(ConfigError, match=r"fps: expected a finite number > 0"):
         glb_bytes(skin, skeleton, np.zeros((2, D)), fps=-1)
+
+
+# -- PLY ------------------------------------------------------------------------------------------
+def test_ply_mesh_reads_back_with_plyfile(tmp_path):
+    import plyfile
+
+    from mocaplab.body.mesh import isosurface
+    from mocaplab.body.metaballs import Metaballs
+    from mocaplab.export import write_ply
+
+    ball = Metaballs(np.array([0]), np.zeros((1, 3)), np.eye(3)[None], np.full((1, 3), 0.2),
+                     np.array([1.0]))
+    mesh = isosurface(ball, np.eye(4)[None], 0.5, voxel=0.02)
+    path = tmp_path / "ball.ply"
+    write_ply(path, mesh.vertices, faces=mesh.faces, properties={"nz": mesh.normals[:, 2]})
+    ply = plyfile.PlyData.read(str(path))
+    v = ply["vertex"]
+    assert len(v.data) == len(mesh.vertices)
+    assert np.allclose(np.column_stack([v["x"], v["y"], v["z"]]), mesh.vertices, atol=1e-7)
+    assert np.allclose(v["nz"], mesh.normals[:, 2], atol=1e-7)
+    faces = np.stack(ply["face"]["vertex_indices"])
+    assert np.array_equal(faces, mesh.faces)
+
+
+def test_cloud_ply_carries_the_quality_of_every_point(tmp_path, rng):
+    import plyfile
+
+    from mocaplab.export import write_cloud_ply
+    from mocaplab.surface import Cloud
+
+    N = 500
+    cloud = Cloud(rng.normal(0, 1, (N, 3)), rng.normal(0, 100, (3, N, 2)),
+                  np.abs(rng.normal(0, 1e-3, (N, 3))), rng.uniform(0, 0.3, N), rng.uniform(0.8, 1, N),
+                  rng.uniform(0, 255, N), rng.choice([2, 3], N))
+    write_cloud_ply(tmp_path / "c.ply", cloud)
+    v = plyfile.PlyData.read(str(tmp_path / "c.ply"))["vertex"]
+    assert np.allclose(np.column_stack([v["x"], v["y"], v["z"]]), cloud.xyz, atol=1e-6)
+    assert np.array_equal(v["red"], np.rint(cloud.grey).astype(np.uint8))
+    assert np.allclose(v["quality"], np.linalg.norm(cloud.std, axis=1), rtol=1e-6)
+    assert np.array_equal(v["views"], cloud.n_views)
+    assert np.allclose(v["ncc"], cloud.ncc, atol=1e-7)
+
+
+def test_ply_bad_arguments():
+    from mocaplab.export import ply_bytes
+
+    with pytest.raises(ShapeError, match="vertices"):
+        ply_bytes(np.zeros((4, 2)))
+    with pytest.raises(ShapeError, match="faces"):
+        ply_bytes(np.zeros((4, 3)), faces=[[0, 1, 4]])
+    with pytest.raises(ShapeError, match="properties\\['q'\\]"):
+        ply_bytes(np.zeros((4, 3)), properties={"q": np.zeros(3)})
+    with pytest.raises(ConfigError, match="PLY property name"):
+        ply_bytes(np.zeros((4, 3)), properties={"two words": np.zeros(4)})

@@ -113,8 +113,12 @@ def test_surface_stage_resumes(small_dataset):
     rep = run_surface(small_dataset, replace(cfg, force=True))
     assert [f["frame"] for f in rep["frames"]] == [0, 1]
     assert all(f["points"] > 1000 and not f.get("cached") for f in rep["frames"])
+    ply = small_dataset.root / "exports" / "surface" / "frame000001.ply"
+    assert ply.stat().st_size > 1000 * 20  # every point with its quality, for point-cloud tools
+    ply.unlink()
     again = run_surface(small_dataset, cfg)
     assert all(f.get("cached") for f in again["frames"])
+    assert ply.exists()  # a cached frame writes its missing export again
     cloud = Cloud.from_arrays(small_dataset.load_result("surface", "frame000001"))
     assert len(cloud) == again["frames"][1]["points"]
     # the calibrated rig's world frame is the center camera's: z is the depth, 3.5 m away
