@@ -67,39 +67,47 @@ class Metaballs:
                          self.weight)
 
 
+@numba.njit(inline="always", fastmath=True)
+def primitive_field(x0, x1, x2, R, c, L, w, i):
+    """Primitive i at one world point: its field ``f`` (eq. 8) and the scaled primitive
+    coordinates ``u = R^T (X - c) / L`` of eq. 7."""
+    dx = x0 - c[i, 0]
+    dy = x1 - c[i, 1]
+    dz = x2 - c[i, 2]
+    u0 = (R[i, 0, 0] * dx + R[i, 1, 0] * dy + R[i, 2, 0] * dz) / L[i, 0]
+    u1 = (R[i, 0, 1] * dx + R[i, 1, 1] * dy + R[i, 2, 1] * dz) / L[i, 1]
+    u2 = (R[i, 0, 2] * dx + R[i, 1, 2] * dy + R[i, 2, 2] * dz) / L[i, 2]
+    return w[i] * np.exp(-2.0 * (u0 * u0 + u1 * u1 + u2 * u2)), u0, u1, u2
+
+
+@numba.njit(inline="always", fastmath=True)
+def primitive_gradient(R, L, i, f, u0, u1, u2):
+    """World gradient ``df/dX = -4 f R (u / L)`` of primitive i (from :func:`primitive_field`)."""
+    l0 = -4.0 * f * u0 / L[i, 0]
+    l1 = -4.0 * f * u1 / L[i, 1]
+    l2 = -4.0 * f * u2 / L[i, 2]
+    return (R[i, 0, 0] * l0 + R[i, 0, 1] * l1 + R[i, 0, 2] * l2,
+            R[i, 1, 0] * l0 + R[i, 1, 1] * l1 + R[i, 1, 2] * l2,
+            R[i, 2, 0] * l0 + R[i, 2, 1] * l1 + R[i, 2, 2] * l2)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
     N = X.shape[0]
     m = Rw.shape[0]
     for n in numba.prange(N):
         acc = 0.0
-        g0 = 0.0
-        g1 = 0.0
-        g2 = 0.0
-        x0 = X[n, 0]
-        x1 = X[n, 1]
-        x2 = X[n, 2]
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
         for i in range(m):
-            dx = x0 - cw[i, 0]
-            dy = x1 - cw[i, 1]
-            dz = x2 - cw[i, 2]
-            # primitive coordinates q = R^T (X - c)
-            q0 = Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz
-            q1 = Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz
-            q2 = Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz
-            u0 = q0 / L[i, 0]
-            u1 = q1 / L[i, 1]
-            u2 = q2 / L[i, 2]
-            d = u0 * u0 + u1 * u1 + u2 * u2
-            f = w[i] * np.exp(-2.0 * d)
+            f, u0, u1, u2 = primitive_field(X[n, 0], X[n, 1], X[n, 2], Rw, cw, L, w, i)
             acc += f
             if want_g:
-                l0 = -4.0 * f * u0 / L[i, 0]
-                l1 = -4.0 * f * u1 / L[i, 1]
-                l2 = -4.0 * f * u2 / L[i, 2]
-                g0 += Rw[i, 0, 0] * l0 + Rw[i, 0, 1] * l1 + Rw[i, 0, 2] * l2
-                g1 += Rw[i, 1, 0] * l0 + Rw[i, 1, 1] * l1 + Rw[i, 1, 2] * l2
-                g2 += Rw[i, 2, 0] * l0 + Rw[i, 2, 1] * l1 + Rw[i, 2, 2] * l2
+                g0, g1, g2 = primitive_gradient(Rw, L, i, f, u0, u1, u2)
+                s0 += g0
+                s1 += g1
+                s2 += g2
             if want_d:
                 j = use[i]
                 D[n, j, 0] = 4.0 * f * u0 * u0 / L[i, 0]
@@ -107,9 +115,9 @@ def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
                 D[n, j, 2] = 4.0 * f * u2 * u2 / L[i, 2]
         F[n] = acc
         if want_g:
-            G[n, 0] = g0
-            G[n, 1] = g1
-            G[n, 2] = g2
+            G[n, 0] = s0
+            G[n, 1] = s1
+            G[n, 2] = s2
 
 
 def field(balls: Metaballs, points, part_transforms, *, parts=None, gradient: bool = False,

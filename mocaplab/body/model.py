@@ -30,7 +30,7 @@ import numba
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
-from .metaballs import Metaballs, field
+from .metaballs import Metaballs, field, primitive_field, primitive_gradient
 from .skeleton import Skeleton, default_human, read_toml, skeleton_from_dict
 
 __all__ = ["BodyModel", "default_model", "load_model", "model_from_dict"]
@@ -228,20 +228,13 @@ def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot
         G = np.zeros((n_parts, 3))
         acc = 0.0
         for i in range(R.shape[0]):
-            dx = X[n, 0] - c[i, 0]
-            dy = X[n, 1] - c[i, 1]
-            dz = X[n, 2] - c[i, 2]
-            u0 = (R[i, 0, 0] * dx + R[i, 1, 0] * dy + R[i, 2, 0] * dz) / L[i, 0]
-            u1 = (R[i, 0, 1] * dx + R[i, 1, 1] * dy + R[i, 2, 1] * dz) / L[i, 1]
-            u2 = (R[i, 0, 2] * dx + R[i, 1, 2] * dy + R[i, 2, 2] * dz) / L[i, 2]
-            f = w[i] * np.exp(-2.0 * (u0 * u0 + u1 * u1 + u2 * u2))
+            f, u0, u1, u2 = primitive_field(X[n, 0], X[n, 1], X[n, 2], R, c, L, w, i)
+            g0, g1, g2 = primitive_gradient(R, L, i, f, u0, u1, u2)
             acc += f
-            l0 = -4.0 * f * u0 / L[i, 0]
-            l1 = -4.0 * f * u1 / L[i, 1]
-            l2 = -4.0 * f * u2 / L[i, 2]
             p = ball_part[i]
-            for k in range(3):
-                G[p, k] += R[i, k, 0] * l0 + R[i, k, 1] * l1 + R[i, k, 2] * l2
+            G[p, 0] += g0
+            G[p, 1] += g1
+            G[p, 2] += g2
             if want_d:
                 m = ball_index[i]
                 dL[n, m, 0] = 4.0 * f * u0 * u0 / L[i, 0]
