@@ -91,6 +91,12 @@ def primitive_gradient(R, L, i, f, u0, u1, u2):
             R[i, 2, 0] * l0 + R[i, 2, 1] * l1 + R[i, 2, 2] * l2)
 
 
+@numba.njit(inline="always", fastmath=True)
+def primitive_radius_derivatives(L, i, f, u0, u1, u2):
+    """``df/dL_k = 4 f u_k^2 / L_k`` of primitive i (from :func:`primitive_field`)."""
+    return 4.0 * f * u0 * u0 / L[i, 0], 4.0 * f * u1 * u1 / L[i, 1], 4.0 * f * u2 * u2 / L[i, 2]
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
     N = X.shape[0]
@@ -110,9 +116,7 @@ def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
                 s2 += g2
             if want_d:
                 j = use[i]
-                D[n, j, 0] = 4.0 * f * u0 * u0 / L[i, 0]
-                D[n, j, 1] = 4.0 * f * u1 * u1 / L[i, 1]
-                D[n, j, 2] = 4.0 * f * u2 * u2 / L[i, 2]
+                D[n, j, 0], D[n, j, 1], D[n, j, 2] = primitive_radius_derivatives(L, i, f, u0, u1, u2)
         F[n] = acc
         if want_g:
             G[n, 0] = s0

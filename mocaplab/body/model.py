@@ -30,7 +30,13 @@ import numba
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
-from .metaballs import Metaballs, field, primitive_field, primitive_gradient
+from .metaballs import (
+    Metaballs,
+    field,
+    primitive_field,
+    primitive_gradient,
+    primitive_radius_derivatives,
+)
 from .skeleton import Skeleton, default_human, read_toml, skeleton_from_dict
 
 __all__ = ["BodyModel", "default_model", "load_model", "model_from_dict"]
@@ -237,9 +243,8 @@ def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot
             G[p, 2] += g2
             if want_d:
                 m = ball_index[i]
-                dL[n, m, 0] = 4.0 * f * u0 * u0 / L[i, 0]
-                dL[n, m, 1] = 4.0 * f * u1 * u1 / L[i, 1]
-                dL[n, m, 2] = 4.0 * f * u2 * u2 / L[i, 2]
+                d0, d1, d2 = primitive_radius_derivatives(L, i, f, u0, u1, u2)
+                dL[n, m, 0], dL[n, m, 1], dL[n, m, 2] = d0, d1, d2
         F[n] = acc
         for p in range(n_parts):
             g0, g1, g2 = G[p, 0], G[p, 1], G[p, 2]
