@@ -248,10 +248,8 @@ def ellipsoid_trace(balls, part_transforms, *, level: float = 0.5, color: str = 
     """
 
     P, F = _unit_sphere()
-    T = np.asarray(part_transforms)
     k = np.sqrt(np.log(1.0 / level) / 2.0)
-    R = T[balls.part, :3, :3] @ balls.axes
-    c = np.einsum("mij,mj->mi", T[balls.part, :3, :3], balls.centre) + T[balls.part, :3, 3]
+    R, c = balls.world(part_transforms)
     V = np.einsum("mij,mnj->mni", R, k * P[None] * balls.radii[:, None, :]) + c[:, None]
     faces = (F[None] + len(P) * np.arange(len(balls))[:, None, None]).reshape(-1, 3)
     return mesh_trace(V.reshape(-1, 3), faces, color=color, name=name, opacity=opacity)

@@ -58,18 +58,17 @@ class Mesh:
         return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
-def _world_primitives(balls: Metaballs, part_transforms):
-    T = np.asarray(part_transforms, dtype=np.float64)
-    R = T[balls.part, :3, :3] @ balls.axes
-    c = np.einsum("mij,mj->mi", T[balls.part, :3, :3], balls.centre) + T[balls.part, :3, 3]
-    return np.ascontiguousarray(R), np.ascontiguousarray(c)
+def _cutoff_distance(balls: Metaballs, threshold: float, cutoff: float) -> np.ndarray:
+    """The ellipsoidal distance ``d`` (eq. 7) beyond which each primitive's field is below
+    ``cutoff * threshold``, shape (M,)."""
+    return np.log(np.maximum(balls.weight / (cutoff * threshold), 1.0)) / 2.0
 
 
 def support_boxes(balls: Metaballs, part_transforms, threshold: float, cutoff: float):
     """World axis-aligned boxes (M, 2, 3) outside which each primitive's field is below
     ``cutoff * threshold``."""
-    R, c = _world_primitives(balls, part_transforms)
-    dmax = np.log(np.maximum(balls.weight / (cutoff * threshold), 1.0)) / 2.0
+    R, c = balls.world(part_transforms)
+    dmax = _cutoff_distance(balls, threshold, cutoff)
     half = np.sqrt(dmax)[:, None] * np.sqrt(((R * balls.radii[:, None, :]) ** 2).sum(axis=2))
     return np.stack([c - half, c + half], axis=1)
 
@@ -134,11 +133,6 @@ def _splat_groups(R, c, L, w, dmax, boxes, groups, origin, shape, voxel):
     return vol
 
 
-def ball_groups(balls: Metaballs, part_groups) -> list[np.ndarray]:
-    """Primitive indices of each group of parts."""
-    return [np.nonzero(np.isin(balls.part, g))[0] for g in part_groups]
-
-
 def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: float = 0.005,
                cutoff: float = 1e-3, groups=None):
     """The field sampled on a voxel grid that covers the surface.
@@ -161,11 +155,11 @@ def field_grid(balls: Metaballs, part_transforms, threshold: float, *, voxel: fl
     origin : ndarray, shape (3,)
     """
     boxes = support_boxes(balls, part_transforms, threshold, cutoff)
-    R, c = _world_primitives(balls, part_transforms)
+    R, c = balls.world(part_transforms)
     L = np.ascontiguousarray(balls.radii, np.float64)
     w = np.ascontiguousarray(balls.weight, np.float64)
-    dmax = np.log(np.maximum(w / (cutoff * threshold), 1.0)) / 2.0
-    groups = [np.arange(len(balls))] if groups is None else ball_groups(balls, groups)
+    dmax = _cutoff_distance(balls, threshold, cutoff)
+    groups = [balls.indices()] if groups is None else [balls.indices(g) for g in groups]
     coarse = 4 * voxel
     origin = boxes[:, 0].min(axis=0)
     shape = np.ceil((boxes[:, 1].max(axis=0) - origin) / coarse).astype(np.int64) + 1

@@ -62,6 +62,20 @@ class Metaballs:
     def __len__(self) -> int:
         return len(self.part)
 
+    def indices(self, parts=None) -> np.ndarray:
+        """Indices of the primitives of ``parts`` (a sequence of part indices; all if None)."""
+        return np.arange(len(self)) if parts is None else np.nonzero(np.isin(self.part, parts))[0]
+
+    def world(self, part_transforms) -> tuple[np.ndarray, np.ndarray]:
+        """World-from-primitive rotations (M, 3, 3) and centres (M, 3) for a pose.
+
+        ``part_transforms`` (P, 4, 4) are world-from-part (``Skeleton.part_transforms``).
+        """
+        T = np.asarray(part_transforms, dtype=np.float64)[self.part]
+        R = T[:, :3, :3] @ self.axes
+        c = np.einsum("mij,mj->mi", T[:, :3, :3], self.centre) + T[:, :3, 3]
+        return np.ascontiguousarray(R), np.ascontiguousarray(c)
+
     def with_radii(self, radii) -> Metaballs:
         return Metaballs(self.part, self.centre, self.axes, np.asarray(radii, np.float64),
                          self.weight)
@@ -150,12 +164,8 @@ def field(balls: Metaballs, points, part_transforms, *, parts=None, gradient: bo
     dL : ndarray, shape (N, M, 3), when ``radius_derivatives``
     """
     X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    T = np.asarray(part_transforms, dtype=np.float64)
-    use = np.arange(len(balls)) if parts is None else np.nonzero(np.isin(balls.part, parts))[0]
-    # world-from-primitive rotation and centre, per primitive
-    Rw = np.ascontiguousarray(T[balls.part[use], :3, :3] @ balls.axes[use])
-    cw = np.ascontiguousarray(np.einsum("mij,mj->mi", T[balls.part[use], :3, :3],
-                                        balls.centre[use]) + T[balls.part[use], :3, 3])
+    use = balls.indices(parts)
+    Rw, cw = (np.ascontiguousarray(a[use]) for a in balls.world(part_transforms))
     L = np.ascontiguousarray(balls.radii[use], dtype=np.float64)
     w = np.ascontiguousarray(balls.weight[use], dtype=np.float64)
     N = len(X)

@@ -191,10 +191,8 @@ class BodyModel:
         W = sk.forward(theta, scales)
         T = W[[p.node for p in sk.parts]]
         X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        use = np.arange(len(self)) if parts is None else np.nonzero(np.isin(self.part, parts))[0]
-        R = np.ascontiguousarray(T[balls.part[use], :3, :3] @ balls.axes[use])
-        c = np.ascontiguousarray(np.einsum("mij,mj->mi", T[balls.part[use], :3, :3],
-                                           balls.centre[use]) + T[balls.part[use], :3, 3])
+        use = balls.indices(parts)
+        R, c = (np.ascontiguousarray(a[use]) for a in balls.world(T))
         axis, pivot, kind = _dof_axes(sk, W)
         anc = _part_ancestors(sk)
         N, D = len(X), sk.n_dofs
