@@ -343,7 +343,8 @@ def layered_skin(model: BodyModel, theta=None, scales=None, shape=None, *, radii
     Bv = _periodic_basis(around, subdivisions)
     verts, piece, rings = [], [], []
     n_v = 0
-    for chain in chains(sk):
+    part_chains = chains(sk)
+    for chain in part_chains:
         C, N, pole, spans = _chain_rows(balls, T, model.threshold, sk, s_skel, chain,
                                         sections=sections, cap_rows=cap_rows, rmax=rmax)
         x0 = T[chain[0], :3, :3] @ balls.axes[np.nonzero(balls.part == chain[0])[0][0]][:, 0]
@@ -371,7 +372,7 @@ def layered_skin(model: BodyModel, theta=None, scales=None, shape=None, *, radii
     V = np.concatenate(verts)
     faces = np.concatenate([_grid_faces(cr) for cr in rings])
     normals = _vertex_normals(V, faces)
-    joints, weights = _blend_weights(balls, T, V, np.concatenate(piece), sk)
+    joints, weights = _blend_weights(balls, T, V, np.concatenate(piece), part_chains)
     return Skin(V, faces, normals, joints, weights, T, np.concatenate(piece))
 
 
@@ -384,20 +385,17 @@ def _vertex_normals(V, faces):
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
 
 
-def _blend_weights(balls, T, V, piece, skeleton, *, k: int = 4):
+def _blend_weights(balls, T, V, piece, part_chains, *, k: int = 4):
     """Up to ``k`` parts per vertex, weighted by their metaballs' field there.
 
     A vertex is moved by the parts of its own chain (its neighbours along the
     limb), in proportion to the sum of their primitives' ``f_i`` at it.
     """
-    P = len(skeleton.parts)
-    chain_of = np.zeros(P, int)
-    for c, chain in enumerate(chains(skeleton)):
-        chain_of[chain] = c
+    P = sum(map(len, part_chains))
     W = np.zeros((len(V), P))
-    for p in range(P):
-        on = chain_of[piece] == chain_of[p]
-        if on.any():
+    for chain in part_chains:
+        on = np.isin(piece, chain)
+        for p in chain:
             W[on, p] = field(balls, V[on], T, parts=[p])
     order = np.argsort(-W, axis=1)[:, :k]
     w = np.take_along_axis(W, order, axis=1)
