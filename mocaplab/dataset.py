@@ -131,6 +131,15 @@ def encode_png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def _check_frames(images) -> np.ndarray:
+    """Images to save: uint8 of shape (T, H, W), else an ``ImageError`` that says what came."""
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim != 3:
+        raise ImageError(f"images: expected uint8 of shape (T, H, W), got {images.dtype} "
+                         f"{images.shape}")
+    return images
+
+
 def _image_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
                   and not p.name.startswith("."))
@@ -423,10 +432,7 @@ class Dataset(_Base):
     def save_frames(self, camera: str, images: np.ndarray, *, kind: str = "frames",
                     start: int = 0) -> None:
         """Write images (T, H, W) uint8 as PNG files ``<kind>/<camera>/000000.png`` ..."""
-        images = np.asarray(images)
-        if images.dtype != np.uint8 or images.ndim != 3:
-            raise ImageError(f"images: expected uint8 of shape (T, H, W), got {images.dtype} "
-                             f"{images.shape}")
+        images = _check_frames(images)
         for i, img in enumerate(images):
             self.save_image(camera, start + i, img, kind=kind)
 
@@ -530,10 +536,7 @@ class MemoryDataset(_Base):
 
     def save_frames(self, camera: str, images: np.ndarray, *, kind: str = "frames",
                     start: int = 0) -> None:
-        images = np.asarray(images)
-        if images.dtype != np.uint8 or images.ndim != 3:
-            raise ImageError(f"images: expected uint8 of shape (T, H, W), got {images.dtype} "
-                             f"{images.shape}")
+        images = _check_frames(images)
         old = self._images.get((kind, camera))
         if old is None or (start == 0 and len(images) >= len(old)):
             self._images[(kind, camera)] = images.copy()
