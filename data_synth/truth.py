@@ -19,7 +19,7 @@ import numpy as np
 from mocaplab.camera import Rig
 from mocaplab.dataset import Dataset, DatasetMeta, read_rig
 from mocaplab.errors import DatasetError
-from mocaplab.geometry import point_mesh_distance
+from mocaplab.evaluate import point_mesh_distance
 
 __all__ = ["Correspondence", "StudioTruth", "ViewKey"]
 

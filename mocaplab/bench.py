@@ -160,7 +160,7 @@ def _similarity_rms(X, truth) -> float:
     labelling is fitted too: first a similarity of the bar centres (they do
     not depend on it), then the nearer labelling per bar, then all targets.
     """
-    from .geometry import similarity_transform
+    from .evaluate import similarity_transform
 
     ok = np.isfinite(X).all(axis=(1, 2)) & np.isfinite(truth).all(axis=(1, 2))
     a, b = X[ok], truth[ok]
@@ -194,7 +194,7 @@ def _anipose_peer(initial, obs, length):
     except ImportError as e:
         return None, f"aniposelib not importable ({e}); pip install --no-deps aniposelib"
     from .camera import Camera, Rig
-    from .geometry import matrix_from_rotvec
+    from .rotations import matrix_from_rotvec
 
     cams = [ACamera(matrix=np.array(c.K), dist=np.zeros(5), size=c.size,
                     rvec=np.array(c.rotvec), tvec=np.array(c.tvec), name=c.name) for c in initial]
@@ -707,7 +707,7 @@ def bench_body(dataset: Dataset | None) -> list[Figure]:
     from .body.mesh import isosurface
     from .body.model import default_model
     from .body.skin import chains, layered_skin
-    from .geometry import point_mesh_distance
+    from .evaluate import point_mesh_distance
 
     model = default_model()
     sk = model.skeleton

@@ -30,9 +30,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from .camera import Camera, Rig, _distort
+from .camera import Camera, Rig, default_template, distort_with_jacobian
 from .errors import MocaplabError, ShapeError
-from .geometry import fundamental_from_cameras, intersect, matrix_from_rotvec, skew
+from .geometry import fundamental_from_cameras, intersect
+from .rotations import matrix_from_rotvec, skew
 
 __all__ = [
     "BarObservations",
@@ -233,7 +234,7 @@ def bar_observations(detections, length: float, names, *, rig: Rig | None = None
     """
     P = len(detections)
     C = len(names)
-    ref = C // 2 if reference is None else reference
+    ref = default_template(C) if reference is None else reference
     xy = np.full((C, P, 2, 2), np.nan)
     if rig is None:
         for p, per_cam in enumerate(detections):
@@ -310,7 +311,7 @@ def initial_rig(obs: BarObservations, sizes, focal: float | list[float], *,
         When a camera shares too few targets with the reference camera.
     """
     C = len(obs.names)
-    ref = C // 2 if reference is None else reference
+    ref = default_template(C) if reference is None else reference
     focals = focal if isinstance(focal, list | tuple) else [float(focal)] * C
     cams = [_approx_camera(n, sizes[c], focals[c]) for c, n in enumerate(obs.names)]
     out = list(cams)
@@ -482,7 +483,7 @@ def project_camera_jacobian(cam: Camera, X):
     Xc = X @ R.T + t
     iz = 1.0 / Xc[:, 2]
     xn = Xc[:, :2] * iz[:, None]
-    xd, Jd = _distort(xn, cam.dist_array, jacobian=True)
+    xd, Jd = distort_with_jacobian(xn, cam.dist_array)
     xy = np.stack([v[6] * xd[:, 0] + v[8], v[7] * xd[:, 1] + v[9]], 1)
     Jp = np.zeros((len(X), 2, 3))
     Jp[:, 0, 0] = iz
@@ -564,7 +565,7 @@ def bundle_adjust(obs: BarObservations, rig: Rig, config: CalibrationConfig = Ca
     """
     cfg = config
     C = len(rig)
-    ref = C // 2 if cfg.reference is None else cfg.reference
+    ref = default_template(C) if cfg.reference is None else cfg.reference
     seen = obs.seen.copy()
     # positions with both targets measured in two cameras at least
     usable = (seen.sum(axis=0) >= 2).all(axis=1)
@@ -765,7 +766,7 @@ class BarCalibration(NamedTuple):
 
 def perturbed_rig(cal: Calibration, delta) -> Rig:
     """The calibrated rig with its free parameters (``cal.param_names``) moved by ``delta``."""
-    ref = len(cal.rig) // 2 if cal.config.reference is None else cal.config.reference
+    ref = default_template(len(cal.rig)) if cal.config.reference is None else cal.config.reference
     lay = _Layout(cal.rig, cal.config, ref)
     full = lay.M @ np.asarray(delta, dtype=np.float64)
     return Rig(tuple(_camera_from_vector(cm, _camera_vector(cm) + full[c * 15:(c + 1) * 15])

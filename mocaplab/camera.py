@@ -1,4 +1,4 @@
-"""Cameras and rigs: projection with Brown distortion and rig file formats.
+"""Cameras and rigs: projection with Brown distortion, undistortion, field cameras.
 
 Convention
 ----------
@@ -20,38 +20,24 @@ Convention
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
-from .errors import RigFileError, ShapeError
-from .geometry import matrix_from_rotvec, rotvec_from_matrix
+from .errors import ConfigError, RigError, check_array
+from .rotations import matrix_from_rotvec, rotvec_from_matrix
 
 __all__ = [
     "Camera",
     "Rig",
+    "default_template",
     "distort",
-    "rig_from_dict",
-    "rig_from_toml",
-    "rig_to_dict",
-    "rig_to_toml",
+    "distort_with_jacobian",
     "undistort",
 ]
-
-RIG_FORMAT = "mocaplab-rig"
-RIG_VERSION = 1
-
-
-def _points(name: str, a, last: int) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim < 1 or a.shape[-1] != last:
-        raise ShapeError(f"{name}: expected shape (..., {last}), got {a.shape}")
-    return a
-
 
 def distort(xn, dist) -> np.ndarray:
     """Apply Brown distortion to normalised coordinates.
@@ -67,10 +53,10 @@ def distort(xn, dist) -> np.ndarray:
     -------
     xd : ndarray, shape (..., 2)
     """
-    return _distort(_points("xn", xn, 2), np.asarray(dist, dtype=np.float64))[0]
+    return _distort(check_array("xn", xn, (..., 2)), check_array("dist", dist, (5,)))
 
 
-def _distort(xn, dist, jacobian: bool = False):
+def _distort_parts(xn, dist):
     k1, k2, p1, p2, k3 = dist
     x = xn[..., 0]
     y = xn[..., 1]
@@ -78,9 +64,16 @@ def _distort(xn, dist, jacobian: bool = False):
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    out = np.stack([xd, yd], axis=-1)
-    if not jacobian:
-        return out, None
+    return np.stack([xd, yd], axis=-1), x, y, r2, radial
+
+
+def _distort(xn, dist):
+    return _distort_parts(xn, dist)[0]
+
+
+def _distort_jacobian(xn, dist):
+    k1, k2, p1, p2, k3 = dist
+    out, x, y, r2, radial = _distort_parts(xn, dist)
     g = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
     J = np.empty(xn.shape[:-1] + (2, 2))
     J[..., 0, 0] = radial + 2.0 * x * x * g + 2.0 * p1 * y + 6.0 * p2 * x
@@ -88,6 +81,18 @@ def _distort(xn, dist, jacobian: bool = False):
     J[..., 1, 0] = J[..., 0, 1]
     J[..., 1, 1] = radial + 2.0 * y * y * g + 6.0 * p1 * y + 2.0 * p2 * x
     return out, J
+
+
+def distort_with_jacobian(xn, dist) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`distort` and its Jacobian with respect to ``xn``.
+
+    Returns
+    -------
+    xd : ndarray, shape (..., 2)
+    J : ndarray, shape (..., 2, 2)
+        ``d xd / d xn``.
+    """
+    return _distort_jacobian(check_array("xn", xn, (..., 2)), check_array("dist", dist, (5,)))
 
 
 def undistort(xd, dist, *, tol: float = 1e-15, max_iter: int = 20) -> np.ndarray:
@@ -105,13 +110,13 @@ def undistort(xd, dist, *, tol: float = 1e-15, max_iter: int = 20) -> np.ndarray
         NaN where Newton's method does not converge (far outside the lens's
         valid field, where the polynomial folds back).
     """
-    xd = _points("xd", xd, 2)
-    dist = np.asarray(dist, dtype=np.float64)
+    xd = check_array("xd", xd, (..., 2))
+    dist = check_array("dist", dist, (5,))
     if not np.any(dist):
         return xd.copy()
     xn = xd.copy()
     for _ in range(max_iter):
-        f, J = _distort(xn, dist, jacobian=True)
+        f, J = _distort_jacobian(xn, dist)
         r = f - xd
         det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
         dx = (J[..., 1, 1] * r[..., 0] - J[..., 0, 1] * r[..., 1]) / det
@@ -120,7 +125,7 @@ def undistort(xd, dist, *, tol: float = 1e-15, max_iter: int = 20) -> np.ndarray
         xn[..., 1] -= dy
         if np.nanmax(np.abs(r), initial=0.0) < tol:
             break
-    resid = np.abs(_distort(xn, dist)[0] - xd).max(axis=-1)
+    resid = np.abs(_distort(xn, dist) - xd).max(axis=-1)
     xn[~(resid < 1e-9)] = np.nan
     return xn
 
@@ -157,10 +162,8 @@ class Camera:
 
     def __post_init__(self):
         for attr, n in (("dist", 5), ("rotvec", 3), ("tvec", 3)):
-            v = tuple(float(x) for x in np.asarray(getattr(self, attr), dtype=np.float64).ravel())
-            if len(v) != n:
-                raise ShapeError(f"Camera.{attr}: expected {n} numbers, got {len(v)}")
-            object.__setattr__(self, attr, v)
+            v = check_array(f"Camera.{attr}", getattr(self, attr), (n,))
+            object.__setattr__(self, attr, tuple(float(x) for x in v))
         for attr in ("fx", "fy", "cx", "cy"):
             object.__setattr__(self, attr, float(getattr(self, attr)))
         object.__setattr__(self, "width", int(self.width))
@@ -170,14 +173,16 @@ class Camera:
     @classmethod
     def from_matrices(cls, name: str, size: tuple[int, int], K, dist, R, t) -> Camera:
         """Build a camera from ``K`` (3, 3), ``dist`` (5,), ``R`` (3, 3) and ``t`` (3,)."""
-        K = np.asarray(K, dtype=np.float64)
-        dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+        K = check_array("K", K, (3, 3), finite=True)
+        dist = np.zeros(5) if dist is None else check_array("dist", dist, (5,), finite=True)
+        t = check_array("t", t, (3,), finite=True)
         return cls(name, size[0], size[1], K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                   tuple(dist), tuple(rotvec_from_matrix(R)), tuple(np.ravel(t)))
+                   tuple(dist), tuple(rotvec_from_matrix(R)), tuple(t))
 
     def with_pose(self, R, t) -> Camera:
         """The same camera at another pose (world2cam ``R``, ``t``)."""
-        return replace(self, rotvec=tuple(rotvec_from_matrix(R)), tvec=tuple(np.ravel(t)))
+        t = check_array("t", t, (3,), finite=True)
+        return replace(self, rotvec=tuple(rotvec_from_matrix(R)), tvec=tuple(t))
 
     def field(self, parity: int) -> Camera:
         """This camera in the coordinates of field ``frame[parity::2]``.
@@ -187,7 +192,7 @@ class Camera:
         number of rows in the field.
         """
         if parity not in (0, 1):
-            raise ValueError(f"parity: expected 0 or 1, got {parity!r}")
+            raise ConfigError(f"parity: expected 0 or 1, got {parity!r}")
         rows = (self.height - parity + 1) // 2
         return replace(self, height=rows, fy=self.fy / 2.0, cy=(self.cy - parity) / 2.0)
 
@@ -237,7 +242,7 @@ class Camera:
     # -- mappings ----------------------------------------------------------
     def world_to_camera(self, X) -> np.ndarray:
         """Camera coordinates of world points, (..., 3) -> (..., 3)."""
-        X = _points("X", X, 3)
+        X = check_array("X", X, (..., 3))
         return X @ self.R.T + self.t
 
     def normalized_to_pixel(self, xn) -> np.ndarray:
@@ -247,7 +252,7 @@ class Camera:
 
     def pixel_to_normalized(self, xy) -> np.ndarray:
         """Undistorted normalised coordinates of pixels, (..., 2) -> (..., 2)."""
-        xy = _points("xy", xy, 2)
+        xy = check_array("xy", xy, (..., 2))
         xd = np.stack([(xy[..., 0] - self.cx) / self.fx, (xy[..., 1] - self.cy) / self.fy], -1)
         return undistort(xd, self.dist_array)
 
@@ -288,7 +293,7 @@ class Camera:
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = 1.0 / np.where(z > 0, z, np.nan)
         xn = Xc[..., :2] * iz[..., None]
-        xd, Jd = _distort(xn, self.dist_array, jacobian=True)
+        xd, Jd = _distort_jacobian(xn, self.dist_array)
         xy = np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], -1)
         Jp = np.zeros(Xc.shape[:-1] + (2, 3))
         Jp[..., 0, 0] = iz
@@ -301,7 +306,7 @@ class Camera:
 
     def in_image(self, xy, margin: float = 0.0) -> np.ndarray:
         """True where pixel coordinates lie inside the image (less ``margin``), (..., 2) -> (...)."""
-        xy = _points("xy", xy, 2)
+        xy = check_array("xy", xy, (..., 2))
         lo = -0.5 + margin
         return (
             (xy[..., 0] >= lo) & (xy[..., 0] <= self.width - 0.5 - margin)
@@ -322,10 +327,10 @@ class Rig:
     def __post_init__(self):
         cams = tuple(self.cameras)
         if not cams:
-            raise ValueError("Rig: expected at least one camera")
+            raise RigError("Rig: expected at least one camera")
         names = [c.name for c in cams]
         if len(set(names)) != len(names):
-            raise ValueError(f"Rig: camera names must be unique, got {names}")
+            raise RigError(f"Rig: camera names must be unique, got {names}")
         object.__setattr__(self, "cameras", cams)
         object.__setattr__(self, "meta", dict(self.meta))
 
@@ -358,194 +363,18 @@ class Rig:
         """Every camera in field coordinates (see :meth:`Camera.field`)."""
         return Rig(tuple(c.field(parity) for c in self.cameras), self.meta)
 
-    def replace_camera(self, name: str, camera: Camera) -> Rig:
-        cams = list(self.cameras)
-        cams[self.index(name)] = camera
-        return Rig(tuple(cams), self.meta)
 
+def default_template(n_cameras: int) -> int:
+    """The template camera when none is named: the middle one, index ``n_cameras // 2``.
 
-# -- the project's own JSON form --------------------------------------------
-def rig_to_dict(rig: Rig) -> dict:
-    """The rig as a JSON-ready dictionary (the ``rig.json`` format)."""
-    return {
-        "format": RIG_FORMAT,
-        "version": RIG_VERSION,
-        "units": "metres, pixels; x_cam = R(rotvec) @ X_world + t",
-        "cameras": [
-            {
-                "name": c.name,
-                "size": [c.width, c.height],
-                "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
-                "dist": list(c.dist),
-                "rotvec": list(c.rotvec),
-                "t": list(c.tvec),
-            }
-            for c in rig
-        ],
-        "meta": dict(rig.meta),
-    }
-
-
-def _number(where: str, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise RigFileError(f"{where}: expected a finite number, got {v!r}")
-    return float(v)
-
-
-def _numbers(where: str, v, n: int | Sequence[int]) -> list[float]:
-    allowed = (n,) if isinstance(n, int) else tuple(n)
-    if not isinstance(v, list | tuple) or len(v) not in allowed:
-        want = " or ".join(str(a) for a in allowed)
-        got = f"{len(v)} values" if isinstance(v, list | tuple) else repr(v)
-        raise RigFileError(f"{where}: expected a list of {want} numbers, got {got}")
-    return [_number(f"{where}[{i}]", x) for i, x in enumerate(v)]
-
-
-def _field(where: str, d: Mapping, key: str):
-    if key not in d:
-        raise RigFileError(f"{where}: missing field {key!r}")
-    return d[key]
-
-
-def _check_camera(where: str, cam: Camera) -> Camera:
-    if cam.width <= 0 or cam.height <= 0:
-        raise RigFileError(f"{where}.size: expected positive width and height, got {cam.size}")
-    if cam.fx <= 0 or cam.fy <= 0:
-        raise RigFileError(f"{where}: expected positive focal lengths, got fx={cam.fx}, fy={cam.fy}")
-    return cam
-
-
-def rig_from_dict(d: Mapping, *, source: str = "rig") -> Rig:
-    """Validate and read a rig dictionary (the ``rig.json`` format).
-
-    Raises
-    ------
-    RigFileError
-        Naming ``source`` and the offending field, e.g.
-        ``rig.json: cameras[1].dist: expected a list of 5 numbers, got 4 values``.
+    Every stage that matches a template image against the others (seeds,
+    surfaces, the seed picker) and the calibration's reference camera take
+    this default, so a rig is read the same way everywhere.  For the paper's
+    line of three (left, centre, right) it is the centre camera, which sees
+    the other two at the smallest angles; with two cameras it is the second
+    (index 1); with an even count, the right one of the middle pair.
     """
-    if not isinstance(d, Mapping):
-        raise RigFileError(f"{source}: expected a JSON object, got {type(d).__name__}")
-    fmt = d.get("format")
-    if fmt != RIG_FORMAT:
-        raise RigFileError(f"{source}: field 'format': expected {RIG_FORMAT!r}, got {fmt!r}")
-    version = d.get("version")
-    if version != RIG_VERSION:
-        raise RigFileError(f"{source}: field 'version': expected {RIG_VERSION}, got {version!r}")
-    cams_in = _field(source, d, "cameras")
-    if not isinstance(cams_in, list) or not cams_in:
-        raise RigFileError(f"{source}: field 'cameras': expected a non-empty list, got {cams_in!r}")
-    cams = []
-    for i, cd in enumerate(cams_in):
-        where = f"{source}: cameras[{i}]"
-        if not isinstance(cd, Mapping):
-            raise RigFileError(f"{where}: expected an object, got {cd!r}")
-        name = _field(where, cd, "name")
-        if not isinstance(name, str) or not name:
-            raise RigFileError(f"{where}.name: expected a non-empty string, got {name!r}")
-        size = _numbers(f"{where}.size", _field(where, cd, "size"), 2)
-        if any(s != int(s) for s in size):
-            raise RigFileError(f"{where}.size: expected whole numbers, got {size}")
-        vals = {k: _number(f"{where}.{k}", _field(where, cd, k)) for k in ("fx", "fy", "cx", "cy")}
-        dist = _numbers(f"{where}.dist", _field(where, cd, "dist"), 5)
-        rv = _numbers(f"{where}.rotvec", _field(where, cd, "rotvec"), 3)
-        t = _numbers(f"{where}.t", _field(where, cd, "t"), 3)
-        cam = Camera(name, int(size[0]), int(size[1]), dist=tuple(dist), rotvec=tuple(rv),
-                     tvec=tuple(t), **vals)
-        cams.append(_check_camera(where, cam))
-    names = [c.name for c in cams]
-    if len(set(names)) != len(names):
-        raise RigFileError(f"{source}: camera names must be unique, got {names}")
-    meta = d.get("meta", {})
-    if not isinstance(meta, Mapping):
-        raise RigFileError(f"{source}: field 'meta': expected an object, got {meta!r}")
-    return Rig(tuple(cams), meta)
-
-
-# -- anipose / Pose2Sim calibration.toml --------------------------------------
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else
-                                                    ("inf" if v > 0 else "-inf"))
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def rig_to_toml(rig: Rig) -> str:
-    """The rig in the anipose / Pose2Sim ``calibration.toml`` format.
-
-    Sections ``[cam_0]``, ``[cam_1]``, ... hold ``name``, ``size`` (width,
-    height), ``matrix`` (K), ``distortions`` (k1, k2, p1, p2, k3),
-    ``rotation`` (world2cam rotation vector) and ``translation`` (metres),
-    plus ``fisheye = false``; a ``[metadata]`` section follows.
-    """
-    lines = []
-    for i, c in enumerate(rig):
-        K = [[float(x) for x in row] for row in c.K]
-        lines += [
-            f"[cam_{i}]",
-            f"name = {_toml_value(c.name)}",
-            f"size = {_toml_value([c.width, c.height])}",
-            f"matrix = {_toml_value(K)}",
-            f"distortions = {_toml_value(list(c.dist))}",
-            f"rotation = {_toml_value(list(c.rotvec))}",
-            f"translation = {_toml_value(list(c.tvec))}",
-            "fisheye = false",
-            "",
-        ]
-    meta = {k: v for k, v in rig.meta.items() if isinstance(v, bool | int | float | str)}
-    meta.setdefault("adjusted", False)
-    meta.setdefault("error", 0.0)
-    lines.append("[metadata]")
-    lines += [f"{k} = {_toml_value(v)}" for k, v in meta.items()]
-    return "\n".join(lines) + "\n"
-
-
-def rig_from_toml(text: str, *, source: str = "calibration.toml") -> Rig:
-    """Read an anipose / Pose2Sim ``calibration.toml`` (see :func:`rig_to_toml`).
-
-    ``distortions`` may have 1, 2, 4 or 5 entries, a prefix of OpenCV's
-    ``(k1, k2, p1, p2, k3)``; fisheye cameras are rejected.
-    """
-    import tomllib
-
-    try:
-        d = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise RigFileError(f"{source}: not valid TOML ({e})") from None
-    sections = sorted((k for k in d if k.startswith("cam_")), key=lambda k: (len(k), k))
-    if not sections:
-        raise RigFileError(f"{source}: expected [cam_0], [cam_1], ... sections, found {list(d)}")
-    cams = []
-    for key in sections:
-        where = f"{source}: [{key}]"
-        cd = d[key]
-        if not isinstance(cd, Mapping):
-            raise RigFileError(f"{where}: expected a table")
-        if cd.get("fisheye", False):
-            raise RigFileError(f"{where}: fisheye cameras are not supported (expected fisheye = false)")
-        name = str(cd.get("name", key))
-        size = _numbers(f"{where}.size", _field(where, cd, "size"), 2)
-        K = _field(where, cd, "matrix")
-        if not isinstance(K, list) or len(K) != 3:
-            raise RigFileError(f"{where}.matrix: expected a 3x3 list of lists, got {K!r}")
-        K = np.array([_numbers(f"{where}.matrix[{r}]", row, 3) for r, row in enumerate(K)])
-        dist = _numbers(f"{where}.distortions", _field(where, cd, "distortions"), (1, 2, 4, 5))
-        dist = dist + [0.0] * (5 - len(dist))
-        rv = _numbers(f"{where}.rotation", _field(where, cd, "rotation"), 3)
-        t = _numbers(f"{where}.translation", _field(where, cd, "translation"), 3)
-        if abs(K[0, 1]) > 1e-12:
-            raise RigFileError(f"{where}.matrix: a skewed camera matrix is not supported "
-                               f"(expected matrix[0][1] = 0, got {K[0, 1]})")
-        cam = Camera(name, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                     tuple(dist), tuple(rv), tuple(t))
-        cams.append(_check_camera(where, cam))
-    meta = d.get("metadata", {})
-    return Rig(tuple(cams), dict(meta) if isinstance(meta, Mapping) else {})
+    n = int(n_cameras)
+    if n < 1:
+        raise ConfigError(f"n_cameras: expected at least one camera, got {n_cameras!r}")
+    return n // 2

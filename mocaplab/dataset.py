@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from .camera import Rig, rig_from_dict, rig_from_toml, rig_to_dict, rig_to_toml
+from .camera import Rig
 from .errors import DatasetError, FrameCountError, ImageError, RigFileError
+from .rigfile import rig_from_dict, rig_from_toml, rig_to_dict, rig_to_toml
 
 __all__ = [
     "Dataset",

@@ -4,7 +4,27 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["curved_pair", "warped_pair", "wave_texture"]
+from .camera import Camera
+
+__all__ = ["curved_pair", "points_in_front", "random_camera", "warped_pair", "wave_texture"]
+
+
+def random_camera(rng: np.random.Generator, name: str = "cam", w: int = 768, h: int = 576) -> Camera:
+    """A camera with random focal length, principal point, distortion and pose (for tests)."""
+    f = rng.uniform(500, 1500)
+    dist = (rng.uniform(-0.3, 0.1), rng.uniform(-0.1, 0.2), rng.uniform(-2e-3, 2e-3),
+            rng.uniform(-2e-3, 2e-3), rng.uniform(-0.05, 0.05))
+    return Camera(name, w, h, f, f * rng.uniform(0.98, 1.02), w / 2 + rng.uniform(-20, 20),
+                  h / 2 + rng.uniform(-20, 20), dist, tuple(rng.normal(0, 0.6, 3)),
+                  tuple(rng.normal(0, 1.0, 3)))
+
+
+def points_in_front(cam: Camera, rng: np.random.Generator, n: int = 500) -> np.ndarray:
+    """``n`` world points (n, 3) in ``cam``'s field of view, 1-8 m in front of it."""
+    xn = rng.uniform(-0.35, 0.35, (n, 2))
+    z = rng.uniform(1.0, 8.0, n)
+    Xc = np.concatenate([xn * z[:, None], z[:, None]], 1)
+    return (Xc - cam.t) @ cam.R
 
 
 def wave_texture(rng: np.random.Generator, *, waves: int = 40, fmax: float = 0.22,

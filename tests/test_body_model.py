@@ -10,7 +10,7 @@ from mocaplab.body.model import default_model, model_from_dict
 from mocaplab.body.skeleton import default_human
 from mocaplab.body.skin import cast_rays, chains, layered_skin
 from mocaplab.errors import ConfigError, ShapeError
-from mocaplab.geometry import point_mesh_distance
+from mocaplab.evaluate import point_mesh_distance
 
 
 @pytest.fixture(scope="module")

@@ -71,7 +71,7 @@ def test_bundle_adjustment_recovers_the_rig(scene, rng):
         assert abs(est.cx - tru.cx) < 3.5 * cal.std_of(name, "cx")
         assert abs(est.dist[0] - tru.dist[0]) < 3.5 * cal.std_of(name, "k1")
     # the rig measures: fresh points, triangulated, match the truth up to a similarity
-    from mocaplab.geometry import similarity_transform
+    from mocaplab.evaluate import similarity_transform
 
     P = rng.uniform([-1, -0.5, 0.2], [1, 0.5, 1.8], (200, 3))
     xy = rig.project(P) + rng.normal(0, sigma, (3, 200, 2))

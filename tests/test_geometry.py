@@ -3,35 +3,7 @@ import pytest
 
 from mocaplab.camera import Camera, Rig
 from mocaplab.errors import ShapeError
-from mocaplab.geometry import (
-    fundamental_from_cameras,
-    intersect,
-    matrix_from_rotvec,
-    rotvec_from_matrix,
-)
-
-
-def test_rotvec_round_trip(rng):
-    rv = rng.normal(size=(1000, 3))
-    rv *= (rng.uniform(0, np.pi - 1e-3, 1000) / np.linalg.norm(rv, axis=1))[:, None]
-    R = matrix_from_rotvec(rv)
-    assert np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-12)
-    assert np.allclose(np.linalg.det(R), 1.0)
-    assert np.allclose(rotvec_from_matrix(R), rv, atol=1e-9)
-
-
-def test_rotvec_near_zero_and_pi():
-    for angle in (0.0, 1e-10, np.pi, np.pi - 1e-9):
-        rv = np.array([0.6, -0.8, 0.0]) * angle
-        back = rotvec_from_matrix(matrix_from_rotvec(rv))
-        assert np.allclose(matrix_from_rotvec(back), matrix_from_rotvec(rv), atol=1e-8)
-
-
-def test_rotation_matches_opencv(rng):
-    import cv2
-
-    rv = rng.normal(size=3)
-    assert np.allclose(matrix_from_rotvec(rv), cv2.Rodrigues(rv)[0], atol=1e-12)
+from mocaplab.geometry import fundamental_from_cameras, intersect
 
 
 def ring_rig(n=3, radius=3.5, dist=(-0.1, 0.05, 1e-4, -2e-4, 0.0)):

@@ -197,7 +197,8 @@ def test_epipolar_constraint_keeps_matches_on_the_line(rng):
 
 def test_epipolar_tangents_from_cameras(rng):
     from mocaplab.camera import Camera
-    from mocaplab.geometry import epipolar_tangents, matrix_from_rotvec
+    from mocaplab.geometry import epipolar_tangents
+    from mocaplab.rotations import matrix_from_rotvec
 
     a = Camera("a", 640, 480, 800, 800, 320, 240, (-0.1, 0.05, 0, 0, 0))
     R = matrix_from_rotvec([0, -0.15, 0])

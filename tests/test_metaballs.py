@@ -4,7 +4,7 @@ import pytest
 from mocaplab.body.metaballs import Metaballs, field
 from mocaplab.body.skeleton import default_skeleton
 from mocaplab.errors import ShapeError
-from mocaplab.geometry import matrix_from_rotvec
+from mocaplab.rotations import matrix_from_rotvec
 
 
 def random_balls(rng, parts=3, per=3):

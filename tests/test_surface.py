@@ -5,14 +5,14 @@ import pytest
 
 from data_synth import StudioTruth
 from data_synth.truth import ViewKey
-from mocaplab.geometry import point_triangle_distance
+from mocaplab.evaluate import point_triangle_distance
 from mocaplab.lsm import LSMConfig, match
 from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, depth_segments, measure, voronoi_regions
 from mocaplab.testing import occlusion_pair
 
 
 def test_point_mesh_distance_passes_nan_through():
-    from mocaplab.geometry import point_mesh_distance
+    from mocaplab.evaluate import point_mesh_distance
 
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     d = point_mesh_distance([[0.2, 0.2, 0.5], [np.nan, 0, 0]], V, [[0, 1, 2]])
