@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -14,6 +16,7 @@ import numpy as np
 
 from mocaplab.body.skeleton import default_skeleton
 from mocaplab.dataset import Dataset, DatasetMeta, write_rig
+from mocaplab.errors import DatasetError
 from mocaplab.progress import progress_bar
 
 from . import bar as barmod
@@ -92,12 +95,91 @@ def _field_times(cfg: StudioConfig) -> np.ndarray:
     return times
 
 
+_PARTIAL_MARK = ".mocaplab-synth-partial"
+
+
+def _is_synthetic_dataset(folder: Path) -> bool:
+    """True for a folder that ``synthesize`` wrote (its dataset.json and studio record)."""
+    return (folder / "dataset.json").is_file() and (folder / "truth" / "studio.json").is_file()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_partials(folder: Path) -> None:
+    """Remove ``<folder>.partial-*`` work folders of synth runs that died on this machine.
+
+    Only folders that carry this module's marker, written by a process that
+    no longer exists, are removed: nothing another program (or a live run)
+    wrote is touched.
+    """
+    for work in folder.parent.glob(glob.escape(folder.name) + ".partial-*"):
+        mark = work / _PARTIAL_MARK
+        try:
+            pid = int(mark.read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+        if not _pid_alive(pid):
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _check_target(folder: Path, overwrite: bool) -> None:
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: exists and is not a folder; refusing to replace it")
+    if _is_synthetic_dataset(folder):
+        if not overwrite:
+            raise DatasetError(f"{folder}: a synthetic dataset is already there "
+                               "(pass --overwrite on the command line, overwrite=True in Python)")
+        return
+    if any(folder.iterdir()):
+        raise DatasetError(f"{folder}: exists and is not a mocaplab synthetic dataset (no "
+                           "dataset.json and truth/studio.json); refusing to write into it or "
+                           "replace it, even with --overwrite: choose another folder")
+
+
+def _publish(work: Path, folder: Path, overwrite: bool) -> None:
+    """Move the finished ``work`` folder to ``folder``, swapping out an old dataset last."""
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
+    if not folder.exists():
+        os.replace(work, folder)
+        return
+    if not overwrite or not _is_synthetic_dataset(folder):
+        # Another run finished the same dataset first (the cache) or the folder
+        # changed under us: keep what is there, discard our own copy.
+        shutil.rmtree(work)
+        return
+    old = Path(tempfile.mkdtemp(prefix=folder.name + ".old-", dir=folder.parent))
+    os.replace(folder, old / folder.name)
+    os.replace(work, folder)
+    shutil.rmtree(old)
+
+
 def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress: bool = True,
                overwrite: bool = False) -> Dataset:
     """Render a studio dataset into ``folder`` (see ``data_synth`` and DESIGN's layout).
 
-    The dataset is written to ``<folder>.partial`` and renamed when complete,
-    so an interrupted run leaves no half dataset behind (rerunning starts over).
+    The dataset is written to a work folder beside ``folder``
+    (``<folder>.partial-XXXX``) and moved into place only when complete, so an
+    interrupted run leaves neither a half dataset nor a lost old one: with
+    ``overwrite=True`` the old dataset is swapped out at the very end.  A
+    folder that is not a synthetic dataset written by this function (any
+    other non-empty folder) is never written into or replaced.
+
+    Raises
+    ------
+    DatasetError
+        ``folder`` holds a synthetic dataset and ``overwrite`` is False, or it
+        holds anything else.
 
     Returns
     -------
@@ -105,14 +187,23 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
     """
     cfg = cfg or StudioConfig()
     folder = Path(folder)
-    if folder.exists():
-        if not overwrite and (folder / "dataset.json").is_file():
-            raise FileExistsError(f"{folder}: a dataset is already there (pass overwrite=True)")
-        shutil.rmtree(folder)
-    work = folder.with_name(folder.name + ".partial")
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
+    _check_target(folder, overwrite)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_partials(folder)
+    work = Path(tempfile.mkdtemp(prefix=folder.name + ".partial-", dir=folder.parent))
+    (work / _PARTIAL_MARK).write_text(f"{os.getpid()}\n")
+    try:
+        _render_dataset(work, cfg, progress)
+        (work / _PARTIAL_MARK).unlink()
+        _publish(work, folder, overwrite)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return Dataset(folder)
+
+
+def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
+    """Render the walk, the bar sequence and the truth of ``cfg`` into ``work``."""
     ds = Dataset(work)
     t_start = time.perf_counter()
     rngs = _rngs(cfg.seed)
@@ -231,8 +322,6 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
         bar_length=cfg.bar.length, calibration_count=len(bt.targets),
         source=f"mocaplab synthetic studio, seed {cfg.seed}, config {cfg.digest()}",
         extra={"focal_guess": cfg.cameras.focal}))
-    os.replace(work, folder)
-    return Dataset(folder)
 
 
 def describe(ds: Dataset) -> str:

@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (MocaplabError, FileExistsError) as e:
+    except MocaplabError as e:
         print(f"mocaplab {args.command}: {e}", file=sys.stderr)
         return 2
 
