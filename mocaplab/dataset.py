@@ -20,10 +20,12 @@ the same interface and keeps everything in memory, for tests.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
+import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -289,48 +291,89 @@ class DatasetMeta:
 
     @classmethod
     def from_dict(cls, d: Mapping, *, source: str = "dataset.json") -> DatasetMeta:
-        if not isinstance(d, Mapping):
-            raise DatasetError(f"{source}: expected a JSON object")
+        """Validate and read ``dataset.json``'s object.
 
-        def need(key, types, what):
-            if key not in d:
-                raise DatasetError(f"{source}: missing field {key!r} ({what})")
-            v = d[key]
-            if (isinstance(v, bool) and bool not in types) or not isinstance(v, types):
-                raise DatasetError(f"{source}: field {key!r}: expected {what}, got {v!r}")
+        Types are strict (a boolean is ``true`` or ``false``, never the string
+        ``"false"``; numbers are finite), and a key this version does not know
+        is a warning naming it (it would otherwise be silently ignored).
+
+        Raises
+        ------
+        DatasetError
+            Naming ``source`` and the field, with what was expected and what came.
+        """
+        if not isinstance(d, Mapping):
+            raise DatasetError(f"{source}: expected a JSON object, got {type(d).__name__}")
+
+        def bad(key, what, v):
+            return DatasetError(f"{source}: field {key!r}: expected {what}, got {v!r}")
+
+        def number(key, v, what):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise bad(key, what, v)
             return v
 
-        cams = need("cameras", (list,), "a list of camera names")
-        if not cams or not all(isinstance(c, str) and c for c in cams) or len(set(cams)) != len(cams):
-            raise DatasetError(f"{source}: field 'cameras': expected unique non-empty names, "
-                               f"got {cams!r}")
-        size = need("image_size", (list,), "[width, height]")
-        if len(size) != 2 or not all(isinstance(s, int) and s > 0 for s in size):
-            raise DatasetError(f"{source}: field 'image_size': expected [width, height], got {size!r}")
-        fps = need("fps", (int, float), "frames per second")
-        if fps <= 0:
-            raise DatasetError(f"{source}: field 'fps': expected > 0, got {fps!r}")
-        count = need("frame_count", (int,), "a whole number")
-        parity = d.get("parity", 0)
-        if parity not in (0, 1):
-            raise DatasetError(f"{source}: field 'parity': expected 0 or 1, got {parity!r}")
-        first = d.get("first_field", 0)
-        if first not in (0, 1):
-            raise DatasetError(f"{source}: field 'first_field': expected 0 or 1, got {first!r}")
-        bar = d.get("bar_length")
-        if bar is not None and (not isinstance(bar, int | float) or bar <= 0):
-            raise DatasetError(f"{source}: field 'bar_length': expected metres > 0, got {bar!r}")
-        return cls(
-            name=str(need("name", (str,), "a string")), cameras=tuple(cams), fps=float(fps),
-            frame_count=count, image_size=(size[0], size[1]),
-            interlaced=bool(d.get("interlaced", False)), parity=parity, first_field=first,
-            field_delay=float(d.get("field_delay", 0.02)),
-            bar_length=None if bar is None else float(bar),
-            calibration_count=int(d.get("calibration_count", 0)),
-            source=str(d.get("source", "")), extra=dict(d.get("extra", {})))
+        def need(key, what):
+            if key not in d:
+                raise DatasetError(f"{source}: missing field {key!r} ({what})")
+            return d[key]
 
-    def with_(self, **changes) -> DatasetMeta:
-        return replace(self, **changes)
+        def whole(key, v, what, lo):
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise bad(key, what, v)
+            return v
+
+        unknown = sorted(set(d) - _META_KEYS)
+        if unknown:
+            warnings.warn(f"{source}: unknown field(s) {unknown} ignored (known: "
+                          f"{sorted(_META_KEYS)})", stacklevel=3)
+        fmt = d.get("format", "mocaplab-dataset")
+        if fmt != "mocaplab-dataset":
+            raise bad("format", "'mocaplab-dataset'", fmt)
+        name = need("name", "a string")
+        if not isinstance(name, str):
+            raise bad("name", "a string", name)
+        cams = need("cameras", "a list of camera names")
+        if (not isinstance(cams, list) or not cams or not all(isinstance(c, str) and c for c in cams)
+                or len(set(cams)) != len(cams)):
+            raise bad("cameras", "a list of unique non-empty names", cams)
+        size = need("image_size", "[width, height]")
+        if (not isinstance(size, list) or len(size) != 2
+                or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)):
+            raise bad("image_size", "[width, height] in whole pixels > 0", size)
+        fps = number("fps", need("fps", "frames per second"), "frames per second > 0")
+        if fps <= 0:
+            raise bad("fps", "frames per second > 0", fps)
+        count = whole("frame_count", need("frame_count", "a whole number"), "a whole number >= 0", 0)
+        interlaced = d.get("interlaced", False)
+        if not isinstance(interlaced, bool):
+            raise bad("interlaced", "true or false", interlaced)
+        parity = d.get("parity", 0)
+        first = d.get("first_field", 0)
+        for key, v in (("parity", parity), ("first_field", first)):
+            if isinstance(v, bool) or v not in (0, 1):
+                raise bad(key, "0 or 1", v)
+        delay = number("field_delay", d.get("field_delay", 0.02), "seconds > 0")
+        if delay <= 0:
+            raise bad("field_delay", "seconds > 0", delay)
+        bar = d.get("bar_length")
+        if bar is not None and number("bar_length", bar, "metres > 0") <= 0:
+            raise bad("bar_length", "metres > 0", bar)
+        calib = whole("calibration_count", d.get("calibration_count", 0), "a whole number >= 0", 0)
+        src = d.get("source", "")
+        if not isinstance(src, str):
+            raise bad("source", "a string", src)
+        extra = d.get("extra", {})
+        if not isinstance(extra, Mapping):
+            raise bad("extra", "an object", extra)
+        return cls(
+            name=name, cameras=tuple(cams), fps=float(fps), frame_count=count,
+            image_size=(size[0], size[1]), interlaced=interlaced, parity=parity, first_field=first,
+            field_delay=float(delay), bar_length=None if bar is None else float(bar),
+            calibration_count=calib, source=src, extra=dict(extra))
+
+
+_META_KEYS = frozenset(f.name for f in fields(DatasetMeta)) | {"format", "version"}
 
 
 # -- the dataset ----------------------------------------------------------------------------

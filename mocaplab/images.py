@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ShapeError
+from .errors import ConfigError, ShapeError, check_array
 
-__all__ = ["field", "field_row_to_frame", "foreground_mask", "frame_row_to_field", "gradients", "ncc",
-           "sample_patches", "to_grey"]
+__all__ = ["field", "foreground_mask", "gradients", "ncc", "sample_patches", "to_grey"]
 
 
 def to_grey(image, *, order: str = "rgb") -> np.ndarray:
@@ -37,7 +36,7 @@ def to_grey(image, *, order: str = "rgb") -> np.ndarray:
         if order == "bgr":
             c = c[..., ::-1]
         elif order != "rgb":
-            raise ValueError(f"order: expected 'rgb' or 'bgr', got {order!r}")
+            raise ConfigError(f"order: expected 'rgb' or 'bgr', got {order!r}")
         g = c @ np.array([0.299, 0.587, 0.114])
     elif a.ndim == 3 and a.shape[2] == 1:
         g = a[..., 0]
@@ -56,21 +55,11 @@ def field(frames, parity: int) -> np.ndarray:
     camera model.
     """
     if parity not in (0, 1):
-        raise ValueError(f"parity: expected 0 or 1, got {parity!r}")
+        raise ConfigError(f"parity: expected 0 or 1, got {parity!r}")
     a = np.asarray(frames)
     if a.ndim < 2:
         raise ShapeError(f"frames: expected at least 2 dimensions, got {a.shape}")
     return np.ascontiguousarray(a[..., parity::2, :])
-
-
-def frame_row_to_field(y, parity: int):
-    """Field row coordinate of a frame row coordinate: ``(y - parity) / 2``."""
-    return (np.asarray(y, dtype=np.float64) - parity) / 2.0
-
-
-def field_row_to_frame(y, parity: int):
-    """Frame row coordinate of a field row coordinate: ``2 y + parity``."""
-    return 2.0 * np.asarray(y, dtype=np.float64) + parity
 
 
 def gradients(image) -> tuple[np.ndarray, np.ndarray]:
@@ -78,9 +67,7 @@ def gradients(image) -> tuple[np.ndarray, np.ndarray]:
 
     One-sided differences on the border.
     """
-    a = np.asarray(image, dtype=np.float64)
-    if a.ndim != 2:
-        raise ShapeError(f"image: expected shape (H, W), got {a.shape}")
+    a = check_array("image", image, ("H", "W"))
     gy, gx = np.gradient(a)
     return gx, gy
 
@@ -104,19 +91,20 @@ def sample_patches(image, xy, half: int, *, order: int = 3) -> np.ndarray:
     """
     from scipy.ndimage import map_coordinates
 
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    xy = check_array("xy", xy, ("N", 2))
+    image = check_array("image", image, ("H", "W"))
     d = np.arange(-half, half + 1, dtype=np.float64)
     ys = xy[:, 1, None, None] + d[None, :, None]
     xs = xy[:, 0, None, None] + d[None, None, :]
     ys, xs = np.broadcast_arrays(ys, xs)
-    return map_coordinates(np.asarray(image, dtype=np.float64), [ys, xs], order=order,
+    return map_coordinates(image, [ys, xs], order=order,
                            mode="nearest")
 
 
 def ncc(a, b) -> np.ndarray:
     """Normalised cross-correlation of patch stacks (N, h, w) -> (N,); NaN for flat patches."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a = check_array("a", a, (..., "h", "w"))
+    b = check_array("b", b, a.shape)
     a = a - a.mean(axis=(-2, -1), keepdims=True)
     b = b - b.mean(axis=(-2, -1), keepdims=True)
     den = np.sqrt((a * a).sum(axis=(-2, -1)) * (b * b).sum(axis=(-2, -1)))
@@ -148,9 +136,7 @@ def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: in
     import cv2
     from scipy import ndimage
 
-    f = np.asarray(frames)
-    if f.ndim != 3:
-        raise ShapeError(f"frames: expected shape (T, H, W), got {f.shape}")
+    f = check_array("frames", frames, ("T", "H", "W"), dtype=None)
     bg = np.median(f, axis=0)
     diff = np.abs(f[index].astype(np.float64) - bg)
     m = (cv2.GaussianBlur(diff, (0, 0), 1.0) > threshold).astype(np.uint8)

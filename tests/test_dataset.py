@@ -164,3 +164,48 @@ def test_video_file_source(tmp_path, rng):
     bad.write_bytes(b"garbage")
     with pytest.raises(ImageError, match="bad.avi"):
         read_frames(bad)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("interlaced", "false", "'interlaced': expected true or false, got 'false'"),
+    ("interlaced", 1, "'interlaced': expected true or false"),
+    ("fps", float("nan"), "'fps': expected frames per second > 0, got nan"),
+    ("fps", 0, "'fps': expected frames per second > 0"),
+    ("fps", True, "'fps': expected frames per second"),
+    ("frame_count", 2.5, "'frame_count': expected a whole number"),
+    ("frame_count", -1, "'frame_count': expected a whole number >= 0"),
+    ("image_size", [32.0, 24], "'image_size': expected \\[width, height\\]"),
+    ("image_size", [True, 24], "'image_size'"),
+    ("parity", True, "'parity': expected 0 or 1"),
+    ("first_field", 2, "'first_field': expected 0 or 1"),
+    ("field_delay", -0.02, "'field_delay': expected seconds > 0"),
+    ("bar_length", 0, "'bar_length': expected metres > 0"),
+    ("bar_length", "1 m", "'bar_length': expected metres > 0"),
+    ("calibration_count", "10", "'calibration_count'"),
+    ("source", 3, "'source': expected a string"),
+    ("extra", [], "'extra': expected an object"),
+    ("name", None, "'name': expected a string"),
+    ("cameras", ["a", "a"], "'cameras': expected a list of unique"),
+    ("format", "other", "'format'"),
+])
+def test_dataset_json_types_are_strict(tmp_path, rng, key, value, message):
+    ds = Dataset(tmp_path / "d")
+    fill(ds, rng)
+    p = tmp_path / "d" / "dataset.json"
+    d = json.loads(p.read_text())
+    d[key] = value
+    p.write_text(json.dumps(d))
+    with pytest.raises(DatasetError, match="dataset.json: field " + message):
+        ds.load_meta()
+
+
+def test_unknown_dataset_json_keys_are_a_warning(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    fill(ds, rng)
+    p = tmp_path / "d" / "dataset.json"
+    d = json.loads(p.read_text())
+    d["frame_rate"] = 60
+    p.write_text(json.dumps(d))
+    with pytest.warns(UserWarning, match=r"unknown field\(s\) \['frame_rate'\]"):
+        meta = ds.load_meta()
+    assert meta.fps == d["fps"]
