@@ -5,7 +5,7 @@ import pytest
 from scipy.optimize import brentq
 
 from mocaplab.body.mesh import field_grid, isosurface
-from mocaplab.body.metaballs import Metaballs, field
+from mocaplab.body.metaballs import Metaballs, field, field_derivatives
 from mocaplab.body.model import default_model, model_from_dict
 from mocaplab.body.skeleton import default_human
 from mocaplab.body.skin import cast_rays, chains, layered_skin
@@ -106,7 +106,7 @@ def test_pose_jacobian_matches_finite_differences(model, rng):
     for parts in (None, [sk.part_index("forearm_r")]):
         F, J, dL = model.field_jacobian(X, theta, parts=parts)
         assert np.allclose(F, model.field(X, theta, parts=parts), rtol=1e-12)
-        _, _, dL_ref = model.field(X, theta, parts=parts, gradient=True, radius_derivatives=True)
+        dL_ref = model.field_derivatives(X, theta, parts=parts, radius_derivatives=True).radii
         assert np.allclose(dL, dL_ref)
         h = 1e-6
         num = np.empty_like(J)
@@ -155,7 +155,7 @@ def test_field_grid_matches_the_direct_field(model, standing):
 def test_isosurface_of_the_default_model(model, standing):
     balls, T = model.metaballs(), model.part_transforms(standing)
     mesh = isosurface(balls, T, model.threshold)
-    F, G = field(balls, mesh.vertices, T, gradient=True)
+    F, G, _ = field_derivatives(balls, mesh.vertices, T)
     dist = np.abs(F - model.threshold) / np.linalg.norm(G, axis=1)
     assert np.percentile(dist, 99) < 1e-3  # marching cubes' linear interpolation at 5 mm
     assert 0.07 < mesh.volume() < 0.11  # an adult's volume in cubic metres
@@ -219,7 +219,7 @@ def test_layered_skin_follows_the_implicit_surface(model, standing, skin):
     err = np.zeros(skin.n_vertices)
     for chain in chains(model.skeleton):
         on = np.isin(skin.piece, chain)
-        F, G = field(balls, skin.vertices[on], T, parts=chain, gradient=True)
+        F, G, _ = field_derivatives(balls, skin.vertices[on], T, parts=chain)
         err[on] = (F - model.threshold) / np.linalg.norm(G, axis=1)
     # the approximating B-spline lies a little inside a convex surface, never far
     assert 0.0 < np.median(err) < 2e-3

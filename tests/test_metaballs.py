@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mocaplab.body.metaballs import Metaballs, field
+from mocaplab.body.metaballs import Metaballs, field, field_derivatives
 from mocaplab.body.skeleton import default_skeleton
 from mocaplab.errors import ShapeError
 from mocaplab.rotations import matrix_from_rotvec
@@ -48,7 +48,7 @@ def test_field_equals_the_plain_formula(rng):
 def test_gradient_and_radius_derivatives_match_finite_differences(rng):
     balls, T = random_balls(rng), transforms(rng)
     X = rng.normal(0, 0.2, (25, 3))
-    F, G, D = field(balls, X, T, gradient=True, radius_derivatives=True)
+    F, G, D = field_derivatives(balls, X, T, radius_derivatives=True)
     assert np.allclose(F, field(balls, X, T))  # the same field with or without derivatives
     h = 1e-6
     for k in range(3):
@@ -73,7 +73,7 @@ def test_fields_of_one_part(rng):
     total = field(balls, X, T)
     parts = sum(field(balls, X, T, parts=[p]) for p in range(3))
     assert np.allclose(total, parts)
-    _, D = field(balls, X, T, parts=[1], radius_derivatives=True)
+    D = field_derivatives(balls, X, T, parts=[1], radius_derivatives=True).radii
     assert np.all(D[:, balls.part != 1] == 0) and np.any(D[:, balls.part == 1] != 0)
 
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from ..errors import ShapeError
-from .metaballs import Metaballs, field
+from ..errors import ConfigError, ShapeError
+from .metaballs import Metaballs, field_derivatives
 
 __all__ = ["Mesh", "isosurface"]
 
@@ -211,7 +211,7 @@ def isosurface(balls: Metaballs, part_transforms, threshold: float = 0.5, *,
     vol, origin = field_grid(balls, part_transforms, threshold, voxel=voxel, cutoff=cutoff,
                              groups=groups)
     if vol.max() <= threshold:
-        raise ValueError(f"threshold: the field never reaches T = {threshold} (maximum "
+        raise ConfigError(f"threshold: the field never reaches T = {threshold} (maximum "
                          f"{vol.max():.3g}); the model has no surface")
     verts, faces, _, _ = marching_cubes(vol, level=threshold, spacing=(voxel,) * 3,
                                         allow_degenerate=False)
@@ -226,12 +226,12 @@ def isosurface(balls: Metaballs, part_transforms, threshold: float = 0.5, *,
 
 def _normals(balls, part_transforms, X, groups):
     if groups is None:
-        _, g = field(balls, X, part_transforms, gradient=True)
+        g = field_derivatives(balls, X, part_transforms).gradient
     else:
         best = np.full(len(X), -np.inf)
         g = np.zeros((len(X), 3))
         for parts in groups:
-            F, G = field(balls, X, part_transforms, parts=parts, gradient=True)
+            F, G, _ = field_derivatives(balls, X, part_transforms, parts=parts)
             take = F > best
             best[take], g[take] = F[take], G[take]
     return -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)

@@ -20,13 +20,14 @@ body part for derivatives wrt the state).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from ..errors import ShapeError
+from ..errors import ShapeError, check_array
 
-__all__ = ["Metaballs", "field"]
+__all__ = ["FieldDerivatives", "Metaballs", "field", "field_derivatives"]
 
 
 @dataclass(frozen=True)
@@ -138,9 +139,42 @@ def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
             G[n, 2] = s2
 
 
-def field(balls: Metaballs, points, part_transforms, *, parts=None, gradient: bool = False,
-          radius_derivatives: bool = False):
-    """The global field F at world points, with optional derivatives.
+class FieldDerivatives(NamedTuple):
+    """The field at N points with its derivatives (:func:`field_derivatives`).
+
+    Attributes
+    ----------
+    value : ndarray, shape (N,)
+        F, eq. 4.
+    gradient : ndarray, shape (N, 3)
+        ``dF/dX``.
+    radii : ndarray, shape (N, M, 3) or None
+        ``dF/dL`` for the M primitives' three radii (zero for primitives not
+        used); None unless requested.
+    """
+
+    value: np.ndarray
+    gradient: np.ndarray
+    radii: np.ndarray | None
+
+
+def _evaluate(balls: Metaballs, points, part_transforms, parts, gradient: bool, radii: bool):
+    X = check_array("points", points, ("N", 3))
+    X = np.ascontiguousarray(X)
+    use = balls.indices(parts)
+    Rw, cw = (np.ascontiguousarray(a[use]) for a in balls.world(part_transforms))
+    L = np.ascontiguousarray(balls.radii[use], dtype=np.float64)
+    w = np.ascontiguousarray(balls.weight[use], dtype=np.float64)
+    N = len(X)
+    F = np.zeros(N)
+    G = np.zeros((N, 3) if gradient else (1, 3))
+    D = np.zeros((N, len(balls), 3) if radii else (1, 1, 3))
+    _field(X, Rw, cw, L, w, use.astype(np.int64), gradient, radii, F, G, D)
+    return F, G, D
+
+
+def field(balls: Metaballs, points, part_transforms, *, parts=None) -> np.ndarray:
+    """The global field F (eq. 4) at world points.
 
     Parameters
     ----------
@@ -152,30 +186,24 @@ def field(balls: Metaballs, points, part_transforms, *, parts=None, gradient: bo
     parts : sequence of int, optional
         Use only the primitives of these parts (the observation's body part,
         as in the paper's eq. 14-15); default all.
-    gradient : bool
-        Also return ``dF/dX`` (N, 3).
-    radius_derivatives : bool
-        Also return ``dF/dL`` (N, M, 3) (zero for primitives not used).
 
     Returns
     -------
     F : ndarray, shape (N,)
-    grad : ndarray, shape (N, 3), when ``gradient``
-    dL : ndarray, shape (N, M, 3), when ``radius_derivatives``
     """
-    X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    use = balls.indices(parts)
-    Rw, cw = (np.ascontiguousarray(a[use]) for a in balls.world(part_transforms))
-    L = np.ascontiguousarray(balls.radii[use], dtype=np.float64)
-    w = np.ascontiguousarray(balls.weight[use], dtype=np.float64)
-    N = len(X)
-    F = np.zeros(N)
-    G = np.zeros((N, 3) if gradient else (1, 3))
-    D = np.zeros((N, len(balls), 3) if radius_derivatives else (1, 1, 3))
-    _field(X, Rw, cw, L, w, use.astype(np.int64), gradient, radius_derivatives, F, G, D)
-    out = [F]
-    if gradient:
-        out.append(G)
-    if radius_derivatives:
-        out.append(D)
-    return out[0] if len(out) == 1 else tuple(out)
+    return _evaluate(balls, points, part_transforms, parts, False, False)[0]
+
+
+def field_derivatives(balls: Metaballs, points, part_transforms, *, parts=None,
+                      radius_derivatives: bool = False) -> FieldDerivatives:
+    """The field F (eq. 4) with its gradient and, if asked, its radius derivatives (eq. 5-8).
+
+    Parameters are those of :func:`field`; ``radius_derivatives`` also
+    computes ``dF/dL`` (N, M, 3).
+
+    Returns
+    -------
+    FieldDerivatives
+    """
+    F, G, D = _evaluate(balls, points, part_transforms, parts, True, radius_derivatives)
+    return FieldDerivatives(F, G, D if radius_derivatives else None)

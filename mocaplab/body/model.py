@@ -25,21 +25,42 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, ShapeError, check_array
 from .metaballs import (
+    FieldDerivatives,
     Metaballs,
     field,
+    field_derivatives,
     primitive_field,
     primitive_gradient,
     primitive_radius_derivatives,
 )
 from .skeleton import Skeleton, default_human, read_toml, skeleton_from_dict
 
-__all__ = ["BodyModel", "default_model", "load_model", "model_from_dict"]
+__all__ = ["BodyModel", "FieldJacobian", "default_model", "load_model", "model_from_dict"]
+
+
+class FieldJacobian(NamedTuple):
+    """The field of a posed model at N points and its derivatives (:meth:`BodyModel.field_jacobian`).
+
+    Attributes
+    ----------
+    value : ndarray, shape (N,)
+        F, eq. 4.
+    theta : ndarray, shape (N, D)
+        ``dF/dtheta`` for the D degrees of freedom of ``S_motion``.
+    radii : ndarray, shape (N, M, 3) or None
+        ``dF/dL`` for the M primitives' radii; None unless requested.
+    """
+
+    value: np.ndarray
+    theta: np.ndarray
+    radii: np.ndarray | None
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -150,13 +171,20 @@ class BodyModel:
         """World-from-part transforms (P, 4, 4) of a pose (``Skeleton.part_transforms``)."""
         return self.skeleton.part_transforms(theta, scales)
 
-    def field(self, points, theta, scales=None, shape=None, **kwargs):
-        """The global field F (eq. 4) at world points for a pose; see :func:`metaballs.field`."""
+    def field(self, points, theta, scales=None, shape=None, *, parts=None) -> np.ndarray:
+        """The global field F (eq. 4) at world points (N, 3) for a pose; see :func:`metaballs.field`."""
         return field(self.metaballs(scales, shape), points, self.part_transforms(theta, scales),
-                     **kwargs)
+                     parts=parts)
+
+    def field_derivatives(self, points, theta, scales=None, shape=None, *, parts=None,
+                          radius_derivatives: bool = False) -> FieldDerivatives:
+        """F with ``dF/dX`` (and ``dF/dL`` if asked) at world points; see :func:`field_derivatives`."""
+        return field_derivatives(self.metaballs(scales, shape), points,
+                                 self.part_transforms(theta, scales), parts=parts,
+                                 radius_derivatives=radius_derivatives)
 
     def field_jacobian(self, points, theta, scales=None, shape=None, *, parts=None,
-                       radii=None, radius_derivatives: bool = True):
+                       radii=None, radius_derivatives: bool = True) -> FieldJacobian:
         """The field and its derivatives with respect to the pose and the radii.
 
         Parameters
@@ -174,23 +202,23 @@ class BodyModel:
 
         Returns
         -------
-        F : ndarray, shape (N,)
-        dF_dtheta : ndarray, shape (N, D)
-            A primitive moves rigidly with its part, so its field at a fixed
-            world point changes as if the point moved the other way:
+        FieldJacobian
+            ``value`` F (N,); ``theta`` ``dF/dtheta`` (N, D): a primitive
+            moves rigidly with its part, so its field at a fixed world point
+            changes as if the point moved the other way:
             ``dF/dtheta_k = -sum_p grad F_p . dX_p/dtheta_k`` over the parts p
             that DoF k moves, with ``dX/dtheta_k = omega_k x (X - o_k)`` for a
             rotation about the world axis ``omega_k`` through ``o_k``, and
             ``omega_k`` for a translation (eq. 2-3).
-        dF_dL : ndarray, shape (N, M, 3), when ``radius_derivatives``
-            Zero for primitives not used.
+            ``radii`` ``dF/dL`` (N, M, 3), zero for primitives not used;
+            None unless ``radius_derivatives``.
         """
         sk = self.skeleton
         theta = np.asarray(theta, dtype=np.float64)
         balls = self.metaballs(scales, shape, radii)
         W = sk.forward(theta, scales)
         T = W[[p.node for p in sk.parts]]
-        X = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        X = np.ascontiguousarray(check_array("points", points, ("N", 3)))
         use = balls.indices(parts)
         R, c = (np.ascontiguousarray(a[use]) for a in balls.world(T))
         axis, pivot, kind = _dof_axes(sk, W)
@@ -202,7 +230,7 @@ class BodyModel:
                      np.ascontiguousarray(balls.weight[use]), self.part[use].astype(np.int64),
                      use.astype(np.int64), len(sk.parts), anc, axis, pivot, kind,
                      radius_derivatives, F, J, dL)
-        return (F, J, dL) if radius_derivatives else (F, J)
+        return FieldJacobian(F, J, dL if radius_derivatives else None)
 
 
 def _dof_axes(sk: Skeleton, W: np.ndarray):

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, ShapeError, check_array
 
 __all__ = ["Dof", "Part", "Skeleton", "default_skeleton", "load_skeleton", "skeleton_from_dict"]
 
@@ -231,7 +231,7 @@ class Skeleton:
             that coefficient.
         """
         theta = np.asarray(theta, dtype=np.float64)
-        P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        P = check_array("points", points, ("N", 3))
         s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
         W = self.forward(theta, s)
         X = P @ W[node, :3, :3].T + W[node, :3, 3]

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, ShapeError, check_array
 from .metaballs import Metaballs, field
 from .skeleton import Skeleton
 
@@ -169,8 +169,8 @@ def cast_rays(balls: Metaballs, part_transforms, threshold: float, origins, dire
         0 for rays whose origin is outside (``F(origin) <= T``); ``rmax`` for
         rays that do not leave the surface within ``rmax``.
     """
-    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    o = check_array("origins", origins, ("R", 3))
+    d = check_array("directions", directions, (len(o), 3))
     t = np.linspace(0.0, rmax, samples + 1)
     X = o[:, None, :] + t[None, :, None] * d[:, None, :]
     F = field(balls, X.reshape(-1, 3), part_transforms, parts=parts).reshape(len(o), -1) - threshold
