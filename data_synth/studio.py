@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
 import tempfile
@@ -15,7 +14,7 @@ import cv2
 import numpy as np
 
 from mocaplab.body.skeleton import default_skeleton
-from mocaplab.dataset import Dataset, DatasetMeta, write_rig
+from mocaplab.dataset import Dataset, DatasetMeta
 from mocaplab.errors import DatasetError
 from mocaplab.progress import progress_bar
 
@@ -292,7 +291,7 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
             strays += st
 
     # Ground truth.
-    write_rig(work / "truth" / "rig.json", rig)
+    ds.save_rig(rig, "truth/rig.json")
     ds.save_arrays("truth/states", {
         "times": times, "states": states, "scales": scales,
         "dof_names": np.array(skeleton.dof_names), "part_names": np.array(skeleton.part_names),
@@ -326,7 +325,7 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
 
 def describe(ds: Dataset) -> str:
     """One line about a synthesized dataset."""
-    info = json.loads((ds.root / "truth" / "studio.json").read_text())
+    info = ds.load_json("truth/studio.json")
     m = ds.load_meta()
     return (f"{m.name}: {len(m.cameras)} cameras, {m.frame_count} frames "
             f"{m.image_size[0]}x{m.image_size[1]}, {m.calibration_count} bar positions, "

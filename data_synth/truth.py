@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mocaplab.camera import Rig
-from mocaplab.dataset import Dataset, DatasetMeta, read_rig
+from mocaplab.dataset import Dataset, DatasetMeta, MemoryDataset
 from mocaplab.errors import DatasetError
 from mocaplab.evaluate import point_mesh_distance
 
@@ -83,14 +83,16 @@ class StudioTruth:
     cache_size: int = 64
 
     @classmethod
-    def load(cls, dataset: Dataset | str) -> StudioTruth:
-        ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
-        if not (ds.root / "truth").is_dir():
-            raise DatasetError(f"{ds.root}: no truth/ folder (not a synthetic dataset)")
+    def load(cls, dataset: Dataset | MemoryDataset | str) -> StudioTruth:
+        """The truth of a synthetic dataset (a folder, its path, or the in-memory twin)."""
+        ds = dataset if isinstance(dataset, Dataset | MemoryDataset) else Dataset(dataset)
+        if not (ds.has_arrays("truth/states") and ds.has_rig("truth/rig.json")):
+            raise DatasetError(f"{ds!r}: no truth/states.npz and truth/rig.json (not a synthetic "
+                               "dataset)")
         meta = ds.load_meta()
         st = ds.load_arrays("truth/states")
         mesh = ds.load_arrays("truth/mesh")
-        obj = cls(ds, meta, read_rig(ds.root / "truth" / "rig.json"), st["times"], st["states"],
+        obj = cls(ds, meta, ds.load_rig("truth/rig.json"), st["times"], st["states"],
                   st["scales"], [str(x) for x in st["dof_names"]],
                   [str(x) for x in st["part_names"]], st["part_transforms"], st["joints"],
                   mesh["faces"], mesh["vertex_part"], mesh["rest_vertices"])
