@@ -11,7 +11,6 @@ The server is stopped at the end.
 
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -81,10 +80,7 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def lab(tmp_path_factory):
-    chromium = shutil.which("chromium")
-    if chromium is None:
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+def lab(tmp_path_factory, chromium):
     tmp_path = tmp_path_factory.mktemp("lab")
     _notebook(tmp_path / "picker.ipynb", CELLS)
     _notebook(tmp_path / "poser.ipynb", POSER_CELLS)
@@ -111,7 +107,7 @@ def lab(tmp_path_factory):
                 time.sleep(0.5)
         else:
             pytest.fail("JupyterLab did not start within 60 s")
-        yield chromium, url, token
+        yield url, token
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -135,24 +131,18 @@ def _open_and_run(browser, url, token, name):
     return page
 
 
-def _browser(p, chromium):
-    return p.chromium.launch(executable_path=chromium, headless=True, args=[
-        "--no-sandbox", "--headless", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"])
-
-
 def _run_last_cell(page):
     page.evaluate("""() => { const nb = window.jupyterapp.shell.currentWidget.content;
                              nb.activeCellIndex = nb.widgets.length - 1;
                              return window.jupyterapp.commands.execute('notebook:run-cell'); }""")
 
 
-def test_clicks_reach_the_picker(lab, tmp_path):
+def test_clicks_reach_the_picker(lab, launch_chromium, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    chromium, url, token = lab
+    url, token = lab
     with sync_playwright() as p:
-        browser = _browser(p, chromium)
+        browser = launch_chromium(p)
         try:
             page = _open_and_run(browser, url, token, "picker.ipynb")
             canvas = page.locator(".jupyter-matplotlib-figure canvas").last
@@ -183,14 +173,14 @@ def test_clicks_reach_the_picker(lab, tmp_path):
     assert abs(refined[2][0] - (cx + 3.0)) < 0.05 and abs(refined[2][1] - cy) < 0.05
 
 
-def test_poser_slider_moves_the_model_and_its_view(lab, tmp_path):
+def test_poser_slider_moves_the_model_and_its_view(lab, launch_chromium, tmp_path):
     """The slider's new angle reaches the kernel, and the skin it rebuilds reaches the plot in
     the page: plotly.js's own data, read from the plot element, not the kernel's FigureWidget."""
     from playwright.sync_api import sync_playwright
 
-    chromium, url, token = lab
+    url, token = lab
     with sync_playwright() as p:
-        browser = _browser(p, chromium)
+        browser = launch_chromium(p)
         try:
             page = _open_and_run(browser, url, token, "poser.ipynb")
             page.locator(".js-plotly-plot").first.wait_for(timeout=90_000)
