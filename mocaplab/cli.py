@@ -63,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--preset", default="default", choices=["default", "small"])
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--dataset", help="use this dataset folder instead of synthesizing one")
-    d.add_argument("--timeout", type=int, default=1800, help="seconds per notebook cell")
+    d.add_argument("--timeout", type=int, default=900,
+                   help="seconds a notebook cell may run before the demo stops it (default 900)")
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="measure a stage against ground truth and peers")

@@ -14,13 +14,14 @@ import html
 import json
 import os
 import re
+import threading
 import time
 from pathlib import Path
 
 from .dataset import Dataset, atomic_write_text
 from .errors import DatasetError
 
-__all__ = ["notebooks_dir", "run_demo", "run_notebook"]
+__all__ = ["notebooks_dir", "poll_in_slices", "run_demo", "run_notebook"]
 
 
 def notebooks_dir() -> Path:
@@ -36,12 +37,99 @@ def _missing(what: str, extra: str = "notebooks"):
     return ImportError(f"{what} is needed for this; install it with pip install -e \".[{extra}]\"")
 
 
-def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int = 1800) -> dict:
-    """Execute one notebook with ``env`` set; write ``<name>.ipynb`` and ``<name>.html``."""
+POLL_SLICE_S = 1.0
+"""Longest single wait on a kernel channel (see :func:`poll_in_slices`)."""
+
+HEARTBEAT_S = 60.0
+"""How often a long-running cell is reported while the demo waits for it."""
+
+
+def poll_in_slices(get_msg):
+    """``get_msg`` of a kernel channel that waits in slices of at most ``POLL_SLICE_S``.
+
+    The notebook client waits for a cell's reply with one poll of the
+    channel's ZeroMQ socket lasting the whole cell timeout.  Under asyncio
+    that poll is woken by the socket's file descriptor, which ZeroMQ signals
+    by edges shared between sending and receiving: when the edge is consumed
+    elsewhere (a send on the same socket, as widget messages cause), a reply
+    that is already queued is not seen until the timeout, and client and
+    kernel both sit idle.  A new poll first asks the socket whether a message
+    is ready, so waiting in short slices sees it within a slice.
+    """
+    from queue import Empty
+
+    async def get(timeout=None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                return await get_msg(timeout=POLL_SLICE_S if left is None else min(left, POLL_SLICE_S))
+            except Empty:
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise
+
+    return get
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _client_class():
+    from nbclient import NotebookClient
+
+    class SlicedPollClient(NotebookClient):
+        """A notebook client whose waits on the kernel's channels are sliced (see :func:`poll_in_slices`)."""
+
+        async def async_start_new_kernel_client(self):
+            kc = await super().async_start_new_kernel_client()
+            for channel in (kc.shell_channel, kc.iopub_channel):
+                channel.get_msg = poll_in_slices(channel.get_msg)
+            return kc
+
+    return SlicedPollClient
+
+
+class _Heartbeat:
+    """Says which cell of a notebook is running, when it started, and every ``HEARTBEAT_S`` after."""
+
+    def __init__(self, name: str, cells: int):
+        self.name, self.cells = name, cells
+        self.index, self.line, self.started = -1, "", time.monotonic()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def cell_started(self, cell, cell_index, **_):
+        self.index, self.started = cell_index, time.monotonic()
+        self.line = next((ln for ln in cell.source.splitlines() if ln.strip()), "")[:60]
+
+    def where(self) -> str:
+        return f"{self.name}, cell {self.index + 1} of {self.cells} ({self.line})"
+
+    def _run(self):
+        while not self._stop.wait(HEARTBEAT_S):
+            if self.index >= 0:
+                print(f"  still running {self.where()} after {time.monotonic() - self.started:.0f} s",
+                      flush=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int = 900) -> dict:
+    """Execute one notebook with ``env`` set; write ``<name>.ipynb`` and ``<name>.html``.
+
+    A cell that errors or runs longer than ``timeout`` seconds stops the
+    notebook; the returned ``error`` names the cell.  While a cell runs, a
+    line every ``HEARTBEAT_S`` seconds says which one.
+    """
     try:
         import nbformat
-        from nbclient import NotebookClient
-        from nbclient.exceptions import CellExecutionError
+        from nbclient.exceptions import CellExecutionError, CellTimeoutError
         from nbconvert import HTMLExporter
     except ImportError:
         raise _missing("nbclient/nbconvert") from None
@@ -51,12 +139,19 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
     os.environ.update(env)
     t0 = time.perf_counter()
     error = None
+    code_cells = sum(c.cell_type == "code" for c in nb.cells)
     try:
-        client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                                resources={"metadata": {"path": str(out_dir)}})
-        client.execute()
-    except CellExecutionError as e:
-        error = str(e).splitlines()[-1] if str(e) else "cell error"
+        with _Heartbeat(path.name, len(nb.cells)) as beat:
+            client = _client_class()(nb, timeout=timeout, kernel_name="python3",
+                                     resources={"metadata": {"path": str(out_dir)}},
+                                     on_cell_start=beat.cell_started)
+            try:
+                client.execute()
+            except CellExecutionError as e:
+                last = _ANSI.sub("", str(e)).strip().splitlines()[-1] if str(e) else "cell error"
+                error = f"{beat.where()}: {last}"
+            except CellTimeoutError:
+                error = f"{beat.where()}: did not finish within {timeout} s"
     finally:
         for k, v in old.items():
             if v is None:
@@ -70,7 +165,7 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
     body, _ = HTMLExporter().from_notebook_node(html_nb)
     atomic_write_text(out_dir / (path.stem + ".html"), _offline(body))
     return {"notebook": path.name, "html": path.stem + ".html", "seconds": round(seconds, 1),
-            "error": error}
+            "cells": code_cells, "error": error}
 
 
 _REMOTE_SCRIPT = re.compile(r"<script[^>]*\ssrc=[\"']https?://[^>]*>\s*</script>", re.I)
@@ -96,7 +191,7 @@ def _stamp(nb: Path, dataset: Path) -> str:
 
 
 def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str | None = None,
-             timeout: int = 1800) -> Path:
+             timeout: int = 900) -> Path:
     """Synthesize (or reuse) the dataset, execute the notebooks, write ``report/index.html``."""
     from data_synth import preset as make_preset
     from data_synth import synthesize
