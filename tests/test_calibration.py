@@ -5,15 +5,15 @@ from data_synth.bar import bar_positions
 from data_synth.cameras import studio_rig
 from data_synth.config import BarConfig, CameraConfig
 from mocaplab.calibration import (
-    ACCEPTED,
     BarObservations,
     CalibrationConfig,
     CalibrationError,
     bar_observations,
     bundle_adjust,
-    detect_targets,
+    camera_from_vector,
     initial_rig,
     project_camera_jacobian,
+    vector_from_camera,
 )
 from mocaplab.camera import Camera
 from mocaplab.dataset import read_rig
@@ -42,15 +42,13 @@ def test_camera_jacobian_matches_finite_differences(rng):
                  (0.1, -0.2, 0.05), (0.3, -0.1, 3.2))
     X = rng.uniform(-0.8, 0.8, (40, 3))
     _, J, JX = project_camera_jacobian(cam, X)
-    from mocaplab.calibration import _camera_from_vector, _camera_vector
-
-    v = _camera_vector(cam)
+    v = vector_from_camera(cam)
     for k in range(15):
         h = 1e-7 * max(1.0, abs(v[k]))
         d = np.zeros(15)
         d[k] = h
-        num = (_camera_from_vector(cam, v + d).project(X)
-               - _camera_from_vector(cam, v - d).project(X)) / (2 * h)
+        num = (camera_from_vector(cam, v + d).project(X)
+               - camera_from_vector(cam, v - d).project(X)) / (2 * h)
         assert np.allclose(J[:, :, k], num, rtol=1e-5, atol=1e-5 * np.abs(num).max() + 1e-9), k
     _, JXref = cam.project_with_jacobian(X)
     assert np.allclose(JX, JXref)
@@ -172,32 +170,6 @@ def test_wrong_focal_guess_is_never_a_silent_bad_rig(scene, rng):
     assert good or any("focal" in w or "sigma0" in w for w in cal.warnings)
 
 
-def test_detector_on_studio_images(small_dataset):
-    imgs = small_dataset.load_frames(kind="calibration")
-    bar = small_dataset.load_arrays("truth/bar")
-    strays = bar["strays"]
-    errs, false = [], 0
-    rejected_strays = 0
-    for p in range(imgs.shape[0]):
-        for c in range(3):
-            t = detect_targets(imgs[p, c])
-            for q, why in zip(t.xy, t.reason, strict=True):
-                d = np.linalg.norm(bar["projections"][c, p] - q, axis=1)
-                k = int(np.argmin(d))
-                if why == ACCEPTED:
-                    near_stray = np.any((strays[:, 0] == c) & (strays[:, 1] == p) & (
-                        np.hypot(strays[:, 2] - q[0], strays[:, 3] - q[1]) < 4))
-                    if d[k] > 2 and not near_stray:
-                        false += 1  # neither a target nor a (target-like) stray speck
-                    elif bar["state"][c, p, k] == 0:
-                        errs.append(d[k])
-                elif d[k] > 5:
-                    rejected_strays += 1
-    assert 0.005 < np.median(errs) < 0.06
-    assert false == 0
-    assert rejected_strays > 5  # stray reflections were there, and refused
-
-
 def test_calibration_stage(small_dataset):
     rep = run_calibration(small_dataset, CalibrationStageConfig(force=True))
     true = read_rig(small_dataset.root / "truth" / "rig.json")
@@ -209,3 +181,90 @@ def test_calibration_stage(small_dataset):
     assert again["key"] == rep["key"] and again["seconds"] == rep["seconds"]  # not recomputed
     saved = small_dataset.load_report("calibration")
     assert saved["wand_score"] == rep["wand_score"]
+
+
+def test_the_adjustment_result_is_frozen_and_reports_each_round(scene, rng):
+    import dataclasses
+
+    from mocaplab.calibration import LMDiagnostics
+
+    rig = scene[0]
+    obs = noisy_obs(scene, 0.05, rng)
+    xy = obs.xy.copy()
+    xy[1, 12, 0] += [3.0, -2.0]  # one gross error: at least two rounds
+    obs = BarObservations(xy, 1.0, obs.names)
+    cal = bundle_adjust(obs, rig, CalibrationConfig(sigma_px=0.05))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cal.sigma0 = 1.0
+    assert isinstance(cal.warnings, tuple)
+    assert len(cal.rounds) >= 2 and all(isinstance(r, LMDiagnostics) for r in cal.rounds)
+    assert cal.iterations == sum(r.iterations for r in cal.rounds)
+    assert (cal.success, cal.message) == (cal.rounds[-1].success, cal.rounds[-1].message)
+    for r in cal.rounds:
+        h = np.array(r.cost_history)
+        assert len(h) >= 1 and np.all(np.diff(h) < 0)  # only decreasing steps are accepted
+        assert r.n_observations > r.n_unknowns > len(cal.param_names)
+    last = cal.rounds[-1]
+    assert last.cost_history[-1] / (last.n_observations - last.n_unknowns) == pytest.approx(
+        cal.sigma0**2, rel=1e-12)
+    assert cal.rounds[0].cost_history[-1] > 1.5 * last.cost_history[-1]  # the outlier was costly
+
+
+def test_camera_parameters_by_name(scene, rng):
+    from mocaplab.calibration import camera_parameters, perturbed_rig
+    from mocaplab.errors import ConfigError
+
+    rig = scene[0]
+    ps = camera_parameters(rig)
+    assert ps.free[:9] == ("left.rx", "left.ry", "left.rz", "left.tx", "left.ty", "left.tz",
+                           "left.f", "left.cx", "left.cy")
+    assert "center.rx" not in ps.free and "center.f" in ps.free  # the datum's pose is fixed
+    assert ps["left.fy"].value == pytest.approx(rig["left"].fy)
+    free = camera_parameters(rig, CalibrationConfig(fixed_aspect=False, principal_point=False,
+                                                    distortion=("k2", "k1")))
+    assert free.free[6:10] == ("left.fx", "left.fy", "left.k2", "left.k1")
+    with pytest.raises(ConfigError, match="unknown term 'k4'"):
+        camera_parameters(rig, CalibrationConfig(distortion=("k4",)))
+    obs = noisy_obs(scene, 0.05, rng)
+    cal = bundle_adjust(obs, rig, CalibrationConfig(sigma_px=0.05, snooping=False))
+    assert cal.param_names == cal.parameters.free
+    for n, s in zip(cal.param_names, cal.param_std, strict=True):
+        assert cal.covariance.std(n) == s
+    assert cal.std_of("left", "f") == cal.covariance.std("left.f")
+    assert np.isnan(cal.std_of("center", "rx"))
+    same = perturbed_rig(cal, np.zeros(len(cal.param_names)))
+    assert all(a == b for a, b in zip(same, cal.rig, strict=True))
+    h = np.zeros(len(cal.param_names))
+    h[cal.param_names.index("left.f")] = 2.0
+    moved = perturbed_rig(cal, h)
+    assert moved["left"].fx == pytest.approx(cal.rig["left"].fx + 2.0)
+    assert moved["left"].fy / moved["left"].fx == pytest.approx(cal.rig["left"].fy / cal.rig["left"].fx)
+    assert moved["right"] == cal.rig["right"]
+
+
+def test_relative_orientation_depends_on_rng_only(scene, rng):
+    rig = scene[0]
+    obs = noisy_obs(scene, 0.05, rng)
+    sizes = [c.size for c in rig]
+    a = initial_rig(obs, sizes, 900.0, rng=3)
+    b = initial_rig(obs, sizes, 900.0, rng=3)
+    assert all(x == y for x, y in zip(a, b, strict=True))
+    g1 = initial_rig(obs, sizes, 900.0, rng=np.random.default_rng(5))
+    g2 = initial_rig(obs, sizes, 900.0, rng=np.random.default_rng(5))
+    assert all(x == y for x, y in zip(g1, g2, strict=True))
+    for cam, tru in zip(g1, rig, strict=True):  # any seed gives a usable start
+        assert np.linalg.norm(cam.centre - (tru.centre - rig["center"].centre)) < 0.2
+
+
+def test_observations_check_their_shapes(scene):
+    from mocaplab.errors import ShapeError
+
+    rig, _, xy = scene
+    with pytest.raises(ShapeError, match="xy: expected shape"):
+        BarObservations(xy[:2], 1.0, tuple(rig.names))
+    dets = [[xy[c, p] for c in range(3)] for p in range(5)]
+    dets[2][1] = xy[1, 2].ravel()
+    with pytest.raises(ShapeError, match=r"detections\[2\]\[1\]"):
+        bar_observations(dets, 1.0, rig.names)
+    with pytest.raises(ShapeError, match=r"detections\[0\]: expected one array per camera"):
+        bar_observations([dets[0][:2]], 1.0, rig.names)

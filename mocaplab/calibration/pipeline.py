@@ -40,8 +40,8 @@ class BarCalibration(NamedTuple):
 
 
 def calibrate_bar(images, length: float, names, *, focal: float,
-                  config: CalibrationConfig = CalibrationConfig(),
-                  targets: TargetConfig = TargetConfig(),
+                  config: CalibrationConfig | None = None,
+                  targets: TargetConfig | None = None,
                   rng: int | np.random.Generator = 0) -> BarCalibration:
     """From bar images (P, C, H, W) to a calibrated rig: detection, matching, orientation, adjustment.
 
@@ -54,8 +54,10 @@ def calibrate_bar(images, length: float, names, *, focal: float,
     names : sequence of str, length C
     focal : float
         Focal length guess, pixels.
-    config : CalibrationConfig
-    targets : TargetConfig
+    config : CalibrationConfig, optional
+        The adjustment (default: ``CalibrationConfig()``).
+    targets : TargetConfig, optional
+        The detector (default: ``TargetConfig()``).
     rng : int or numpy.random.Generator
         Drives the RANSAC of the relative orientation (:func:`initial_rig`).
 
@@ -74,6 +76,8 @@ def calibrate_bar(images, length: float, names, *, focal: float,
     With ``config.estimate_sigma`` the image sigma is rescaled by sigma0
     (variance component estimation) and the adjustment repeated.
     """
+    config = CalibrationConfig() if config is None else config
+    targets = TargetConfig() if targets is None else targets
     images = check_array("images", images, ("P", "C", "H", "W"), dtype=None)
     P, C, H, W = images.shape
     if P < 10:
