@@ -389,7 +389,7 @@ class _Base:
         """
         meta = self.load_meta()
         if kind not in KINDS:
-            raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
+            raise DatasetError(f"kind: expected one of {KINDS}, got {kind!r}")
         if camera is not None:
             if camera not in meta.cameras:
                 raise DatasetError(f"camera {camera!r} is not in dataset.json "
@@ -557,7 +557,35 @@ class MemoryDataset(_Base):
         self._arrays: dict[str, dict[str, np.ndarray]] = {}
         self._json: dict[str, Any] = {}
         self._rigs: dict[str, Rig] = {}
-        self.root = None
+
+    @classmethod
+    def from_dataset(cls, source: Dataset | MemoryDataset, *, rigs: Sequence[str] = ("rig.json",)
+                     ) -> MemoryDataset:
+        """An in-memory copy of a dataset's metadata, images and rigs (not its results).
+
+        Stages run on the copy exactly as on the folder, and write nothing to
+        disk: the way to try a configuration on a recording, or to run a
+        stage in a test, without touching the dataset.
+
+        Parameters
+        ----------
+        source : Dataset or MemoryDataset
+        rigs : sequence of str
+            Rig files to copy where they exist (e.g. ``"truth/rig.json"`` too).
+        """
+        meta = source.load_meta()
+        twin = cls(meta)
+        for kind in KINDS:
+            for cam in meta.cameras:
+                try:
+                    twin._images[(kind, cam)] = source.load_frames(cam, kind=kind)
+                except DatasetError:
+                    if kind == "frames":
+                        raise
+        for name in rigs:
+            if source.has_rig(name):
+                twin._rigs[name] = source.load_rig(name)
+        return twin
 
     def _where(self, kind: str, camera: str | None = None) -> str:
         return f"<memory>/{kind}/{camera}" if camera else f"<memory>/{kind}"

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from data_synth import StudioTruth
 from data_synth.bar import bar_positions
 from data_synth.cameras import studio_rig
 from data_synth.config import BarConfig, CameraConfig
@@ -16,7 +17,7 @@ from mocaplab.calibration import (
     vector_from_camera,
 )
 from mocaplab.camera import Camera
-from mocaplab.dataset import read_rig
+from mocaplab.dataset import MemoryDataset
 from mocaplab.geometry import intersect
 from mocaplab.stages import CalibrationStageConfig, run_calibration
 
@@ -171,15 +172,16 @@ def test_wrong_focal_guess_is_never_a_silent_bad_rig(scene, rng):
 
 
 def test_calibration_stage(small_dataset):
-    rep = run_calibration(small_dataset, CalibrationStageConfig(force=True))
-    true = read_rig(small_dataset.root / "truth" / "rig.json")
-    est = small_dataset.load_rig()
+    twin = MemoryDataset.from_dataset(small_dataset)  # the stage writes into the twin only
+    rep = run_calibration(twin, CalibrationStageConfig(force=True))
+    true = StudioTruth.load(small_dataset).rig
+    est = twin.load_rig()
     for a, b in zip(est, true, strict=True):
         assert abs(a.fx / b.fx - 1) < 2e-3
     assert rep["positions_used"] > 40 and rep["sigma0"] > 0
-    again = run_calibration(small_dataset)
+    again = run_calibration(twin)
     assert again["key"] == rep["key"] and again["seconds"] == rep["seconds"]  # not recomputed
-    saved = small_dataset.load_report("calibration")
+    saved = twin.load_report("calibration")
     assert saved["wand_score"] == rep["wand_score"]
 
 

@@ -209,3 +209,17 @@ def test_unknown_dataset_json_keys_are_a_warning(tmp_path, rng):
     with pytest.warns(UserWarning, match=r"unknown field\(s\) \['frame_rate'\]"):
         meta = ds.load_meta()
     assert meta.fps == d["fps"]
+
+
+def test_memory_twin_of_a_folder_dataset(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    _, rig = fill(ds, rng)
+    true = Rig((Camera("left", 32, 24, 30.0, 30.0, 16.0, 12.0),))
+    ds.save_rig(true, "truth/rig.json")
+    twin = MemoryDataset.from_dataset(ds, rigs=("rig.json", "truth/rig.json"))
+    assert twin.load_meta() == ds.load_meta()
+    assert np.array_equal(twin.load_frames(), ds.load_frames())
+    assert twin.load_rig() == rig and twin.load_rig("truth/rig.json") == true
+    assert not twin.has_arrays("results/surface/frame000000")  # results are not copied
+    twin.save_json("results/reports/x.json", {"a": 1})
+    assert not (tmp_path / "d" / "results" / "reports").exists()  # the twin writes nothing to disk
