@@ -487,6 +487,21 @@ class Dataset(_Base):
     def load_report(self, stage: str) -> dict:
         return self.load_json(f"results/reports/{stage}.json")
 
+    # exports: files for other programs, under exports/
+    def save_export(self, relpath: str, data: bytes) -> None:
+        """Write ``data`` (a file's bytes) to ``<root>/exports/<relpath>``."""
+        atomic_write_bytes(self.root / "exports" / relpath, data)
+
+    def load_export(self, relpath: str) -> bytes:
+        path = self.root / "exports" / relpath
+        try:
+            return path.read_bytes()
+        except FileNotFoundError:
+            raise DatasetError(f"{path}: file not found") from None
+
+    def has_export(self, relpath: str) -> bool:
+        return (self.root / "exports" / relpath).is_file()
+
     def size_on_disk(self) -> int:
         """Bytes of every file below the root."""
         return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
@@ -514,6 +529,7 @@ class MemoryDataset(_Base):
         self._arrays: dict[str, dict[str, np.ndarray]] = {}
         self._json: dict[str, Any] = {}
         self._rigs: dict[str, Rig] = {}
+        self._exports: dict[str, bytes] = {}
         self.root = None
 
     def _where(self, kind: str, camera: str | None = None) -> str:
@@ -580,6 +596,17 @@ class MemoryDataset(_Base):
         if relpath not in self._json:
             raise DatasetError(f"<memory>/{relpath}: file not found")
         return json.loads(json.dumps(self._json[relpath]))
+
+    def save_export(self, relpath: str, data: bytes) -> None:
+        self._exports[relpath] = bytes(data)
+
+    def load_export(self, relpath: str) -> bytes:
+        if relpath not in self._exports:
+            raise DatasetError(f"<memory>/exports/{relpath}: file not found")
+        return self._exports[relpath]
+
+    def has_export(self, relpath: str) -> bool:
+        return relpath in self._exports
 
     save_result = Dataset.save_result
     load_result = Dataset.load_result

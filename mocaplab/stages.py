@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
+from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
@@ -90,12 +91,17 @@ class SurfaceStageConfig:
     force: bool = False
 
 
-def _write_ply(dataset: Dataset, name: str, cloud) -> None:
-    from .export import write_cloud_ply
+def _cloud_ply_bytes(cloud: Cloud) -> bytes:
+    """The cloud as the PLY file ``mocaplab.export.write_cloud_ply`` writes, as bytes."""
+    from .export import ply_bytes
 
-    out = dataset.root / "exports" / "surface"
-    out.mkdir(parents=True, exist_ok=True)
-    write_cloud_ply(out / f"{name}.ply", cloud)
+    grey = np.clip(np.rint(cloud.grey), 0, 255).astype(np.uint8)
+    return ply_bytes(cloud.xyz, properties={
+        "red": grey, "green": grey, "blue": grey,
+        "quality": np.linalg.norm(cloud.std, axis=1).astype(np.float32),
+        "residual": np.asarray(cloud.residual, np.float32),
+        "ncc": np.asarray(cloud.ncc, np.float32),
+        "views": np.asarray(cloud.n_views, np.uint8)})
 
 
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
@@ -121,31 +127,31 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
     key = _key({"matching": asdict(config.matching), "mask": config.mask_threshold,
                 "rig": rig.names, "source": meta.source,
                 "rig_values": [list(c.rotvec) + list(c.tvec) + [c.fx] for c in rig]})
-    tpl = len(rig) // 2
+    tpl = default_template(len(rig))
     frames = []
     for k in config.frames:
         if not 0 <= k < len(images):
             raise ConfigError(f"frames: frame {k} is not in the dataset (0..{len(images) - 1})")
         name = f"frame{k:06d}"
+        ply = f"surface/{name}.ply"
         if not config.force and dataset.has_arrays(f"results/surface/{name}"):
             old = dataset.load_result("surface", name)
             if str(old.get("key", "")) == key:
                 frames.append({"frame": k, "points": int(len(old["xyz"])), "cached": True})
-                ply = dataset.root / "exports" / "surface" / f"{name}.ply"
-                if config.ply and not ply.exists():
-                    _write_ply(dataset, name, Cloud.from_arrays(old))
+                if config.ply and not dataset.has_export(ply):
+                    dataset.save_export(ply, _cloud_ply_bytes(Cloud.from_arrays(old)))
                 continue
         t0 = time.perf_counter()
         mask = None if config.mask_threshold is None else foreground_mask(
             images[:, tpl], k, threshold=config.mask_threshold)
-        seeds = auto_seeds(list(images[k]), rig, mask, config=config.matching)
-        cloud = measure(list(images[k]), rig, mask=mask, seeds=seeds, config=config.matching,
+        seeds = auto_seeds(images[k], rig, mask, template=tpl, config=config.matching)
+        cloud = measure(images[k], rig, mask=mask, seeds=seeds, config=config.matching,
                         progress=progress)
         dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
-                                              "seeds": seeds.template, "mask": mask})
+                                              "seeds": seeds.template_xy, "mask": mask})
         if config.ply:
-            _write_ply(dataset, name, cloud)
-        frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds.template),
+            dataset.save_export(ply, _cloud_ply_bytes(cloud))
+        frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds),
                        "triplets": float(np.mean(cloud.n_views == 3)) if len(cloud) else 0.0,
                        "median_residual_px": float(np.median(cloud.residual)) if len(cloud)
                        else None,

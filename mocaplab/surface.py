@@ -1,40 +1,56 @@
 """Dense multi-image surface measurement from a few seed points (the paper, section 2.2).
 
-The center (template) image is divided into the Voronoi regions of the seed
-points.  From each seed the matcher grows through its region: every new grid
-point starts from a matched neighbour's position and affine parameters
-(D'Apuzzo 1998), and least squares matching (:mod:`mocaplab.lsm`) refines
-it.  The growth runs as a wavefront over all regions at once, so the kernel
-works on large batches; a point only grows from a neighbour of its own seed's
-region.  A point that fails is tried again with a bigger patch, and holes
-left at the end are closed by growing from every direction around them,
-across region borders.  Each search image is matched independently; the
-matches are merged by template position into triplets (pairs are kept and
-flagged) and turned into 3-D points by forward intersection.
+One image, the template (the centre camera of the paper's three), is matched
+into the others, the search images, by least squares matching
+(:mod:`mocaplab.lsm`; Gruen 1985, D'Apuzzo 1998).  :func:`measure` is the
+method as a list of steps, each a function of this module:
+
+1. seeds: a few points matched in every image, clicked (:func:`refine_seeds`,
+   :class:`mocaplab.widgets.SeedPicker`) or found (:func:`auto_seeds`);
+2. the Voronoi regions of the seeds in the template image
+   (:func:`voronoi_regions`);
+3. region growing from the seeds into each search image independently
+   (:func:`grow`): every new grid point starts from a matched neighbour's
+   position and affine parameters, inside its seed's region; a point that
+   fails is tried again with a bigger patch, and holes left at the end are
+   closed from every direction around them, across region borders.  The
+   growth runs as a wavefront over all regions at once, so the matcher works
+   on large batches;
+4. the matches merged by template position into triplets (pairs are kept and
+   counted by ``Cloud.n_views``), optionally checked by matching back;
+5. forward intersection (:func:`mocaplab.geometry.intersect`);
+6. an occlusion pass: points whose patch reaches another surface or the
+   background are matched again with only their own surface's pixels;
+7. a consistency filter: a point must lie on the surface its grid
+   neighbours describe;
+8. the :class:`Cloud`.
 
 Convention: images and cameras are those of the processed images (a field
 of an interlaced frame, with ``Rig.field``); ``xy`` arrays are (C, N, 2) with
-NaN where a camera has no match.
+NaN where a camera has no match.  The template camera is
+:func:`mocaplab.camera.default_template` unless one is named.
 """
 
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
-from .camera import Rig
-from .errors import ConfigError, ShapeError
-from .geometry import epipolar_tangents, intersect
+from .camera import Camera, Rig, default_template
+from .errors import ConfigError, ShapeError, check_array
+from .geometry import Intersection, epipolar_tangents, intersect
 from .images import ncc as patch_ncc
 from .lsm import LSMConfig, match, prefilter
 from .progress import progress_bar
 
-__all__ = ["Cloud", "Seeds", "SurfaceConfig", "auto_seeds", "grow", "measure",
-           "refine_seeds", "voronoi_regions"]
+__all__ = ["Cloud", "Growth", "GrowthState", "SeedRefinement", "Seeds", "SurfaceConfig",
+           "auto_seeds", "depth_segments", "grow", "measure", "refine_seeds", "search_cameras",
+           "voronoi_regions"]
 
 
 @dataclass(frozen=True)
@@ -72,13 +88,83 @@ class SurfaceConfig:
     max_waves: int = 10000
 
 
+def _template_index(template, n_cameras: int) -> int:
+    """The template camera's index: ``template``, or :func:`default_template` when None."""
+    if template is None:
+        return default_template(n_cameras)
+    if isinstance(template, bool) or not isinstance(template, int | np.integer) \
+            or not 0 <= template < n_cameras:
+        raise ConfigError(f"template: expected a camera index among 0..{n_cameras - 1}, "
+                          f"got {template!r}")
+    return int(template)
+
+
+def _check_images(images, n_cameras: int | str = "C") -> np.ndarray:
+    """The C images as one array (C, H, W) of their own dtype."""
+    return check_array("images", images, (n_cameras, "H", "W"), dtype=None)
+
+
 @dataclass(frozen=True)
 class Seeds:
-    """Seed points: template positions (K, 2) and their matches (C - 1, K, 2) in every other
-    camera, in camera order without the template (NaN in cameras not searched)."""
+    """Seed points of the surface measurement, in every camera (the paper, section 2.2).
 
-    template: np.ndarray
-    search: np.ndarray
+    Attributes
+    ----------
+    xy : ndarray, shape (C, K, 2)
+        The K seeds' image positions in every camera, pixels: the template
+        camera's row holds the template positions, every other row their
+        matches (NaN in cameras that were not searched or did not match).
+    template : int
+        The template camera (default :func:`mocaplab.camera.default_template`).
+
+    Examples
+    --------
+    >>> s = Seeds(np.array([[[10.0, 5.0]], [[12.0, 5.0]], [[14.0, 5.5]]]))
+    >>> len(s), s.template, s.template_xy.tolist()
+    (1, 1, [[12.0, 5.0]])
+    >>> Seeds.empty(3).xy.shape
+    (3, 0, 2)
+    """
+
+    xy: np.ndarray
+    template: int | None = None
+
+    def __post_init__(self):
+        xy = check_array("xy", self.xy, ("C", "K", 2))
+        template = _template_index(self.template, len(xy))
+        if not np.isfinite(xy[template]).all():
+            raise ShapeError(f"xy: expected finite template positions (row {template}), got NaN "
+                             "or infinite values")
+        object.__setattr__(self, "xy", xy)
+        object.__setattr__(self, "template", template)
+
+    @classmethod
+    def empty(cls, n_cameras: int, template: int | None = None) -> Seeds:
+        """No seeds, in ``n_cameras`` cameras."""
+        return cls(np.zeros((n_cameras, 0, 2)), template)
+
+    def __len__(self) -> int:
+        return self.xy.shape[1]
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.xy)
+
+    @property
+    def template_xy(self) -> np.ndarray:
+        """The template positions, shape (K, 2)."""
+        return self.xy[self.template]
+
+    def take(self, index) -> Seeds:
+        """The seeds picked by ``index`` (a boolean mask or indices over K)."""
+        return Seeds(self.xy[:, index], self.template)
+
+
+class SeedRefinement(NamedTuple):
+    """Result of :func:`refine_seeds`."""
+
+    seeds: Seeds         # refined positions, NaN where a search camera did not match well
+    good: np.ndarray     # bool (K,): matched well in every search camera
 
 
 @dataclass(frozen=True)
@@ -124,7 +210,7 @@ class Cloud:
                                                      "grey", "n_views")})
 
 
-# -- seeds ------------------------------------------------------------------------------------
+# -- step 1: seeds ----------------------------------------------------------------------------
 def search_cameras(rig: Rig | None, template: int, *, config: SurfaceConfig = SurfaceConfig(),
                    n_cameras: int | None = None) -> list[int]:
     """The cameras the template camera is matched against, in camera order.
@@ -157,113 +243,142 @@ def _good(r, cfg: SurfaceConfig) -> np.ndarray:
     return r.success & (r.ncc >= cfg.min_ncc) & (np.max(r.std_xy, axis=1) <= cfg.max_std_px)
 
 
-def refine_seeds(images, rig: Rig | None, template_xy, search_xy, *, template: int | None = None,
-                 config: SurfaceConfig = SurfaceConfig()) -> tuple[Seeds, np.ndarray]:
-    """Refine approximate seed positions (clicked or detected) by LSM.
+def refine_seeds(images, rig: Rig | None, approx, *, template: int | None = None,
+                 config: SurfaceConfig = SurfaceConfig()) -> SeedRefinement:
+    """Refine approximate seed positions (clicked or detected) by LSM (section 2.2's seeds).
 
     Parameters
     ----------
-    images : sequence of C images (H, W)
+    images : array_like, shape (C, H, W)
+        The C images (a sequence of equal-sized images will do).
     rig : Rig or None
         Cameras for the epipolar constraint (``config.epipolar``); None matches freely.
-    template_xy : array_like, shape (K, 2)
-    search_xy : array_like, shape (C - 1, K, 2)
-        Approximations in the other cameras, in camera order without the template.
+    approx : array_like, shape (C, K, 2)
+        Approximate positions in every camera; the template camera's row is
+        kept as it is, the search cameras' rows are the matching's start.
+    template : int, optional
+        The template camera (default :func:`mocaplab.camera.default_template`).
 
     Returns
     -------
-    seeds : Seeds
-        Refined positions (the template positions are kept); NaN for cameras
-        that are not search cameras (:func:`search_cameras`).
-    good : ndarray of bool, shape (K,)
-        Seeds matched well in every search camera.
+    SeedRefinement
+        ``seeds``: the refined positions, NaN for cameras that are not search
+        cameras (:func:`search_cameras`) and where a match is not good;
+        ``good`` (K,): the seeds matched well in every search camera.
     """
+    images = _check_images(images)
     C = len(images)
-    tpl = C // 2 if template is None else template
-    others = [c for c in range(C) if c != tpl]
-    t = np.asarray(template_xy, dtype=np.float64).reshape(-1, 2)
-    s = np.asarray(search_xy, dtype=np.float64).reshape(len(others), -1, 2)
-    out = np.full_like(s, np.nan)
+    tpl = _template_index(template, C)
+    approx = check_array("approx", approx, (C, "K", 2))
+    t = approx[tpl]
+    out = np.full_like(approx, np.nan)
+    out[tpl] = t
     good = np.ones(len(t), bool)
     T = prefilter(images[tpl])
     for c in search_cameras(rig, tpl, config=config, n_cameras=C):
-        j = others.index(c)
-        lines = (epipolar_tangents(rig[tpl], rig[c], t, s[j])
+        lines = (epipolar_tangents(rig[tpl], rig[c], t, approx[c])
                  if config.epipolar and rig is not None else None)
-        r = match(T, prefilter(images[c]), t, s[j], epipolar=lines, prefiltered=True,
+        r = match(T, prefilter(images[c]), t, approx[c], epipolar=lines, prefiltered=True,
                   config=config.lsm)
         ok = _good(r, config) & (r.ncc >= config.seed_min_ncc)
-        out[j] = np.where(ok[:, None], r.xy, np.nan)
+        out[c] = np.where(ok[:, None], r.xy, np.nan)
         good &= ok
-    return Seeds(t, out), good
+    return SeedRefinement(Seeds(out, tpl), good)
 
 
 def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
                config: SurfaceConfig = SurfaceConfig(), rng=0) -> Seeds:
     """About ``n_seeds`` seeds spread over the masked template image, found without clicks.
 
-    Corners (Shi-Tomasi) in the template are searched along their epipolar
-    curves in each search image (NCC over the depth range), refined by
-    constrained LSM, kept when both matches are good and the triplet
-    intersects, and thinned by farthest-point sampling.
+    The paper clicks about twenty approximations by hand; here corners
+    (Shi-Tomasi) of the template are searched along their epipolar curves in
+    each search image (NCC over ``config.depth_range``), refined by
+    constrained LSM (:func:`refine_seeds`), kept when every match is good and
+    the rays intersect, and thinned by farthest-point sampling.
+
+    Parameters
+    ----------
+    images : array_like, shape (C, H, W)
+    rig : Rig
+        C cameras in the images' coordinates.
+    mask : array_like of bool, shape (H, W), optional
+        Where to look in the template image.
+    template : int, optional
+        The template camera (default :func:`mocaplab.camera.default_template`).
+    rng : int or numpy.random.Generator
+        For the first point of the farthest-point sampling.
+
+    Returns
+    -------
+    Seeds
     """
-    C = len(images)
-    tpl = C // 2 if template is None else template
-    others = [c for c in range(C) if c != tpl]
-    img = np.asarray(images[tpl])
-    m8 = None if mask is None else np.asarray(mask, np.uint8) * 255
+    images = _check_images(images, len(rig))
+    C, H, W = images.shape
+    tpl = _template_index(template, C)
+    if mask is not None:
+        mask = check_array("mask", mask, (H, W), dtype=bool)
+    t = _corners(images[tpl], mask, config)
+    if not len(t):
+        return Seeds.empty(C, tpl)
+    approx = np.full((C, len(t), 2), np.nan)
+    approx[tpl] = t
+    for c in search_cameras(rig, tpl, config=config):
+        approx[c] = _best_along_epipolar(images[tpl], images[c], rig[tpl], rig[c], t, config)
+    seeds, good = refine_seeds(images, rig, approx, template=tpl, config=config)
+    if not good.any():
+        return Seeds.empty(C, tpl)
+    seeds = seeds.take(good)
+    res = intersect(rig, seeds.xy)
+    seeds = seeds.take(res.success & (np.nanmax(res.residual_norm, axis=0) < config.max_residual_px))
+    return seeds.take(_farthest(seeds.template_xy, config.n_seeds, rng))
+
+
+def _corners(image: np.ndarray, mask, config: SurfaceConfig) -> np.ndarray:
+    """Shi-Tomasi corners (M, 2) of the (masked) image, away from its border."""
     half = config.lsm.patch // 2
-    corners = cv2.goodFeaturesToTrack(img.astype(np.uint8), maxCorners=40 * config.n_seeds,
+    m8 = None if mask is None else mask.astype(np.uint8) * 255
+    corners = cv2.goodFeaturesToTrack(image.astype(np.uint8), maxCorners=40 * config.n_seeds,
                                       qualityLevel=0.01, minDistance=max(4, half),
                                       mask=m8, blockSize=7)
     if corners is None:
-        return Seeds(np.zeros((0, 2)), np.zeros((len(others), 0, 2)))
+        return np.zeros((0, 2))
     t = corners.reshape(-1, 2).astype(np.float64)
-    H, W = img.shape
+    H, W = image.shape
     inside = ((t[:, 0] > 3 * half) & (t[:, 0] < W - 3 * half) & (t[:, 1] > 3 * half)
               & (t[:, 1] < H - 3 * half))
-    t = t[inside]
-    cam = rig[tpl]
-    xn = cam.pixel_to_normalized(t)
-    d = np.concatenate([xn, np.ones((len(t), 1))], 1) @ cam.R
+    return t[inside]
+
+
+def _best_along_epipolar(template: np.ndarray, search: np.ndarray, cam_t: Camera,
+                         cam_s: Camera, xy: np.ndarray, config: SurfaceConfig) -> np.ndarray:
+    """For each template point (M, 2), the best-correlating search position (M, 2) on its
+    epipolar curve over the depth range (NaN where none is inside the image)."""
+    half = config.lsm.patch // 2
+    H, W = template.shape
+    xn = cam_t.pixel_to_normalized(xy)
+    d = np.concatenate([xn, np.ones((len(xy), 1))], 1) @ cam_t.R
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    tmpl = _patches(img, t, half)
-    chosen = search_cameras(rig, tpl, config=config)
-    approx = np.full((len(others), len(t), 2), np.nan)
-    for c in chosen:
-        # candidate positions along the epipolar curve, about one pixel apart
-        dmin, dmax = config.depth_range
-        n_steps = 400
-        depths = dmin * (dmax / dmin) ** np.linspace(0, 1, n_steps)
-        X = cam.centre + depths[None, :, None] * d[:, None, :]
-        p = rig[c].project(X.reshape(-1, 3)).reshape(len(t), n_steps, 2)
-        best = np.full((len(t), 2), np.nan)
-        score = np.full(len(t), -1.0)
-        sc = np.asarray(images[c])
-        for k in range(0, n_steps, 2):
-            q = p[:, k]
-            ok = np.isfinite(q).all(1) & (q[:, 0] > half + 2) & (q[:, 0] < W - half - 3) & \
-                (q[:, 1] > half + 2) & (q[:, 1] < H - half - 3)
-            if not ok.any():
-                continue
-            val = np.full(len(t), -1.0)
-            val[ok] = np.nan_to_num(patch_ncc(tmpl[ok], _patches(sc, q[ok], half)), nan=-1.0)
-            better = val > score
-            score[better] = val[better]
-            best[better] = q[better]
-        approx[others.index(c)] = best
-    seeds, good = refine_seeds(images, rig, t, approx, template=tpl, config=config)
-    if good.sum() == 0:
-        return Seeds(np.zeros((0, 2)), np.zeros((len(others), 0, 2)))
-    xy = np.full((C, good.sum(), 2), np.nan)
-    xy[tpl] = seeds.template[good]
-    for j, c in enumerate(others):
-        xy[c] = seeds.search[j, good]
-    res = intersect(rig, xy)
-    ok = res.success & (np.nanmax(res.residual_norm, axis=0) < config.max_residual_px)
-    tk, sk = seeds.template[good][ok], seeds.search[:, good][:, ok]
-    pick = _farthest(tk, config.n_seeds, rng)
-    return Seeds(tk[pick], sk[:, pick])
+    tmpl = _patches(template, xy, half)
+    # candidate positions along the epipolar curve, about one pixel apart
+    dmin, dmax = config.depth_range
+    n_steps = 400
+    depths = dmin * (dmax / dmin) ** np.linspace(0, 1, n_steps)
+    X = cam_t.centre + depths[None, :, None] * d[:, None, :]
+    p = cam_s.project(X.reshape(-1, 3)).reshape(len(xy), n_steps, 2)
+    best = np.full((len(xy), 2), np.nan)
+    score = np.full(len(xy), -1.0)
+    for k in range(0, n_steps, 2):
+        q = p[:, k]
+        ok = np.isfinite(q).all(1) & (q[:, 0] > half + 2) & (q[:, 0] < W - half - 3) & \
+            (q[:, 1] > half + 2) & (q[:, 1] < H - half - 3)
+        if not ok.any():
+            continue
+        val = np.full(len(xy), -1.0)
+        val[ok] = np.nan_to_num(patch_ncc(tmpl[ok], _patches(search, q[ok], half)), nan=-1.0)
+        better = val > score
+        score[better] = val[better]
+        best[better] = q[better]
+    return best
 
 
 def _patches(img, xy, half):
@@ -288,12 +403,28 @@ def _farthest(xy, k, rng):
     return np.array(chosen)
 
 
-# -- regions and growth --------------------------------------------------------------------------
+# -- step 2: Voronoi regions --------------------------------------------------------------------
 def voronoi_regions(shape, seeds_xy, mask=None) -> np.ndarray:
-    """Label image (H, W) of the nearest seed (0..K-1), -1 outside the mask."""
+    """Label image of the nearest seed: the Voronoi tessellation of the template (section 2.2).
+
+    Parameters
+    ----------
+    shape : (H, W)
+    seeds_xy : array_like, shape (K, 2)
+        Seed positions in the template image.
+    mask : array_like of bool, shape (H, W), optional
+
+    Returns
+    -------
+    ndarray of int, shape (H, W)
+        The nearest seed (0..K-1), -1 outside the mask.
+    """
     H, W = shape
+    xy = check_array("seeds_xy", seeds_xy, ("K", 2))
+    if mask is not None:
+        mask = check_array("mask", mask, (H, W), dtype=bool)
     marker = np.ones((H, W), bool)
-    xi = np.clip(np.rint(np.asarray(seeds_xy)).astype(int), 0, [W - 1, H - 1])
+    xi = np.clip(np.rint(xy).astype(int), 0, [W - 1, H - 1])
     ids = np.full((H, W), -1)
     marker[xi[:, 1], xi[:, 0]] = False
     ids[xi[:, 1], xi[:, 0]] = np.arange(len(xi))
@@ -304,130 +435,252 @@ def voronoi_regions(shape, seeds_xy, mask=None) -> np.ndarray:
     return labels
 
 
+# -- step 3: region growing -------------------------------------------------------------------
 _STEPS = ((0, 1), (0, -1), (1, 0), (-1, 0))  # (dy, dx) in grid units: horizontal first
+_LINEAR = [1, 2, 4, 5]  # the linear part (a11, a12, a21, a22) of LSMResult.params' affine map
+
+
+class Growth(NamedTuple):
+    """Result of :func:`grow`: the template grid matched into one search image.
+
+    Grid point (i, j) is template pixel (j * grid, i * grid).
+    """
+
+    xy: np.ndarray   # (Hg, Wg, 2) matched search positions, NaN where unmatched
+    ncc: np.ndarray  # (Hg, Wg) normalised cross-correlation of each match
+
+
+@dataclass
+class GrowthState:
+    """The template grid of one search image while the matcher grows over it.
+
+    Attributes
+    ----------
+    regions : ndarray of int, shape (Hg, Wg)
+        The seed region of every grid point (-1 outside the mask).
+    xy : ndarray, shape (Hg, Wg, 2)
+        Matched search positions, NaN until matched.
+    linear : ndarray, shape (Hg, Wg, 4)
+        The linear part (a11, a12, a21, a22) of each match's affine map: a
+        neighbour grown from it starts there.
+    ncc : ndarray, shape (Hg, Wg)
+    tried : ndarray of int8, shape (Hg, Wg)
+        The last growth stage (1, 2, 3) that tried the point; 0 for none.
+    """
+
+    regions: np.ndarray
+    xy: np.ndarray
+    linear: np.ndarray
+    ncc: np.ndarray
+    tried: np.ndarray
+
+    @classmethod
+    def start(cls, regions: np.ndarray) -> GrowthState:
+        """Nothing matched yet on a grid whose points lie in ``regions`` (Hg, Wg)."""
+        shape = regions.shape
+        return cls(regions, np.full(shape + (2,), np.nan), np.zeros(shape + (4,)),
+                   np.full(shape, np.nan), np.zeros(shape, np.int8))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.regions.shape
+
+    @property
+    def matched(self) -> np.ndarray:
+        return np.isfinite(self.xy[..., 0])
+
+
+@dataclass(frozen=True)
+class _ImagePair:
+    """What every match of a growth shares: the prefiltered images, the epipolar geometry,
+    the template's pixel weights and the grid spacing."""
+
+    template: np.ndarray
+    search: np.ndarray
+    cameras: tuple[Camera, Camera] | None  # None: no epipolar constraint
+    weights: np.ndarray | None
+    grid: int
+
+    def match(self, pts: np.ndarray, start: np.ndarray, linear: np.ndarray, lsm: LSMConfig):
+        """LSM of grid points ``pts`` (M, 2) as (row, column), from ``start`` (M, 2)."""
+        txy = pts[:, ::-1].astype(np.float64) * self.grid
+        lines = epipolar_tangents(*self.cameras, txy, start) if self.cameras else None
+        return match(self.template, self.search, txy, start, affine=linear, epipolar=lines,
+                     template_mask=self.weights, config=lsm, prefiltered=True)
+
+
+class _GrowthStage(NamedTuple):
+    cross_regions: bool  # grow across the seed regions' borders
+    lsm: LSMConfig
+    level: int           # GrowthState.tried of the points this stage tries
+
+
+def _growth_stages(config: SurfaceConfig) -> list[_GrowthStage]:
+    """The paper's strategy: grow inside each seed's region; where the quality is not
+    good, adapt (a bigger patch); at the end close holes from every direction around."""
+    return [_GrowthStage(False, config.lsm, 1),
+            _GrowthStage(False, replace(config.lsm, patch=config.retry_patch), 2),
+            _GrowthStage(True, config.lsm, 3)]
 
 
 def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
-         config: SurfaceConfig = SurfaceConfig(), progress=False):
+         config: SurfaceConfig = SurfaceConfig(), progress=False) -> Growth:
     """Match the template grid into one search image by region growing from the seeds.
+
+    Section 2.2's matcher: from each seed, shifts along the grid (horizontal
+    first, then vertical) through the seed's Voronoi region, each new point
+    starting from its matched neighbour's position and affine parameters; see
+    :func:`_growth_stages` for the adaptive retry and the closing of holes.
+
+    Parameters
+    ----------
+    template, search : array_like, shape (H, W)
+        The template and search images.
+    seeds_t, seeds_s : array_like, shape (K, 2)
+        The seeds in the template and in the search image (NaN rows are skipped).
+    regions : array_like of int, shape (H, W)
+        :func:`voronoi_regions` of the seeds (-1: not to be matched).
+    cameras : (Camera, Camera), optional
+        Template and search camera, for the epipolar constraint (``config.epipolar``).
 
     Returns
     -------
-    xy : ndarray, shape (Hg, Wg, 2)
-        Matched search positions on the template grid (NaN where unmatched);
-        grid point (i, j) is template pixel (j * grid, i * grid).
-    ncc : ndarray, shape (Hg, Wg)
+    Growth
+        ``xy`` (Hg, Wg, 2) and ``ncc`` (Hg, Wg) on the template grid.
     """
-    g = config.grid
-    T = prefilter(template)
-    S = prefilter(search)
-    H, W = np.asarray(template).shape
-    Hg, Wg = (H + g - 1) // g, (W + g - 1) // g
-    reg = regions[::g, ::g]
-    xy = np.full((Hg, Wg, 2), np.nan)
-    aff = np.zeros((Hg, Wg, 4))
-    ncc = np.full((Hg, Wg), np.nan)
-    tried = np.zeros((Hg, Wg), np.int8)
-    cam_t, cam_s = cameras
-    use_epi = config.epipolar and cam_t is not None and cam_s is not None
-
-    weights = None
-    if config.mask_patches:
-        weights = regions >= 0
-        if config.patch_mask_erosion > 0:
-            weights = ndimage.binary_erosion(weights, iterations=config.patch_mask_erosion)
-
-    def run(pts, start, a, cfg):
-        txy = pts[:, ::-1].astype(np.float64) * g
-        lines = epipolar_tangents(cam_t, cam_s, txy, start) if use_epi else None
-        return match(T, S, txy, start, affine=a, epipolar=lines, template_mask=weights,
-                     config=cfg, prefiltered=True)
-
-    # seeds: match at their grid point from the seed's search position
-    si = np.rint(np.asarray(seeds_t) / g).astype(int)[:, ::-1]
-    ok = np.isfinite(seeds_s).all(1) & (si[:, 0] >= 0) & (si[:, 0] < Hg) & (si[:, 1] >= 0) \
-        & (si[:, 1] < Wg)
-    si, ss = si[ok], np.asarray(seeds_s)[ok] + (si[ok][:, ::-1] * g - np.asarray(seeds_t)[ok])
-    if len(si):
-        r = run(si, ss, np.tile([1.0, 0, 0, 1.0], (len(si), 1)), config.lsm)
-        good = _good(r, config)
-        for (i, j), p, a, n, gd in zip(si, r.xy, r.params[:, [1, 2, 4, 5]], r.ncc, good,
-                                       strict=True):
-            if gd:
-                xy[i, j], aff[i, j], ncc[i, j] = p, a, n
-    inside = reg >= 0
-
-    def wave(cross_regions: bool, cfg: LSMConfig, level: int) -> int:
-        """One wavefront: every untried point next to a match, from that match."""
-        matched = np.isfinite(xy[..., 0])
-        cand_pts, cand_start, cand_aff = [], [], []
-        taken = np.zeros((Hg, Wg), bool)
-        for dy, dx in _STEPS:
-            # parents at (i - dy, j - dx) of child (i, j)
-            par = np.zeros((Hg, Wg), bool)
-            ys = slice(max(dy, 0), Hg + min(dy, 0))
-            xs = slice(max(dx, 0), Wg + min(dx, 0))
-            ps = slice(max(-dy, 0), Hg + min(-dy, 0))
-            pxs = slice(max(-dx, 0), Wg + min(-dx, 0))
-            par[ys, xs] = matched[ps, pxs]
-            same = np.zeros((Hg, Wg), bool)
-            same[ys, xs] = reg[ys, xs] == reg[ps, pxs]
-            child = par & ~matched & inside & (tried < level)
-            if not cross_regions:
-                child &= ~taken
-            if not cross_regions:
-                child &= same
-            ci, cj = np.nonzero(child)
-            if not len(ci):
-                continue
-            taken[ci, cj] = True
-            pi, pj = ci - dy, cj - dx
-            A = aff[pi, pj]
-            off = np.stack([dx * g * A[:, 0] + dy * g * A[:, 1],
-                            dx * g * A[:, 2] + dy * g * A[:, 3]], 1)
-            cand_pts.append(np.stack([ci, cj], 1))
-            cand_start.append(xy[pi, pj] + off)
-            cand_aff.append(A)
-        if not cand_pts:
-            return 0
-        pts = np.concatenate(cand_pts)
-        r = run(pts, np.concatenate(cand_start), np.concatenate(cand_aff), cfg)
-        good = _good(r, config)
-        if cross_regions:
-            # a hole point tried from several sides keeps its best match
-            key = pts[:, 0] * Wg + pts[:, 1]
-            score = np.where(good, r.ncc, -np.inf)
-            order = np.lexsort((-score, key))
-            first = np.ones(len(order), bool)
-            first[1:] = key[order][1:] != key[order][:-1]
-            best = np.zeros(len(pts), bool)
-            best[order[first]] = True
-            good &= best
-        tried[pts[:, 0], pts[:, 1]] = level
-        gi, gj = pts[good, 0], pts[good, 1]
-        xy[gi, gj] = r.xy[good]
-        aff[gi, gj] = r.params[good][:, [1, 2, 4, 5]]
-        ncc[gi, gj] = r.ncc[good]
-        return int(good.sum())
-
-    bar = progress_bar(total=int(inside.sum()), desc="matching", disable=not progress)
-    stages = [(False, config.lsm, 1),  # inside the seed regions
-              (False, replace(config.lsm, patch=config.retry_patch), 2),  # adapt: bigger patch
-              (True, config.lsm, 3)]   # holes: from every direction, across regions
-    for cross, cfg, level in stages:
+    template = check_array("template", template, ("H", "W"), dtype=None)
+    search = check_array("search", search, ("Hs", "Ws"), dtype=None)
+    seeds_t = check_array("seeds_t", seeds_t, ("K", 2))
+    seeds_s = check_array("seeds_s", seeds_s, ("K", 2))
+    if len(seeds_s) != len(seeds_t):
+        raise ShapeError(f"seeds_s: expected {len(seeds_t)} seeds as in seeds_t, got {len(seeds_s)}")
+    regions = check_array("regions", regions, template.shape, dtype=None)
+    pair = _image_pair(template, search, regions, cameras, config)
+    state = GrowthState.start(regions[::config.grid, ::config.grid])
+    _match_seeds(pair, state, seeds_t, seeds_s, config)
+    bar = progress_bar(total=int((state.regions >= 0).sum()), desc="matching",
+                       disable=not progress)
+    for stage in _growth_stages(config):
         for _ in range(config.max_waves):
-            n = wave(cross, cfg, level)
+            n = _wave(pair, state, stage, config)
             bar.update(n)
             if n == 0:
                 # untried points next to failures have no matched neighbour yet: done
                 break
     bar.close()
-    return xy, ncc
+    return Growth(state.xy, state.ncc)
 
 
+def _image_pair(template, search, regions, cameras, config: SurfaceConfig) -> _ImagePair:
+    cam_t, cam_s = cameras
+    weights = None
+    if config.mask_patches:
+        weights = regions >= 0
+        if config.patch_mask_erosion > 0:
+            weights = ndimage.binary_erosion(weights, iterations=config.patch_mask_erosion)
+    use_epi = config.epipolar and cam_t is not None and cam_s is not None
+    return _ImagePair(prefilter(template), prefilter(search), (cam_t, cam_s) if use_epi else None,
+                      weights, config.grid)
 
 
-def depth_segments(z: np.ndarray, jump) -> np.ndarray:
+def _match_seeds(pair: _ImagePair, state: GrowthState, seeds_t, seeds_s,
+                 config: SurfaceConfig) -> None:
+    """Match each seed at its grid point, from the seed's search position moved along."""
+    g = pair.grid
+    Hg, Wg = state.shape
+    si = np.rint(seeds_t / g).astype(int)[:, ::-1]
+    ok = np.isfinite(seeds_s).all(1) & (si[:, 0] >= 0) & (si[:, 0] < Hg) & (si[:, 1] >= 0) \
+        & (si[:, 1] < Wg)
+    si, ss = si[ok], seeds_s[ok] + (si[ok][:, ::-1] * g - seeds_t[ok])
+    if not len(si):
+        return
+    r = pair.match(si, ss, np.tile([1.0, 0, 0, 1.0], (len(si), 1)), config.lsm)
+    good = _good(r, config)
+    for (i, j), p, a, n, gd in zip(si, r.xy, r.params[:, _LINEAR], r.ncc, good, strict=True):
+        if gd:  # in seed order: of two seeds on one grid point the later one counts
+            state.xy[i, j], state.linear[i, j], state.ncc[i, j] = p, a, n
+
+
+def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
+          config: SurfaceConfig) -> int:
+    """One wavefront: every untried point next to a match, from that match.
+
+    Returns the number of new matches.
+    """
+    cand = _wave_candidates(state, stage, pair.grid)
+    if cand is None:
+        return 0
+    pts, start, linear = cand
+    r = pair.match(pts, start, linear, stage.lsm)
+    good = _good(r, config)
+    if stage.cross_regions:
+        # a hole point tried from several sides keeps its best match
+        good &= _best_per_point(pts, np.where(good, r.ncc, -np.inf), state.shape[1])
+    state.tried[pts[:, 0], pts[:, 1]] = stage.level
+    gi, gj = pts[good, 0], pts[good, 1]
+    state.xy[gi, gj] = r.xy[good]
+    state.linear[gi, gj] = r.params[good][:, _LINEAR]
+    state.ncc[gi, gj] = r.ncc[good]
+    return int(good.sum())
+
+
+def _wave_candidates(state: GrowthState, stage: _GrowthStage, g: int):
+    """Grid points (M, 2) a wave tries, their start positions (M, 2) and affine parts (M, 4).
+
+    Each neighbour direction of ``_STEPS`` in turn: an untried point next to a
+    match starts from that match's position moved by its affine map.  Inside
+    the regions a point is tried once, from the first direction that reaches
+    it and only from its own region; across regions from every direction.
+    None when there is nothing to try.
+    """
+    Hg, Wg = state.shape
+    matched = state.matched
+    inside = state.regions >= 0
+    reg = state.regions
+    cand_pts, cand_start, cand_lin = [], [], []
+    taken = np.zeros((Hg, Wg), bool)
+    for dy, dx in _STEPS:
+        # parents at (i - dy, j - dx) of child (i, j)
+        par = np.zeros((Hg, Wg), bool)
+        ys = slice(max(dy, 0), Hg + min(dy, 0))
+        xs = slice(max(dx, 0), Wg + min(dx, 0))
+        ps = slice(max(-dy, 0), Hg + min(-dy, 0))
+        pxs = slice(max(-dx, 0), Wg + min(-dx, 0))
+        par[ys, xs] = matched[ps, pxs]
+        same = np.zeros((Hg, Wg), bool)
+        same[ys, xs] = reg[ys, xs] == reg[ps, pxs]
+        child = par & ~matched & inside & (state.tried < stage.level)
+        if not stage.cross_regions:
+            child &= ~taken & same
+        ci, cj = np.nonzero(child)
+        if not len(ci):
+            continue
+        taken[ci, cj] = True
+        pi, pj = ci - dy, cj - dx
+        A = state.linear[pi, pj]
+        off = np.stack([dx * g * A[:, 0] + dy * g * A[:, 1],
+                        dx * g * A[:, 2] + dy * g * A[:, 3]], 1)
+        cand_pts.append(np.stack([ci, cj], 1))
+        cand_start.append(state.xy[pi, pj] + off)
+        cand_lin.append(A)
+    if not cand_pts:
+        return None
+    return np.concatenate(cand_pts), np.concatenate(cand_start), np.concatenate(cand_lin)
+
+
+def _best_per_point(pts: np.ndarray, score: np.ndarray, width: int) -> np.ndarray:
+    """Which of the tries (M,) is the best-scoring one of its grid point (ties: the first)."""
+    key = pts[:, 0] * width + pts[:, 1]
+    order = np.lexsort((-score, key))
+    first = np.ones(len(order), bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    best = np.zeros(len(pts), bool)
+    best[order[first]] = True
+    return best
+
+
+# -- depth discontinuities --------------------------------------------------------------------
+def depth_segments(z, jump) -> np.ndarray:
     """Label the surfaces of a depth grid: the connected pieces of small depth steps.
 
     Two 4-neighbours belong to one surface when their depths differ by at most
@@ -435,7 +688,7 @@ def depth_segments(z: np.ndarray, jump) -> np.ndarray:
 
     Parameters
     ----------
-    z : ndarray, shape (H, W)
+    z : array_like, shape (H, W)
         Depth along the template camera's axis (NaN where nothing was measured).
     jump : float or ndarray, shape (H, W)
         Depth difference between 4-neighbours that separates two surfaces (an
@@ -447,11 +700,16 @@ def depth_segments(z: np.ndarray, jump) -> np.ndarray:
     labels : ndarray of int, shape (H, W)
         0, 1, ... per surface, -1 where ``z`` is NaN.  A point with a jump to
         every neighbour is a surface of its own.
+
+    Examples
+    --------
+    >>> depth_segments([[1.0, 1.01, 2.0, np.nan]], 0.05).tolist()
+    [[0, 0, 1, -1]]
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    z = np.asarray(z, dtype=np.float64)
+    z = check_array("z", z, ("H", "W"))
     H, W = z.shape
     lim = np.broadcast_to(np.asarray(jump, dtype=np.float64), z.shape)
     idx = np.arange(H * W).reshape(H, W)
@@ -472,9 +730,149 @@ def depth_segments(z: np.ndarray, jump) -> np.ndarray:
     return labels.reshape(H, W)
 
 
-def _occlusion_pass(images, rig, tpl, others, xy_all, ncc_pts, grid_ij, xyz, ok, grid_shape, *,
-                    config):
-    """Rematch the points whose template patch reaches another surface or the background.
+# -- steps 4 to 8: from the matched grids to the cloud ----------------------------------------
+class _Matches(NamedTuple):
+    """Template grid points matched in at least one search camera."""
+
+    xy: np.ndarray   # (C, N, 2): the grid point in the template's row, NaN where unmatched
+    ncc: np.ndarray  # (S, N): NCC per search camera, in the order of search_cameras
+    ki: np.ndarray   # (N,) grid row
+    kj: np.ndarray   # (N,) grid column
+
+    def take(self, keep) -> _Matches:
+        return _Matches(self.xy[:, keep], self.ncc[:, keep], self.ki[keep], self.kj[keep])
+
+    def with_two_views(self) -> _Matches:
+        """The points still matched in at least two cameras (the template counts)."""
+        return self.take(np.isfinite(self.xy[..., 0]).sum(0) >= 2)
+
+
+class _Points(NamedTuple):
+    """The matches' forward intersection."""
+
+    res: Intersection
+    residual: np.ndarray  # (N,) largest image residual, pixels
+    ok: np.ndarray        # (N,) intersected within config.max_residual_px
+
+
+def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
+            template: int | None = None, config: SurfaceConfig = SurfaceConfig(),
+            progress: bool = False) -> Cloud:
+    """Dense surface of one multi-camera image set (the paper, section 2.2).
+
+    The steps of the module docstring, one function each.
+
+    Parameters
+    ----------
+    images : array_like, shape (C, H, W)
+        The C images (fields, for interlaced video; a sequence of equal-sized
+        images will do).
+    rig : Rig
+        C cameras in the images' coordinates (``Rig.field`` for fields).
+    mask : array_like of bool, shape (H, W), optional
+        Where to match in the template image (e.g. the person).
+    seeds : Seeds, optional
+        Default: :func:`auto_seeds`.  Their template camera is the template.
+    template : int, optional
+        The template camera (default the seeds' or
+        :func:`mocaplab.camera.default_template`).  It is matched against
+        :func:`search_cameras` (with three cameras, both others).
+
+    Returns
+    -------
+    Cloud
+        Image coordinates are NaN in cameras that were not searched.
+    """
+    images = _check_images(images, len(rig))
+    C, H, W = images.shape
+    tpl = _measure_template(template, seeds, C)
+    mask = np.ones((H, W), bool) if mask is None else check_array("mask", mask, (H, W), dtype=bool)
+    if seeds is None:
+        seeds = auto_seeds(images, rig, mask, template=tpl, config=config)
+    regions = voronoi_regions((H, W), seeds.template_xy, mask)
+    cams = search_cameras(rig, tpl, config=config)
+    grids = [grow(images[tpl], images[c], seeds.template_xy, seeds.xy[c], regions,
+                  cameras=(rig[tpl], rig[c]), config=config, progress=progress) for c in cams]
+    matches = _merge_grids(grids, regions, tpl, cams, C, config.grid)
+    if config.back_check_px is not None:
+        matches = _back_check(images, tpl, cams, matches, config)
+    points = _forward_intersection(rig, matches, config)
+    grid_shape = grids[0].xy.shape[:2]
+    if config.occlusion_pass and points.ok.any():
+        matches = _occlusion_pass(images, rig, tpl, cams, matches, points, grid_shape, config)
+        points = _forward_intersection(rig, matches, config)
+    ok = points.ok
+    if config.max_depth_jump is not None and ok.any():
+        ok = ok & _on_local_surface(rig[tpl], matches, points, grid_shape, config.max_depth_jump)
+    return _cloud(images[tpl], cams, matches, points, ok, config.grid)
+
+
+def _measure_template(template, seeds: Seeds | None, n_cameras: int) -> int:
+    """The template camera of :func:`measure`: the seeds' unless one is named (they must agree)."""
+    if seeds is None:
+        return _template_index(template, n_cameras)
+    if seeds.n_cameras != n_cameras:
+        raise ShapeError(f"seeds: expected seeds in {n_cameras} cameras, got {seeds.n_cameras}")
+    if template is not None and _template_index(template, n_cameras) != seeds.template:
+        raise ConfigError(f"template: camera {template} is not the seeds' template camera "
+                          f"{seeds.template}")
+    return seeds.template
+
+
+def _merge_grids(grids: list[Growth], regions: np.ndarray, tpl: int, cams: list[int],
+                 n_cameras: int, g: int) -> _Matches:
+    """Step 4: the search images' matches merged by template grid point into triplets (or
+    pairs): every masked grid point matched in at least one search image."""
+    Hg, Wg = grids[0].xy.shape[:2]
+    ii, jj = np.mgrid[0:Hg, 0:Wg]
+    matched = np.stack([np.isfinite(gr.xy[..., 0]) for gr in grids])
+    keep = matched.any(axis=0) & (regions[::g, ::g] >= 0)
+    ki, kj = ii[keep], jj[keep]
+    xy = np.full((n_cameras, len(ki), 2), np.nan)
+    xy[tpl] = np.stack([kj * g, ki * g], 1).astype(np.float64)
+    for gr, c in zip(grids, cams, strict=True):
+        xy[c] = gr.xy[ki, kj]
+    return _Matches(xy, np.stack([gr.ncc[ki, kj] for gr in grids]), ki, kj)
+
+
+def _back_check(images: np.ndarray, tpl: int, cams: list[int], matches: _Matches,
+                config: SurfaceConfig) -> _Matches:
+    """Step 4, optional: left-right consistency.  Each match, matched back into the
+    template, must come home within ``config.back_check_px``; a camera whose match does
+    not loses the point, and points left in fewer than two cameras are dropped."""
+    back_cfg = replace(config.lsm, model="affine")
+    xy = matches.xy.copy()
+    for c in cams:
+        seen = np.isfinite(xy[c, :, 0])
+        if not seen.any():
+            continue
+        r = match(images[c], images[tpl], xy[c, seen], xy[tpl, seen], config=back_cfg)
+        home = r.success & (np.linalg.norm(r.xy - xy[tpl, seen], axis=1)
+                            <= config.back_check_px)
+        idx = np.nonzero(seen)[0]
+        xy[c, idx[~home]] = np.nan
+    return matches._replace(xy=xy).with_two_views()
+
+
+def _forward_intersection(rig: Rig, matches: _Matches, config: SurfaceConfig) -> _Points:
+    """Step 5: forward intersection "using the orientation and calibration data of the
+    cameras"; points whose largest image residual exceeds ``config.max_residual_px`` fail."""
+    res = intersect(rig, matches.xy)
+    resid = np.nanmax(res.residual_norm, axis=0)
+    return _Points(res, resid, res.success & (resid <= config.max_residual_px))
+
+
+def _depth_grid(cam: Camera, matches: _Matches, points: _Points, grid_shape) -> np.ndarray:
+    """Depth (Hg, Wg) along the template camera's axis of the intersected points (NaN elsewhere)."""
+    ok = points.ok
+    z = np.full(grid_shape, np.nan)
+    z[matches.ki[ok], matches.kj[ok]] = cam.world_to_camera(points.res.xyz[ok])[:, 2]
+    return z
+
+
+def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], matches: _Matches,
+                    points: _Points, grid_shape, config: SurfaceConfig) -> _Matches:
+    """Step 6: rematch the points whose template patch reaches another surface or the background.
 
     The first pass's depths split the template grid into surfaces
     (:func:`depth_segments`); a point whose patch holds grid points of another
@@ -483,141 +881,74 @@ def _occlusion_pass(images, rig, tpl, others, xy_all, ncc_pts, grid_ij, xyz, ok,
     background beside a limb no longer pulls the patch (optionally without the
     outermost ``occlusion_trim_px`` pixels of the measured surface, where a
     surface curving away from the camera is seen at grazing angles).  Points
-    whose new match fails the quality tests lose that camera.  Returns the new
-    image coordinates (C, N, 2) and NCCs (search cameras, N).
+    whose new match fails the quality tests (at ``occlusion_min_ncc``) lose
+    that camera; points left in fewer than two cameras are dropped.
     """
-    ki, kj = grid_ij
     g = config.grid
-    z = np.full(grid_shape, np.nan)
-    z[ki[ok], kj[ok]] = rig[tpl].world_to_camera(xyz[ok])[:, 2]
+    z = _depth_grid(rig[tpl], matches, points, grid_shape)
     footprint = z * g / rig[tpl].fx  # metres per grid step across the line of sight
     labels = depth_segments(z, config.occlusion_jump_px * footprint)
     r = max(config.lsm.patch // 2 // g, 1)
     size = 2 * r + 1
     mixed = ndimage.maximum_filter(labels, size) != ndimage.minimum_filter(labels, size)
-    own = labels[ki, kj]
-    redo = ok & mixed[ki, kj] & (own >= 0)
-    H, W = np.asarray(images[tpl]).shape
-    yy, xx = np.mgrid[0:H, 0:W]
-    full = labels[np.minimum((yy + g // 2) // g, grid_shape[0] - 1),
-                  np.minimum((xx + g // 2) // g, grid_shape[1] - 1)]  # nearest grid point
-    inside = full >= 0
-    if config.occlusion_trim_px > 0:
-        inside = ndimage.binary_erosion(inside, iterations=config.occlusion_trim_px)
-    out, ncc_out = xy_all.copy(), ncc_pts.copy()
+    own = labels[matches.ki, matches.kj]
+    redo = points.ok & mixed[matches.ki, matches.kj] & (own >= 0)
+    pixels, inside = _surface_pixels(labels, images.shape[1:], config)
+    lenient = replace(config, min_ncc=config.occlusion_min_ncc)
+    xy, ncc = matches.xy.copy(), matches.ncc.copy()
     T = prefilter(images[tpl])
-    for j, c in enumerate(others):
+    for j, c in enumerate(cams):
         S = prefilter(images[c])
         for lab in np.unique(own[redo]):
-            idx = np.nonzero(redo & (own == lab) & np.isfinite(xy_all[c, :, 0]))[0]
+            idx = np.nonzero(redo & (own == lab) & np.isfinite(matches.xy[c, :, 0]))[0]
             if not len(idx):
                 continue
-            txy, start = xy_all[tpl, idx], xy_all[c, idx]
+            txy, start = matches.xy[tpl, idx], matches.xy[c, idx]
             lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
-            res = match(T, S, txy, start, epipolar=lines, template_mask=(full == lab) & inside,
+            res = match(T, S, txy, start, epipolar=lines, template_mask=(pixels == lab) & inside,
                         config=config.lsm, prefiltered=True)
-            good = _good(res, replace(config, min_ncc=config.occlusion_min_ncc))
-            out[c, idx[good]] = res.xy[good]
-            out[c, idx[~good]] = np.nan
-            ncc_out[j, idx] = np.where(good, res.ncc, np.nan)
-    return out, ncc_out
+            good = _good(res, lenient)
+            xy[c, idx[good]] = res.xy[good]
+            xy[c, idx[~good]] = np.nan
+            ncc[j, idx] = np.where(good, res.ncc, np.nan)
+    return matches._replace(xy=xy, ncc=ncc).with_two_views()
 
 
-def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
-            template: int | None = None, config: SurfaceConfig = SurfaceConfig(),
-            progress: bool = False) -> Cloud:
-    """Dense surface of one multi-camera image set.
-
-    Parameters
-    ----------
-    images : sequence of C images (H, W) (fields, for interlaced video)
-    rig : Rig
-        Cameras in the images' coordinates (``Rig.field`` for fields).
-    mask : ndarray of bool, shape (H, W), optional
-        Where to match in the template image (e.g. the person).
-    seeds : Seeds, optional
-        Default: :func:`auto_seeds`.
-    template : int, optional
-        The template camera (default the middle one).  It is matched against
-        :func:`search_cameras` (with three cameras, both others).
-
-    Returns
-    -------
-    Cloud
-        Image coordinates are NaN in cameras that were not searched.
-    """
-    C = len(images)
-    if C != len(rig):
-        raise ShapeError(f"images: expected {len(rig)} images for the rig, got {C}")
-    tpl = C // 2 if template is None else template
-    others = [c for c in range(C) if c != tpl]
-    H, W = np.asarray(images[tpl]).shape
-    if mask is None:
-        mask = np.ones((H, W), bool)
-    if seeds is None:
-        seeds = auto_seeds(images, rig, mask, template=tpl, config=config)
-    regions = voronoi_regions((H, W), seeds.template, mask)
+def _surface_pixels(labels: np.ndarray, image_shape, config: SurfaceConfig):
+    """The surface label of every template pixel (that of its nearest grid point), and where
+    the patches may weigh pixels: inside the measured surface, less ``occlusion_trim_px``."""
     g = config.grid
-    grids = []
-    nccs = []
-    every = others
-    others = search_cameras(rig, tpl, config=config)
-    for c in others:
-        xy, ncc = grow(images[tpl], images[c], seeds.template, seeds.search[every.index(c)],
-                       regions, cameras=(rig[tpl], rig[c]), config=config, progress=progress)
-        grids.append(xy)
-        nccs.append(ncc)
-    Hg, Wg = grids[0].shape[:2]
-    ii, jj = np.mgrid[0:Hg, 0:Wg]
-    matched = np.stack([np.isfinite(x[..., 0]) for x in grids])
-    keep = matched.any(axis=0) & (regions[::g, ::g] >= 0)
-    ki, kj = ii[keep], jj[keep]
-    N = len(ki)
-    xy_all = np.full((C, N, 2), np.nan)
-    xy_all[tpl] = np.stack([kj * g, ki * g], 1).astype(np.float64)
-    for j, c in enumerate(others):
-        xy_all[c] = grids[j][ki, kj]
-    if config.back_check_px is not None:
-        # left-right consistency: the match, matched back into the template, must come home
-        back_cfg = replace(config.lsm, model="affine")
-        for c in others:
-            seen = np.isfinite(xy_all[c, :, 0])
-            if not seen.any():
-                continue
-            r = match(images[c], images[tpl], xy_all[c, seen], xy_all[tpl, seen],
-                      config=back_cfg)
-            home = r.success & (np.linalg.norm(r.xy - xy_all[tpl, seen], axis=1)
-                                <= config.back_check_px)
-            idx = np.nonzero(seen)[0]
-            xy_all[c, idx[~home]] = np.nan
-        two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
-        xy_all, ki, kj = xy_all[:, two], ki[two], kj[two]
-    ncc_pts = np.stack([n[ki, kj] for n in nccs])  # (search cameras, N)
-    res = intersect(rig, xy_all)
-    resid = np.nanmax(res.residual_norm, axis=0)
-    ok = res.success & (resid <= config.max_residual_px)
-    if config.occlusion_pass and ok.any():
-        xy_all, ncc_pts = _occlusion_pass(images, rig, tpl, others, xy_all, ncc_pts, (ki, kj),
-                                          res.xyz, ok, (Hg, Wg), config=config)
-        two = np.isfinite(xy_all[..., 0]).sum(0) >= 2
-        xy_all, ncc_pts, ki, kj = xy_all[:, two], ncc_pts[:, two], ki[two], kj[two]
-        res = intersect(rig, xy_all)
-        resid = np.nanmax(res.residual_norm, axis=0)
-        ok = res.success & (resid <= config.max_residual_px)
-    if config.max_depth_jump is not None and ok.any():
-        # local consistency: a point must sit on the surface its neighbours describe
-        z = np.full((Hg, Wg), np.nan)
-        z[ki[ok], kj[ok]] = rig[tpl].world_to_camera(res.xyz[ok])[:, 2]
-        zp = np.pad(z, 2, constant_values=np.nan)
-        d = np.arange(-2, 3)
-        nb = zp[(ki + 2)[:, None, None] + d[None, :, None], (kj + 2)[:, None, None] + d[None, None, :]]
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # lone points: all-NaN windows
-            med = np.nanmedian(nb.reshape(len(ki), -1), axis=1)
-        ok &= ~(np.abs(z[ki, kj] - med) > config.max_depth_jump)
-    seen = np.isfinite(xy_all[others, :, 0])
-    ncc_min = np.nanmin(np.where(seen, ncc_pts, np.nan), axis=0)  # every point has a camera
-    grey = np.asarray(images[tpl])[ki * g, kj * g].astype(np.float64)
-    n_views = np.isfinite(xy_all[..., 0]).sum(0)
-    return Cloud(res.xyz[ok], xy_all[:, ok], res.std[ok], resid[ok], ncc_min[ok], grey[ok],
-                 n_views[ok])
+    H, W = image_shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    pixels = labels[np.minimum((yy + g // 2) // g, labels.shape[0] - 1),
+                    np.minimum((xx + g // 2) // g, labels.shape[1] - 1)]
+    inside = pixels >= 0
+    if config.occlusion_trim_px > 0:
+        inside = ndimage.binary_erosion(inside, iterations=config.occlusion_trim_px)
+    return pixels, inside
+
+
+def _on_local_surface(cam: Camera, matches: _Matches, points: _Points, grid_shape,
+                      max_jump: float) -> np.ndarray:
+    """Step 7: local consistency.  Which points (N,) lie within ``max_jump`` (metres, along
+    the template ray) of the median depth of their 5x5 grid neighbours (a lone point does)."""
+    ki, kj = matches.ki, matches.kj
+    z = _depth_grid(cam, matches, points, grid_shape)
+    zp = np.pad(z, 2, constant_values=np.nan)
+    d = np.arange(-2, 3)
+    nb = zp[(ki + 2)[:, None, None] + d[None, :, None], (kj + 2)[:, None, None] + d[None, None, :]]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # lone points: all-NaN windows
+        med = np.nanmedian(nb.reshape(len(ki), -1), axis=1)
+    return ~(np.abs(z[ki, kj] - med) > max_jump)
+
+
+def _cloud(template: np.ndarray, cams: list[int], matches: _Matches, points: _Points,
+           ok: np.ndarray, g: int) -> Cloud:
+    """Step 8: the accepted points with their precision, quality and template grey value."""
+    seen = np.isfinite(matches.xy[cams, :, 0])
+    ncc_min = np.nanmin(np.where(seen, matches.ncc, np.nan), axis=0)  # every point has a camera
+    grey = template[matches.ki * g, matches.kj * g].astype(np.float64)
+    n_views = np.isfinite(matches.xy[..., 0]).sum(0)
+    return Cloud(points.res.xyz[ok], matches.xy[:, ok], points.res.std[ok], points.residual[ok],
+                 ncc_min[ok], grey[ok], n_views[ok])

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Rig
+from .errors import ConfigError, check_array
 from .surface import Seeds, SurfaceConfig, refine_seeds
 
 __all__ = ["BodyPoser", "SeedPicker", "SeedPickerWidget"]
@@ -38,14 +39,14 @@ class SeedPicker:
     rig : Rig, optional
         Cameras in the images' coordinates (for the epipolar constraint).
     template : int, optional
-        The template camera (default the middle one).
+        The template camera (default :func:`mocaplab.camera.default_template`).
     """
 
     def __init__(self, images, rig: Rig | None = None, *, template: int | None = None,
                  config: SurfaceConfig | None = None):
-        self.images = [np.asarray(im) for im in images]
+        self.images = list(check_array("images", images, ("C", "H", "W"), dtype=None))
         self.rig = rig
-        self.template = len(self.images) // 2 if template is None else template
+        self.template = Seeds.empty(self.n_cameras, template).template  # checked, or the default
         self.config = config or SurfaceConfig()
         self.clicks: list[list[tuple[float, float]]] = [[] for _ in self.images]
         self.refined: dict[int, np.ndarray] = {}  # seed -> (C, 2), NaN where not matched
@@ -58,7 +59,7 @@ class SeedPicker:
     def click(self, camera: int, x: float, y: float) -> int:
         """Add the next click of ``camera``; returns the seed index it belongs to."""
         if not 0 <= camera < self.n_cameras:
-            raise ValueError(f"camera: expected 0..{self.n_cameras - 1}, got {camera}")
+            raise ConfigError(f"camera: expected 0..{self.n_cameras - 1}, got {camera}")
         self.clicks[camera].append((float(x), float(y)))
         self.history.append(camera)
         k = len(self.clicks[camera]) - 1
@@ -76,25 +77,17 @@ class SeedPicker:
         self.refined.pop(k, None)
 
     def _refine(self, k: int) -> None:
-        t = np.array([self.clicks[self.template][k]])
-        others = [c for c in range(self.n_cameras) if c != self.template]
-        approx = np.array([[self.clicks[c][k]] for c in others])
-        seeds, _ = refine_seeds(self.images, self.rig, t, approx, template=self.template,
+        approx = np.array([[self.clicks[c][k]] for c in range(self.n_cameras)])  # (C, 1, 2)
+        seeds, _ = refine_seeds(self.images, self.rig, approx, template=self.template,
                                 config=self.config)
-        out = np.full((self.n_cameras, 2), np.nan)
-        out[self.template] = t[0]
-        for j, c in enumerate(others):
-            out[c] = seeds.search[j, 0]
-        self.refined[k] = out
+        self.refined[k] = seeds.xy[:, 0]
 
     def seeds(self) -> Seeds:
         """The seeds matched in every camera, ready for :func:`mocaplab.surface.measure`."""
         ks = [k for k, v in sorted(self.refined.items()) if np.isfinite(v).all()]
-        others = [c for c in range(self.n_cameras) if c != self.template]
         if not ks:
-            return Seeds(np.zeros((0, 2)), np.zeros((len(others), 0, 2)))
-        arr = np.stack([self.refined[k] for k in ks], axis=1)  # (C, K, 2)
-        return Seeds(arr[self.template], arr[others])
+            return Seeds.empty(self.n_cameras, self.template)
+        return Seeds(np.stack([self.refined[k] for k in ks], axis=1), self.template)  # (C, K, 2)
 
 
 class SeedPickerWidget:

@@ -79,10 +79,10 @@ def small_cloud(small_dataset):
 
 def test_automatic_seeds_are_true_matches(small_cloud):
     tr, _, seeds, _ = small_cloud
-    assert len(seeds.template) >= 8
-    for j, name in enumerate(("left", "right")):
-        co = tr.correspond(ViewKey("center", 0, 0), seeds.template, ViewKey(name, 0, 0))
-        err = np.linalg.norm(seeds.search[j] - co.xy, axis=1)[co.visible]
+    assert len(seeds) >= 8 and seeds.template == 1
+    for c, name in ((0, "left"), (2, "right")):
+        co = tr.correspond(ViewKey("center", 0, 0), seeds.template_xy, ViewKey(name, 0, 0))
+        err = np.linalg.norm(seeds.xy[c] - co.xy, axis=1)[co.visible]
         assert np.median(err) < 0.5
 
 
@@ -98,7 +98,10 @@ def test_dense_surface_of_the_small_studio(small_cloud):
     assert np.array_equal(again.xyz, cloud.xyz)
 
 
-def test_surface_stage_resumes(small_dataset):
+def test_surface_stage_resumes(small_dataset, tmp_path):
+    import shutil
+
+    from mocaplab.dataset import Dataset
     from mocaplab.stages import (
         CalibrationStageConfig,
         SurfaceStageConfig,
@@ -106,6 +109,9 @@ def test_surface_stage_resumes(small_dataset):
         run_surface,
     )
 
+    # a copy: the stage writes results and exports into the dataset
+    shutil.copytree(small_dataset.root, tmp_path / "small")
+    small_dataset = Dataset(tmp_path / "small")
     run_calibration(small_dataset, CalibrationStageConfig())
     cfg = SurfaceStageConfig(frames=(0, 1), matching=SurfaceConfig(
         n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,

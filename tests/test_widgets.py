@@ -43,12 +43,13 @@ def test_picker_refines_clicked_seeds(scene, rng):
         p.click(2, *(truth[1][k] + rng.uniform(-1, 1, 2)))
         assert k in p.refined
     s = p.seeds()
-    assert s.template.shape == (3, 2) and s.search.shape == (2, 3, 2)
-    err = np.linalg.norm(s.search - np.stack([truth[0][:3], truth[1][:3]]), axis=-1)
+    assert s.template == 1 and s.template_xy.shape == (3, 2) and s.xy.shape == (3, 3, 2)
+    assert np.array_equal(s.template_xy, t[:3])  # the template clicks are kept
+    err = np.linalg.norm(s.xy[[0, 2]] - np.stack([truth[0][:3], truth[1][:3]]), axis=-1)
     assert np.median(err) < 0.5  # from 1 px clicks to sub-pixel matches
     p.undo()
     assert 2 not in p.refined and len(p.clicks[2]) == 2
-    assert p.seeds().template.shape == (2, 2)
+    assert p.seeds().template_xy.shape == (2, 2)
     with pytest.raises(ValueError, match="camera"):
         p.click(5, 1.0, 1.0)
 
