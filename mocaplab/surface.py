@@ -527,10 +527,12 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
          config: SurfaceConfig = SurfaceConfig(), progress=False) -> Growth:
     """Match the template grid into one search image by region growing from the seeds.
 
-    Section 2.2's matcher: from each seed, shifts along the grid (horizontal
-    first, then vertical) through the seed's Voronoi region, each new point
-    starting from its matched neighbour's position and affine parameters; see
-    :func:`_growth_stages` for the adaptive retry and the closing of holes.
+    Section 2.2's matcher, in three stages: from each seed, shifts along the
+    grid (horizontal first, then vertical) through the seed's Voronoi region,
+    each new point starting from its matched neighbour's position and affine
+    parameters; then the same with ``config.retry_patch`` for the points that
+    failed (the adaptive step); at the end, holes are closed by growing from
+    every direction around them, across region borders.
 
     Parameters
     ----------

@@ -257,3 +257,52 @@ def test_occlusion_pass_removes_outliers_at_contours(default_field):
     # rematched points report the NCC of their new match (over their own surface)
     assert np.all(on["ncc"] >= SurfaceConfig().occlusion_min_ncc)
     assert np.any(on["ncc"] < SurfaceConfig().min_ncc)
+
+
+def test_seeds_hold_every_camera_and_the_template():
+    from mocaplab.errors import ConfigError, ShapeError
+    from mocaplab.surface import Seeds
+
+    xy = np.arange(3 * 4 * 2, dtype=float).reshape(3, 4, 2)
+    xy[0, 1] = np.nan                                    # not matched in camera 0
+    s = Seeds(xy)
+    assert s.template == 1 and len(s) == 4 and s.n_cameras == 3
+    assert np.array_equal(s.template_xy, xy[1])
+    part = s.take([0, 2])
+    assert part.template == 1 and np.array_equal(part.xy, xy[:, [0, 2]])
+    assert Seeds(xy, template=0 + 2).template == 2
+    assert Seeds.empty(4).template == 2 and Seeds.empty(4).xy.shape == (4, 0, 2)
+    with pytest.raises(ShapeError, match="xy"):
+        Seeds(xy[1])                                     # (K, 2): not every camera
+    with pytest.raises(ConfigError, match="template"):
+        Seeds(xy, template=3)
+    with pytest.raises(ShapeError, match="template positions"):
+        Seeds(xy, template=0)                            # the template row must be finite
+
+
+def test_public_entries_check_their_arrays():
+    from data_synth.cameras import studio_rig
+    from data_synth.config import CameraConfig
+    from mocaplab.errors import ConfigError, ShapeError
+    from mocaplab.surface import Seeds, grow, refine_seeds
+
+    rig, _, _ = studio_rig(CameraConfig(count=3), np.random.default_rng(0))
+    images = np.zeros((3, 40, 60), np.uint8)
+    with pytest.raises(ShapeError, match="images"):
+        measure(images[:2], rig)
+    with pytest.raises(ShapeError, match="mask"):
+        measure(images, rig, mask=np.ones((40, 61), bool))
+    with pytest.raises(ShapeError, match="seeds"):
+        measure(images, rig, seeds=Seeds.empty(4))
+    with pytest.raises(ConfigError, match="template"):
+        measure(images, rig, seeds=Seeds.empty(3), template=0)
+    with pytest.raises(ShapeError, match="approx"):
+        refine_seeds(images, rig, np.zeros((2, 5, 2)))
+    with pytest.raises(ShapeError, match="seeds_xy"):
+        voronoi_regions((40, 60), np.zeros((5, 3)))
+    with pytest.raises(ShapeError, match="regions"):
+        grow(images[1], images[0], np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((40, 59), int))
+    with pytest.raises(ShapeError, match="seeds_s"):
+        grow(images[1], images[0], np.zeros((2, 2)), np.zeros((1, 2)), np.zeros((40, 60), int))
+    with pytest.raises(ShapeError, match="z"):
+        depth_segments(np.zeros(5), 0.1)

@@ -4,6 +4,7 @@ import pytest
 
 from data_synth import StudioTruth
 from data_synth.truth import ViewKey
+from mocaplab.errors import ConfigError
 from mocaplab.widgets import SeedPicker, SeedPickerWidget
 
 matplotlib.use("Agg")
@@ -50,7 +51,7 @@ def test_picker_refines_clicked_seeds(scene, rng):
     p.undo()
     assert 2 not in p.refined and len(p.clicks[2]) == 2
     assert p.seeds().template_xy.shape == (2, 2)
-    with pytest.raises(ValueError, match="camera"):
+    with pytest.raises(ConfigError, match="camera"):
         p.click(5, 1.0, 1.0)
 
 
