@@ -79,10 +79,10 @@ def small_cloud(small_dataset):
 
 def test_automatic_seeds_are_true_matches(small_cloud):
     tr, _, seeds, _ = small_cloud
-    assert len(seeds.template) >= 8
-    for j, name in enumerate(("left", "right")):
-        co = tr.correspond(ViewKey("center", 0, 0), seeds.template, ViewKey(name, 0, 0))
-        err = np.linalg.norm(seeds.search[j] - co.xy, axis=1)[co.visible]
+    assert len(seeds) >= 8 and seeds.template == 1
+    for c, name in ((0, "left"), (2, "right")):
+        co = tr.correspond(ViewKey("center", 0, 0), seeds.template_xy, ViewKey(name, 0, 0))
+        err = np.linalg.norm(seeds.xy[c] - co.xy, axis=1)[co.visible]
         assert np.median(err) < 0.5
 
 
@@ -98,7 +98,10 @@ def test_dense_surface_of_the_small_studio(small_cloud):
     assert np.array_equal(again.xyz, cloud.xyz)
 
 
-def test_surface_stage_resumes(small_dataset):
+def test_surface_stage_resumes(small_dataset, tmp_path):
+    import shutil
+
+    from mocaplab.dataset import Dataset
     from mocaplab.stages import (
         CalibrationStageConfig,
         SurfaceStageConfig,
@@ -106,6 +109,9 @@ def test_surface_stage_resumes(small_dataset):
         run_surface,
     )
 
+    # a copy: the stage writes results and exports into the dataset
+    shutil.copytree(small_dataset.root, tmp_path / "small")
+    small_dataset = Dataset(tmp_path / "small")
     run_calibration(small_dataset, CalibrationStageConfig())
     cfg = SurfaceStageConfig(frames=(0, 1), matching=SurfaceConfig(
         n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
@@ -251,3 +257,52 @@ def test_occlusion_pass_removes_outliers_at_contours(default_field):
     # rematched points report the NCC of their new match (over their own surface)
     assert np.all(on["ncc"] >= SurfaceConfig().occlusion_min_ncc)
     assert np.any(on["ncc"] < SurfaceConfig().min_ncc)
+
+
+def test_seeds_hold_every_camera_and_the_template():
+    from mocaplab.errors import ConfigError, ShapeError
+    from mocaplab.surface import Seeds
+
+    xy = np.arange(3 * 4 * 2, dtype=float).reshape(3, 4, 2)
+    xy[0, 1] = np.nan                                    # not matched in camera 0
+    s = Seeds(xy)
+    assert s.template == 1 and len(s) == 4 and s.n_cameras == 3
+    assert np.array_equal(s.template_xy, xy[1])
+    part = s.take([0, 2])
+    assert part.template == 1 and np.array_equal(part.xy, xy[:, [0, 2]])
+    assert Seeds(xy, template=0 + 2).template == 2
+    assert Seeds.empty(4).template == 2 and Seeds.empty(4).xy.shape == (4, 0, 2)
+    with pytest.raises(ShapeError, match="xy"):
+        Seeds(xy[1])                                     # (K, 2): not every camera
+    with pytest.raises(ConfigError, match="template"):
+        Seeds(xy, template=3)
+    with pytest.raises(ShapeError, match="template positions"):
+        Seeds(xy, template=0)                            # the template row must be finite
+
+
+def test_public_entries_check_their_arrays():
+    from data_synth.cameras import studio_rig
+    from data_synth.config import CameraConfig
+    from mocaplab.errors import ConfigError, ShapeError
+    from mocaplab.surface import Seeds, grow, refine_seeds
+
+    rig, _, _ = studio_rig(CameraConfig(count=3), np.random.default_rng(0))
+    images = np.zeros((3, 40, 60), np.uint8)
+    with pytest.raises(ShapeError, match="images"):
+        measure(images[:2], rig)
+    with pytest.raises(ShapeError, match="mask"):
+        measure(images, rig, mask=np.ones((40, 61), bool))
+    with pytest.raises(ShapeError, match="seeds"):
+        measure(images, rig, seeds=Seeds.empty(4))
+    with pytest.raises(ConfigError, match="template"):
+        measure(images, rig, seeds=Seeds.empty(3), template=0)
+    with pytest.raises(ShapeError, match="approx"):
+        refine_seeds(images, rig, np.zeros((2, 5, 2)))
+    with pytest.raises(ShapeError, match="seeds_xy"):
+        voronoi_regions((40, 60), np.zeros((5, 3)))
+    with pytest.raises(ShapeError, match="regions"):
+        grow(images[1], images[0], np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((40, 59), int))
+    with pytest.raises(ShapeError, match="seeds_s"):
+        grow(images[1], images[0], np.zeros((2, 2)), np.zeros((1, 2)), np.zeros((40, 60), int))
+    with pytest.raises(ShapeError, match="z"):
+        depth_segments(np.zeros(5), 0.1)
