@@ -30,8 +30,8 @@ from .body.skin import Skin
 from .dataset import atomic_write_bytes, atomic_write_text
 from .errors import ConfigError, ShapeError
 
-__all__ = ["YUP_FROM_ZUP", "bvh_text", "euler_zxy_from_matrix", "glb_bytes", "ply_bytes", "write_bvh",
-           "write_cloud_ply", "write_glb", "write_ply"]
+__all__ = ["YUP_FROM_ZUP", "bvh_text", "cloud_ply_bytes", "euler_zxy_from_matrix", "glb_bytes",
+           "ply_bytes", "write_bvh", "write_cloud_ply", "write_glb", "write_ply"]
 
 YUP_FROM_ZUP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 YUP_FROM_ZUP.flags.writeable = False
@@ -640,8 +640,8 @@ def write_ply(path: str | Path, vertices, *, faces=None, properties=None) -> Non
     atomic_write_bytes(path, ply_bytes(vertices, faces=faces, properties=properties))
 
 
-def write_cloud_ply(path: str | Path, cloud) -> None:
-    """A measured surface (:class:`mocaplab.surface.Cloud`) as PLY, for MeshLab or CloudCompare.
+def cloud_ply_bytes(cloud) -> bytes:
+    """A measured surface (:class:`mocaplab.surface.Cloud`) as the bytes of a PLY file.
 
     Per point: the grey value (as ``red = green = blue``), ``quality`` (the
     length of the coordinates' standard deviation vector, metres), the image
@@ -649,9 +649,14 @@ def write_cloud_ply(path: str | Path, cloud) -> None:
     of views (``views``).
     """
     grey = np.clip(np.rint(cloud.grey), 0, 255).astype(np.uint8)
-    write_ply(path, cloud.xyz, properties={
+    return ply_bytes(cloud.xyz, properties={
         "red": grey, "green": grey, "blue": grey,
         "quality": np.linalg.norm(cloud.std, axis=1).astype(np.float32),
         "residual": np.asarray(cloud.residual, np.float32),
         "ncc": np.asarray(cloud.ncc, np.float32),
         "views": np.asarray(cloud.n_views, np.uint8)})
+
+
+def write_cloud_ply(path: str | Path, cloud) -> None:
+    """:func:`cloud_ply_bytes` written atomically to ``path``, for MeshLab or CloudCompare."""
+    atomic_write_bytes(path, cloud_ply_bytes(cloud))

@@ -18,6 +18,7 @@ from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
+from .export import cloud_ply_bytes
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 
 __all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
@@ -91,19 +92,6 @@ class SurfaceStageConfig:
     force: bool = False
 
 
-def _cloud_ply_bytes(cloud: Cloud) -> bytes:
-    """The cloud as the PLY file ``mocaplab.export.write_cloud_ply`` writes, as bytes."""
-    from .export import ply_bytes
-
-    grey = np.clip(np.rint(cloud.grey), 0, 255).astype(np.uint8)
-    return ply_bytes(cloud.xyz, properties={
-        "red": grey, "green": grey, "blue": grey,
-        "quality": np.linalg.norm(cloud.std, axis=1).astype(np.float32),
-        "residual": np.asarray(cloud.residual, np.float32),
-        "ncc": np.asarray(cloud.ncc, np.float32),
-        "views": np.asarray(cloud.n_views, np.uint8)})
-
-
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
                 *, progress: bool = False) -> dict:
     """Measure the dense surface of the chosen frames; save one cloud per frame.
@@ -139,7 +127,7 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
             if str(old.get("key", "")) == key:
                 frames.append({"frame": k, "points": int(len(old["xyz"])), "cached": True})
                 if config.ply and not dataset.has_export(ply):
-                    dataset.save_export(ply, _cloud_ply_bytes(Cloud.from_arrays(old)))
+                    dataset.save_export(ply, cloud_ply_bytes(Cloud.from_arrays(old)))
                 continue
         t0 = time.perf_counter()
         mask = None if config.mask_threshold is None else foreground_mask(
@@ -150,7 +138,7 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
         dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
                                               "seeds": seeds.template_xy, "mask": mask})
         if config.ply:
-            dataset.save_export(ply, _cloud_ply_bytes(cloud))
+            dataset.save_export(ply, cloud_ply_bytes(cloud))
         frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds),
                        "triplets": float(np.mean(cloud.n_views == 3)) if len(cloud) else 0.0,
                        "median_residual_px": float(np.median(cloud.residual)) if len(cloud)

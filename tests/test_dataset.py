@@ -223,3 +223,16 @@ def test_memory_twin_of_a_folder_dataset(tmp_path, rng):
     assert not twin.has_arrays("results/surface/frame000000")  # results are not copied
     twin.save_json("results/reports/x.json", {"a": 1})
     assert not (tmp_path / "d" / "results" / "reports").exists()  # the twin writes nothing to disk
+
+
+@pytest.mark.parametrize("kind", ["folder", "memory"])
+def test_exports_round_trip(tmp_path, kind):
+    ds = Dataset(tmp_path / "d") if kind == "folder" else MemoryDataset()
+    assert not ds.has_export("surface/frame000000.ply")
+    ds.save_export("surface/frame000000.ply", b"ply\nend_header\n")
+    assert ds.has_export("surface/frame000000.ply")
+    assert ds.load_export("surface/frame000000.ply") == b"ply\nend_header\n"
+    if kind == "folder":
+        assert (tmp_path / "d" / "exports" / "surface" / "frame000000.ply").is_file()
+    with pytest.raises(DatasetError):
+        ds.load_export("surface/missing.ply")
