@@ -1,0 +1,165 @@
+"""Benchmark of least squares matching (section 2.2) on true correspondences and synthetic patches.
+
+Center-field body points are matched to the left and right fields from
+starts within a pixel of the truth with the paper's affine model, the
+second-order model and the epipolar-constrained model, and timed beside
+OpenCV's Lucas-Kanade on the same points and starts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from data_synth import StudioTruth
+from data_synth.truth import ViewKey
+
+from ..camera import default_template
+from ..dataset import Dataset
+from ..evaluate import empirical_over_predicted, near_contour
+from ..geometry import epipolar_tangents
+from ..lsm import LSMConfig, match, prefilter
+from ..testing import warped_pair
+from .data import default_dataset, processed_view
+from .figures import Figure
+from .peers import lucas_kanade
+from .timing import best_time
+
+__all__ = ["bench_lsm"]
+
+_MODELS = {"affine": " (the paper's affine model)",
+           "quadratic": " (second-order geometric model)",
+           "epipolar": " (affine, constrained to the true rig's epipolar lines)"}
+
+
+def _prefiltered_match(T8, S8, template_xy, start, config, epipolar):
+    """LSM as a caller does it: the spline prefilter of both images, then the kernel."""
+    return match(prefilter(T8), prefilter(S8), template_xy, start, prefiltered=True,
+                 config=config, epipolar=epipolar)
+
+
+def _model_figures(model: str, acc: dict, note: str) -> list[Figure]:
+    """Precision figures of one model over both camera pairs (all points and interior ones)."""
+    e = np.concatenate(acc["err"])
+    ok = np.concatenate(acc["ok"])
+    emp = np.concatenate(acc["emp"])
+    pred = np.concatenate(acc["pred"])
+    pre = "true" if model == "affine" else f"{model}_true"
+    goals = model == "affine"
+    inner = np.concatenate(acc["inner"])
+    ei, oki = e[inner], ok[inner]
+    emp_i = (emp if len(emp) else np.zeros((0, 2)))[inner[ok]]
+    pred_i = pred[inner[ok]]
+    figs = [
+        Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
+               note=note + _MODELS[model]),
+        Figure(f"{pre}_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10" if goals else None),
+        Figure(f"{pre}_converged_fraction", ok.mean(), ""),
+        Figure(f"{pre}_empirical_over_predicted", empirical_over_predicted(emp, pred), "x",
+               "0.7-1.5" if goals else None,
+               note="RMS position error over RMS of the reported shift sigmas"),
+    ]
+    if model != "epipolar":
+        figs += [
+            Figure(f"{pre}_interior_median_px", np.median(ei[oki]), "px",
+                   note=f"the {int(inner.sum())} of these points farther than half a patch "
+                        "from the silhouette and from occluding contours"),
+            Figure(f"{pre}_interior_p90_px", np.percentile(ei[oki], 90), "px"),
+            Figure(f"{pre}_interior_empirical_over_predicted",
+                   empirical_over_predicted(emp_i, pred_i), "x"),
+        ]
+    return figs
+
+
+def _synthetic_figures(rng: np.random.Generator, cfg: LSMConfig) -> list[Figure]:
+    """Synthetic patches: known affine and radiometric distortion, noise 2 grey levels."""
+    A = np.array([[1.06, 0.05], [-0.04, 0.95]])
+    cvec = np.array([2.3, -1.4])
+    Ts, Ss = warped_pair(rng, A, cvec, gain=0.9, offset=12.0, noise=2.0, size=(400, 400))
+    ts = np.stack([rng.uniform(20, 370, 4000), rng.uniform(20, 370, 4000)], 1)
+    gt = ts @ A.T + cvec
+    keep = np.all((gt > 20) & (gt < 380), axis=1)
+    ts, gt = ts[keep], gt[keep]
+    r = match(Ts, Ss, ts, gt + rng.uniform(-1, 1, gt.shape), config=cfg)
+    es = np.linalg.norm(r.xy - gt, axis=1)[r.success]
+    d = (r.xy - gt)[r.success]
+    return [
+        Figure("synthetic_median_px", np.median(es), "px",
+               note=f"band-limited texture, affine 6 %, gain 0.9, offset 12, noise 2, {len(ts)} points"),
+        Figure("synthetic_p90_px", np.percentile(es, 90), "px"),
+        Figure("synthetic_converged_fraction", r.success.mean(), ""),
+        Figure("synthetic_empirical_over_predicted",
+               empirical_over_predicted(d, r.std_xy[r.success]), "x", "0.7-1.5"),
+    ]
+
+
+def bench_lsm(dataset: Dataset | None) -> list[Figure]:
+    """LSM on true correspondences (center field to left and right), on synthetic patches,
+    and its speed beside OpenCV's Lucas-Kanade on the same points and starts."""
+    ds = dataset or default_dataset(progress=False)
+    rng = np.random.default_rng(0)
+    truth = StudioTruth.load(ds)
+    meta = truth.meta
+    fields = ds.load_field()[0]
+    centre = (meta.cameras.index("center") if "center" in meta.cameras
+              else default_template(len(meta.cameras)))
+    src = processed_view(meta, meta.cameras[centre])
+    ys, xs = np.nonzero(truth.body_mask(src))
+    pick = rng.choice(len(xs), min(6000, len(xs)), replace=False)
+    txy = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
+    cfg = LSMConfig()
+    T8 = fields[centre]
+    match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
+    match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in _MODELS}
+    interior = ~near_contour(truth.contour_distance(src), txy, LSMConfig().patch // 2)
+    frig = ds.load_field_rig(truth.rig)
+    t_lk0 = t_lk3 = 0.0
+    lk_err, n_pts = [], 0
+    for c, name in enumerate(meta.cameras):
+        if c == centre:
+            continue
+        co = truth.correspond(src, txy, ViewKey(name, 0, src.parity))
+        v = co.visible
+        t, gt = txy[v], co.xy[v]
+        start = gt + rng.uniform(-1.0, 1.0, gt.shape)
+        S8 = fields[c]
+        lines = epipolar_tangents(frig[centre], frig[c], t, start)
+        for model, acc in runs.items():
+            cfg_m = LSMConfig(model="quadratic" if model == "quadratic" else "affine")
+            seconds, r = best_time(_prefiltered_match, T8, S8, t, start, cfg_m,
+                                   lines if model == "epipolar" else None)
+            acc["t"] += seconds
+            acc["err"].append(np.linalg.norm(r.xy - gt, axis=1))
+            acc["ok"].append(r.success)
+            acc["emp"].append((r.xy - gt)[r.success])
+            acc["pred"].append(r.std_xy[r.success])
+            acc["inner"].append(interior[v])
+        seconds, (p_lk, ok_lk) = best_time(lucas_kanade, T8, S8, t, start, 0, settle=True)
+        t_lk0 += seconds
+        t_lk3 += best_time(lucas_kanade, T8, S8, t, start, 3, settle=True)[0]
+        lk_err.append(np.linalg.norm(p_lk - gt, axis=1)[ok_lk])
+        n_pts += len(t)
+    lk_err = np.concatenate(lk_err)
+    note = (f"{n_pts} body points of the center field, frame 0, to left and right; starts "
+            "within +-1 px of the truth; 13x13")
+    figs = []
+    for model, acc in runs.items():
+        figs += _model_figures(model, acc, note)
+    figs += _synthetic_figures(rng, cfg)
+    us = 1e6 * runs["affine"]["t"] / n_pts
+    lk0 = 1e6 * t_lk0 / n_pts
+    lk3 = 1e6 * t_lk3 / n_pts
+    return figs + [
+        Figure("time_per_point_us", us, "us", f"<= {4 * lk0:.4g}",
+               peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=0", "value": lk0},
+               note="goal: at most 4x OpenCV's time; best of 3 each, OpenCV timed after our "
+                    "threads went idle; ours includes the spline prefilter of both images, "
+                    "8-parameter affine+radiometric LSM with precision; 2 threads"),
+        Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
+        Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
+               peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
+        Figure("quadratic_time_per_point_us", 1e6 * runs["quadratic"]["t"] / n_pts, "us"),
+        Figure("lk_true_median_px", np.median(lk_err), "px",
+               note="OpenCV LK on the same points and starts (its precision)"),
+        Figure("lk_true_p90_px", np.percentile(lk_err, 90), "px"),
+    ]
