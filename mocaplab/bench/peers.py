@@ -45,8 +45,8 @@ def lucas_kanade(template, search, template_xy, start, max_level: int):
     start = check_array("start", start, (len(txy), 2))
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(
-        template, search, txy.astype(np.float32)[:, None, :],
-        start.astype(np.float32)[:, None, :], winSize=(13, 13), maxLevel=max_level,
+        template, search, txy.astype(np.float32).reshape(-1, 1, 2),
+        start.astype(np.float32).reshape(-1, 1, 2), winSize=(13, 13), maxLevel=max_level,
         criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     return p1.reshape(-1, 2).astype(np.float64), st.ravel() == 1
 
