@@ -88,7 +88,7 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
     interior = distance_summary(d[~at_edge])
     out = d > 0.01
     sgbm = "opencv_sgbm"
-    note = (f"frame 0, center field, {len(seeds.template)} automatic seeds, background-"
+    note = (f"frame 0, center field, {len(seeds)} automatic seeds, background-"
             f"subtraction mask, the true rig; {int(all3.sum())} body pixels seen by all cameras")
     return [
         Figure("points", len(cloud), "", note=note),
