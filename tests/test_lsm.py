@@ -1,10 +1,10 @@
-"""The LSM kernel against truth and against a slow, plain Gauss-Newton reference (Gruen 1985)."""
+"""The LSM kernel (affine model) against truth and against a slow, plain Gauss-Newton reference (Gruen 1985)."""
 
 import numpy as np
 import pytest
 
-from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match, prefilter
-from mocaplab.testing import curved_pair, warped_pair
+from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match
+from mocaplab.testing import warped_pair
 
 pair = warped_pair
 
@@ -85,14 +85,6 @@ def test_separable_resampling_equals_the_general_one(rng):
     assert np.allclose(a.sigma0, b.sigma0, rtol=1e-9)
 
 
-def test_prefilter_equals_scipy_spline_filter(rng):
-    from scipy.ndimage import spline_filter
-
-    a = rng.normal(100, 30, (57, 83))
-    assert np.allclose(prefilter(a), spline_filter(a, order=3, mode="mirror"), atol=1e-8)
-    assert np.allclose(prefilter(a[:1]), spline_filter(a[:1], order=3, mode="mirror"), atol=1e-8)
-
-
 def test_recovers_affine_and_radiometry_without_noise(rng):
     T, S = pair(rng, A0, C0, gain=1.15, offset=-9.0)
     t = np.stack([rng.uniform(30, 110, 200), rng.uniform(30, 90, 200)], 1)
@@ -126,25 +118,6 @@ def test_precision_and_honest_standard_deviations(rng):
     assert 0.7 < emp / pred < 1.5  # the reported precision is honest
     # sigma0 estimates the noise of the difference (template and search both noisy)
     assert 0.8 * sigma * np.sqrt(2) < np.median(r.sigma0[ok]) < 1.25 * sigma * np.sqrt(2)
-
-
-def test_quadratic_model_removes_the_curvature_bias(rng):
-    T, S, correspond = curved_pair(rng, bend=0.002, noise=0.5)
-    t = np.stack([rng.uniform(40, 160, 400), rng.uniform(40, 160, 400)], 1)
-    truth = correspond(t)
-    start = truth + rng.uniform(-1, 1, truth.shape)
-    aff = match(T, S, t, start)
-    quad = match(T, S, t, start, config=LSMConfig(model="quadratic"))
-    ea = np.linalg.norm(aff.xy - truth, axis=1)[aff.success]
-    eq = np.linalg.norm(quad.xy - truth, axis=1)[quad.success]
-    assert quad.success.mean() > 0.95
-    # an affine 13x13 patch is biased on the bend by about bend * E[x^2] = 0.002 * 14 px
-    assert 0.015 < np.median(ea) < 0.05
-    assert np.median(eq) < 0.01  # the second-order terms take the bend up
-    assert np.allclose(np.median(quad.quadratic[quad.success, 0]), 0.002, atol=3e-4)
-    assert np.all(aff.quadratic == 0)
-    d = (quad.xy - truth)[quad.success]
-    assert 0.6 < np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(quad.std_xy[quad.success] ** 2)) < 1.6
 
 
 def test_failures_are_reasons_not_exceptions(rng):
@@ -233,3 +206,23 @@ def test_template_mask_keeps_the_patch_on_the_object(rng):
     # a patch almost entirely outside the mask is refused
     far = match(T, S, [[75.0, 50.0]], [[75.0, 50.0]], template_mask=mask)
     assert far.reason[0] == FLAT
+
+
+def test_arguments_are_named_not_reshaped():
+    from mocaplab.errors import ConfigError, ShapeError
+
+    img = np.zeros((30, 30))
+    with pytest.raises(ShapeError, match="template_xy"):
+        match(img, img, [15.0, 15.0], [[15.0, 15.0]])  # one point is (1, 2), not (2,)
+    with pytest.raises(ShapeError, match="search_xy"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0, 0.0]])
+    with pytest.raises(ShapeError, match="affine"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], affine=[1.0, 0.0, 0.0, 1.0])
+    with pytest.raises(ShapeError, match="epipolar"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], epipolar=[[0.0, 1.0]])
+    with pytest.raises(ShapeError, match="template_mask"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], template_mask=np.ones((30, 31), bool))
+    with pytest.raises(ShapeError, match="search"):
+        match(img, np.zeros((2, 30, 30)), [[15.0, 15.0]], [[15.0, 15.0]])
+    with pytest.raises(ConfigError, match="model"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], config=LSMConfig(model="cubic"))

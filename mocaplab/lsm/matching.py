@@ -1,0 +1,195 @@
+"""Least squares matching of a batch of points: :func:`match` (the paper, section 2.2).
+
+The surface measurement of the paper (section 2.2) matches a 13 x 13
+template patch of the centre image into each search image by the adaptive
+least squares method (Gruen 1985): an affine geometric transformation and
+an offset and gain of the grey levels.  :func:`match` does that for N
+points at once in compiled code (:mod:`mocaplab.lsm.kernel`, the inverse
+compositional formulation of Baker & Matthews 2004), on cubic B-spline
+images (Unser 1999, :mod:`mocaplab.lsm.spline`), optionally with the
+second-order geometric model of :mod:`mocaplab.lsm.quadratic` and the
+multiphoto geometric constraint (an epipolar line per point, Gruen &
+Baltsavias 1988).
+
+Nothing raises for a bad point: each gets a reason code
+(:data:`~mocaplab.lsm.kernel.REASONS`); only bad input raises, as a
+:mod:`mocaplab.errors` type.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ..errors import ConfigError, ShapeError, check_array
+from .kernel import OK, OUTSIDE, Batch, Settings, match_batch
+from .spline import prefilter
+
+__all__ = ["LSMConfig", "LSMResult", "match"]
+
+
+@dataclass(frozen=True)
+class LSMConfig:
+    patch: int = 13              # patch side in pixels (odd)
+    max_iter: int = 30           # iteration cap
+    tol: float = 0.01            # convergence: shift update below this many pixels
+    max_shift: float = 6.0       # divergence: position moved farther than this from the start
+    min_scale: float = 0.5       # divergence: singular values of the affine part leave [min, max]
+    max_scale: float = 2.0
+    min_contrast: float = 1.0    # template standard deviation (grey levels) below which it is flat
+    # "affine" (Gruen 1985, 6 geometric parameters) or "quadratic": after the affine
+    # solution, Gauss-Newton with second-order terms (12 geometric parameters), which
+    # removes the bias of an affine patch on a curved surface
+    model: str = "affine"
+
+
+class LSMResult(NamedTuple):
+    """Per point results of :func:`match` (N points).
+
+    xy : (N, 2) matched position in the search image (the template centre mapped)
+    params : (N, 8) ``a0, a1, a2, b0, b1, b2, r0, r1`` in Gruen's form
+    quadratic : (N, 6) second-order terms ``a3, a4, a5, b3, b4, b5`` of x^2, x y, y^2
+        (zero for the affine model)
+    sigma0 : (N,) a-posteriori standard deviation of unit weight (grey levels)
+    std_xy : (N, 2) standard deviations of the shifts a0, b0 (pixels)
+    ncc : (N,) normalised cross-correlation of template and matched patch
+    iterations : (N,)
+    reason : (N,) 0 converged, else an index into REASONS
+    """
+
+    xy: np.ndarray
+    params: np.ndarray
+    quadratic: np.ndarray
+    sigma0: np.ndarray
+    std_xy: np.ndarray
+    ncc: np.ndarray
+    iterations: np.ndarray
+    reason: np.ndarray
+
+    @property
+    def success(self) -> np.ndarray:
+        return self.reason == OK
+
+
+def _finite_rows(a) -> np.ndarray:
+    """Rows of a (N, k) array free of NaN and inf, column by column (numpy reduces short rows slowly)."""
+    ok = np.isfinite(a[:, 0])
+    for j in range(1, a.shape[1]):
+        ok &= np.isfinite(a[:, j])
+    return ok
+
+
+def _empty_result(N: int) -> LSMResult:
+    """An :class:`LSMResult` of N points that were not matched (reason ``OUTSIDE``)."""
+    return LSMResult(np.full((N, 2), np.nan), np.full((N, 8), np.nan), np.zeros((N, 6)),
+                     np.full(N, np.nan), np.full((N, 2), np.nan), np.full(N, np.nan),
+                     np.zeros(N, np.int32), np.full(N, OUTSIDE, np.int32))
+
+
+def _settings(config: LSMConfig) -> Settings:
+    """The kernel's settings from a config, or a :class:`ConfigError`."""
+    if config.patch % 2 != 1 or config.patch < 5:
+        raise ConfigError(f"config.patch: expected an odd size >= 5, got {config.patch}")
+    if config.model not in ("affine", "quadratic"):
+        raise ConfigError(f"config.model: expected 'affine' or 'quadratic', got {config.model!r}")
+    return Settings(config.patch // 2, config.max_iter, config.tol, config.max_shift,
+                    config.min_scale, config.max_scale, config.min_contrast,
+                    config.model == "quadratic")
+
+
+def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
+          template_mask=None, config: LSMConfig = LSMConfig(),
+          prefiltered: bool = False) -> LSMResult:
+    """Match N template points into the search image by least squares.
+
+    Parameters
+    ----------
+    template, search : ndarray, shape (HT, WT), (H, W)
+        Grey images (any real dtype; converted to float64 once).
+    template_xy : array_like, shape (N, 2)
+        Patch centres in the template image (sub-pixel allowed).
+    search_xy : array_like, shape (N, 2)
+        Approximate positions in the search image.
+    affine : array_like, shape (N, 4), optional
+        Approximate linear part ``(a1, a2, b1, b2)`` (default identity), e.g.
+        from a matched neighbour.
+    epipolar : array_like, shape (N, 3), optional
+        Lines ``a x + b y + c = 0`` in the search image that the matches must
+        lie on (the multiphoto geometric constraint of Gruen & Baltsavias
+        1988; :func:`mocaplab.geometry.epipolar_tangents` computes them from a
+        rig); normalised here to ``a^2 + b^2 = 1``.  Constrained matches
+        report the shift precision along the line only.
+    template_mask : ndarray of bool, shape (HT, WT), optional
+        Template pixels that may take part in matching (e.g. the person): a
+        patch that straddles the silhouette is matched on the person alone
+        (weighted least squares with weights 0 outside the mask).
+    config : LSMConfig
+    prefiltered : bool
+        The images are already :func:`prefilter` output.
+
+    Returns
+    -------
+    LSMResult
+        N rows; a row with NaN in its inputs (or a zero line) is not matched
+        (reason ``OUTSIDE``).
+
+    Raises
+    ------
+    ShapeError
+        An array argument of the wrong shape.
+    ConfigError
+        An even or too small ``config.patch``, or an unknown ``config.model``.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> from scipy.ndimage import gaussian_filter, shift
+    >>> img = gaussian_filter(rng.normal(128, 40, (80, 80)), 1.5)
+    >>> moved = shift(img, (0.3, -0.7), order=3)  # content moves by (-0.7, +0.3) in (x, y)
+    >>> r = match(img, moved, [[40.0, 40.0]], [[40.0, 40.0]])
+    >>> bool(r.success[0]), np.round(r.xy[0] - 40.0, 1).tolist()
+    (True, [-0.7, 0.3])
+    """
+    if prefiltered:
+        T = np.ascontiguousarray(check_array("template", template, ("H", "W")))
+        S = np.ascontiguousarray(check_array("search", search, ("H", "W")))
+    else:
+        check_array("template", template, ("H", "W"), dtype=None)
+        check_array("search", search, ("H", "W"), dtype=None)
+        T = prefilter(template)
+        S = T if search is template else prefilter(search)
+    txy = np.ascontiguousarray(check_array("template_xy", template_xy, ("N", 2)))
+    sxy = np.ascontiguousarray(check_array("search_xy", search_xy, ("N", 2)))
+    if txy.shape != sxy.shape:
+        raise ShapeError(f"template_xy, search_xy: expected equal shapes (N, 2), got "
+                         f"{txy.shape} and {sxy.shape}")
+    N = len(txy)
+    if affine is None:
+        aff = np.tile([1.0, 0.0, 0.0, 1.0], (N, 1))
+    else:
+        aff = np.ascontiguousarray(check_array("affine", affine, (N, 4)))
+    settings = _settings(config)
+    finite = _finite_rows(txy) & _finite_rows(sxy) & _finite_rows(aff)
+    if epipolar is None:
+        lines = np.zeros((N, 3))
+    else:
+        lines = np.ascontiguousarray(check_array("epipolar", epipolar, (N, 3)))
+        norm = np.hypot(lines[:, 0], lines[:, 1])
+        finite &= _finite_rows(lines) & (norm > 0)
+        lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
+    if template_mask is None:
+        mask = np.ones((1, 1))
+    else:
+        mask = np.ascontiguousarray(check_array("template_mask", template_mask, T.shape))
+    out = _empty_result(N)
+    if finite.all():
+        match_batch(T, S, mask, Batch(txy, sxy, aff, lines), settings, out)
+    elif finite.any():
+        idx = np.nonzero(finite)[0]
+        part = LSMResult(*(a[idx] for a in out))
+        match_batch(T, S, mask, Batch(txy[idx], sxy[idx], aff[idx], lines[idx]), settings, part)
+        for full, p in zip(out, part, strict=True):
+            full[idx] = p
+    return out
