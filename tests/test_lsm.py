@@ -1,4 +1,4 @@
-"""The LSM kernel (affine model) against truth and against a slow, plain Gauss-Newton reference (Gruen 1985)."""
+"""The LSM kernel (affine model) against truth and a slow, plain Gauss-Newton reference (Gruen 1985)."""
 
 import numpy as np
 import pytest
