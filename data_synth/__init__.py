@@ -8,8 +8,8 @@ true correspondences between any two views.
 """
 
 from .config import PRESETS, StudioConfig, load_config, preset
-from .studio import cached_dataset, synthesize
+from .studio import cached_dataset, notebook_dataset, synthesize
 from .truth import StudioTruth
 
-__all__ = ["PRESETS", "StudioConfig", "StudioTruth", "cached_dataset", "load_config", "preset",
-           "synthesize"]
+__all__ = ["PRESETS", "StudioConfig", "StudioTruth", "cached_dataset", "load_config",
+           "notebook_dataset", "preset", "synthesize"]

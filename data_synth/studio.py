@@ -25,7 +25,7 @@ from .config import StudioConfig, preset
 from .motion import walk_states
 from .render import Scene, pixel_normalized_map, render_view
 
-__all__ = ["cache_root", "cached_dataset", "code_digest", "synthesize"]
+__all__ = ["cache_root", "cached_dataset", "code_digest", "notebook_dataset", "synthesize"]
 
 
 def cache_root() -> Path:
@@ -62,6 +62,41 @@ def cached_dataset(name: str | StudioConfig = "small", *, seed: int = 0,
     if not (target / "dataset.json").is_file():
         synthesize(target, cfg, progress=progress)
     return Dataset(target)
+
+
+def notebook_dataset(*, quick: bool | None = None) -> Dataset:
+    """The dataset a notebook works on, the same way in every notebook.
+
+    ``$MOCAPLAB_DATASET`` names a dataset folder (the demo's, or a recording
+    of your own); the notebook reads it and its stages write their results
+    into it.  Without it, the studio's cached dataset (the ``small`` preset
+    when ``quick``, by default when ``$MOCAPLAB_QUICK`` is ``1``, else
+    ``default``) is copied once into ``<cache>/notebooks/`` and that working
+    copy is returned, so that running the notebooks never writes into the
+    shared cache that the tests and benchmarks read.
+    """
+    path = os.environ.get("MOCAPLAB_DATASET")
+    if path:
+        return Dataset(path)
+    if quick is None:
+        quick = os.environ.get("MOCAPLAB_QUICK") == "1"
+    source = cached_dataset("small" if quick else "default")
+    work = cache_root() / "notebooks" / source.root.name
+    if not (work / "dataset.json").is_file():
+        work.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=work.name + ".partial-", dir=work.parent))
+        try:
+            shutil.copytree(source.root, staging, dirs_exist_ok=True)
+            if (work / "dataset.json").is_file():  # another run finished the copy first
+                shutil.rmtree(staging)
+            else:
+                if work.exists():
+                    work.rmdir()
+                os.replace(staging, work)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    return Dataset(work)
 
 
 def _rngs(seed: int):

@@ -48,9 +48,22 @@ from .images import ncc as patch_ncc
 from .lsm import LSMConfig, match, prefilter
 from .progress import progress_bar
 
-__all__ = ["Cloud", "Growth", "GrowthState", "SeedRefinement", "Seeds", "SurfaceConfig",
-           "auto_seeds", "depth_segments", "grow", "measure", "refine_seeds", "search_cameras",
-           "voronoi_regions"]
+__all__ = [
+    "Cloud",
+    "Growth",
+    "GrowthState",
+    "SeedRefinement",
+    "Seeds",
+    "SurfaceConfig",
+    "auto_seeds",
+    "depth_segments",
+    "grow",
+    "half_size_config",
+    "measure",
+    "refine_seeds",
+    "search_cameras",
+    "voronoi_regions",
+]
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,20 @@ class SurfaceConfig:
     depth_range: tuple = (1.5, 7.0)  # metres from the template camera, for the seed search
     seed_min_ncc: float = 0.9
     max_waves: int = 10000
+
+
+def half_size_config(**changes) -> SurfaceConfig:
+    """Matching settings for half-size images (fields about 384 pixels wide, the small studio).
+
+    The body spans half as many pixels there, so 9-pixel second-order
+    patches (retried at 15), a 2 cm depth tolerance, and no occlusion pass:
+    nearly every patch reaches a silhouette, and the pass, made for
+    full-size fields, would leave too few pixels in them.  ``changes``
+    override any field.
+    """
+    base = SurfaceConfig(lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
+                         max_depth_jump=0.02, occlusion_pass=False)
+    return replace(base, **changes)
 
 
 def _template_index(template, n_cameras: int) -> int:

@@ -27,8 +27,9 @@ def test_notebook_is_stripped_and_portable(path):
             assert cell.outputs == [] and cell.execution_count is None, "strip outputs"
             assert "/work/" not in cell.source and "/tmp/" not in cell.source
     assert nb.metadata["kernelspec"]["name"] == "python3"
-    # notebooks read the dataset from the environment, so demo and tests share them
-    assert "MOCAPLAB_DATASET" in nb.cells[1].source
+    # notebooks open their dataset with the one helper (MOCAPLAB_DATASET or a working copy of
+    # the studio's), so demo and tests share them and none writes into the shared cache
+    assert "ds = notebook_dataset()" in nb.cells[1].source
 
 
 @pytest.fixture(scope="module")

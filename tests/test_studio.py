@@ -183,3 +183,16 @@ def test_contour_distance_sees_the_silhouette_and_the_arm_over_the_torso(small_d
     assert np.isin(part[inner], ["upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r", "hand_l",
                                  "hand_r", "chest", "abdomen", "pelvis", "thigh_l", "thigh_r",
                                  "shank_l", "shank_r"]).mean() > 0.9
+
+
+def test_notebooks_work_on_a_copy_of_the_cached_dataset(small_dataset, monkeypatch, tmp_path):
+    from data_synth import notebook_dataset
+
+    monkeypatch.delenv("MOCAPLAB_DATASET", raising=False)
+    ds = notebook_dataset(quick=True)
+    assert ds.root != small_dataset.root and ds.load_meta() == small_dataset.load_meta()
+    ds.save_json("results/reports/probe.json", {"written": True})
+    assert not (small_dataset.root / "results" / "reports" / "probe.json").exists()
+    assert notebook_dataset(quick=True).root == ds.root  # copied once, then reused
+    monkeypatch.setenv("MOCAPLAB_DATASET", str(tmp_path / "mine"))
+    assert notebook_dataset().root == tmp_path / "mine"

@@ -6,8 +6,16 @@ import pytest
 from data_synth import StudioTruth
 from data_synth.truth import ViewKey
 from mocaplab.evaluate import point_triangle_distance
-from mocaplab.lsm import LSMConfig, match
-from mocaplab.surface import Cloud, SurfaceConfig, auto_seeds, depth_segments, measure, voronoi_regions
+from mocaplab.lsm import match
+from mocaplab.surface import (
+    Cloud,
+    SurfaceConfig,
+    auto_seeds,
+    depth_segments,
+    half_size_config,
+    measure,
+    voronoi_regions,
+)
 from mocaplab.testing import occlusion_pair
 
 
@@ -71,8 +79,7 @@ def small_cloud(small_dataset):
     # and the depth noise is larger: the consistency filter gets a wider band; nearly
     # every patch reaches a silhouette there, and the occlusion pass (made for full-size
     # fields) would leave too few pixels in them
-    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
-                        max_depth_jump=0.02, occlusion_pass=False)
+    cfg = half_size_config(n_seeds=12)
     seeds = auto_seeds(list(fields), rig, mask, config=cfg)
     return tr, mask, seeds, measure(list(fields), rig, mask=mask, seeds=seeds, config=cfg)
 
@@ -113,9 +120,7 @@ def test_surface_stage_resumes(small_dataset, tmp_path):
     shutil.copytree(small_dataset.root, tmp_path / "small")
     small_dataset = Dataset(tmp_path / "small")
     run_calibration(small_dataset, CalibrationStageConfig())
-    cfg = SurfaceStageConfig(frames=(0, 1), matching=SurfaceConfig(
-        n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
-        max_depth_jump=0.02))
+    cfg = SurfaceStageConfig(frames=(0, 1), matching=half_size_config(n_seeds=12, occlusion_pass=True))
     rep = run_surface(small_dataset, replace(cfg, force=True))
     assert [f["frame"] for f in rep["frames"]] == [0, 1]
     assert all(f["points"] > 1000 and not f.get("cached") for f in rep["frames"])
@@ -207,8 +212,7 @@ def test_four_cameras_match_the_template_against_its_neighbours(four_cameras):
     rig = tr.rig.field(0)
     names = tr.meta.cameras
     mask = tr.body_mask(ViewKey(names[2], 0, 0))
-    cfg = SurfaceConfig(n_seeds=12, lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
-                        max_depth_jump=0.02, occlusion_pass=False)
+    cfg = half_size_config(n_seeds=12)
     cloud = measure(fields, rig, mask=mask, config=cfg)  # template: camera 4 // 2 = 2
     assert len(cloud) > 0.5 * mask.sum()
     assert np.isnan(cloud.xy[0]).all()                    # the farthest camera is not searched
