@@ -44,6 +44,13 @@ from .skeleton import Skeleton, default_human, read_toml, skeleton_from_dict
 
 __all__ = ["BodyModel", "FieldJacobian", "default_model", "load_model", "model_from_dict"]
 
+# Numba's disk cache knows only this file: the compiled helpers inlined here from
+# metaballs.py are not part of its key, so this digest of those files (checked by
+# tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
+INLINED_FROM = ("metaballs.py",)
+INLINED_DIGEST = "8b70ebbec669e328"
+
+
 
 class FieldJacobian(NamedTuple):
     """The field of a posed model at N points and its derivatives (:meth:`BodyModel.field_jacobian`).

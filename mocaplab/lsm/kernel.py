@@ -33,8 +33,8 @@ points.  Images are cubic B-spline coefficients (:mod:`mocaplab.lsm.spline`).
 Nothing raises for a bad point: each gets a reason code (:data:`REASONS`).
 
 The compiled functions are cached on disk, and numba checks only the file
-that defines a cached function: after editing ``spline.py``, ``linalg.py``
-or ``quadratic.py`` the cache of this module must be cleared.
+that defines a cached function: ``INLINED_DIGEST`` below ties this file (and
+so its cache) to the helpers it inlines from the other modules.
 """
 
 from __future__ import annotations
@@ -50,6 +50,13 @@ from .spline import inside, patch_inside, resample, resample_axes, spline_weight
 
 __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT", "SINGULAR",
            "Batch", "Settings", "Work", "match_batch"]
+
+# Numba's disk cache knows only this file: the compiled helpers inlined here from
+# linalg.py, quadratic.py, spline.py are not part of its key, so this digest of those files (checked by
+# tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
+INLINED_FROM = ("linalg.py", "quadratic.py", "spline.py")
+INLINED_DIGEST = "a54d7d37525d4331"
+
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
 REASONS = ("converged", "iteration limit", "scale out of range", "shift beyond the search radius",

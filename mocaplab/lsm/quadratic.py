@@ -28,6 +28,13 @@ from .spline import inside, spline_weights, taps_grad
 
 __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 
+# Numba's disk cache knows only this file: the compiled helpers inlined here from
+# linalg.py, spline.py are not part of its key, so this digest of those files (checked by
+# tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
+INLINED_FROM = ("linalg.py", "spline.py")
+INLINED_DIGEST = "d54ca97f059e9e06"
+
+
 SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx")
 SecondOrderWork.__doc__ = """Scratch space of :func:`gauss_newton` for patches of n pixels.
 
