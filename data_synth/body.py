@@ -24,7 +24,7 @@ from mocaplab.body.skeleton import Skeleton
 
 from .config import SubjectConfig
 
-__all__ = ["BodyMesh", "body_scales", "build_body"]
+__all__ = ["BodyMesh", "body_scales", "build_body", "noise"]
 
 # Cross-section profiles per part: (s, half depth, half width, depth offset)
 # in metres along the bone for the default adult; ``caps`` are the lengths of
@@ -146,7 +146,7 @@ def _part_frame(bone: np.ndarray, kind: str):
     return axis, e1 / np.linalg.norm(e1), e2 / np.linalg.norm(e2)
 
 
-def _noise(shape, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+def noise(shape, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
     """Band-limited Gaussian noise, periodic in both axes, unit standard deviation."""
     white = rng.standard_normal(shape)
     fy = np.fft.fftfreq(shape[0])[:, None]
@@ -164,23 +164,23 @@ def _albedo(material: str, rows: int, cols: int, texel_mm: float,
     r = np.arange(rows)[:, None] * texel_mm
     phi = np.arange(cols)[None, :] * (2 * np.pi / cols)
     if material == "shirt":
-        a = 0.52 + 0.16 * _noise(shape, 4.5 * mm, rng) + 0.10 * _noise(shape, 14 * mm, rng)
+        a = 0.52 + 0.16 * noise(shape, 4.5 * mm, rng) + 0.10 * noise(shape, 14 * mm, rng)
         stripes = 0.07 * np.sin(2 * np.pi * r / 38.0 + 0.6 * np.sin(3 * phi))
         # A plain, poorly textured patch (a printed logo block) on each part.
         centre = rng.uniform(0, 2 * np.pi)
         patch = np.exp(-(np.angle(np.exp(1j * (phi - centre))) / 0.45) ** 6
                        - ((r - r.max() * 0.5) / max(r.max() * 0.25, 1e-3)) ** 6)
-        a = (a + stripes) * (1 - patch) + (0.80 + 0.01 * _noise(shape, 6 * mm, rng)) * patch
+        a = (a + stripes) * (1 - patch) + (0.80 + 0.01 * noise(shape, 6 * mm, rng)) * patch
     elif material == "trousers":
         twill = 0.05 * np.sin(2 * np.pi * (r + phi * 60.0) / 3.2)
-        a = 0.33 + 0.11 * _noise(shape, 4.0 * mm, rng) + 0.07 * _noise(shape, 18 * mm, rng) + twill
+        a = 0.33 + 0.11 * noise(shape, 4.0 * mm, rng) + 0.07 * noise(shape, 18 * mm, rng) + twill
     elif material == "shoes":
-        a = 0.14 + 0.015 * _noise(shape, 8.0 * mm, rng)
+        a = 0.14 + 0.015 * noise(shape, 8.0 * mm, rng)
     elif material == "skin":
-        a = 0.63 + 0.035 * _noise(shape, 3.0 * mm, rng) + 0.045 * _noise(shape, 16 * mm, rng)
+        a = 0.63 + 0.035 * noise(shape, 3.0 * mm, rng) + 0.045 * noise(shape, 16 * mm, rng)
     elif material == "head":
-        skin = 0.63 + 0.04 * _noise(shape, 3.0 * mm, rng) + 0.05 * _noise(shape, 12 * mm, rng)
-        hair = 0.16 + 0.07 * _noise(shape, 2.5 * mm, rng)
+        skin = 0.63 + 0.04 * noise(shape, 3.0 * mm, rng) + 0.05 * noise(shape, 12 * mm, rng)
+        hair = 0.16 + 0.07 * noise(shape, 2.5 * mm, rng)
         # Hair covers the top and the back (columns around phi = pi face backwards).
         back = 0.5 * (1 - np.cos(phi))
         along = r / r.max()

@@ -19,7 +19,7 @@ from mocaplab.errors import DatasetError
 from mocaplab.progress import progress_bar
 
 from . import bar as barmod
-from .body import _noise, body_scales, build_body
+from .body import body_scales, build_body, noise
 from .cameras import studio_rig
 from .config import StudioConfig, preset
 from .motion import walk_states
@@ -112,9 +112,9 @@ def _backdrop(cfg: StudioConfig, rig, rng):
     away = -np.array([np.sin(h), -np.cos(h), 0.0])  # from the cameras across the walk
     c = np.array([*cfg.motion.centre, 0.0])
     texel = 0.004
-    wall = np.clip(0.45 + 0.12 * _noise((512, 512), 3.0, rng) + 0.08 * _noise((512, 512), 12.0, rng),
+    wall = np.clip(0.45 + 0.12 * noise((512, 512), 3.0, rng) + 0.08 * noise((512, 512), 12.0, rng),
                    0.05, 0.95).astype(np.float64)
-    floor = np.clip(0.30 + 0.10 * _noise((512, 512), 2.5, rng), 0.05, 0.95).astype(np.float64)
+    floor = np.clip(0.30 + 0.10 * noise((512, 512), 2.5, rng), 0.05, 0.95).astype(np.float64)
     return dict(wall_point=c + 2.5 * away, wall_normal=away, wall_u=walk,
                 wall_v=np.array([0.0, 0.0, 1.0]), wall_texture=wall, floor_texture=floor,
                 background_texel=texel)

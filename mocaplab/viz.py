@@ -17,6 +17,7 @@ from .camera import Camera, Rig
 __all__ = [
     "animation_figure",
     "bar_figure",
+    "bone_polyline",
     "cloud_trace",
     "ellipsoid_trace",
     "mesh_trace",
@@ -213,13 +214,13 @@ def skeleton_trace(skeleton, theta, scales=None, *, color: str = "#d62728", name
     """The skeleton of a pose as one line trace: every bone from its joint to its end."""
     import plotly.graph_objects as go
 
-    xyz = _bone_polyline(skeleton, theta, scales)
+    xyz = bone_polyline(skeleton, theta, scales)
     return go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="lines+markers", name=name,
                         line=dict(color=color, width=5), marker=dict(size=2.5, color=color),
                         hoverinfo="skip")
 
 
-def _bone_polyline(skeleton, theta, scales=None) -> np.ndarray:
+def bone_polyline(skeleton, theta, scales=None) -> np.ndarray:
     """Bones (joint to end) separated by NaN rows, float32, for line traces."""
     ends = skeleton.part_ends(theta, scales)
     gap = np.full((len(ends), 1, 3), np.nan)

@@ -250,11 +250,11 @@ class BodyPoser:
             self._draw(self._figure)
 
     def _draw(self, fig) -> None:
-        from .viz import _bone_polyline
+        from .viz import bone_polyline
 
         V = self.skin.vertices.astype(np.float32)
         f = self.skin.faces
-        bones = _bone_polyline(self.model.skeleton, self.theta)
+        bones = bone_polyline(self.model.skeleton, self.theta)
         with fig.batch_update():
             fig.data[0].update(x=V[:, 0], y=V[:, 1], z=V[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2])
             fig.data[1].update(x=bones[:, 0], y=bones[:, 1], z=bones[:, 2])
