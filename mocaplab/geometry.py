@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
-from .errors import ConfigError, check_array
+from .errors import ConfigError, ShapeError, check_array
 from .rotations import skew
 
 __all__ = [
@@ -44,10 +44,12 @@ class Intersection:
     residuals : ndarray, shape (C, N, 2)
         Observed minus projected image coordinates in pixels (NaN where unseen).
     cov : ndarray, shape (N, 3, 3)
-        Covariance of each point, ``sigma^2 (J^T J)^-1``.
+        Covariance of each point: ``(J^T W J)^-1`` with the image covariances
+        (``W`` their inverses) when they were given, else ``sigma^2 (J^T J)^-1``.
     sigma0 : ndarray, shape (N,)
-        A-posteriori standard deviation of unit weight, ``sqrt(v^T v / (2n - 3))``
-        in pixels (NaN for two rays that meet exactly is impossible: 2n - 3 >= 1).
+        A-posteriori standard deviation of unit weight, ``sqrt(v^T W v / (2n - 3))``:
+        dimensionless with image covariances (about 1 when they explain the
+        residuals, a test statistic), else in pixels (``W = I``).
     n_views : ndarray of int, shape (N,)
     success : ndarray of bool, shape (N,)
     """
@@ -82,8 +84,8 @@ def _linear_intersection(centres, dirs, seen):
     return np.linalg.solve(A, b[..., None])[..., 0], ok
 
 
-def intersect(cameras: Sequence[Camera], xy, *, sigma_px: float | None = None, min_views: int = 2,
-              iterations: int = 8) -> Intersection:
+def intersect(cameras: Sequence[Camera], xy, *, cov=None, sigma_px: float | None = None,
+              min_views: int = 2, iterations: int = 8) -> Intersection:
     """Forward intersection of 2..C rays per point, with its precision.
 
     A linear start (the point nearest to all undistorted rays) is refined by
@@ -95,10 +97,18 @@ def intersect(cameras: Sequence[Camera], xy, *, sigma_px: float | None = None, m
         A :class:`~mocaplab.camera.Rig` or any sequence of cameras.
     xy : array_like, shape (C, N, 2)
         Image coordinates in pixels; NaN where a camera does not see a point.
+    cov : array_like, shape (C, N, 2, 2), optional
+        Covariance of every image point (pixels squared), e.g. the matcher's
+        ``LSMResult.cov_xy``.  The intersection is then weighted least squares
+        with their inverses, and the point covariance is their propagation,
+        ``(J^T W J)^-1``: a-priori, so two rays that meet exactly (a false
+        match slides along its epipolar line and meets the other ray) still
+        report the precision of their image points, never zero.
     sigma_px : float, optional
-        A-priori standard deviation of an image coordinate.  When given the
-        covariance is ``sigma_px^2 (J^T J)^-1``; otherwise each point's own
-        a-posteriori ``sigma0`` is used (noisy with few rays).
+        Without ``cov``: an a-priori standard deviation of every image
+        coordinate, giving ``sigma_px^2 (J^T J)^-1``.  Without either, each
+        point's own a-posteriori ``sigma0`` scales ``(J^T J)^-1`` (noisy with
+        few rays, and zero for two rays that meet).
     min_views : int
         Points seen by fewer cameras are returned as NaN with success False.
     iterations : int
@@ -114,7 +124,12 @@ def intersect(cameras: Sequence[Camera], xy, *, sigma_px: float | None = None, m
     intersection using the orientation and calibration data of the cameras";
     the covariance is the usual ``sigma0^2 (A^T A)^-1`` of the linearised
     observation equations (e.g. Luhmann et al., Close-Range Photogrammetry,
-    section 4.4).
+    section 4.4).  With image covariances the observations are whitened
+    (``L^T v`` and ``L^T J`` with ``W = L L^T``), which turns weighted least
+    squares into the ordinary kind; the a-priori covariance of the unknowns is
+    then ``(J^T W J)^-1`` (the variance-covariance propagation of the
+    Gauss-Markov model, e.g. Koch, Parameter Estimation and Hypothesis Testing
+    in Linear Models, section 3.3).
     """
     rig = tuple(cameras)
     C = len(rig)
@@ -123,6 +138,7 @@ def intersect(cameras: Sequence[Camera], xy, *, sigma_px: float | None = None, m
         raise ConfigError(f"min_views: expected >= 2, got {min_views}")
     N = xy.shape[1]
     seen = np.all(np.isfinite(xy), axis=-1)  # (C, N)
+    whiten = None if cov is None else _whitening(check_array("cov", cov, (C, N, 2, 2)), seen)
     n_views = seen.sum(axis=0)
     centres = np.stack([cam.centre for cam in rig])
     dirs = np.zeros((C, N, 3))
@@ -136,11 +152,32 @@ def intersect(cameras: Sequence[Camera], xy, *, sigma_px: float | None = None, m
     X, ok_lin = _linear_intersection(centres, dirs, seen)
     usable = (n_views >= min_views) & ok_lin
     with np.errstate(invalid="ignore", divide="ignore"):
-        return _refine(rig, xy, X, seen, usable, n_views, sigma_px, iterations)
+        return _refine(rig, xy, X, seen, usable, n_views, sigma_px, iterations, whiten)
 
 
-def _refine(rig: tuple[Camera, ...], xy, X, seen, usable, n_views, sigma_px, iterations) -> Intersection:
-    """Gauss-Newton on the reprojection error, then residuals and covariance."""
+def _whitening(cov: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``L^T`` (C, N, 2, 2) with ``L L^T = cov^-1`` for the seen observations (identity elsewhere)."""
+    good = seen & np.all(np.isfinite(cov), axis=(-2, -1))
+    if np.any(seen & ~good):
+        raise ShapeError("cov: expected finite covariances for every seen image point")
+    C = np.where(good[..., None, None], cov, np.eye(2))
+    a, b, d = C[..., 0, 0], 0.5 * (C[..., 0, 1] + C[..., 1, 0]), C[..., 1, 1]
+    det = a * d - b * b
+    if np.any(good & ~((a > 0) & (det > 0))):
+        raise ShapeError("cov: expected positive definite 2x2 covariances for the seen image points")
+    # the inverse [[d, -b], [-b, a]] / det, then its Cholesky factor L (lower), returned as L^T
+    i11, i12, i22 = d / det, -b / det, a / det
+    l11 = np.sqrt(i11)
+    l21 = i12 / l11
+    l22 = np.sqrt(i22 - l21 * l21)
+    Lt = np.zeros(C.shape)
+    Lt[..., 0, 0], Lt[..., 0, 1], Lt[..., 1, 1] = l11, l21, l22
+    return Lt
+
+
+def _refine(rig: tuple[Camera, ...], xy, X, seen, usable, n_views, sigma_px, iterations,
+            whiten=None) -> Intersection:
+    """Gauss-Newton on the (whitened) reprojection error, then residuals and covariance."""
     N = xy.shape[1]
     X = np.where(usable[:, None], X, 0.0)
 
@@ -149,6 +186,8 @@ def _refine(rig: tuple[Camera, ...], xy, X, seen, usable, n_views, sigma_px, ite
     for _ in range(iterations):
         r, J = _reprojection(rig, X)  # r (C,N,2) projected; J (C,N,2,3)
         v = np.where(seen[..., None], obs - r, 0.0)
+        if whiten is not None:
+            v, J = np.einsum("cnkl,cnl->cnk", whiten, v), whiten @ J
         Jw = J * w[..., None]
         JtJ = np.einsum("cnki,cnkj->nij", Jw, J)
         Jtv = np.einsum("cnki,cnk->ni", Jw, v)
@@ -161,7 +200,11 @@ def _refine(rig: tuple[Camera, ...], xy, X, seen, usable, n_views, sigma_px, ite
             break
     proj, J = _reprojection(rig, X)
     residuals = np.where(seen[..., None], xy - proj, np.nan)
-    vtv = np.nansum(residuals**2, axis=(0, 2))
+    if whiten is None:
+        vtv = np.nansum(residuals**2, axis=(0, 2))
+    else:
+        J = whiten @ J
+        vtv = np.nansum(np.einsum("cnkl,cnl->cnk", whiten, residuals) ** 2, axis=(0, 2))
     dof = 2 * n_views - 3
     sigma0 = np.where(dof > 0, np.sqrt(vtv / np.maximum(dof, 1)), np.nan)
     Jw = J * w[..., None]
@@ -169,7 +212,10 @@ def _refine(rig: tuple[Camera, ...], xy, X, seen, usable, n_views, sigma_px, ite
     good = usable & (np.abs(np.linalg.det(JtJ)) > 1e-30)
     JtJ[~good] = np.eye(3)
     Q = np.linalg.inv(JtJ)
-    s2 = sigma0**2 if sigma_px is None else np.full(N, float(sigma_px) ** 2)
+    if whiten is not None:
+        s2 = np.ones(N)  # the image covariances are a-priori: their propagation as it is
+    else:
+        s2 = sigma0**2 if sigma_px is None else np.full(N, float(sigma_px) ** 2)
     cov = Q * s2[:, None, None]
     success = good & np.all(np.isfinite(X), axis=1)
     X[~success] = np.nan

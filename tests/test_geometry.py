@@ -79,3 +79,82 @@ def test_fundamental_matrix_epipolar_constraint(rng):
     lines = ha @ F.T
     dist = np.abs(np.sum(hb * lines, 1)) / np.linalg.norm(lines[:, :2], axis=1)
     assert dist.max() < 1e-6
+
+
+def random_covariances(rng, shape, smin, smax):
+    """Random anisotropic 2x2 covariances (shape + (2, 2)) with axis sigmas in [smin, smax]."""
+    ang = rng.uniform(0, np.pi, shape)
+    s = rng.uniform(smin, smax, shape + (2,))
+    R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)],
+                 -2)
+    return R @ (s[..., :, None] ** 2 * np.eye(2)) @ np.swapaxes(R, -1, -2)
+
+
+def test_weighted_intersection_propagates_image_covariances(rng):
+    rig = ring_rig(3)
+    X = np.array([0.1, -0.05, 1.1])
+    trials = 4000
+    cov = random_covariances(rng, (3,), 0.05, 0.8)  # one anisotropic covariance per camera
+    L = np.linalg.cholesky(cov)
+    noise = np.einsum("cij,cnj->cni", L, rng.normal(size=(3, trials, 2)))
+    xy = np.repeat(rig.project(X[None]), trials, axis=1) + noise
+    covs = np.broadcast_to(cov[:, None], (3, trials, 2, 2))
+    res = intersect(rig, xy, cov=covs)
+    err = res.xyz - X
+    empirical = np.cov(err.T)
+    predicted = res.cov.mean(axis=0)
+    # the propagated covariance explains the scatter, axis by axis and in its correlations
+    assert np.all(np.abs(np.sqrt(np.diag(predicted) / np.diag(empirical)) - 1) < 0.1)
+    # weighting beats the unweighted intersection of the same rays
+    plain = intersect(rig, xy).xyz - X
+    assert np.trace(empirical) < 0.9 * np.trace(np.cov(plain.T))
+    # sigma0 of unit weight is about 1 when the covariances are right (chi-square, 3 dof)
+    assert 0.9 < np.sqrt(np.mean(res.sigma0**2)) < 1.1
+    assert np.all(empirical.diagonal() > 1e-8)  # the noise was there
+
+
+def test_two_rays_that_meet_still_report_their_image_precision():
+    rig = ring_rig(3)
+    X = np.array([[0.1, -0.05, 1.1]])
+    xy = rig.project(X)
+    xy[2] = np.nan  # two rays, exactly consistent: no residual to estimate sigma0 from
+    plain = intersect(rig, xy)
+    assert np.allclose(plain.std, 0.0, atol=1e-9)  # the a-posteriori estimate collapses
+    cov = np.broadcast_to(0.1**2 * np.eye(2), (3, 1, 2, 2))
+    res = intersect(rig, xy, cov=cov)
+    assert np.all(res.std > 1e-5) and np.allclose(res.std, intersect(rig, xy, sigma_px=0.1).std)
+
+
+def test_weighted_intersection_against_a_general_solver(rng):
+    from scipy.optimize import least_squares
+
+    rig = ring_rig(4)
+    X = rng.uniform([-0.4, -0.4, 0.3], [0.4, 0.4, 1.6], (20, 3))
+    cov = random_covariances(rng, (4, 20), 0.1, 1.0)
+    xy = rig.project(X) + rng.normal(0, 0.5, (4, 20, 2))
+    xy[0, :5] = np.nan
+    res = intersect(rig, xy, cov=cov)
+    for n in range(20):
+        seen = np.isfinite(xy[:, n, 0])
+        Ls = [np.linalg.cholesky(np.linalg.inv(cov[c, n])) for c in np.nonzero(seen)[0]]
+
+        def whitened(p, n=n, seen=seen, Ls=Ls):
+            r = [L.T @ (xy[c, n] - rig[c].project(p[None])[0])
+                 for L, c in zip(Ls, np.nonzero(seen)[0], strict=True)]
+            return np.concatenate(r)
+
+        ref = least_squares(whitened, X[n], xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        J = ref.jac
+        assert np.allclose(res.xyz[n], ref.x, atol=1e-9)
+        assert np.allclose(res.cov[n], np.linalg.inv(J.T @ J), rtol=1e-4, atol=1e-14)
+
+
+def test_covariances_are_checked():
+    rig = ring_rig(3)
+    xy = rig.project(np.array([[0.0, 0.0, 1.0]]))
+    with pytest.raises(ShapeError, match=r"cov: expected shape \(3, 1, 2, 2\)"):
+        intersect(rig, xy, cov=np.ones((3, 1, 2)))
+    with pytest.raises(ShapeError, match="positive definite"):
+        intersect(rig, xy, cov=np.broadcast_to(-np.eye(2), (3, 1, 2, 2)))
+    with pytest.raises(ShapeError, match="finite"):
+        intersect(rig, xy, cov=np.full((3, 1, 2, 2), np.nan))
