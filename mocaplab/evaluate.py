@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 __all__ = [
     "CameraError",
     "DistanceSummary",
+    "NormalErrors",
     "aligned_rms",
     "bar_aligned_rms",
     "camera_error",
@@ -48,6 +49,7 @@ __all__ = [
     "empirical_over_predicted",
     "length_rms",
     "near_contour",
+    "normal_errors",
     "on_mask",
     "point_mesh_distance",
     "point_triangle_distance",
@@ -141,14 +143,68 @@ def point_mesh_distance(points, vertices, faces, *, k: int = 12) -> np.ndarray:
     small against the distance to the next sheet of surface; farther points
     get an upper bound.  Points with a NaN coordinate get NaN.
     """
+    return _nearest_triangles(points, vertices, faces, k)[0]
+
+
+def _nearest_triangles(points, vertices, faces, k: int):
+    """Distances (N,) to a mesh and the index (N,) of the nearest triangle (-1 for NaN points)."""
     P = check_array("points", points, ("N", 3))
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
     out = np.full(len(P), np.nan)
+    nearest = np.full(len(P), -1)
     ok = np.isfinite(P).all(axis=1)
     _, idx = cKDTree(tri.mean(axis=1)).query(P[ok], k=min(k, len(tri)))
     idx = idx.reshape(int(ok.sum()), -1)
-    out[ok] = point_triangle_distance(P[ok][:, None, :], tri[idx]).min(axis=1)
-    return out
+    d = point_triangle_distance(P[ok][:, None, :], tri[idx])
+    best = d.argmin(axis=1)
+    out[ok] = d[np.arange(len(d)), best]
+    nearest[ok] = idx[np.arange(len(d)), best]
+    return out, nearest
+
+
+class NormalErrors(NamedTuple):
+    """Errors of measured points across a true surface, with their predicted sizes.
+
+    distance : ndarray, shape (N,)
+        Distance of each point to the true mesh (its error across the surface).
+    sigma : ndarray, shape (N,)
+        The point's predicted standard deviation along the normal of its
+        nearest true triangle, ``sqrt(n^T C n)``.
+    """
+
+    distance: np.ndarray
+    sigma: np.ndarray
+
+
+def normal_errors(points, cov, vertices, faces, *, k: int = 12) -> NormalErrors:
+    """Each point's distance to a true mesh beside its predicted precision across the surface.
+
+    A point measured with error ``e ~ N(0, C)`` near a surface of normal
+    ``n`` lies at the distance ``|n . e|`` from it, whose expected square is
+    ``n^T C n``; so ``RMS(distance) / RMS(sigma)`` is about 1 when the
+    covariances are honest (errors along the surface do not count: the true
+    correspondence of a surface point is not known, only the surface).
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 3)
+    cov : array_like, shape (N, 3, 3)
+        The points' covariances (e.g. ``Cloud.cov``).
+    vertices, faces
+        The true mesh.
+
+    Returns
+    -------
+    NormalErrors
+    """
+    P = check_array("points", points, ("N", 3))
+    C = check_array("cov", cov, (len(P), 3, 3))
+    d, nearest = _nearest_triangles(P, vertices, faces, k)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)[np.maximum(nearest, 0)]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    sigma = np.sqrt(np.einsum("ni,nij,nj->n", n, C, n))
+    return NormalErrors(d, np.where(nearest >= 0, sigma, np.nan))
 
 
 # -- 3-D points against true points --------------------------------------------------------

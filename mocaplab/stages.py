@@ -19,6 +19,7 @@ from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
 from .export import cloud_ply_bytes
+from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 
 __all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
@@ -113,8 +114,7 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
     rig = dataset.load_field_rig(dataset.load_rig(config.rig))
     images = dataset.load_field()  # (T, C, H, W)
     key = _key({"matching": asdict(config.matching), "mask": config.mask_threshold,
-                "rig": rig.names, "source": meta.source,
-                "rig_values": [list(c.rotvec) + list(c.tvec) + [c.fx] for c in rig]})
+                "rig": rig_to_dict(rig), "source": meta.source})
     tpl = default_template(len(rig))
     frames = []
     for k in config.frames:

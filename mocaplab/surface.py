@@ -42,7 +42,7 @@ import numpy as np
 from scipy import ndimage
 
 from .camera import Camera, Rig, default_template
-from .errors import ConfigError, ShapeError, check_array
+from .errors import ConfigError, DatasetError, ShapeError, check_array
 from .geometry import Intersection, epipolar_tangents, intersect
 from .images import ncc as patch_ncc
 from .lsm import LSMConfig, match, prefilter
@@ -76,6 +76,10 @@ class SurfaceConfig:
     max_std_px: float = 0.25     # largest accepted shift standard deviation
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
+    min_image_sigma_px: float = 0.02  # floor under every image point's standard deviation in
+    #                                   the weighted intersection: the calibration's precision
+    #                                   across epipolar lines, where the constrained matcher
+    #                                   estimates none (and the template point's own)
     mask_patches: bool = False   # match only the masked (person) part of each template patch
     patch_mask_erosion: int = 0  # with mask_patches: pixels trimmed off the mask's border for
     #                              the patches (a background-subtraction mask runs wide)
@@ -194,6 +198,9 @@ class SeedRefinement(NamedTuple):
     good: np.ndarray     # bool (K,): matched well in every search camera
 
 
+_CLOUD_FIELDS = ("xyz", "xy", "cov", "residual", "ncc", "grey", "n_views", "sigma0")
+
+
 @dataclass(frozen=True)
 class Cloud:
     """A measured surface.
@@ -204,8 +211,10 @@ class Cloud:
         3-D points, world coordinates (metres).
     xy : ndarray, shape (C, N, 2)
         Image coordinates in every camera (NaN where unmatched).
-    std : ndarray, shape (N, 3)
-        Propagated standard deviations of the coordinates (metres).
+    cov : ndarray, shape (N, 3, 3)
+        Covariance of each point (metres squared), propagated from the
+        matcher's precision of every image point by the weighted forward
+        intersection (:attr:`std` is its diagonal's square root).
     residual : ndarray, shape (N,)
         Largest image residual of the intersection, pixels.
     ncc : ndarray, shape (N,)
@@ -214,27 +223,38 @@ class Cloud:
         Grey value of the template image at the point.
     n_views : ndarray of int, shape (N,)
         3 for a triplet, 2 for a pair (with three cameras).
+    sigma0 : ndarray, shape (N,)
+        The intersection's standard deviation of unit weight: about 1 where
+        the image precisions explain the rays' disagreement, larger where a
+        match is worse than its matcher reported.
     """
 
     xyz: np.ndarray
     xy: np.ndarray
-    std: np.ndarray
+    cov: np.ndarray
     residual: np.ndarray
     ncc: np.ndarray
     grey: np.ndarray
     n_views: np.ndarray
+    sigma0: np.ndarray
 
     def __len__(self) -> int:
         return len(self.xyz)
 
+    @property
+    def std(self) -> np.ndarray:
+        """Standard deviations of the coordinates, shape (N, 3), metres."""
+        return np.sqrt(np.diagonal(self.cov, axis1=-2, axis2=-1))
+
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in ("xyz", "xy", "std", "residual", "ncc", "grey",
-                                              "n_views")}
+        return {k: getattr(self, k) for k in _CLOUD_FIELDS}
 
     @classmethod
     def from_arrays(cls, d) -> Cloud:
-        return cls(**{k: np.asarray(d[k]) for k in ("xyz", "xy", "std", "residual", "ncc",
-                                                     "grey", "n_views")})
+        missing = [k for k in _CLOUD_FIELDS if k not in d]
+        if missing:
+            raise DatasetError(f"cloud: missing arrays {missing} (written by another version?)")
+        return cls(**{k: np.asarray(d[k]) for k in _CLOUD_FIELDS})
 
 
 # -- step 1: seeds ----------------------------------------------------------------------------
@@ -264,6 +284,21 @@ def search_cameras(rig: Rig | None, template: int, *, config: SurfaceConfig = Su
     axis = np.array([cam.R[2] for cam in rig])  # viewing directions (camera z in the world)
     angle = np.arccos(np.clip(axis[others] @ axis[template], -1.0, 1.0))
     return sorted(others[k] for k in np.argsort(angle, kind="stable")[:config.n_search])
+
+
+def shift_covariance(result) -> np.ndarray:
+    """The matcher's covariance (N, 2, 2) of each matched position, pixels squared.
+
+    ``LSMResult.cov_xy`` where the matcher reports it, else the diagonal of
+    its standard deviations ``std_xy``.
+    """
+    cov = getattr(result, "cov_xy", None)
+    if cov is not None:
+        return np.asarray(cov, dtype=np.float64)
+    std = np.asarray(result.std_xy, dtype=np.float64)
+    out = np.zeros(std.shape[:-1] + (2, 2))
+    out[..., 0, 0], out[..., 1, 1] = std[..., 0] ** 2, std[..., 1] ** 2
+    return out
 
 
 def _good(r, cfg: SurfaceConfig) -> np.ndarray:
@@ -475,6 +510,7 @@ class Growth(NamedTuple):
 
     xy: np.ndarray   # (Hg, Wg, 2) matched search positions, NaN where unmatched
     ncc: np.ndarray  # (Hg, Wg) normalised cross-correlation of each match
+    cov: np.ndarray  # (Hg, Wg, 2, 2) the matcher's covariance of each position (pixels^2)
 
 
 @dataclass
@@ -491,6 +527,8 @@ class GrowthState:
         The linear part (a11, a12, a21, a22) of each match's affine map: a
         neighbour grown from it starts there.
     ncc : ndarray, shape (Hg, Wg)
+    cov : ndarray, shape (Hg, Wg, 2, 2)
+        The matcher's covariance of each matched position (pixels squared).
     tried : ndarray of int8, shape (Hg, Wg)
         The last growth stage (1, 2, 3) that tried the point; 0 for none.
     """
@@ -499,6 +537,7 @@ class GrowthState:
     xy: np.ndarray
     linear: np.ndarray
     ncc: np.ndarray
+    cov: np.ndarray
     tried: np.ndarray
 
     @classmethod
@@ -506,7 +545,8 @@ class GrowthState:
         """Nothing matched yet on a grid whose points lie in ``regions`` (Hg, Wg)."""
         shape = regions.shape
         return cls(regions, np.full(shape + (2,), np.nan), np.zeros(shape + (4,)),
-                   np.full(shape, np.nan), np.zeros(shape, np.int8))
+                   np.full(shape, np.nan), np.full(shape + (2, 2), np.nan),
+                   np.zeros(shape, np.int8))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -597,7 +637,7 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
                 # untried points next to failures have no matched neighbour yet: done
                 break
     bar.close()
-    return Growth(state.xy, state.ncc)
+    return Growth(state.xy, state.ncc, state.cov)
 
 
 def _image_pair(template, search, regions, cameras, config: SurfaceConfig) -> _ImagePair:
@@ -625,9 +665,11 @@ def _match_seeds(pair: _ImagePair, state: GrowthState, seeds_t, seeds_s,
         return
     r = pair.match(si, ss, np.tile([1.0, 0, 0, 1.0], (len(si), 1)), config.lsm)
     good = _good(r, config)
-    for (i, j), p, a, n, gd in zip(si, r.xy, r.params[:, _LINEAR], r.ncc, good, strict=True):
+    cov = shift_covariance(r)
+    for k, ((i, j), gd) in enumerate(zip(si, good, strict=True)):
         if gd:  # in seed order: of two seeds on one grid point the later one counts
-            state.xy[i, j], state.linear[i, j], state.ncc[i, j] = p, a, n
+            state.xy[i, j], state.linear[i, j], state.ncc[i, j] = r.xy[k], r.params[k, _LINEAR], r.ncc[k]
+            state.cov[i, j] = cov[k]
 
 
 def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
@@ -650,6 +692,7 @@ def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
     state.xy[gi, gj] = r.xy[good]
     state.linear[gi, gj] = r.params[good][:, _LINEAR]
     state.ncc[gi, gj] = r.ncc[good]
+    state.cov[gi, gj] = shift_covariance(r)[good]
     return int(good.sum())
 
 
@@ -767,9 +810,11 @@ class _Matches(NamedTuple):
     ncc: np.ndarray  # (S, N): NCC per search camera, in the order of search_cameras
     ki: np.ndarray   # (N,) grid row
     kj: np.ndarray   # (N,) grid column
+    cov: np.ndarray  # (C, N, 2, 2): the matcher's covariance of each image point (template: 0)
 
     def take(self, keep) -> _Matches:
-        return _Matches(self.xy[:, keep], self.ncc[:, keep], self.ki[keep], self.kj[keep])
+        return _Matches(self.xy[:, keep], self.ncc[:, keep], self.ki[keep], self.kj[keep],
+                        self.cov[:, keep])
 
     def with_two_views(self) -> _Matches:
         """The points still matched in at least two cameras (the template counts)."""
@@ -859,9 +904,12 @@ def _merge_grids(grids: list[Growth], regions: np.ndarray, tpl: int, cams: list[
     ki, kj = ii[keep], jj[keep]
     xy = np.full((n_cameras, len(ki), 2), np.nan)
     xy[tpl] = np.stack([kj * g, ki * g], 1).astype(np.float64)
+    cov = np.full((n_cameras, len(ki), 2, 2), np.nan)
+    cov[tpl] = 0.0  # the template point is where the patch is defined: the matches carry its error
     for gr, c in zip(grids, cams, strict=True):
         xy[c] = gr.xy[ki, kj]
-    return _Matches(xy, np.stack([gr.ncc[ki, kj] for gr in grids]), ki, kj)
+        cov[c] = gr.cov[ki, kj]
+    return _Matches(xy, np.stack([gr.ncc[ki, kj] for gr in grids]), ki, kj, cov)
 
 
 def _back_check(images: np.ndarray, tpl: int, cams: list[int], matches: _Matches,
@@ -885,8 +933,12 @@ def _back_check(images: np.ndarray, tpl: int, cams: list[int], matches: _Matches
 
 def _forward_intersection(rig: Rig, matches: _Matches, config: SurfaceConfig) -> _Points:
     """Step 5: forward intersection "using the orientation and calibration data of the
-    cameras"; points whose largest image residual exceeds ``config.max_residual_px`` fail."""
-    res = intersect(rig, matches.xy)
+    cameras", weighted by the matcher's covariance of every image point (with a floor of
+    ``config.min_image_sigma_px``), so each 3-D point carries the propagated precision of its
+    matches; points whose largest image residual exceeds ``config.max_residual_px`` fail."""
+    floor = config.min_image_sigma_px ** 2 * np.eye(2)
+    cov = np.where(np.isfinite(matches.xy[..., :1, None]), matches.cov + floor, np.nan)
+    res = intersect(rig, matches.xy, cov=cov)
     resid = np.nanmax(res.residual_norm, axis=0)
     return _Points(res, resid, res.success & (resid <= config.max_residual_px))
 
@@ -924,7 +976,7 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     redo = points.ok & mixed[matches.ki, matches.kj] & (own >= 0)
     pixels, inside = _surface_pixels(labels, images.shape[1:], config)
     lenient = replace(config, min_ncc=config.occlusion_min_ncc)
-    xy, ncc = matches.xy.copy(), matches.ncc.copy()
+    xy, ncc, cov = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy()
     T = prefilter(images[tpl])
     for j, c in enumerate(cams):
         S = prefilter(images[c])
@@ -938,9 +990,10 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
                         config=config.lsm, prefiltered=True)
             good = _good(res, lenient)
             xy[c, idx[good]] = res.xy[good]
+            cov[c, idx[good]] = shift_covariance(res)[good]
             xy[c, idx[~good]] = np.nan
             ncc[j, idx] = np.where(good, res.ncc, np.nan)
-    return matches._replace(xy=xy, ncc=ncc).with_two_views()
+    return matches._replace(xy=xy, ncc=ncc, cov=cov).with_two_views()
 
 
 def _surface_pixels(labels: np.ndarray, image_shape, config: SurfaceConfig):
@@ -979,5 +1032,5 @@ def _cloud(template: np.ndarray, cams: list[int], matches: _Matches, points: _Po
     ncc_min = np.nanmin(np.where(seen, matches.ncc, np.nan), axis=0)  # every point has a camera
     grey = template[matches.ki * g, matches.kj * g].astype(np.float64)
     n_views = np.isfinite(matches.xy[..., 0]).sum(0)
-    return Cloud(points.res.xyz[ok], matches.xy[:, ok], points.res.std[ok], points.residual[ok],
-                 ncc_min[ok], grey[ok], n_views[ok])
+    return Cloud(points.res.xyz[ok], matches.xy[:, ok], points.res.cov[ok], points.residual[ok],
+                 ncc_min[ok], grey[ok], n_views[ok], points.res.sigma0[ok])

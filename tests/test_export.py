@@ -551,8 +551,9 @@ def test_cloud_ply_carries_the_quality_of_every_point(tmp_path, rng):
 
     N = 500
     cloud = Cloud(rng.normal(0, 1, (N, 3)), rng.normal(0, 100, (3, N, 2)),
-                  np.abs(rng.normal(0, 1e-3, (N, 3))), rng.uniform(0, 0.3, N), rng.uniform(0.8, 1, N),
-                  rng.uniform(0, 255, N), rng.choice([2, 3], N))
+                  np.abs(rng.normal(0, 1e-3, (N, 3)))[:, :, None] ** 2 * np.eye(3),
+                  rng.uniform(0, 0.3, N), rng.uniform(0.8, 1, N),
+                  rng.uniform(0, 255, N), rng.choice([2, 3], N), rng.uniform(0.5, 2, N))
     write_cloud_ply(tmp_path / "c.ply", cloud)
     v = plyfile.PlyData.read(str(tmp_path / "c.ply"))["vertex"]
     assert np.allclose(np.column_stack([v["x"], v["y"], v["z"]]), cloud.xyz, atol=1e-6)

@@ -18,7 +18,14 @@ from data_synth.truth import ViewKey
 
 from ..camera import default_template
 from ..dataset import Dataset
-from ..evaluate import coverage, distance_summary, near_contour, on_mask
+from ..evaluate import (
+    coverage,
+    distance_summary,
+    empirical_over_predicted,
+    near_contour,
+    normal_errors,
+    on_mask,
+)
 from ..images import foreground_mask
 from ..lsm import match
 from ..surface import SurfaceConfig, auto_seeds, measure
@@ -87,6 +94,10 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
     at_edge = near_contour(truth.contour_distance(src), cloud.xy[centre], edge_px)
     interior = distance_summary(d[~at_edge])
     out = d > 0.01
+    # honest 3-D precision: errors across the true surface against the propagated covariances
+    ne = normal_errors(cloud.xyz, cloud.cov, truth.posed_vertices(0, mesh_parity), truth.faces)
+    inner = ~at_edge & np.isfinite(ne.sigma)
+    robust = float(np.median(ne.distance / ne.sigma) / 0.6745)  # half-normal median
     sgbm = "opencv_sgbm"
     note = (f"frame 0, center field, {len(seeds)} automatic seeds, background-"
             f"subtraction mask, the true rig; {int(all3.sum())} body pixels seen by all cameras")
@@ -118,6 +129,17 @@ def bench_surface(dataset: Dataset | None) -> list[Figure]:
                     "measured surface's outer 2 px (accuracy before coverage)"),
         Figure("trimmed_rms_to_truth_mm", _mm(trimmed.rms), "mm"),
         Figure("trimmed_outliers_10mm_fraction", trimmed.outlier_fraction, ""),
+        Figure("sigma_3d_empirical_over_predicted",
+               empirical_over_predicted(ne.distance, ne.sigma), "x", "0.7-1.5",
+               note="RMS distance to the true mesh over RMS predicted sigma along its normal, "
+                    "all points"),
+        Figure("sigma_3d_interior_empirical_over_predicted",
+               empirical_over_predicted(ne.distance[inner], ne.sigma[inner]), "x", "0.7-1.5",
+               note=f"points farther than {edge_px} px from contours"),
+        Figure("sigma_3d_robust_empirical_over_predicted", robust, "x", "0.7-1.5",
+               note="median of distance / predicted sigma over the half-normal median 0.6745"),
+        Figure("sigma_3d_median_mm", _mm(float(np.median(ne.sigma))), "mm",
+               note="median predicted standard deviation across the surface"),
         Figure("rms_over_sgbm", _mm(ours.rms) / _mm(peer.rms), "x", "<= 0.5",
                note="at no less coverage: see coverage and its peer"),
         Figure("wall_time_s", seconds, "s", "<= 10",
