@@ -166,6 +166,15 @@ def test_video_file_source(tmp_path, rng):
         read_frames(bad)
 
 
+def dataset_with_meta(tmp_path, rng, **changes):
+    """A filled folder dataset whose dataset.json has ``changes`` written into it."""
+    ds = Dataset(tmp_path / "d")
+    fill(ds, rng)
+    p = tmp_path / "d" / "dataset.json"
+    p.write_text(json.dumps({**json.loads(p.read_text()), **changes}))
+    return ds
+
+
 @pytest.mark.parametrize("key, value, message", [
     ("interlaced", "false", "'interlaced': expected true or false, got 'false'"),
     ("interlaced", 1, "'interlaced': expected true or false"),
@@ -189,26 +198,16 @@ def test_video_file_source(tmp_path, rng):
     ("format", "other", "'format'"),
 ])
 def test_dataset_json_types_are_strict(tmp_path, rng, key, value, message):
-    ds = Dataset(tmp_path / "d")
-    fill(ds, rng)
-    p = tmp_path / "d" / "dataset.json"
-    d = json.loads(p.read_text())
-    d[key] = value
-    p.write_text(json.dumps(d))
+    ds = dataset_with_meta(tmp_path, rng, **{key: value})
     with pytest.raises(DatasetError, match="dataset.json: field " + message):
         ds.load_meta()
 
 
 def test_unknown_dataset_json_keys_are_a_warning(tmp_path, rng):
-    ds = Dataset(tmp_path / "d")
-    fill(ds, rng)
-    p = tmp_path / "d" / "dataset.json"
-    d = json.loads(p.read_text())
-    d["frame_rate"] = 60
-    p.write_text(json.dumps(d))
+    ds = dataset_with_meta(tmp_path, rng, frame_rate=60)
     with pytest.warns(UserWarning, match=r"unknown field\(s\) \['frame_rate'\]"):
         meta = ds.load_meta()
-    assert meta.fps == d["fps"]
+    assert meta.fps == 25.0
 
 
 def test_memory_twin_of_a_folder_dataset(tmp_path, rng):
