@@ -22,7 +22,7 @@ from .export import cloud_ply_bytes
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 
-__all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "run_calibration", "run_surface"]
+__all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "cloud_warnings", "run_calibration", "run_surface"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,50 @@ class SurfaceStageConfig:
     force: bool = False
 
 
+def cloud_warnings(template, mask, n_seeds: int, n_points: int, grid: int = 1,
+                   *, min_share: float = 0.05) -> list[str]:
+    """Why a frame's cloud is empty or nearly so, in words (empty list: nothing to say).
+
+    Parameters
+    ----------
+    template : ndarray, shape (H, W)
+        The template camera's image of the frame.
+    mask : ndarray of bool, shape (H, W), or None
+        Where the person was looked for.
+    n_seeds, n_points : int
+        Seeds found and points measured.
+    grid : int
+        Matching grid spacing (a point per ``grid**2`` template pixels at most).
+    min_share : float
+        A cloud with fewer points than this share of the grid points of the
+        mask is nearly empty.
+    """
+    out = []
+    if float(np.std(template)) < 1.0:
+        out.append("the template image is blank (no contrast): check the frames")
+    if mask is not None and not np.any(mask):
+        out.append("the foreground mask is empty: nothing differs from the background model")
+    if n_seeds == 0:
+        out.append("no seeds were found: no texture in the template image, or the cameras do "
+                   "not overlap (check the rig's camera order and orientation)")
+    area = int(np.count_nonzero(mask)) if mask is not None else int(np.size(template))
+    expected = area / grid**2
+    if n_points < min_share * expected:
+        out.append(f"nearly empty cloud: {n_points} points for {int(expected)} grid points to "
+                   "match")
+    return out
+
+
+def _frame_row(k: int, cloud: Cloud, n_seeds: int, seconds, warnings: list[str]) -> dict:
+    """The report's entry for one measured frame."""
+    n = len(cloud)
+    return {"frame": k, "points": n, "seeds": n_seeds,
+            "triplets": float(np.mean(cloud.n_views == 3)) if n else 0.0,
+            "median_residual_px": float(np.median(cloud.residual)) if n else None,
+            "median_sigma0": float(np.median(cloud.sigma0)) if n else None,
+            "seconds": seconds, "warnings": warnings}
+
+
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
                 *, progress: bool = False) -> dict:
     """Measure the dense surface of the chosen frames; save one cloud per frame.
@@ -125,7 +169,9 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
         if not config.force and dataset.has_arrays(f"results/surface/{name}"):
             old = dataset.load_result("surface", name)
             if str(old.get("key", "")) == key:
-                frames.append({"frame": k, "points": int(len(old["xyz"])), "cached": True})
+                row = json.loads(str(old["report"])) if "report" in old else \
+                    _frame_row(k, Cloud.from_arrays(old), len(old["seeds"]), None, [])
+                frames.append({**row, "cached": True})
                 if config.ply and not dataset.has_export(ply):
                     dataset.save_export(ply, cloud_ply_bytes(Cloud.from_arrays(old)))
                 continue
@@ -135,15 +181,16 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
         seeds = auto_seeds(images[k], rig, mask, template=tpl, config=config.matching)
         cloud = measure(images[k], rig, mask=mask, seeds=seeds, config=config.matching,
                         progress=progress)
+        row = _frame_row(k, cloud, len(seeds), round(time.perf_counter() - t0, 2),
+                         cloud_warnings(images[k, tpl], mask, len(seeds), len(cloud),
+                                        config.matching.grid))
         dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
-                                              "seeds": seeds.template_xy, "mask": mask})
+                                              "seeds": seeds.template_xy, "mask": mask,
+                                              "report": np.array(json.dumps(row))})
         if config.ply:
             dataset.save_export(ply, cloud_ply_bytes(cloud))
-        frames.append({"frame": k, "points": len(cloud), "seeds": len(seeds),
-                       "triplets": float(np.mean(cloud.n_views == 3)) if len(cloud) else 0.0,
-                       "median_residual_px": float(np.median(cloud.residual)) if len(cloud)
-                       else None,
-                       "seconds": round(time.perf_counter() - t0, 2)})
-    report = {"stage": "surface", "key": key, "frames": frames}
+        frames.append(row)
+    warnings = [f"frame {f['frame']}: {w}" for f in frames for w in f.get("warnings", [])]
+    report = {"stage": "surface", "key": key, "frames": frames, "warnings": warnings}
     dataset.save_report("surface", report)
     return report

@@ -310,3 +310,37 @@ def test_public_entries_check_their_arrays():
         grow(images[1], images[0], np.zeros((2, 2)), np.zeros((1, 2)), np.zeros((40, 60), int))
     with pytest.raises(ShapeError, match="z"):
         depth_segments(np.zeros(5), 0.1)
+
+
+def test_cloud_warnings_say_why_a_cloud_is_empty(rng):
+    from mocaplab.stages import cloud_warnings
+
+    img = rng.integers(0, 255, (40, 50)).astype(np.uint8)
+    mask = np.zeros((40, 50), bool)
+    mask[10:30, 10:40] = True
+    assert cloud_warnings(img, mask, 20, 500) == []
+    blank = cloud_warnings(np.zeros((40, 50), np.uint8), np.zeros((40, 50), bool), 0, 0)
+    assert [w.split(":")[0].split(" ")[1] for w in blank] == ["template", "foreground", "seeds"]
+    nothing = cloud_warnings(img, mask, 0, 0)
+    assert len(nothing) == 2 and nothing[1].startswith("nearly empty cloud: 0 points")
+    few = cloud_warnings(img, mask, 20, 10)
+    assert len(few) == 1 and few[0].startswith("nearly empty cloud: 10 points for 600 grid points")
+    assert cloud_warnings(img, mask, 20, 10, grid=4) == []  # 37 grid points: 10 is plenty
+
+
+def test_surface_stage_says_when_frames_are_blank(small_dataset):
+    from data_synth import StudioTruth
+    from mocaplab.dataset import MemoryDataset
+    from mocaplab.stages import SurfaceStageConfig, run_surface
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    meta = twin.load_meta()
+    for cam in meta.cameras:
+        twin.save_frames(cam, np.zeros((meta.frame_count, meta.image_size[1], meta.image_size[0]),
+                                       np.uint8))
+    rep = run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    assert rep["frames"][0]["points"] == 0
+    assert any("blank" in w for w in rep["warnings"]) and any("seeds" in w for w in rep["warnings"])
+    again = run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    assert again["frames"][0]["cached"] and again["frames"][0]["warnings"] == rep["frames"][0]["warnings"]
