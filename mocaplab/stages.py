@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -166,9 +167,14 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
             raise ConfigError(f"frames: frame {k} is not in the dataset (0..{len(images) - 1})")
         name = f"frame{k:06d}"
         ply = f"surface/{name}.ply"
+        frame_key = _key(key, k, hashlib.sha256(np.ascontiguousarray(images[k]).data).hexdigest())
         if not config.force and dataset.has_arrays(f"results/surface/{name}"):
-            old = dataset.load_result("surface", name)
-            if str(old.get("key", "")) == key:
+            try:
+                old = dataset.load_result("surface", name)
+            except DatasetError as e:  # truncated or garbage: measured again
+                warnings.warn(f"surface stage: {e}; measuring frame {k} again", stacklevel=2)
+                old = {}
+            if str(old.get("key", "")) == frame_key:
                 row = json.loads(str(old["report"])) if "report" in old else \
                     _frame_row(k, Cloud.from_arrays(old), len(old["seeds"]), None, [])
                 frames.append({**row, "cached": True})
@@ -184,13 +190,13 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
         row = _frame_row(k, cloud, len(seeds), round(time.perf_counter() - t0, 2),
                          cloud_warnings(images[k, tpl], mask, len(seeds), len(cloud),
                                         config.matching.grid))
-        dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(key),
+        dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(frame_key),
                                               "seeds": seeds.template_xy, "mask": mask,
                                               "report": np.array(json.dumps(row))})
         if config.ply:
             dataset.save_export(ply, cloud_ply_bytes(cloud))
         frames.append(row)
-    warnings = [f"frame {f['frame']}: {w}" for f in frames for w in f.get("warnings", [])]
-    report = {"stage": "surface", "key": key, "frames": frames, "warnings": warnings}
+    said = [f"frame {f['frame']}: {w}" for f in frames for w in f.get("warnings", [])]
+    report = {"stage": "surface", "key": key, "frames": frames, "warnings": said}
     dataset.save_report("surface", report)
     return report

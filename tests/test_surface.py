@@ -1,5 +1,6 @@
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -134,6 +135,25 @@ def test_surface_stage_resumes(small_dataset, tmp_path):
     assert len(cloud) == again["frames"][1]["points"]
     # the calibrated rig's world frame is the center camera's: z is the depth, 3.5 m away
     assert np.all(np.isfinite(cloud.xyz)) and 3.0 < np.median(cloud.xyz[:, 2]) < 4.2
+    assert again["frames"][1]["seeds"] == rep["frames"][1]["seeds"]  # the whole entry is kept
+
+    # a cache that cannot lie: a truncated result, a result copied over another frame's, or a
+    # changed image is measured again
+    results = small_dataset.root / "results" / "surface"
+    data = (results / "frame000000.npz").read_bytes()
+    (results / "frame000000.npz").write_bytes(data[: len(data) // 2])
+    with pytest.warns(UserWarning, match="frame000000.npz: not a readable .npz file"):
+        third = run_surface(small_dataset, cfg)
+    assert not third["frames"][0].get("cached") and third["frames"][1].get("cached")
+    shutil.copy(results / "frame000001.npz", results / "frame000000.npz")
+    fourth = run_surface(small_dataset, cfg)
+    assert not fourth["frames"][0].get("cached")
+    n0 = rep["frames"][0]["points"]
+    assert abs(fourth["frames"][0]["points"] - n0) <= 0.01 * n0
+    img = small_dataset.root / "frames" / "center" / "000001.png"
+    cv2.imwrite(str(img), 255 - cv2.imread(str(img), cv2.IMREAD_GRAYSCALE))
+    fifth = run_surface(small_dataset, cfg)
+    assert fifth["frames"][0].get("cached") and not fifth["frames"][1].get("cached")
 
 
 def test_depth_segments_split_at_occluding_contours():
