@@ -935,11 +935,13 @@ def _forward_intersection(rig: Rig, matches: _Matches, config: SurfaceConfig) ->
     """Step 5: forward intersection "using the orientation and calibration data of the
     cameras", weighted by the matcher's covariance of every image point (with a floor of
     ``config.min_image_sigma_px``), so each 3-D point carries the propagated precision of its
-    matches; points whose largest image residual exceeds ``config.max_residual_px`` fail."""
+    matches.  Points whose rays disagree by more than ``config.max_residual_px`` (the largest
+    image residual of the unweighted intersection: a geometric test that does not depend on
+    the reported precisions) fail."""
     floor = config.min_image_sigma_px ** 2 * np.eye(2)
     cov = np.where(np.isfinite(matches.xy[..., :1, None]), matches.cov + floor, np.nan)
     res = intersect(rig, matches.xy, cov=cov)
-    resid = np.nanmax(res.residual_norm, axis=0)
+    resid = np.nanmax(intersect(rig, matches.xy).residual_norm, axis=0)
     return _Points(res, resid, res.success & (resid <= config.max_residual_px))
 
 
