@@ -6,7 +6,8 @@ import numpy as np
 
 from .camera import Camera
 
-__all__ = ["curved_pair", "points_in_front", "random_camera", "warped_pair", "wave_texture"]
+__all__ = ["correlated_noise", "correlated_pair", "curved_pair", "points_in_front", "random_camera",
+           "warped_pair", "wave_texture"]
 
 
 def random_camera(rng: np.random.Generator, name: str = "cam", w: int = 768, h: int = 576) -> Camera:
@@ -64,6 +65,45 @@ def warped_pair(rng: np.random.Generator, A, c, *, gain: float = 1.0, offset: fl
     v = Ai[1, 0] * (x - c[0]) + Ai[1, 1] * (y - c[1])
     T = tex(x, y) + rng.normal(0, noise, (H, W))
     S = gain * tex(u, v) + offset + rng.normal(0, noise, (H, W))
+    return T, S
+
+
+def correlated_noise(rng: np.random.Generator, shape, *, sigma: float, blur: float) -> np.ndarray:
+    """Gaussian noise of standard deviation ``sigma``, spatially correlated over ``blur`` pixels.
+
+    White noise blurred by a Gaussian of standard deviation ``blur`` pixels
+    (none for 0) and rescaled to ``sigma``: its correlation between pixels
+    ``d`` apart is ``exp(-d^2 / (4 blur^2))``, the way optical blur,
+    interpolation and demosaicing correlate the errors of real images.
+    Returns a float64 array of ``shape``.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    z = rng.normal(0.0, 1.0, shape)
+    if blur > 0:
+        z = gaussian_filter(z, blur, mode="wrap")
+        z /= np.sum(_gaussian_taps(blur) ** 2)  # the separable filter's gain on the deviation
+    return sigma * z
+
+
+def _gaussian_taps(blur: float) -> np.ndarray:
+    """The normalised 1-D Gaussian taps ``scipy.ndimage.gaussian_filter`` uses (radius 4 sigma)."""
+    r = int(4.0 * blur + 0.5)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / blur) ** 2)
+    return k / k.sum()
+
+
+def correlated_pair(rng: np.random.Generator, A, c, *, blur: float, noise: float,
+                    gain: float = 1.0, offset: float = 0.0, size=(120, 140)):
+    """:func:`warped_pair` with :func:`correlated_noise` of ``noise`` grey levels over ``blur`` px.
+
+    The two images get independent noise.  Returns float64 images ``(T, S)``
+    of shape ``size``; a template point ``x`` corresponds to ``A x + c``.
+    """
+    T, S = warped_pair(rng, A, c, gain=gain, offset=offset, size=size)
+    T = T + correlated_noise(rng, T.shape, sigma=noise, blur=blur)
+    S = S + correlated_noise(rng, S.shape, sigma=noise, blur=blur)
     return T, S
 
 

@@ -18,7 +18,7 @@ from ..dataset import Dataset
 from ..evaluate import empirical_over_predicted, near_contour
 from ..geometry import epipolar_tangents
 from ..lsm import LSMConfig, match, prefilter
-from ..testing import warped_pair
+from ..testing import correlated_pair, warped_pair
 from .data import default_dataset, processed_view
 from .figures import Figure
 from .peers import lucas_kanade
@@ -47,16 +47,16 @@ def _model_figures(model: str, acc: dict, note: str) -> list[Figure]:
     goals = model == "affine"
     inner = np.concatenate(acc["inner"])
     ei, oki = e[inner], ok[inner]
-    emp_i = (emp if len(emp) else np.zeros((0, 2)))[inner[ok]]
-    pred_i = pred[inner[ok]]
+    emp = emp if len(emp) else np.zeros((0, 2))
+    emp_i, pred_i = emp[inner[ok]], pred[inner[ok]]
+    emp_n, pred_n = emp[~inner[ok]], pred[~inner[ok]]
     figs = [
         Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
                note=note + _MODELS[model]),
         Figure(f"{pre}_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10" if goals else None),
         Figure(f"{pre}_converged_fraction", ok.mean(), ""),
         Figure(f"{pre}_empirical_over_predicted", empirical_over_predicted(emp, pred), "x",
-               "0.7-1.5" if goals else None,
-               note="RMS position error over RMS of the reported shift sigmas"),
+               "0.7-1.5", note="RMS position error over RMS of the reported shift sigmas"),
     ]
     if model != "epipolar":
         figs += [
@@ -65,7 +65,10 @@ def _model_figures(model: str, acc: dict, note: str) -> list[Figure]:
                         "from the silhouette and from occluding contours"),
             Figure(f"{pre}_interior_p90_px", np.percentile(ei[oki], 90), "px"),
             Figure(f"{pre}_interior_empirical_over_predicted",
-                   empirical_over_predicted(emp_i, pred_i), "x"),
+                   empirical_over_predicted(emp_i, pred_i), "x", "0.7-1.5"),
+            Figure(f"{pre}_near_contour_empirical_over_predicted",
+                   empirical_over_predicted(emp_n, pred_n), "x", "0.7-1.5",
+                   note=f"the {int((~inner).sum())} points within half a patch of a contour"),
         ]
     return figs
 
@@ -92,6 +95,30 @@ def _synthetic_figures(rng: np.random.Generator, cfg: LSMConfig) -> list[Figure]
     ]
 
 
+def _correlated_figures(rng: np.random.Generator) -> list[Figure]:
+    """Synthetic patches as :func:`_synthetic_figures` with noise correlated over 1 px, both models."""
+    A = np.array([[1.06, 0.05], [-0.04, 0.95]])
+    cvec = np.array([2.3, -1.4])
+    Ts, Ss = correlated_pair(rng, A, cvec, gain=0.9, offset=12.0, noise=2.0, blur=1.0,
+                             size=(400, 400))
+    ts = np.stack([rng.uniform(20, 370, 4000), rng.uniform(20, 370, 4000)], 1)
+    gt = ts @ A.T + cvec
+    keep = np.all((gt > 20) & (gt < 380), axis=1)
+    ts, gt = ts[keep], gt[keep]
+    start = gt + rng.uniform(-1, 1, gt.shape)
+    figs = []
+    for model in ("affine", "quadratic"):
+        r = match(Ts, Ss, ts, start, config=LSMConfig(model=model))
+        ok = r.success
+        pre = "synthetic_correlated" if model == "affine" else "synthetic_correlated_quadratic"
+        figs.append(Figure(f"{pre}_empirical_over_predicted",
+                           empirical_over_predicted((r.xy - gt)[ok], r.std_xy[ok]), "x", "0.7-1.5",
+                           note=("noise 2 grey levels blurred by a Gaussian of 1 px (lag-one "
+                                 f"correlation 0.78), {len(ts)} points" if model == "affine"
+                                 else "the second-order model on the same patches")))
+    return figs
+
+
 def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     """LSM on true correspondences (center field to left and right), on synthetic patches,
     and its speed beside OpenCV's Lucas-Kanade on the same points and starts."""
@@ -106,11 +133,11 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     ys, xs = np.nonzero(truth.body_mask(src))
     pick = rng.choice(len(xs), min(6000, len(xs)), replace=False)
     txy = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
-    cfg = LSMConfig()
+    cfg = LSMConfig(model="affine")
     T8 = fields[centre]
-    match(T8, T8, txy[:4], txy[:4])  # compile outside the timing
+    match(T8, T8, txy[:4], txy[:4], config=cfg)  # compile outside the timing
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
-    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in _MODELS}
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "cov": [], "t": 0.0} for m in _MODELS}
     interior = ~near_contour(truth.contour_distance(src), txy, LSMConfig().patch // 2)
     frig = ds.load_field_rig(truth.rig)
     t_lk0 = t_lk3 = 0.0
@@ -133,6 +160,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
             acc["ok"].append(r.success)
             acc["emp"].append((r.xy - gt)[r.success])
             acc["pred"].append(r.std_xy[r.success])
+            acc["cov"].append(r.cov_xy[r.success])
             acc["inner"].append(interior[v])
         seconds, (p_lk, ok_lk) = best_time(lucas_kanade, T8, S8, t, start, 0, settle=True)
         t_lk0 += seconds
@@ -146,6 +174,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     for model, acc in runs.items():
         figs += _model_figures(model, acc, note)
     figs += _synthetic_figures(rng, cfg)
+    figs += _correlated_figures(rng)
     us = 1e6 * runs["affine"]["t"] / n_pts
     lk0 = 1e6 * t_lk0 / n_pts
     lk3 = 1e6 * t_lk3 / n_pts

@@ -22,10 +22,23 @@ image), Gruen's ``sigma0 sqrt(Q_a0a0)`` written with template gradients.
 With the second-order model, :func:`mocaplab.lsm.quadratic.gauss_newton`
 continues from the affine solution.
 
+The reported covariance is honest beyond white noise in two ways.  The
+residuals' spatial correlation widens it to ``sigma0^2 C R C^T``
+(:mod:`mocaplab.lsm.correlation`: the error propagation of the linearised
+estimate ``d = C e`` under correlated errors, ``R`` estimated from the
+residuals' lag-one correlation).  With the second-order model a model-error
+term is added in quadrature: the centre difference ``delta`` between the
+affine and the second-order solutions, as ``delta delta^T``.  It is the
+shift that the second-order terms explain, a measure of how far the patch is
+from the plane an affine patch assumes (curvature, a depth edge); where the
+affine patch fits, ``delta`` is the difference of two estimates of the same
+shift, whose variance is about the second-order one's minus the affine one's,
+so for white noise the sum stays near honest.
+
 One point is matched by :func:`_match_point`, a sequence of inlined steps:
 :func:`_sample_template`, :func:`_template_statistics`,
 :func:`_projected_normal_matrix`, :func:`_iterate` (each step composed by
-:func:`_compose`), :func:`_quality` and :func:`_shift_variances`, then
+:func:`_compose`), :func:`_quality` and :func:`_shift_covariance`, then
 :func:`_second_order`.  :func:`match_batch` runs it over a batch in
 parallel; each thread allocates one :data:`Work` and reuses it for its
 points.  Images are cubic B-spline coefficients (:mod:`mocaplab.lsm.spline`).
@@ -44,6 +57,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from .correlation import correlated_products, lag_one
 from .linalg import cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
@@ -52,10 +66,10 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
            "Batch", "Settings", "Work", "match_batch"]
 
 # Numba's disk cache knows only this file: the compiled helpers inlined here from
-# linalg.py, quadratic.py, spline.py are not part of its key, so this digest of those files (checked by
+# correlation.py, linalg.py, quadratic.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
-INLINED_FROM = ("linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "a54d7d37525d4331"
+INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
+INLINED_DIGEST = "60c479d006567931"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -80,7 +94,7 @@ lines : (N, 3) epipolar lines ``a x + b y + c = 0`` with ``a^2 + b^2 = 1``, or
 """
 
 
-Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx second")
+Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx cw second")
 Work.__doc__ = """Scratch space of one thread for patches of n = P^2 pixels, P = 2 half + 1.
 
 The patch pixels run row by row (y outer, x inner).
@@ -96,7 +110,9 @@ hs, hd : (P + 2, P) template spline and derivative along the rows (on-grid templ
 wxs : (P, 4), ixs : (P,) int, rows : (2 P + 6, P) the separable resampling's weights,
     taps and partial sums
 wts : (16, n), idx : (n,) spline weights and tap offsets of every sample
-second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts`` and ``idx``
+cw : (4, n) the residuals and the shift rows of the estimator for
+    :func:`mocaplab.lsm.correlation.correlated_products`
+second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts``, ``idx`` and ``cw``
 """
 
 
@@ -132,6 +148,7 @@ def _allocate_work(half):
     rows = np.empty((2 * P + 6, P))
     wts = np.empty((16, n))
     idx = np.empty(n)
+    cw = np.empty((4, n))
     k = 0
     for yy in range(-half, half + 1):
         for xx in range(-half, half + 1):
@@ -140,8 +157,8 @@ def _allocate_work(half):
             wk[k] = 1.0  # overwritten per point when there is a mask
             k += 1
     monomials(half, mono)
-    return Work(t, wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, hs, hd, wxs, ixs, rows, wts, idx,
-                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx))
+    return Work(t, wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, hs, hd, wxs, ixs, rows, wts, idx, cw,
+                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw))
 
 
 @numba.njit(inline="always")
@@ -412,7 +429,7 @@ def _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy):
 
     Resamples the search patch once more (the caller checks that it is
     inside); ``sigma0^2 = v^T v / (n - 8)`` of the residuals ``v = T - (r0 +
-    r1 S)``.
+    r1 S)``, which are left in ``w.cw[2]``.
     """
     t, wk, gs = w.t, w.wk, w.gs
     n = t.shape[0]
@@ -429,40 +446,61 @@ def _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy):
     r1 = sst / sss if sss > 0 else 1.0
     r0 = mean - r1 * ms
     ncc = sst / np.sqrt(sss * var) if sss > 0 else 0.0
+    res = w.cw[2]
     vtv = 0.0
     for k in range(n):
         v = t[k] - (r0 + r1 * gs[k])
+        res[k] = v
         vtv += wk[k] * v * v
     return r0, r1, ncc, np.sqrt(vtv / (sw - 8))
 
 
 @numba.njit(inline="always")
-def _shift_variances(w, A11, A12, A21, A22, line):
-    """``(vxx, vyy)``: the shift covariance of the search position over ``sigma0^2``.
+def _shift_covariance(w, half, A11, A12, A21, A22, line):
+    """``(vxx, vxy, vyy)``: the shift covariance of the search position over ``sigma0^2``.
 
-    ``H^-1`` of the projected-out problem (the radiometric parameters
-    eliminated), its template-patch translation block mapped by A into the
-    search image; along the epipolar line only when one is given.
+    The shift rows of the projected-out estimator (the radiometric parameters
+    eliminated), ``c = (H^-1 SD^T)[4:6]`` of the weighted steepest-descent
+    images ``SD`` (``w.sd``), give the template-patch translation's
+    covariance ``C R C^T`` under the residuals' spatial correlation ``R``
+    (:mod:`mocaplab.lsm.correlation`; the residuals wait in ``w.cw[2]``);
+    for white residuals it is Gruen's ``H^-1`` block.  It is mapped by A into
+    the search image; along the epipolar line only when one is given.
     """
     la, lb, _ = line
-    g, e4, e5 = w.g, w.e4, w.e5
+    g, e4, e5, sd, cw = w.g, w.e4, w.e5, w.sd, w.cw
+    n = w.t.shape[0]
+    P = 2 * half + 1
     for c in range(6):
         g[c] = 1.0 if c == 4 else 0.0
     solve(w.L, g, e4, 6)
     for c in range(6):
         g[c] = 1.0 if c == 5 else 0.0
     solve(w.L, g, e5, 6)
-    q44, q45, q55 = e4[4], e4[5], e5[5]
+    rx, ry = lag_one(cw[2], w.wk, P)
+    for k in range(n):
+        a = 0.0
+        b = 0.0
+        for c in range(6):
+            a += e4[c] * sd[c, k]
+            b += e5[c] * sd[c, k]
+        cw[0, k] = a
+        cw[1, k] = b
+    q44, q45, q55 = correlated_products(cw, P, rx, ry)
     vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
     vxy = A11 * A21 * q44 + (A11 * A22 + A12 * A21) * q45 + A12 * A22 * q55
     if la * la + lb * lb > 0.5:
-        # only the component along the line is estimated: project the covariance
-        tx_, ty_ = -lb, la
-        along = tx_ * tx_ * vxx + 2 * tx_ * ty_ * vxy + ty_ * ty_ * vyy
-        vxx = tx_ * tx_ * along
-        vyy = ty_ * ty_ * along
-    return vxx, vyy
+        return _along_line(vxx, vxy, vyy, la, lb)
+    return vxx, vxy, vyy
+
+
+@numba.njit(inline="always")
+def _along_line(vxx, vxy, vyy, la, lb):
+    """A covariance ``(vxx, vxy, vyy)`` projected on the direction of the line with normal (la, lb)."""
+    tx_, ty_ = -lb, la
+    along = tx_ * tx_ * vxx + 2 * tx_ * ty_ * vxy + ty_ * ty_ * vyy
+    return tx_ * tx_ * along, tx_ * ty_ * along, ty_ * ty_ * along
 
 
 @numba.njit(inline="always")
@@ -470,27 +508,29 @@ def _second_order(f, H, W, cfg, w, sw, p, x0, y0, line):
     """Continue a converged affine match ``p`` (``a0, a1, a2, b0, b1, b2, r0, r1``) with the
     second-order model.
 
-    Returns ``(reason, p, quadratic, sigma0, var_a0, var_b0)``: ``OK`` and the
-    second-order solution, or the reason it failed (the rest then unused).
+    Returns ``(reason, p, quadratic, sigma0, cov)``: ``OK`` and the second-order
+    solution with the covariance ``(v_a0a0, v_a0b0, v_b0b0)`` of its shift (px^2,
+    the residuals' correlation included), or the reason it failed (the rest
+    then unused).
     """
     q = w.second.q
     q[:] = 0.0
     q[0], q[1], q[2] = p[0], p[1], p[2]
     q[6], q[7], q[8] = p[3], p[4], p[5]
     q[12], q[13] = p[6], p[7]
-    ok2, s0q, va, vb = gauss_newton(f, W, H, w.t, w.wk, sw, 4, cfg.tol * 0.1, line, w.second)
+    ok2, s0q, cov = gauss_newton(f, W, H, w.t, w.wk, sw, 4, cfg.tol * 0.1, line, w.second)
     p2 = (q[0], q[1], q[2], q[6], q[7], q[8], q[12], q[13])
     quad = (q[3], q[4], q[5], q[9], q[10], q[11])
     if not ok2:
-        return SINGULAR if np.isfinite(s0q) else OUTSIDE, p2, quad, s0q, va, vb
+        return SINGULAR if np.isfinite(s0q) else OUTSIDE, p2, quad, s0q, cov
     if (q[0] - x0) ** 2 + (q[6] - y0) ** 2 > cfg.max_shift * cfg.max_shift:
-        return SHIFT, p2, quad, s0q, va, vb
-    return OK, p2, quad, s0q, va, vb
+        return SHIFT, p2, quad, s0q, cov
+    return OK, p2, quad, s0q, cov
 
 
 @numba.njit(cache=True, fastmath=True)
 def _match_point(T, S, fT, f, mask, point, cfg, w):
-    """Match one point: ``(reason, iterations, params, quadratic, sigma0, std_x, std_y, ncc)``.
+    """Match one point: ``(reason, iterations, params, quadratic, sigma0, cov, ncc)``.
 
     ``point`` holds ``(tx, ty, a1, a2, b1, b2, x, y, la, lb, lc)``: the template
     position, the approximate linear part and search position, and the
@@ -508,34 +548,39 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
     H, W = S.shape
     HT, WT = T.shape
     unmatched = (nan, nan, nan, nan, nan, nan, nan, nan)
+    nan3 = (nan, nan, nan)
     if not (inside(HT, WT, tx - half, ty - half) and inside(HT, WT, tx + half, ty + half)):
-        return OUTSIDE, 0, unmatched, zero6, nan, nan, nan, nan
+        return OUTSIDE, 0, unmatched, zero6, nan, nan3, nan
     _sample_template(fT, WT, mask, half, tx, ty, w)
     textured, sw, mean, var = _template_statistics(w, cfg.min_contrast)
     if not textured:
-        return FLAT, 0, unmatched, zero6, nan, nan, nan, nan
+        return FLAT, 0, unmatched, zero6, nan, nan3, nan
     _projected_normal_matrix(w, sw, mean, var)
     L, Ld = w.L, w.Ld
     if not cholesky(w.Hm, L, 6, 1e-12):
-        return SINGULAR, 0, unmatched, zero6, nan, nan, nan, nan
+        return SINGULAR, 0, unmatched, zero6, nan, nan3, nan
     for c in range(6):
         Ld[c] = 1.0 / L[c, c]
     reason, it, A11, A12, A21, A22, cx, cy, x0, y0 = _iterate(f, H, W, cfg, w, A11, A12, A21, A22,
                                                              cx, cy, line)
     if reason == OUTSIDE or not patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
-        return OUTSIDE, it, (cx, A11, A12, cy, A21, A22, nan, nan), zero6, nan, nan, nan, nan
+        return OUTSIDE, it, (cx, A11, A12, cy, A21, A22, nan, nan), zero6, nan, nan3, nan
     r0, r1, ncc, s0 = _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy)
     p = (cx, A11, A12, cy, A21, A22, r0, r1)
-    vxx, vyy = _shift_variances(w, A11, A12, A21, A22, line)
-    sx, sy = s0 * np.sqrt(max(vxx, 0.0)), s0 * np.sqrt(max(vyy, 0.0))
+    vxx, vxy, vyy = _shift_covariance(w, half, A11, A12, A21, A22, line)
+    s2 = s0 * s0
+    cov = (s2 * vxx, s2 * vxy, s2 * vyy)
     if not (cfg.quadratic and reason == OK):
-        return reason, it, p, zero6, s0, sx, sy, ncc
-    reason2, p2, quad, s0q, va, vb = _second_order(f, H, W, cfg, w, sw, p, x0, y0, line)
+        return reason, it, p, zero6, s0, cov, ncc
+    reason2, p2, quad, s0q, cov2 = _second_order(f, H, W, cfg, w, sw, p, x0, y0, line)
     if reason2 != OK:
-        return reason2, it, p, zero6, s0, sx, sy, ncc
-    if not la * la + lb * lb > 0.5:
-        sx, sy = np.sqrt(max(va, 0.0)), np.sqrt(max(vb, 0.0))
-    return OK, it, p2, quad, s0q, sx, sy, ncc
+        return reason2, it, p, zero6, s0, cov, ncc
+    # model error: the shift the second-order terms bought over the affine solution
+    dx, dy = p2[0] - p[0], p2[3] - p[3]
+    cxx, cxy, cyy = cov2[0] + dx * dx, cov2[1] + dx * dy, cov2[2] + dy * dy
+    if la * la + lb * lb > 0.5:
+        cxx, cxy, cyy = _along_line(cxx, cxy, cyy, la, lb)
+    return OK, it, p2, quad, s0q, (cxx, cxy, cyy), ncc
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
@@ -570,15 +615,15 @@ def match_batch(template, search, mask, points, cfg, out):
     for ch in numba.prange(chunks):
         w = _allocate_work(cfg.half)  # scratch space once per chunk, not per point
         txy, sxy, aff, lines = points.template_xy, points.search_xy, points.affine, points.lines
-        oxy, op, oq, os0, ostd, oncc, oit, orsn = out
+        oxy, op, oq, os0, ostd, ocov, oncc, oit, orsn = out
         # every chunks-th point: each thread gets a sample of the whole batch, so a batch
         # sorted by position (a growth front, a grid) whose hard points cluster stays
         # balanced; contiguous blocks measured no faster from shared cache lines
         for i in range(ch, N, chunks):
             point = (txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3], sxy[i, 0],
                      sxy[i, 1], lines[i, 0], lines[i, 1], lines[i, 2])
-            reason, it, p, q, s0, sx, sy, ncc = _match_point(template, search, fT, f, mask, point,
-                                                              cfg, w)
+            reason, it, p, q, s0, cov, ncc = _match_point(template, search, fT, f, mask, point,
+                                                           cfg, w)
             orsn[i] = reason
             oit[i] = it
             oxy[i, 0], oxy[i, 1] = p[0], p[3]
@@ -586,5 +631,6 @@ def match_batch(template, search, mask, points, cfg, out):
             op[i, 4], op[i, 5], op[i, 6], op[i, 7] = p[4], p[5], p[6], p[7]
             oq[i, 0], oq[i, 1], oq[i, 2], oq[i, 3], oq[i, 4], oq[i, 5] = q
             os0[i] = s0
-            ostd[i, 0], ostd[i, 1] = sx, sy
+            ostd[i, 0], ostd[i, 1] = np.sqrt(max(cov[0], 0.0)), np.sqrt(max(cov[2], 0.0))
+            ocov[i, 0, 0], ocov[i, 0, 1], ocov[i, 1, 0], ocov[i, 1, 1] = cov[0], cov[1], cov[1], cov[2]
             oncc[i] = ncc

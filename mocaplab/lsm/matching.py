@@ -39,10 +39,15 @@ class LSMConfig:
     min_scale: float = 0.5       # divergence: singular values of the affine part leave [min, max]
     max_scale: float = 2.0
     min_contrast: float = 1.0    # template standard deviation (grey levels) below which it is flat
-    # "affine" (Gruen 1985, 6 geometric parameters) or "quadratic": after the affine
-    # solution, Gauss-Newton with second-order terms (12 geometric parameters), which
-    # removes the bias of an affine patch on a curved surface
-    model: str = "affine"
+    # "quadratic" or "affine" (Gruen 1985, 6 geometric parameters).  "quadratic": after
+    # the affine solution, Gauss-Newton with second-order terms (12 geometric parameters),
+    # which removes the bias of an affine patch on a curved surface and adds the
+    # affine/second-order centre difference to the covariance as model error.  The
+    # default because on the studio's true correspondences it halves the error (median
+    # 0.11 vs 0.22 px, interior 0.066 vs 0.143 px) and its covariance is the more honest
+    # (empirical over predicted sigma nearer 1, affine has no model-error term), at
+    # about 2.7 times the affine time per point
+    model: str = "quadratic"
 
 
 class LSMResult(NamedTuple):
@@ -53,7 +58,12 @@ class LSMResult(NamedTuple):
     quadratic : (N, 6) second-order terms ``a3, a4, a5, b3, b4, b5`` of x^2, x y, y^2
         (zero for the affine model)
     sigma0 : (N,) a-posteriori standard deviation of unit weight (grey levels)
-    std_xy : (N, 2) standard deviations of the shifts a0, b0 (pixels)
+    std_xy : (N, 2) standard deviations of the matched position (pixels), the square
+        roots of ``cov_xy``'s diagonal
+    cov_xy : (N, 2, 2) covariance of the matched position (pixels^2): Gruen's
+        ``sigma0^2 Q`` of the shifts widened by the residuals' spatial correlation
+        (:mod:`mocaplab.lsm.correlation`); of rank one along the line for
+        epipolar-constrained matches
     ncc : (N,) normalised cross-correlation of template and matched patch
     iterations : (N,)
     reason : (N,) 0 converged, else an index into REASONS
@@ -64,6 +74,7 @@ class LSMResult(NamedTuple):
     quadratic: np.ndarray
     sigma0: np.ndarray
     std_xy: np.ndarray
+    cov_xy: np.ndarray
     ncc: np.ndarray
     iterations: np.ndarray
     reason: np.ndarray
@@ -84,7 +95,8 @@ def _finite_rows(a) -> np.ndarray:
 def _empty_result(N: int) -> LSMResult:
     """An :class:`LSMResult` of N points that were not matched (reason ``OUTSIDE``)."""
     return LSMResult(np.full((N, 2), np.nan), np.full((N, 8), np.nan), np.zeros((N, 6)),
-                     np.full(N, np.nan), np.full((N, 2), np.nan), np.full(N, np.nan),
+                     np.full(N, np.nan), np.full((N, 2), np.nan), np.full((N, 2, 2), np.nan),
+                     np.full(N, np.nan),
                      np.zeros(N, np.int32), np.full(N, OUTSIDE, np.int32))
 
 

@@ -23,19 +23,20 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from .correlation import correlated_products, lag_one
 from .linalg import cholesky, solve
 from .spline import inside, spline_weights, taps_grad
 
 __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 
 # Numba's disk cache knows only this file: the compiled helpers inlined here from
-# linalg.py, spline.py are not part of its key, so this digest of those files (checked by
+# correlation.py, linalg.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
-INLINED_FROM = ("linalg.py", "spline.py")
-INLINED_DIGEST = "d54ca97f059e9e06"
+INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
+INLINED_DIGEST = "3d31eddbac72d45a"
 
 
-SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx")
+SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
 SecondOrderWork.__doc__ = """Scratch space of :func:`gauss_newton` for patches of n pixels.
 
 mono : (15, n) the monomials ``x^a y^b`` (a + b <= 4) of the patch pixels, row
@@ -45,6 +46,7 @@ N, L : (14, 14) normal matrix and its Cholesky factor
 rhs, sol : (14,) right-hand side and solution
 q : (14,) the parameters ``a0..a5, b0..b5, r0, r1``: the start in, the solution out
 wts, idx : (16, n), (n,) spline weights and tap offsets (may be shared with other kernels)
+cw : (4, n) scratch of :func:`mocaplab.lsm.correlation.correlated_products` (may be shared)
 """
 
 
@@ -95,8 +97,12 @@ def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
         equations are singular.
     sigma0 : float
         A-posteriori standard deviation of unit weight (grey levels).
-    var_a0, var_b0 : float
-        Variances of the shifts ``a0`` and ``b0`` from ``sigma0^2 N^-1``.
+    cov : tuple of 3 float
+        ``(v_a0a0, v_a0b0, v_b0b0)``, the covariance of the shift ``(a0, b0)``
+        (px^2): ``sigma0^2 C R C^T`` of the shift rows ``C`` of ``N^-1 A^T W``
+        and the residuals' spatial correlation ``R``
+        (:mod:`mocaplab.lsm.correlation`); ``sigma0^2 N^-1`` for white
+        residuals.
 
     Notes
     -----
@@ -121,7 +127,7 @@ def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
             within &= inside(H, W, X, Y)
             spline_weights(W, X, Y, wts, idx, k)
         if not within:
-            return False, s0, np.nan, np.nan
+            return False, s0, (np.nan, np.nan, np.nan)
         for k in range(n):
             v, gx, gy = taps_grad(f, W, wts, idx, k)
             w = wk[k]
@@ -195,7 +201,7 @@ def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
                 N14[a, b] = N14[b, a]
         s0 = np.sqrt(vtv / (sw - m))
         if not cholesky(N14, L14, m, 1e-13):
-            return False, s0, np.nan, np.nan
+            return False, s0, (np.nan, np.nan, np.nan)
         if it == iters:
             break
         solve(L14, rhs, sol, m)
@@ -208,13 +214,21 @@ def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
         if sol[0] * sol[0] + sol[6] * sol[6] < tol * tol:
             # one more pass for the residuals and the normal matrix at the solution
             iters = it + 1
-    # variances of the shifts a0, b0 from Q = N^-1
-    for a in range(m):
-        rhs[a] = 1.0 if a == 0 else 0.0
-    solve(L14, rhs, sol, m)
-    qa = sol[0]
-    for a in range(m):
-        rhs[a] = 1.0 if a == 6 else 0.0
-    solve(L14, rhs, sol, m)
-    qb = sol[6]
-    return True, s0, s0 * s0 * qa, s0 * s0 * qb
+    # the shift rows of N^-1 A^T W, pixel by pixel, from the products in per
+    cw = work.cw
+    P = int(np.sqrt(n) + 0.5)
+    for r in range(2):
+        for a in range(m):
+            rhs[a] = 1.0 if a == 6 * r else 0.0
+        solve(L14, rhs, sol, m)
+        for k in range(n):
+            c = sol[12] * per[7, k] + sol[13] * per[8, k]
+            for j in range(6):
+                c += (sol[j] * per[3, k] + sol[6 + j] * per[4, k]) * mono[j, k]
+            cw[r, k] = c
+    for k in range(n):
+        cw[2, k] = per[12, k]
+    rx, ry = lag_one(cw[2], wk, P)
+    mxx, mxy, myy = correlated_products(cw, P, rx, ry)
+    s2 = s0 * s0
+    return True, s0, (s2 * mxx, s2 * mxy, s2 * myy)
