@@ -3,10 +3,19 @@
 import numpy as np
 import pytest
 
-from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, match
+from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig
+from mocaplab.lsm import match as lsm_match
 from mocaplab.testing import warped_pair
 
 pair = warped_pair
+
+
+AFFINE = LSMConfig(model="affine")
+
+
+def match(*args, config=AFFINE, **kwargs):
+    """:func:`mocaplab.lsm.match` with the paper's affine model, which these tests hold to truth."""
+    return lsm_match(*args, config=config, **kwargs)
 
 
 def bspline(t):
@@ -61,7 +70,7 @@ def test_kernel_agrees_with_the_plain_reference(rng):
     t = np.stack([rng.uniform(30, 110, 25), rng.uniform(30, 90, 25)], 1)
     truth = t @ A0.T + C0
     start = truth + rng.uniform(-1, 1, truth.shape)
-    fast = match(T, S, t, start, config=LSMConfig(tol=1e-6, max_iter=100))
+    fast = match(T, S, t, start, config=LSMConfig(model="affine", tol=1e-6, max_iter=100))
     assert fast.success.all()
     for i in range(len(t)):
         ref = reference_lsm(T, S, t[i], start[i])
@@ -89,7 +98,8 @@ def test_recovers_affine_and_radiometry_without_noise(rng):
     T, S = pair(rng, A0, C0, gain=1.15, offset=-9.0)
     t = np.stack([rng.uniform(30, 110, 200), rng.uniform(30, 90, 200)], 1)
     truth = t @ A0.T + C0
-    r = match(T, S, t, truth + rng.uniform(-1.5, 1.5, truth.shape), config=LSMConfig(tol=1e-4))
+    r = match(T, S, t, truth + rng.uniform(-1.5, 1.5, truth.shape),
+              config=LSMConfig(model="affine", tol=1e-4))
     assert r.success.mean() > 0.98
     ok = r.success
     assert np.max(np.abs(r.xy[ok] - truth[ok])) < 5e-3
@@ -130,7 +140,7 @@ def test_failures_are_reasons_not_exceptions(rng):
     assert r.reason[0] == FLAT and not r.success[0]
     # a search area of a very different scale drives the affine out of range or off the texture
     big = pair(rng, 3.0 * np.eye(2), np.zeros(2))[1]
-    r = match(T, big, pts[:1], pts[:1] * 3.0, config=LSMConfig(max_scale=1.5))
+    r = match(T, big, pts[:1], pts[:1] * 3.0, config=LSMConfig(model="affine", max_scale=1.5))
     assert not r.success[0]
     assert r.reason[0] in (SCALE, OUTSIDE, 1, 3)
 

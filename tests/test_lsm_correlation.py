@@ -103,7 +103,7 @@ def test_covariance_agrees_with_the_plain_reference(rng):
     forward one with the correlation, up to the gradients being taken in the other image."""
     T, S = correlated_pair(rng, A0, C0, gain=0.9, offset=12.0, noise=2.0, blur=1.0, size=(160, 160))
     t, gt = _points(rng, 40, 160)
-    r = match(T, S, t, gt + rng.uniform(-1, 1, gt.shape), config=LSMConfig(tol=1e-5))
+    r = match(T, S, t, gt + rng.uniform(-1, 1, gt.shape), config=LSMConfig(model="affine", tol=1e-5))
     assert r.success.all()
     ratios = []
     for i in range(len(t)):
@@ -118,9 +118,8 @@ def test_covariance_agrees_with_the_plain_reference(rng):
 def test_cov_xy_is_consistent_with_std_xy(rng, model):
     T, S = warped_pair(rng, A0, C0, noise=2.0, size=(200, 200))
     t, gt = _points(rng, 200, 200)
-    lines = np.zeros((len(t), 3))
-    lines[::2] = [0.6, 0.8, 0.0]
-    lines[::2, 2] = -(gt[::2] @ [0.6, 0.8])
+    lines = np.tile([0.6, 0.8, 0.0], (len(t), 1))
+    lines[:, 2] = -(gt @ [0.6, 0.8])
     for epi in (None, lines):
         r = match(T, S, t, gt + 0.3, epipolar=epi, config=LSMConfig(model=model))
         ok = r.success
@@ -130,7 +129,7 @@ def test_cov_xy_is_consistent_with_std_xy(rng, model):
         assert np.allclose(cov, np.swapaxes(cov, 1, 2))
         assert np.all(np.linalg.det(cov) >= -1e-12 * np.trace(cov, axis1=1, axis2=2) ** 2)
     # constrained: rank one, along the line (direction (0.8, -0.6))
-    con = r.cov_xy[::2][r.success[::2]]
+    con = r.cov_xy[r.success]
     assert np.allclose(con @ [0.6, 0.8], 0.0, atol=1e-12)
 
 

@@ -75,7 +75,7 @@ def test_quadratic_model_removes_the_curvature_bias(rng):
     t = np.stack([rng.uniform(40, 160, 400), rng.uniform(40, 160, 400)], 1)
     truth = correspond(t)
     start = truth + rng.uniform(-1, 1, truth.shape)
-    aff = match(T, S, t, start)
+    aff = match(T, S, t, start, config=LSMConfig(model="affine"))
     quad = match(T, S, t, start, config=LSMConfig(model="quadratic"))
     ea = np.linalg.norm(aff.xy - truth, axis=1)[aff.success]
     eq = np.linalg.norm(quad.xy - truth, axis=1)[quad.success]

@@ -137,7 +137,7 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     T8 = fields[centre]
     match(T8, T8, txy[:4], txy[:4], config=cfg)  # compile outside the timing
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
-    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "cov": [], "t": 0.0} for m in _MODELS}
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in _MODELS}
     interior = ~near_contour(truth.contour_distance(src), txy, LSMConfig().patch // 2)
     frig = ds.load_field_rig(truth.rig)
     t_lk0 = t_lk3 = 0.0
@@ -160,7 +160,6 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
             acc["ok"].append(r.success)
             acc["emp"].append((r.xy - gt)[r.success])
             acc["pred"].append(r.std_xy[r.success])
-            acc["cov"].append(r.cov_xy[r.success])
             acc["inner"].append(interior[v])
         seconds, (p_lk, ok_lk) = best_time(lucas_kanade, T8, S8, t, start, 0, settle=True)
         t_lk0 += seconds

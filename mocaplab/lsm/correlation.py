@@ -48,7 +48,6 @@ pixels.
 from __future__ import annotations
 
 import numba
-import numpy as np
 
 __all__ = ["LAGS", "MAX_R", "correlated_products", "lag_one"]
 

@@ -22,18 +22,11 @@ image), Gruen's ``sigma0 sqrt(Q_a0a0)`` written with template gradients.
 With the second-order model, :func:`mocaplab.lsm.quadratic.gauss_newton`
 continues from the affine solution.
 
-The reported covariance is honest beyond white noise in two ways.  The
-residuals' spatial correlation widens it to ``sigma0^2 C R C^T``
-(:mod:`mocaplab.lsm.correlation`: the error propagation of the linearised
-estimate ``d = C e`` under correlated errors, ``R`` estimated from the
-residuals' lag-one correlation).  With the second-order model a model-error
-term is added in quadrature: the centre difference ``delta`` between the
-affine and the second-order solutions, as ``delta delta^T``.  It is the
-shift that the second-order terms explain, a measure of how far the patch is
-from the plane an affine patch assumes (curvature, a depth edge); where the
-affine patch fits, ``delta`` is the difference of two estimates of the same
-shift, whose variance is about the second-order one's minus the affine one's,
-so for white noise the sum stays near honest.
+The reported covariance is widened by the residuals' spatial correlation to
+``sigma0^2 C R C^T`` (:mod:`mocaplab.lsm.correlation`: the error
+propagation of the linearised estimate ``d = C e`` under correlated errors,
+``R`` estimated from the residuals' lag-one correlation).  No model-error
+term is added yet.
 
 One point is matched by :func:`_match_point`, a sequence of inlined steps:
 :func:`_sample_template`, :func:`_template_statistics`,
@@ -66,10 +59,11 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
            "Batch", "Settings", "Work", "match_batch"]
 
 # Numba's disk cache knows only this file: the compiled helpers inlined here from
-# correlation.py, linalg.py, quadratic.py, spline.py are not part of its key, so this digest of those files (checked by
-# tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
+# correlation.py, linalg.py, quadratic.py, spline.py are not part of its key, so this digest
+# of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
+# cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "60c479d006567931"
+INLINED_DIGEST = "0d0e2d0eb8efd2f2"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -575,12 +569,9 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
     reason2, p2, quad, s0q, cov2 = _second_order(f, H, W, cfg, w, sw, p, x0, y0, line)
     if reason2 != OK:
         return reason2, it, p, zero6, s0, cov, ncc
-    # model error: the shift the second-order terms bought over the affine solution
-    dx, dy = p2[0] - p[0], p2[3] - p[3]
-    cxx, cxy, cyy = cov2[0] + dx * dx, cov2[1] + dx * dy, cov2[2] + dy * dy
     if la * la + lb * lb > 0.5:
-        cxx, cxy, cyy = _along_line(cxx, cxy, cyy, la, lb)
-    return OK, it, p2, quad, s0q, (cxx, cxy, cyy), ncc
+        cov2 = _along_line(cov2[0], cov2[1], cov2[2], la, lb)
+    return OK, it, p2, quad, s0q, cov2, ncc
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)

@@ -41,12 +41,11 @@ class LSMConfig:
     min_contrast: float = 1.0    # template standard deviation (grey levels) below which it is flat
     # "quadratic" or "affine" (Gruen 1985, 6 geometric parameters).  "quadratic": after
     # the affine solution, Gauss-Newton with second-order terms (12 geometric parameters),
-    # which removes the bias of an affine patch on a curved surface and adds the
-    # affine/second-order centre difference to the covariance as model error.  The
-    # default because on the studio's true correspondences it halves the error (median
-    # 0.11 vs 0.22 px, interior 0.066 vs 0.143 px) and its covariance is the more honest
-    # (empirical over predicted sigma nearer 1, affine has no model-error term), at
-    # about 2.7 times the affine time per point
+    # which removes the bias of an affine patch on a curved surface.  The default
+    # because on the studio's true correspondences it halves the error (median 0.11 vs
+    # 0.22 px, interior 0.066 vs 0.143 px) and its covariance is the more honest
+    # (empirical over predicted sigma 3.5 vs 6.0 on all body points, 1.6 vs 4.0 in the
+    # interior), at about 3 times the affine time per point
     model: str = "quadratic"
 
 

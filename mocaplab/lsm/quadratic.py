@@ -33,7 +33,7 @@ __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 # correlation.py, linalg.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
-INLINED_DIGEST = "3d31eddbac72d45a"
+INLINED_DIGEST = "2f162559dfbfd1d4"
 
 
 SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
