@@ -69,8 +69,9 @@ __all__ = [
 @dataclass(frozen=True)
 class SurfaceConfig:
     grid: int = 1                # spacing of the matching grid in the template image, pixels
-    # second-order patches: on a curved body an affine patch is biased (see mocaplab.lsm)
-    lsm: LSMConfig = field(default_factory=lambda: LSMConfig(model="quadratic"))
+    # the matcher's own defaults (second-order patches: on a curved body an affine patch is
+    # biased, see mocaplab.lsm)
+    lsm: LSMConfig = field(default_factory=LSMConfig)
     retry_patch: int = 19        # adaptive step: a failed point is tried with this patch
     min_ncc: float = 0.85        # a match is good when its NCC and precision pass
     max_std_px: float = 0.25     # largest accepted shift standard deviation
@@ -114,7 +115,7 @@ def half_size_config(**changes) -> SurfaceConfig:
     full-size fields, would leave too few pixels in them.  ``changes``
     override any field.
     """
-    base = SurfaceConfig(lsm=LSMConfig(patch=9, model="quadratic"), retry_patch=15,
+    base = SurfaceConfig(lsm=LSMConfig(patch=9), retry_patch=15,
                          max_depth_jump=0.02, occlusion_pass=False)
     return replace(base, **changes)
 
