@@ -7,9 +7,9 @@ point each pixel sees.  ``data_synth.StudioTruth`` reads it back and answers
 true correspondences between any two views.
 """
 
-from .config import PRESETS, StudioConfig, load_config, preset
+from .config import PRESETS, StudioConfig, check_config, load_config, preset
 from .studio import cached_dataset, notebook_dataset, synthesize
 from .truth import StudioTruth
 
-__all__ = ["PRESETS", "StudioConfig", "StudioTruth", "cached_dataset", "load_config",
+__all__ = ["PRESETS", "StudioConfig", "StudioTruth", "cached_dataset", "check_config", "load_config",
            "notebook_dataset", "preset", "synthesize"]

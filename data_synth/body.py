@@ -8,7 +8,9 @@ metaballs per limb): tens of cross-sections per part, none of them an ellipse.
 
 The texture is an albedo map per part in (along-bone, around-bone)
 coordinates, fixed to the surface: cloth prints, denim, shoes with almost no
-texture, skin with very little, hair.  A surface point is identified by its
+texture, skin with very little, hair; or, per material group
+(``SubjectConfig.cloth_texture``, ``skin_texture``), real photographs
+(:mod:`.photos`).  A surface point is identified by its
 triangle and barycentric coordinates, which do not change with the pose
 (each triangle belongs to one rigid part).
 """
@@ -23,6 +25,7 @@ from scipy.interpolate import PchipInterpolator
 from mocaplab.body.skeleton import Skeleton
 
 from .config import SubjectConfig
+from .photos import photo_map
 
 __all__ = ["BodyMesh", "body_scales", "build_body", "noise"]
 
@@ -180,14 +183,56 @@ def _albedo(material: str, rows: int, cols: int, texel_mm: float,
         a = 0.63 + 0.035 * noise(shape, 3.0 * mm, rng) + 0.045 * noise(shape, 16 * mm, rng)
     elif material == "head":
         skin = 0.63 + 0.04 * noise(shape, 3.0 * mm, rng) + 0.05 * noise(shape, 12 * mm, rng)
-        hair = 0.16 + 0.07 * noise(shape, 2.5 * mm, rng)
-        # Hair covers the top and the back (columns around phi = pi face backwards).
-        back = 0.5 * (1 - np.cos(phi))
-        along = r / r.max()
-        w = np.clip((along - 0.72) * 8 + back * 1.6 * (along > 0.25), 0, 1)
-        a = skin * (1 - w) + hair * w
+        a = _with_hair(skin, r, phi, mm, rng)
     else:
         raise ValueError(f"unknown material {material!r}")
+    return np.clip(a, 0.03, 0.97).astype(np.float32)
+
+
+def _with_hair(skin: np.ndarray, r: np.ndarray, phi: np.ndarray, mm: float,
+               rng: np.random.Generator) -> np.ndarray:
+    """The head's albedo: ``skin`` (rows, cols) with procedural hair over the top and back."""
+    hair = 0.16 + 0.07 * noise(skin.shape, 2.5 * mm, rng)
+    # Hair covers the top and the back (columns around phi = pi face backwards).
+    back = 0.5 * (1 - np.cos(phi))
+    along = r / r.max()
+    w = np.clip((along - 0.72) * 8 + back * 1.6 * (along > 0.25), 0, 1)
+    return skin * (1 - w) + hair * w
+
+
+# Photographs per material (names of ``photos.PHOTOS``) and the albedo mean and standard
+# deviation they are mapped to: prints on the shirt, fine isotropic textures for the
+# trousers' weave, low-contrast mottled ones for the skin (the procedural materials' levels).
+_PHOTO_MATERIALS: dict[str, tuple[tuple[str, ...], float, float]] = {
+    "shirt": (("astronaut", "camera", "chelsea", "coffee", "rocket", "text"), 0.52, 0.16),
+    "trousers": (("grass", "gravel"), 0.33, 0.11),
+    "skin": (("cell", "moon"), 0.63, 0.05),
+    "head": (("cell", "moon"), 0.63, 0.05),
+}
+_GROUPS = {"shirt": "cloth_texture", "trousers": "cloth_texture", "skin": "skin_texture",
+           "head": "skin_texture"}
+
+
+def _photo_albedo(material: str, rows: int, cols: int, cfg: SubjectConfig,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Albedo map (rows along the bone, columns around it) from a photograph.
+
+    The photograph (chosen and placed by ``rng``) is laid at ``cfg.photo_texel_mm``
+    per photograph pixel and mirror-tiled; around the limb the column
+    coordinate is mirrored at column 0 and at the half circumference, so the
+    texture is continuous across the seam.  The head keeps its procedural hair.
+    """
+    names, mean, std = _PHOTO_MATERIALS[material]
+    name = names[int(rng.integers(len(names)))]
+    y0, x0 = rng.uniform(0.0, 4096.0, size=2)
+    r = np.arange(rows, dtype=np.float64)[:, None]
+    c = np.arange(cols, dtype=np.float64)[None, :]
+    around = np.minimum(c, cols - c)
+    a = photo_map(name, r + y0, around + x0, scale=cfg.texel_mm / cfg.photo_texel_mm,
+                  mean=mean, std=std)
+    if material == "head":
+        phi = c * (2 * np.pi / cols)
+        a = _with_hair(a, r * cfg.texel_mm, phi, 1.0 / cfg.texel_mm, rng)
     return np.clip(a, 0.03, 0.97).astype(np.float32)
 
 
@@ -276,7 +321,11 @@ def build_body(skeleton: Skeleton, cfg: SubjectConfig, rng: np.random.Generator)
         tcols = int(np.ceil(circ / texel))
         tex = np.stack(np.broadcast_arrays((arc / texel)[:, None],
                                            (phi / (2 * np.pi) * tcols)[None, :]), -1)
-        albedo = _albedo(prof["material"], trows, tcols, cfg.texel_mm, rng)
+        material = prof["material"]
+        if material in _GROUPS and getattr(cfg, _GROUPS[material]) == "photo":
+            albedo = _photo_albedo(material, trows, tcols, cfg, rng)
+        else:
+            albedo = _albedo(material, trows, tcols, cfg.texel_mm, rng)
 
         idx = np.arange(nu * (nv + 1)).reshape(nu, nv + 1)
         a_, b_ = idx[:-1, :-1], idx[:-1, 1:]

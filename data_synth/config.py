@@ -13,13 +13,16 @@ from typing import Any
 from mocaplab.errors import ConfigError
 
 __all__ = [
+    "CHOICES",
     "PRESETS",
+    "RANGES",
     "BarConfig",
     "CameraConfig",
     "MotionConfig",
     "RenderConfig",
     "StudioConfig",
     "SubjectConfig",
+    "check_config",
     "load_config",
     "preset",
 ]
@@ -34,6 +37,17 @@ class SubjectConfig:
     arm_length: float = 1.0       # extra coefficient on upper arms and forearms
     texel_mm: float = 1.5         # texture resolution on the body surface
     mesh_edge_mm: float = 9.0     # approximate triangle edge length of the body mesh
+    cloth_texture: str = "procedural"  # shirt and trousers: "procedural" (noise, stripes,
+    #                               twill) or "photo" (a real photograph per part; shoes and
+    #                               hair stay procedural)
+    skin_texture: str = "procedural"   # skin of the head, neck, forearms, hands: the same
+    photo_texel_mm: float = 2.0   # size of one photograph pixel on the body: half the
+    #                               footprint of a default image pixel at the walking line
+    #                               (3.9 mm), so the photographs' finest detail reaches the
+    #                               images' Nyquist frequency and the S x S area sampling and the
+    #                               optical blur filter what lies above it (neither blurred away
+    #                               nor aliased); photographs are prefiltered when the texel_mm
+    #                               atlas is coarser than this
 
 
 @dataclass(frozen=True)
@@ -76,7 +90,15 @@ class RenderConfig:
     first_field: int = 0          # parity of the field exposed first
     noise: float = 2.0            # Gaussian sensor noise, grey levels
     blur: float = 0.5             # optical blur, Gaussian sigma in pixels
-    background: str = "plain"     # "plain" or "textured" (a textured wall and floor)
+    background: str = "plain"     # "plain", "textured" (a procedural wall and floor) or
+    #                               "photo": a cluttered photographic backdrop, a wall and a
+    #                               floor textured with different photographs and `panels`
+    #                               photo-textured flat panels at other depths behind the walker
+    #                               (its depth is in the truth maps, see studio.py)
+    photo_texel_mm: float = 3.0   # size of one photograph pixel on the backdrop: half a default
+    #                               image pixel's footprint on the wall (6.7 mm at 6 m); the
+    #                               panels, nearer, get slightly coarser than half a pixel
+    panels: int = 4               # photo-textured panels between the walker and the wall
     background_level: float = 0.30  # albedo of the plain background
     exposure: float = 1.0         # radiance to grey scale
     ambient: float = 0.35         # ambient light
@@ -124,7 +146,7 @@ class StudioConfig:
             elif sub is not None:
                 if not isinstance(value, dict):
                     raise ConfigError(f"{source}: [{key}] must be a table, got {value!r}")
-                changes[key] = _override(sub, value, f"{source}: [{key}]")
+                changes[key] = _override(sub, value, f"{source}: [{key}]", key)
             else:
                 raise ConfigError(f"{source}: unknown section or key {key!r}; expected one of "
                                   f"{['name', 'seed', *_SECTIONS]}")
@@ -133,8 +155,47 @@ class StudioConfig:
 
 _SECTIONS = ("subject", "motion", "cameras", "render", "bar")
 
+#: Allowed values of the enumerated keys, by (section, key).
+CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("subject", "cloth_texture"): ("procedural", "photo"),
+    ("subject", "skin_texture"): ("procedural", "photo"),
+    ("render", "background"): ("plain", "textured", "photo"),
+}
+#: Closed ranges of the bounded numeric keys, by (section, key).
+RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("subject", "photo_texel_mm"): (0.1, 100.0),
+    ("render", "photo_texel_mm"): (0.1, 100.0),
+    ("render", "panels"): (0, 16),
+}
 
-def _override(obj, values: dict, where: str):
+
+def check_config(cfg: StudioConfig, *, source: str = "config") -> StudioConfig:
+    """``cfg`` itself when every enumerated and bounded key holds an allowed value.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first offending key and what it allows.
+    """
+    for section in _SECTIONS:
+        sub = getattr(cfg, section)
+        for f in dataclasses.fields(sub):
+            _check_value(section, f.name, getattr(sub, f.name), f"{source}: [{section}]")
+    return cfg
+
+
+def _check_value(section: str, key: str, value, where: str) -> None:
+    allowed = CHOICES.get((section, key))
+    if allowed is not None and value not in allowed:
+        raise ConfigError(f"{where}.{key}: expected one of {list(allowed)}, got {value!r}")
+    bounds = RANGES.get((section, key))
+    if bounds is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                               or not bounds[0] <= value <= bounds[1]):
+        raise ConfigError(f"{where}.{key}: expected a value in [{bounds[0]}, {bounds[1]}], "
+                          f"got {value!r}")
+
+
+def _override(obj, values: dict, where: str, section: str):
     fields = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for k, v in values.items():
@@ -165,6 +226,7 @@ def _override(obj, values: dict, where: str):
         except (TypeError, ValueError):
             raise ConfigError(f"{where}.{k}: expected a value like {cur!r}, got {v!r}") from None
         changes[k] = new
+        _check_value(section, k, new, where)
     return dataclasses.replace(obj, **changes)
 
 
@@ -187,11 +249,18 @@ PRESETS: dict[str, dict] = {
         "render": {"supersample": 2, "blur": 0.4},
         "bar": {"positions": 60},
     },
+    # The default walk in front of a cluttered photographic backdrop, with clothing and
+    # skin textured from real photographs instead of procedural noise.
+    "photo": {
+        "name": "walk-photo",
+        "subject": {"cloth_texture": "photo", "skin_texture": "photo"},
+        "render": {"background": "photo"},
+    },
 }
 
 
 def preset(name: str, *, seed: int = 0) -> StudioConfig:
-    """A named preset (``default`` or ``small``) with the given seed."""
+    """A named preset (``default``, ``small`` or ``photo``) with the given seed."""
     if name not in PRESETS:
         raise ConfigError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
     return StudioConfig(seed=seed).with_overrides(PRESETS[name], source=f"preset {name!r}")

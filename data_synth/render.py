@@ -16,6 +16,7 @@ parallel threads.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numba
@@ -160,9 +161,89 @@ def _plane_texture(tex, texel, u, v):
 
 
 @numba.njit(nogil=True, cache=True)
+def _backdrop_hit(planes, dx, dy, dz, centre):
+    """Nearest backdrop plane along the ray ``centre + t d`` (t > 0): (index or -1, t, u, v).
+
+    ``planes`` rows: point (3), normal facing the cameras (3), in-plane axes
+    u (3) and v (3), half extents along u and v (inf for unbounded), texel,
+    shading factor.
+    """
+    best = -1
+    best_t = 1e30
+    best_u = 0.0
+    best_v = 0.0
+    for k in range(planes.shape[0]):
+        den = dx * planes[k, 3] + dy * planes[k, 4] + dz * planes[k, 5]
+        if den > -1e-9:
+            continue
+        t = ((planes[k, 0] - centre[0]) * planes[k, 3] + (planes[k, 1] - centre[1]) * planes[k, 4]
+             + (planes[k, 2] - centre[2]) * planes[k, 5]) / den
+        if t <= 0.0 or t >= best_t:
+            continue
+        X = centre[0] + t * dx - planes[k, 0]
+        Y = centre[1] + t * dy - planes[k, 1]
+        Z = centre[2] + t * dz - planes[k, 2]
+        u = X * planes[k, 6] + Y * planes[k, 7] + Z * planes[k, 8]
+        v = X * planes[k, 9] + Y * planes[k, 10] + Z * planes[k, 11]
+        if abs(u) > planes[k, 12] or abs(v) > planes[k, 13]:
+            continue
+        best = k
+        best_t = t
+        best_u = u
+        best_v = v
+    return best, best_t, best_u, best_v
+
+
+@numba.njit(nogil=True, cache=True)
+def _periodic_texture(flat, off, rows, cols, x, y):
+    """Bilinear lookup at texel coordinates (x, y) of a periodic texture in a flat atlas."""
+    x = x - np.floor(x / cols) * cols
+    y = y - np.floor(y / rows) * rows
+    c0 = int(x) % cols
+    r0 = int(y) % rows
+    fx = x - np.floor(x)
+    fy = y - np.floor(y)
+    c1 = (c0 + 1) % cols
+    r1 = (r0 + 1) % rows
+    return ((flat[off + r0 * cols + c0] * (1 - fx) + flat[off + r0 * cols + c1] * fx) * (1 - fy)
+            + (flat[off + r1 * cols + c0] * (1 - fx) + flat[off + r1 * cols + c1] * fx) * fy)
+
+
+@numba.njit(nogil=True, cache=True)
+def _backdrop_radiance(planes, flat, off, rows, cols, dx, dy, dz, centre, bg_level):
+    k, _, u, v = _backdrop_hit(planes, dx, dy, dz, centre)
+    if k < 0:
+        return bg_level
+    texel = planes[k, 14]
+    # image rows run downwards: v (up) is the negative row direction
+    return planes[k, 15] * _periodic_texture(flat, off[k], rows[k], cols[k], u / texel,
+                                             -v / texel)
+
+
+@numba.njit(nogil=True, cache=True)
+def _backdrop_truth(planes, nm, Rt, centre, row0, row_step, tri, depth, index):
+    """Depth (camera Z) and plane index of the backdrop at the pixel centres without body."""
+    for k in range(tri.shape[0]):
+        r = row0 + k * row_step
+        for c in range(tri.shape[1]):
+            if tri[k, c] >= 0:
+                continue
+            xn = nm[r, c, 0]
+            yn = nm[r, c, 1]
+            dx = Rt[0, 0] * xn + Rt[0, 1] * yn + Rt[0, 2]
+            dy = Rt[1, 0] * xn + Rt[1, 1] * yn + Rt[1, 2]
+            dz = Rt[2, 0] * xn + Rt[2, 1] * yn + Rt[2, 2]
+            i, t, _, _ = _backdrop_hit(planes, dx, dy, dz, centre)
+            index[k, c] = i
+            if i >= 0:
+                depth[k, c] = t  # the ray's direction has unit camera Z
+
+
+@numba.njit(nogil=True, cache=True)
 def _shade(tbuf, b1buf, b2buf, faces, face_part, vtex, vnorm, atlas, aoff, arows, acols,
            light, ambient, nm, row0, row_step, S, bg_mode, bg_level, Rt, centre,
-           wall_p, wall_n, wall_u, wall_v, wall_tex, floor_tex, texel_bg, out):
+           wall_p, wall_n, wall_u, wall_v, wall_tex, floor_tex, texel_bg,
+           planes, pflat, poff, prows, pcols, out):
     nrows = tbuf.shape[0]
     W = tbuf.shape[1]
     inv = 1.0 / (S * S)
@@ -203,6 +284,10 @@ def _shade(tbuf, b1buf, b2buf, faces, face_part, vtex, vnorm, atlas, aoff, arows
                     dx = Rt[0, 0] * xn + Rt[0, 1] * yn + Rt[0, 2]
                     dy = Rt[1, 0] * xn + Rt[1, 1] * yn + Rt[1, 2]
                     dz = Rt[2, 0] * xn + Rt[2, 1] * yn + Rt[2, 2]
+                    if bg_mode == 2:
+                        acc += _backdrop_radiance(planes, pflat, poff, prows, pcols, dx, dy, dz,
+                                                  centre, bg_level)
+                        continue
                     t_floor = 1e30
                     if dz < 0.0:
                         t_floor = -centre[2] / dz
@@ -228,9 +313,21 @@ def _shade(tbuf, b1buf, b2buf, faces, face_part, vtex, vnorm, atlas, aoff, arows
             out[k, c] = acc * inv
 
 
+_BACKGROUND_MODES = {"plain": 0, "textured": 1, "photo": 2}
+
+
 @dataclass(frozen=True)
 class Scene:
-    """What stays fixed while the subject moves: mesh topology, texture, light, background."""
+    """What stays fixed while the subject moves: mesh topology, texture, light, background.
+
+    ``background`` is ``"plain"`` (``background_level`` everywhere), ``"textured"``
+    (the ``wall_*`` plane and the floor with their periodic textures, unshaded)
+    or ``"photo"``: the nearest of ``planes`` (K, 16) along each sample's ray,
+    rows as in ``_backdrop_hit`` (wall, floor, panels), each textured by its
+    periodic photograph ``plane_atlas[plane_offset[k]:]`` of shape
+    (``plane_rows[k]``, ``plane_cols[k]``) at its texel size and multiplied by
+    its Lambertian shading factor.
+    """
 
     faces: np.ndarray
     face_part: np.ndarray
@@ -250,6 +347,12 @@ class Scene:
     wall_texture: np.ndarray
     floor_texture: np.ndarray
     background_texel: float
+    planes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 16)))
+    plane_atlas: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(1))
+    plane_offset: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64))
+    plane_rows: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    plane_cols: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True)
@@ -259,12 +362,16 @@ class View:
     ``radiance`` (rows, W) float32 is the mean over each pixel's samples;
     ``tri`` (rows, W) int32 the triangle seen at each pixel centre (-1 none)
     and ``depth`` (rows, W) float32 its camera-frame Z (inf for none).
+    With the photographic backdrop, ``depth`` is also the backdrop's where
+    ``tri`` is -1 and ``backdrop`` (rows, W) int8 the index of the backdrop
+    plane seen there (-1 for the body or nothing); else ``backdrop`` is None.
     Rows are ``row0, row0 + row_step, ...`` of the frame.
     """
 
     radiance: np.ndarray
     tri: np.ndarray
     depth: np.ndarray
+    backdrop: np.ndarray | None = None
 
 
 def render_view(scene: Scene, cam: Camera, nm: np.ndarray, vertices: np.ndarray,
@@ -307,10 +414,16 @@ def render_view(scene: Scene, cam: Camera, nm: np.ndarray, vertices: np.ndarray,
     Rt = np.ascontiguousarray(cam.R.T)
     _shade(tb, b1, b2, f, scene.face_part, scene.tex, normals, scene.atlas, scene.atlas_offset,
            scene.atlas_rows, scene.atlas_cols, scene.light, scene.ambient, nm, row0, row_step, S,
-           0 if scene.background == "plain" else 1, scene.background_level, Rt, cam.centre,
+           _BACKGROUND_MODES[scene.background], scene.background_level, Rt, cam.centre,
            scene.wall_point, scene.wall_normal, scene.wall_u, scene.wall_v, scene.wall_texture,
-           scene.floor_texture, scene.background_texel, out)
+           scene.floor_texture, scene.background_texel, scene.planes, scene.plane_atlas,
+           scene.plane_offset, scene.plane_rows, scene.plane_cols, out)
     # Pixel-centre pass for the ground truth.
     zc, tc, _, _ = buffers(1)
     _rasterize(vn, z, vpx, f, ok, nm, row0, row_step, 1, zc, tc, _, _)
-    return View(out, tc[:, :, 0], zc[:, :, 0])
+    tri, depth = tc[:, :, 0], zc[:, :, 0]
+    if scene.background != "photo":
+        return View(out, tri, depth)
+    index = np.full(tri.shape, -1, np.int8)
+    _backdrop_truth(scene.planes, nm, Rt, cam.centre, row0, row_step, tri, depth, index)
+    return View(out, tri, depth, index)

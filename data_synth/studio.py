@@ -21,8 +21,9 @@ from mocaplab.progress import progress_bar
 from . import bar as barmod
 from .body import body_scales, build_body, noise
 from .cameras import studio_rig
-from .config import StudioConfig, preset
+from .config import StudioConfig, check_config, preset
 from .motion import walk_states
+from .photos import photo_tile
 from .render import Scene, pixel_normalized_map, render_view
 
 __all__ = ["cache_root", "cached_dataset", "code_digest", "notebook_dataset", "synthesize"]
@@ -120,6 +121,66 @@ def _backdrop(cfg: StudioConfig, rig, rng):
                 background_texel=texel)
 
 
+# Photographs (names of photos.PHOTOS) for the photographic backdrop: a brick wall, a
+# gravel or grass floor, and the panels' pictures, each at most once while they last.
+_WALL_PHOTOS = ("brick",)
+_FLOOR_PHOTOS = ("gravel", "grass")
+_PANEL_PHOTOS = ("astronaut", "camera", "cell", "chelsea", "clock", "coffee", "coins", "moon",
+                 "page", "rocket", "text")
+
+
+def _plane(point, normal, u, v, half_u, half_v, texel, light, ambient):
+    """One row of ``render.Scene.planes``: Lambertian shading factor of the plane's normal."""
+    shade = ambient + (1.0 - ambient) * max(0.0, float(np.dot(normal, light)))
+    return np.concatenate([point, normal, u, v, [half_u, half_v, texel, shade]])
+
+
+def _photo_backdrop(cfg: StudioConfig, light, rng) -> dict:
+    """Wall, floor and panels of the photographic backdrop (background='photo').
+
+    Rows of ``planes``: 0 the wall 2.5 m behind the walking line, 1 the floor,
+    then ``cfg.render.panels`` upright rectangles 0.6-2.1 m behind the walking
+    line (never between the cameras and the walker), 0.4-1.2 m wide and
+    0.4-1.5 m tall, standing on the floor or hung up to 0.9 m above it, turned
+    up to 30 degrees about the vertical, each with its own photograph, mean
+    albedo and contrast.  Photographs are laid at ``cfg.render.photo_texel_mm``
+    per pixel and mirror-tiled at a random phase.
+    """
+    h = np.deg2rad(cfg.motion.heading_deg)
+    walk = np.array([np.cos(h), np.sin(h), 0.0])
+    away = -np.array([np.sin(h), -np.cos(h), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    c = np.array([*cfg.motion.centre, 0.0])
+    texel = cfg.render.photo_texel_mm / 1000.0
+    amb = cfg.render.ambient
+    inf = np.inf
+    rows = [_plane(c + 2.5 * away, -away, walk, up, inf, inf, texel, light, amb),
+            _plane(np.zeros(3), up, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), inf, inf,
+                   texel, light, amb)]
+    tiles = [photo_tile(_WALL_PHOTOS[int(rng.integers(len(_WALL_PHOTOS)))], mean=0.45,
+                        std=0.12, rng=rng),
+             photo_tile(_FLOOR_PHOTOS[int(rng.integers(len(_FLOOR_PHOTOS)))], mean=0.35,
+                        std=0.10, rng=rng)]
+    order = rng.permutation(len(_PANEL_PHOTOS))
+    for k in range(cfg.render.panels):
+        back, along = rng.uniform(0.6, 2.1), rng.uniform(-2.2, 2.2)
+        width, height, bottom = rng.uniform(0.4, 1.2), rng.uniform(0.4, 1.5), rng.uniform(0, 0.9)
+        yaw = np.deg2rad(rng.uniform(-30.0, 30.0))
+        n = np.cos(yaw) * -away + np.sin(yaw) * walk
+        u = np.cross(up, n)
+        centre = c + along * walk + back * away + (bottom + height / 2) * up
+        rows.append(_plane(centre, n, u / np.linalg.norm(u), up, width / 2, height / 2, texel,
+                           light, amb))
+        tiles.append(photo_tile(_PANEL_PHOTOS[order[k % len(order)]],
+                                mean=rng.uniform(0.3, 0.6), std=rng.uniform(0.10, 0.20), rng=rng))
+    tiles = [np.clip(t, 0.03, 0.97).astype(np.float32) for t in tiles]
+    sizes = np.array([t.size for t in tiles])
+    return dict(planes=np.array(rows), plane_atlas=np.concatenate([t.ravel() for t in tiles]),
+                plane_offset=np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64),
+                plane_rows=np.array([t.shape[0] for t in tiles], np.int64),
+                plane_cols=np.array([t.shape[1] for t in tiles], np.int64))
+
+
 def _field_times(cfg: StudioConfig) -> np.ndarray:
     T = cfg.motion.frames
     t0 = np.arange(T) / cfg.motion.fps
@@ -211,6 +272,8 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
 
     Raises
     ------
+    ConfigError
+        A key of ``cfg`` holds a value it does not allow.
     DatasetError
         ``folder`` holds a synthetic dataset and ``overwrite`` is False, or it
         holds anything else.
@@ -219,7 +282,7 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
     -------
     Dataset
     """
-    cfg = cfg or StudioConfig()
+    cfg = check_config(cfg or StudioConfig())
     folder = Path(folder)
     _check_target(folder, overwrite)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -264,10 +327,14 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
     rig, gains, offsets = studio_rig(cfg.cameras, rngs["cameras"],
                                      heading_deg=cfg.motion.heading_deg, centre=cfg.motion.centre)
     light = np.asarray(cfg.render.light, dtype=np.float64)
+    light = light / np.linalg.norm(light)
+    backdrop = _backdrop(cfg, rig, rngs["render"])
+    photo = cfg.render.background == "photo"
+    if photo:
+        backdrop.update(_photo_backdrop(cfg, light, rngs["render"]))
     scene = Scene(mesh.faces, mesh.face_part, mesh.tex, mesh.atlas, mesh.atlas_offset,
-                  mesh.atlas_rows, mesh.atlas_cols, light / np.linalg.norm(light),
-                  cfg.render.ambient, cfg.render.background, cfg.render.background_level,
-                  **_backdrop(cfg, rig, rngs["render"]))
+                  mesh.atlas_rows, mesh.atlas_cols, light, cfg.render.ambient,
+                  cfg.render.background, cfg.render.background_level, **backdrop)
     nms = [pixel_normalized_map(cam) for cam in rig]
     render_seed = int(rngs["render"].integers(2**32))
 
@@ -280,6 +347,7 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
         frame = np.zeros((H, W), np.uint8)
         tri = np.full((H, W), -1, np.int32)
         depth = np.full((H, W), np.inf, np.float32)
+        index = np.full((H, W), -1, np.int8)
         for p in fields:
             ti = 0 if p is None else p
             V, N = mesh.posed(part_T[k, ti])
@@ -295,9 +363,11 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
             frame[row0::step] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
             tri[row0::step] = view.tri
             depth[row0::step] = view.depth
+            if photo:
+                index[row0::step] = view.backdrop
         ds.save_image(cam.name, k, frame)
-        ds.save_arrays(f"truth/maps/{cam.name}/{k:06d}", {"tri": tri, "depth": depth},
-                       compress=True)
+        maps = {"tri": tri, "depth": depth, **({"backdrop": index} if photo else {})}
+        ds.save_arrays(f"truth/maps/{cam.name}/{k:06d}", maps, compress=True)
         return job
 
     jobs = [(k, c) for k in range(Tn) for c in range(len(rig))]

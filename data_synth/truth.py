@@ -132,6 +132,11 @@ class StudioTruth:
     def maps(self, camera: int | str, frame: int) -> dict[str, np.ndarray]:
         """``tri`` (H, W) int32 (triangle at each pixel centre, -1 none) and ``depth`` (H, W).
 
+        ``depth`` is the camera-frame Z of the body (inf elsewhere); with the
+        photographic backdrop (``background = "photo"``) it is also the
+        backdrop's where ``tri`` is -1, and ``backdrop`` (H, W) int8 names the
+        backdrop plane seen (0 the wall, 1 the floor, 2... the panels; -1 the body).
+
         Rows of each parity were rendered at their own field's time.
         """
         c = self.camera_index(camera)
