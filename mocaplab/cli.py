@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("synth", help="synthesize a studio dataset with full ground truth")
     s.add_argument("dir", help="dataset folder to create")
-    s.add_argument("--preset", default="default", choices=["default", "small"])
+    s.add_argument("--preset", default="default", choices=["default", "small", "photo"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--config", help="TOML file overriding studio parameters")
     s.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="synthesize, run every stage and write an HTML report")
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    d.add_argument("--preset", default="default", choices=["default", "small"])
+    d.add_argument("--preset", default="default", choices=["default", "small", "photo"])
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--dataset", help="use this dataset folder instead of synthesizing one")
     d.add_argument("--timeout", type=int, default=900,

@@ -196,3 +196,160 @@ def test_notebooks_work_on_a_copy_of_the_cached_dataset(small_dataset, monkeypat
     assert notebook_dataset(quick=True).root == ds.root  # copied once, then reused
     monkeypatch.setenv("MOCAPLAB_DATASET", str(tmp_path / "mine"))
     assert notebook_dataset().root == tmp_path / "mine"
+
+
+# -- the photographic studio ---------------------------------------------------------------
+
+_CLOTH_PARTS = ("pelvis", "abdomen", "chest", "upper_arm_l", "upper_arm_r", "thigh_l", "thigh_r",
+                "shank_l", "shank_r")
+
+
+def _small_photo_config():
+    return preset("small").with_overrides({
+        "name": "walk-small-photo", "motion": {"frames": 2},
+        "subject": {"cloth_texture": "photo", "skin_texture": "photo"},
+        "render": {"background": "photo"}})
+
+
+@pytest.fixture(scope="module")
+def small_photo():
+    """The small preset with photographic clothing, skin and backdrop, two frames."""
+    from data_synth import cached_dataset
+
+    return cached_dataset(_small_photo_config())
+
+
+def _local_std(img, size=5):
+    from scipy import ndimage
+
+    img = img.astype(np.float64)
+    m = ndimage.uniform_filter(img, size)
+    return np.sqrt(np.maximum(ndimage.uniform_filter(img**2, size) - m**2, 0.0))
+
+
+def test_bad_config_values_are_errors_naming_the_key_and_the_allowed_values(tmp_path):
+    p = tmp_path / "studio.toml"
+    p.write_text('[render]\nbackground = "blue"\n')
+    with pytest.raises(ConfigError, match=r"studio.toml: \[render\].background: expected one of "
+                                          r"\['plain', 'textured', 'photo'\], got 'blue'"):
+        load_config(p)
+    p.write_text('[subject]\ncloth_texture = "denim"\n')
+    with pytest.raises(ConfigError, match=r"\[subject\].cloth_texture: expected one of "
+                                          r"\['procedural', 'photo'\]"):
+        load_config(p)
+    for key, value in (("panels", -1), ("panels", 17), ("photo_texel_mm", 0.0)):
+        with pytest.raises(ConfigError, match=rf"\[render\].{key}: expected a value in"):
+            preset("small").with_overrides({"render": {key: value}})
+    assert preset("small").with_overrides({"render": {"panels": 16}}).render.panels == 16
+    # a config built directly is checked before anything is written
+    import dataclasses
+
+    cfg = preset("small")
+    bad = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, background="blue"))
+    with pytest.raises(ConfigError, match=r"\[render\].background: expected one of"):
+        synthesize(tmp_path / "bad", bad, progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_photo_preset_is_the_default_walk_with_photographs():
+    a, b = preset("default"), preset("photo")
+    assert (a.motion, a.cameras, a.bar) == (b.motion, b.cameras, b.bar)
+    assert (b.subject.cloth_texture, b.subject.skin_texture, b.render.background) == (
+        "photo", "photo", "photo")
+    assert (a.subject.cloth_texture, a.subject.skin_texture, a.render.background) == (
+        "procedural", "procedural", "plain")
+
+
+def test_default_studio_renders_as_before(small_dataset):
+    """The small preset's images and texture, bit for bit, as rendered before the photographic
+    options existed (a hash of the decoded pixels and of the albedo atlas)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(small_dataset.load_frames()).tobytes())
+    h.update(small_dataset.load_arrays("truth/texture")["atlas"].tobytes())
+    assert h.hexdigest()[:16] == "72bfa0605752f2b6"
+
+
+def test_photo_studio_is_textured_where_the_truth_says(small_photo, small_dataset):
+    from scipy import ndimage
+
+    tr = StudioTruth.load(small_photo)
+    img = small_photo.load_frames("center")[1]
+    maps = tr.maps("center", 1)
+    body = maps["tri"] >= 0
+    part = np.array(tr.part_names)[tr.vertex_part[tr.faces[np.maximum(maps["tri"], 0), 0]]]
+    interior = tr.contour_distance(ViewKey("center", 1)) > 3
+    cloth = body & interior & np.isin(part, _CLOTH_PARTS)
+    s = _local_std(img)
+    assert cloth.sum() > 500
+    assert 8.0 < np.median(s[cloth]) < 40.0  # sensor noise alone is 2 grey levels
+    # the clothing is not the procedural texture
+    plain = StudioTruth.load(small_dataset)
+    assert not np.allclose(tr.dataset.load_arrays("truth/texture")["atlas"][:1000],
+                           plain.dataset.load_arrays("truth/texture")["atlas"][:1000])
+    # the backdrop: textured wall and floor, away from the body and from plane boundaries
+    index = maps["backdrop"]
+    assert np.all(index[body] == -1) and np.all(index[~body] >= 0)
+    far = ndimage.distance_transform_edt(~body) > 5
+    for k in (0, 1):
+        inside = far & ndimage.binary_erosion(index == k, iterations=3)
+        assert inside.sum() > 2000
+        assert 5.0 < np.median(s[inside]) < 40.0
+    # the plain studio's background is sensor noise only
+    bg_plain = ~(plain.maps("center", 1)["tri"] >= 0)
+    assert np.median(_local_std(small_dataset.load_frames("center")[1])[bg_plain]) < 3.0
+
+
+def test_photo_backdrop_has_depth_and_its_depth_is_the_geometry(small_photo):
+    tr = StudioTruth.load(small_photo)
+    cam = tr.rig[tr.camera_index("center")]
+    maps = tr.maps("center", 0)
+    index, depth = maps["backdrop"], maps["depth"]
+    assert np.all(np.isfinite(depth))  # every pixel sees the body or the backdrop
+
+    def world(sel):
+        ys, xs = np.nonzero(sel)
+        xn = cam.pixel_to_normalized(np.stack([xs, ys], 1).astype(np.float64))
+        z = depth[ys, xs].astype(np.float64)
+        return np.concatenate([xn * z[:, None], z[:, None]], 1) @ cam.R + cam.centre
+
+    # the wall 2.5 m behind the walking line (y = 2.5 for heading 0), the floor at z = 0
+    assert np.abs(world(index == 0)[:, 1] - 2.5).max() < 1e-3
+    assert np.abs(world(index == 1)[:, 2]).max() < 1e-3
+    # panels at other depths: between the walking line and the wall
+    panels = [k for k in np.unique(index) if k >= 2 and (index == k).sum() > 300]
+    assert len(panels) >= 2
+    wall_z = np.median(depth[index == 0])
+    for k in panels:
+        y = world(index == k)[:, 1]
+        assert 0.5 < np.median(y) < 2.2
+        assert np.median(depth[index == k]) < wall_z - 0.3
+    levels = np.round([np.median(depth[index == k]) for k in panels], 1)
+    assert len(set(levels)) >= 2  # several depths, not one plane
+    # depth edges in the backdrop: neighbouring backdrop pixels more than 0.3 m apart
+    bd = np.where(index >= 0, depth, np.nan)
+    with np.errstate(invalid="ignore"):
+        assert np.sum(np.abs(np.diff(bd, axis=1)) > 0.3) > 100
+
+
+def test_photo_studio_same_seed_same_bytes_other_seed_other_backdrop(small_photo, tmp_path):
+    cfg = _small_photo_config()
+    again = synthesize(tmp_path / "a", cfg, progress=False)
+    for rel in ("frames/center/000001.png", "truth/maps/right/000001.npz", "truth/texture.npz"):
+        assert (again.root / rel).read_bytes() == (small_photo.root / rel).read_bytes()
+    other = synthesize(tmp_path / "b", cfg.with_overrides({"seed": 1, "motion": {"frames": 1}}),
+                       progress=False)
+    a = StudioTruth.load(small_photo).maps("center", 0)["backdrop"]
+    b = StudioTruth.load(other).maps("center", 0)["backdrop"]
+    both = (a >= 0) & (b >= 0)
+    assert np.mean(a[both] != b[both]) > 0.05  # other panels in other places
+
+
+def test_command_line_offers_every_preset():
+    from data_synth import PRESETS
+    from mocaplab.cli import build_parser
+
+    for name in PRESETS:
+        assert build_parser().parse_args(["synth", "out", "--preset", name]).preset == name
+    assert set(PRESETS) == {"default", "small", "photo"}

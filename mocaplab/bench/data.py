@@ -1,4 +1,5 @@
-"""The data the benchmarks run on: the default studio dataset and its processed views."""
+"""The data the benchmarks run on: the default studio dataset, its photographic variant, and
+their processed views."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from data_synth.truth import ViewKey
 
 from ..dataset import Dataset, DatasetMeta
 
-__all__ = ["default_dataset", "processed_view"]
+__all__ = ["default_dataset", "photo_dataset", "processed_view"]
 
 
 def default_dataset(progress: bool = True) -> Dataset:
@@ -14,6 +15,14 @@ def default_dataset(progress: bool = True) -> Dataset:
     from data_synth import cached_dataset
 
     return cached_dataset("default", progress=progress)
+
+
+def photo_dataset(progress: bool = True) -> Dataset:
+    """The ``photo`` preset's dataset: the default walk with photographic clothing, skin and a
+    cluttered photographic backdrop (synthesized into the cache the first time)."""
+    from data_synth import cached_dataset
+
+    return cached_dataset("photo", progress=progress)
 
 
 def processed_view(meta: DatasetMeta, camera: int | str, frame: int = 0) -> ViewKey:

@@ -4,6 +4,11 @@ Frame 0's processed triplet is measured from automatic seeds with the true
 rig; its points are scored by their distance to the true mesh and by how
 much of the body seen by every camera they cover, beside OpenCV's
 semi-global block matching on the left-center pair.
+
+Without a dataset it measures the default studio and, side by side, its
+photographic variant (the ``photo`` preset: photo-textured clothing and skin
+in front of a cluttered photographic backdrop), whose figures carry the
+suffix ``_photo``.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from ..evaluate import coverage, distance_summary, near_contour, on_mask
 from ..images import foreground_mask
 from ..lsm import match
 from ..surface import SurfaceConfig, auto_seeds, measure
-from .data import default_dataset, processed_view
+from .data import default_dataset, photo_dataset, processed_view
 from .figures import Figure
 from .peers import sgbm_cloud
 
@@ -49,8 +54,24 @@ def _mm(metres: float) -> float:
 
 
 def bench_surface(dataset: Dataset | None) -> list[Figure]:
-    """Dense surface of frame 0 (processed field) against the true mesh, and SGBM beside it."""
-    ds = dataset or default_dataset(progress=False)
+    """Dense surface of frame 0 (processed field) against the true mesh, and SGBM beside it.
+
+    ``dataset`` None: the default studio's figures, then the photo variant's
+    with the suffix ``_photo`` (its coverage goal is the one in front of a
+    textured background, >= 0.85; the other goals are the same).
+    """
+    if dataset is not None:
+        return _surface_figures(dataset)
+    default = _surface_figures(default_dataset(progress=False))
+    photo = [replace(f, name=f.name + "_photo", met=None,
+                     goal=">= 0.85" if f.name == "coverage" else f.goal,
+                     note=f"photo preset: {f.note}" if f.name == "points" else f.note)
+             for f in _surface_figures(photo_dataset(progress=False))]
+    return default + photo
+
+
+def _surface_figures(ds: Dataset) -> list[Figure]:
+    """The figures of one studio dataset."""
     truth = StudioTruth.load(ds)
     meta = truth.meta
     images = ds.load_field()
