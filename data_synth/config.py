@@ -14,6 +14,7 @@ from mocaplab.errors import ConfigError
 
 __all__ = [
     "CHOICES",
+    "LATER_KEYS",
     "PRESETS",
     "RANGES",
     "BarConfig",
@@ -132,8 +133,19 @@ class StudioConfig:
         return dataclasses.asdict(self)
 
     def digest(self) -> str:
-        """Short hash of every parameter: the cache key of a synthesized dataset."""
-        text = json.dumps(self.to_dict(), sort_keys=True, default=list)
+        """Short hash of every parameter: the cache key of a synthesized dataset.
+
+        Keys of :data:`LATER_KEYS` are left out while they hold their default
+        values, so a config that does not use them keeps the digest it had
+        before they existed.
+        """
+        values = self.to_dict()
+        for section, keys in LATER_KEYS.items():
+            default = dataclasses.asdict(type(getattr(self, section))())
+            for k in keys:
+                if values[section][k] == default[k]:
+                    del values[section][k]
+        text = json.dumps(values, sort_keys=True, default=list)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
     def with_overrides(self, overrides: dict, *, source: str = "overrides") -> StudioConfig:
@@ -154,6 +166,12 @@ class StudioConfig:
 
 
 _SECTIONS = ("subject", "motion", "cameras", "render", "bar")
+
+#: Keys added after datasets were published, by section (see :meth:`StudioConfig.digest`).
+LATER_KEYS: dict[str, tuple[str, ...]] = {
+    "subject": ("cloth_texture", "skin_texture", "photo_texel_mm"),
+    "render": ("photo_texel_mm", "panels"),
+}
 
 #: Allowed values of the enumerated keys, by (section, key).
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {

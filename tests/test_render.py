@@ -93,3 +93,54 @@ def test_pixels_integrate_their_area(cam):
     # edge pixels really are mixtures: partial coverage was integrated
     mixed = (ref > 0.06) & ~np.isin(np.round(ref, 5), np.round(shade, 5))
     assert mixed.sum() > 30
+
+
+def test_photo_backdrop_matches_ray_casting_planes(cam):
+    """The backdrop's nearest plane, depth and shaded texture against a slow ray-plane cast."""
+    import dataclasses
+
+    scene, V, N, _, _ = tiny_scene()
+    inf = np.inf
+    # rows: point, normal towards the camera, u, v, half extents, texel, shading factor
+    planes = np.array([
+        [0, 0, 6.0, 0, 0, -1.0, 1, 0, 0, 0, -1, 0, inf, inf, 0.01, 0.9],   # wall
+        [1.4, -0.3, 4.0, 0, 0, -1.0, 1, 0, 0, 0, -1, 0, 0.3, 0.3, 0.01, 0.7],  # panel
+        [-1.6, 0.2, 5.0, 0.5, 0, -np.sqrt(0.75), np.sqrt(0.75), 0, 0.5, 0, -1, 0, 0.3, 0.5,
+         0.01, 0.5],  # turned panel
+    ])
+    values = np.array([0.2, 0.6, 0.8], np.float32)
+    scene = dataclasses.replace(
+        scene, background="photo", planes=planes, plane_atlas=np.repeat(values, 4),
+        plane_offset=np.array([0, 4, 8]), plane_rows=np.array([2, 2, 2]),
+        plane_cols=np.array([2, 2, 2]))
+    view = render_view(scene, cam, pixel_normalized_map(cam), V, N, supersample=1)
+    X, Y = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+    xn = cam.pixel_to_normalized(np.stack([X.ravel(), Y.ravel()], 1))
+    d = np.concatenate([xn, np.ones((len(xn), 1))], 1) @ cam.R
+    best, index = np.full(len(d), np.inf), np.full(len(d), -1)
+    for k, p in enumerate(planes):
+        t = ((p[:3] - cam.centre) @ p[3:6]) / (d @ p[3:6])
+        q = cam.centre + t[:, None] * d - p[:3]
+        inside = (np.abs(q @ p[6:9]) <= p[12]) & (np.abs(q @ p[9:12]) <= p[13]) & (t > 0)
+        hit = inside & (t < best)
+        best[hit], index[hit] = t[hit], k
+    index = index.reshape(X.shape)
+    depth = (best * (d @ cam.R.T)[:, 2]).reshape(X.shape)
+    bg = view.tri < 0  # the body is in front of the backdrop where it is seen
+    assert np.all(view.backdrop[~bg] == -1) and 0.2 < bg.mean() < 0.9
+    agree = (view.backdrop == index) & bg
+    assert agree.sum() > 0.995 * bg.sum() and np.all(np.isin([0, 1, 2], index[bg]))
+    assert np.max(np.abs(view.depth[agree] - depth[agree])) < 1e-4
+    ref = (planes[:, 15] * values)[index]
+    assert np.mean(np.abs(view.radiance - ref)[bg] < 1e-5) > 0.995
+
+
+def test_mirror_tiling_is_the_reflected_sequence():
+    from data_synth.photos import mirror_index
+
+    n = 5
+    period = list(range(n)) + list(range(n - 2, 0, -1))  # 0 1 2 3 4 3 2 1
+    x = np.arange(-24, 24)
+    assert np.array_equal(mirror_index(x, n), [period[i % len(period)] for i in x])
+    # continuous between samples: half-way points fold to half-way points
+    assert np.allclose(mirror_index([4.5, -0.5, 7.5], n), [3.5, 0.5, 0.5])

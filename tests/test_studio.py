@@ -258,6 +258,9 @@ def test_photo_preset_is_the_default_walk_with_photographs():
         "photo", "photo", "photo")
     assert (a.subject.cloth_texture, a.subject.skin_texture, a.render.background) == (
         "procedural", "procedural", "plain")
+    # the photographic keys at their defaults leave the cache keys of older configs alone
+    assert (a.digest(), preset("small").digest()) == ("acfb1c43845a", "b629683e2866")
+    assert a.with_overrides({"render": {"panels": 3}}).digest() != a.digest()
 
 
 def test_default_studio_renders_as_before(small_dataset):
