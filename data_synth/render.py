@@ -195,29 +195,13 @@ def _backdrop_hit(planes, dx, dy, dz, centre):
 
 
 @numba.njit(nogil=True, cache=True)
-def _periodic_texture(flat, off, rows, cols, x, y):
-    """Bilinear lookup at texel coordinates (x, y) of a periodic texture in a flat atlas."""
-    x = x - np.floor(x / cols) * cols
-    y = y - np.floor(y / rows) * rows
-    c0 = int(x) % cols
-    r0 = int(y) % rows
-    fx = x - np.floor(x)
-    fy = y - np.floor(y)
-    c1 = (c0 + 1) % cols
-    r1 = (r0 + 1) % rows
-    return ((flat[off + r0 * cols + c0] * (1 - fx) + flat[off + r0 * cols + c1] * fx) * (1 - fy)
-            + (flat[off + r1 * cols + c0] * (1 - fx) + flat[off + r1 * cols + c1] * fx) * fy)
-
-
-@numba.njit(nogil=True, cache=True)
 def _backdrop_radiance(planes, flat, off, rows, cols, dx, dy, dz, centre, bg_level):
     k, _, u, v = _backdrop_hit(planes, dx, dy, dz, centre)
     if k < 0:
         return bg_level
-    texel = planes[k, 14]
+    tex = flat[off[k]:off[k] + rows[k] * cols[k]].reshape((rows[k], cols[k]))
     # image rows run downwards: v (up) is the negative row direction
-    return planes[k, 15] * _periodic_texture(flat, off[k], rows[k], cols[k], u / texel,
-                                             -v / texel)
+    return planes[k, 15] * _plane_texture(tex, planes[k, 14], u, -v)
 
 
 @numba.njit(nogil=True, cache=True)
