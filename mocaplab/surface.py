@@ -74,7 +74,8 @@ class SurfaceConfig:
     lsm: LSMConfig = field(default_factory=LSMConfig)
     retry_patch: int = 19        # adaptive step: a failed point is tried with this patch
     min_ncc: float = 0.85        # a match is good when its NCC and precision pass
-    max_std_px: float = 0.25     # largest accepted shift standard deviation
+    max_std_px: float = 0.3      # largest accepted shift standard deviation (the matcher's
+    #                              honest one, residual correlation included)
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
     max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
     min_image_sigma_px: float = 0.02  # floor under every image point's standard deviation in

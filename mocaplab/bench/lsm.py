@@ -8,6 +8,8 @@ OpenCV's Lucas-Kanade on the same points and starts.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from data_synth import StudioTruth
@@ -19,7 +21,7 @@ from ..evaluate import empirical_over_predicted, near_contour
 from ..geometry import epipolar_tangents
 from ..lsm import LSMConfig, match, prefilter
 from ..testing import correlated_pair, warped_pair
-from .data import default_dataset, processed_view
+from .data import default_dataset, photo_dataset, processed_view
 from .figures import Figure
 from .peers import lucas_kanade
 from .timing import best_time
@@ -121,8 +123,22 @@ def _correlated_figures(rng: np.random.Generator) -> list[Figure]:
 
 def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     """LSM on true correspondences (center field to left and right), on synthetic patches,
-    and its speed beside OpenCV's Lucas-Kanade on the same points and starts."""
-    ds = dataset or default_dataset(progress=False)
+    and its speed beside OpenCV's Lucas-Kanade on the same points and starts.
+
+    ``dataset`` None: the default studio's figures, then the photo variant's with the suffix
+    ``_photo`` (the synthetic patches do not depend on the dataset and are not repeated).
+    """
+    if dataset is not None:
+        return _lsm_figures(dataset)
+    default = _lsm_figures(default_dataset(progress=False))
+    photo = [replace(f, name=f.name + "_photo", met=None)
+             for f in _lsm_figures(photo_dataset(progress=False))
+             if not f.name.startswith("synthetic_")]
+    return default + photo
+
+
+def _lsm_figures(ds: Dataset) -> list[Figure]:
+    """The figures of one studio dataset."""
     rng = np.random.default_rng(0)
     truth = StudioTruth.load(ds)
     meta = truth.meta
