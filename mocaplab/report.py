@@ -50,11 +50,12 @@ def poll_in_slices(get_msg):
     The notebook client waits for a cell's reply with one poll of the
     channel's ZeroMQ socket lasting the whole cell timeout.  Under asyncio
     that poll is woken by the socket's file descriptor, which ZeroMQ signals
-    by edges shared between sending and receiving: when the edge is consumed
+    by edges shared between sending and receiving; if an edge is consumed
     elsewhere (a send on the same socket, as widget messages cause), a reply
-    that is already queued is not seen until the timeout, and client and
-    kernel both sit idle.  A new poll first asks the socket whether a message
-    is ready, so waiting in short slices sees it within a slice.
+    already queued would not be seen until the timeout, with client and
+    kernel both idle: the likely cause of the demo's rare hangs (not
+    reproduced here).  A new poll first asks the socket whether a message is
+    ready, so waiting in short slices sees such a reply within a slice.
     """
     from queue import Empty
 

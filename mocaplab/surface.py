@@ -288,21 +288,6 @@ def search_cameras(rig: Rig | None, template: int, *, config: SurfaceConfig = Su
     return sorted(others[k] for k in np.argsort(angle, kind="stable")[:config.n_search])
 
 
-def shift_covariance(result) -> np.ndarray:
-    """The matcher's covariance (N, 2, 2) of each matched position, pixels squared.
-
-    ``LSMResult.cov_xy`` where the matcher reports it, else the diagonal of
-    its standard deviations ``std_xy``.
-    """
-    cov = getattr(result, "cov_xy", None)
-    if cov is not None:
-        return np.asarray(cov, dtype=np.float64)
-    std = np.asarray(result.std_xy, dtype=np.float64)
-    out = np.zeros(std.shape[:-1] + (2, 2))
-    out[..., 0, 0], out[..., 1, 1] = std[..., 0] ** 2, std[..., 1] ** 2
-    return out
-
-
 def _good(r, cfg: SurfaceConfig) -> np.ndarray:
     return r.success & (r.ncc >= cfg.min_ncc) & (np.max(r.std_xy, axis=1) <= cfg.max_std_px)
 
@@ -667,7 +652,7 @@ def _match_seeds(pair: _ImagePair, state: GrowthState, seeds_t, seeds_s,
         return
     r = pair.match(si, ss, np.tile([1.0, 0, 0, 1.0], (len(si), 1)), config.lsm)
     good = _good(r, config)
-    cov = shift_covariance(r)
+    cov = r.cov_xy
     for k, ((i, j), gd) in enumerate(zip(si, good, strict=True)):
         if gd:  # in seed order: of two seeds on one grid point the later one counts
             state.xy[i, j], state.linear[i, j], state.ncc[i, j] = r.xy[k], r.params[k, _LINEAR], r.ncc[k]
@@ -694,7 +679,7 @@ def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
     state.xy[gi, gj] = r.xy[good]
     state.linear[gi, gj] = r.params[good][:, _LINEAR]
     state.ncc[gi, gj] = r.ncc[good]
-    state.cov[gi, gj] = shift_covariance(r)[good]
+    state.cov[gi, gj] = r.cov_xy[good]
     return int(good.sum())
 
 
@@ -994,7 +979,7 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
                         config=config.lsm, prefiltered=True)
             good = _good(res, lenient)
             xy[c, idx[good]] = res.xy[good]
-            cov[c, idx[good]] = shift_covariance(res)[good]
+            cov[c, idx[good]] = res.cov_xy[good]
             xy[c, idx[~good]] = np.nan
             ncc[j, idx] = np.where(good, res.ncc, np.nan)
     return matches._replace(xy=xy, ncc=ncc, cov=cov).with_two_views()
