@@ -1,0 +1,29 @@
+"""Tracking every surface point through the sequence: the paper, section 2.3.
+
+All points measured on the surface of the first frame are followed through
+the sequence by least squares matching in time (in each camera, frame i to
+frame i+1) and in space (between the cameras), and intersected in every
+frame: the result is a field of 3-D trajectories with velocities and
+accelerations, then checked for consistency.  One step of the method per
+module:
+
+- :mod:`~mocaplab.tracking.search`: the normalised cross-correlation box search
+  that finds a point again around its predicted position;
+- :mod:`~mocaplab.tracking.tracker`: the tracking step and :func:`track` over
+  all points, in chunks through any executor, reading frames as needed;
+- :mod:`~mocaplab.tracking.trajectories`: the :class:`Trajectories` result,
+  velocities and accelerations with their covariances;
+- :mod:`~mocaplab.tracking.filters`: the filters that remove false
+  trajectories (speed, acceleration, local uniformity in space and time).
+"""
+
+from __future__ import annotations
+
+from .filters import FilterConfig, FilterReport, filter_trajectories, uniformity_outliers
+from .search import BoxSearch, ncc_search
+from .tracker import TrackingConfig, track
+from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
+
+__all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
+           "Trajectories", "filter_trajectories", "finite_differences", "ncc_search", "track",
+           "uniformity_outliers"]

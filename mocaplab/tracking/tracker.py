@@ -1,0 +1,537 @@
+"""Tracking surface points through a sequence by spatial and temporal least squares matching.
+
+The paper, section 2.3 (and D'Apuzzo, Plänkers & Fua 2000): every point
+measured on the surface of the first frame is followed from frame i to
+frame i+1 in each camera independently, then checked across the cameras:
+
+1. **prediction** of its position in frame i+1: constant velocity
+   ``x_{i+1} = 2 x_i - x_{i-1}`` in the image, else the projection of the
+   3-D constant-velocity prediction, else the median motion of its nearest
+   neighbours in the image (found first by a sparse set of *leaders* searched
+   coarse to fine over an image pyramid, Bouguet 2000);
+2. **search box**: the best normalised cross-correlation between the point's
+   patch of frame i and the candidates of frame i+1 around the prediction
+   (:func:`~mocaplab.tracking.search.ncc_search`); a point whose box holds no
+   good score is tried once more with a larger box around its neighbours'
+   motion;
+3. **temporal LSM** from frame i into frame i+1 starting at the best
+   candidate (retried with simpler models where it fails) and, against
+   drift, from the point's first frame with the warp found last time (kept
+   where it agrees with the frame-to-frame match within their sigmas);
+4. **spatial LSM** from the template camera into every other camera of frame
+   i+1, starting at the temporal results, on the epipolar lines;
+5. **agreement**: a camera's position is kept when its spatial and temporal
+   results agree within their honest sigmas (a Mahalanobis distance); the
+   point goes on while the template camera and at least one other keep it;
+6. **forward intersection** with the matcher's covariances
+   (:func:`mocaplab.geometry.intersect`), its sigma0 tested.
+
+:func:`track` runs it for all points, in spatially compact chunks that can go
+through any ``concurrent.futures``-style executor; each chunk reads frames as
+it needs them through the ``frames`` callable, so memory is bounded by two
+frames per camera and the first frame (for the anchored matches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ..camera import Rig
+from ..errors import ConfigError, ShapeError, check_array
+from ..geometry import epipolar_tangents, intersect
+from ..lsm import LSMConfig, match, prefilter
+from ..progress import progress_bar
+from .search import ncc_search
+from .trajectories import (
+    DISAGREE,
+    NO_CORRELATION,
+    OUTSIDE,
+    RESIDUAL,
+    SPATIAL,
+    TEMPORAL,
+    TRACKED,
+    Trajectories,
+)
+
+__all__ = ["TrackingConfig", "track"]
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    temporal: LSMConfig = field(default_factory=LSMConfig)  # frame to frame (and anchored)
+    #                               matching in one camera (second order: half the drift of
+    #                               the affine model on the studio walk)
+    spatial: LSMConfig = field(default_factory=LSMConfig)  # template camera to the others
+    radius: int = 4               # search box half side around the prediction, pixels
+    retry_radius: int = 12        # the one retry, around the neighbours' motion
+    leader_spacing: int = 8       # points with no history: leaders this far apart (pixels)
+    leader_levels: int = 2        # ... searched on the image pyramid's level 2 (quarter size)
+    leader_radius: int = 12       # ... over this box at that level (48 pixels at full size)
+    neighbours: int = 8           # nearest tracked points whose median motion predicts a point
+    min_ncc: float = 0.7          # matches: lowest correlation accepted
+    box_ncc: float = 0.5          # box search: lowest correlation of a candidate worth matching
+    agreement: float = 4.0        # spatial vs temporal: largest Mahalanobis distance (sigmas)
+    min_sigma_px: float = 0.05    # floor under every image sigma in the tests and intersection
+    max_sigma0: float = 5.0       # forward intersection: largest a-posteriori sigma0
+    #                               (dimensionless, ~1 when the image sigmas explain the rays)
+    epipolar: bool = True         # spatial matches on the epipolar lines
+    anchor: bool = True           # also match from the point's first frame (limits drift)
+    chunk: int = 3000             # points per task
+
+    def __post_init__(self):
+        for name in ("radius", "retry_radius", "leader_spacing", "leader_radius", "neighbours",
+                     "chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"TrackingConfig.{name}: expected an integer >= 1, got {v!r}")
+        if isinstance(self.leader_levels, bool) or not isinstance(self.leader_levels, int) \
+                or not 0 <= self.leader_levels <= 5:
+            raise ConfigError(f"TrackingConfig.leader_levels: expected an integer in 0..5, got "
+                              f"{self.leader_levels!r}")
+        for name, lo, hi in (("min_ncc", -1.0, 1.0), ("box_ncc", -1.0, 1.0), ("agreement", 0.0, np.inf),
+                             ("min_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
+                    or not lo <= v <= hi or (not name.endswith("ncc") and v <= 0):
+                raise ConfigError(f"TrackingConfig.{name}: expected a finite number in "
+                                  f"({lo}, {hi}], got {v!r}")
+
+
+class _Frame:
+    """One frame of every camera: the grey images, their spline coefficients and pyramids."""
+
+    def __init__(self, images, levels: int):
+        self.images = [np.asarray(im) for im in images]
+        self.splines = [prefilter(im) for im in self.images]
+        self._levels = levels
+        self._pyramids: list | None = None
+
+    def level(self, c: int, level: int) -> np.ndarray:
+        if self._pyramids is None:
+            import cv2
+
+            self._pyramids = []
+            for im in self.images:
+                p = [np.ascontiguousarray(im)]
+                for _ in range(self._levels):
+                    p.append(cv2.pyrDown(p[-1]))
+                self._pyramids.append(p)
+        return self._pyramids[c][level]
+
+
+def _spatial_order(xy: np.ndarray, tile: float = 32.0) -> np.ndarray:
+    """An order of the points that keeps neighbours together: tiles row by row, points by x."""
+    key_y = np.floor(np.nan_to_num(xy[:, 1]) / tile)
+    key_x = np.floor(np.nan_to_num(xy[:, 0]) / tile)
+    return np.lexsort((xy[:, 0], key_x, key_y))
+
+
+def _neighbour_motion(xy_from: np.ndarray, have: np.ndarray, motion: np.ndarray,
+                      want: np.ndarray, k: int) -> np.ndarray:
+    """Median motion (M, 2) of the ``k`` nearest points with a motion (NaN when there is none)."""
+    from scipy.spatial import cKDTree
+
+    out = np.full((int(np.count_nonzero(want)), 2), np.nan)
+    if not np.any(have) or not np.any(want):
+        return out
+    tree = cKDTree(xy_from[have])
+    kk = min(k, int(np.count_nonzero(have)))
+    _, idx = tree.query(xy_from[want], k=kk)
+    idx = idx.reshape(len(out), kk)
+    return np.median(motion[have][idx], axis=1)
+
+
+def _leaders(xy: np.ndarray, candidates: np.ndarray, spacing: int) -> np.ndarray:
+    """A sparse subset of ``candidates`` (indices): the first point of every spacing^2 cell."""
+    idx = np.nonzero(candidates)[0]
+    if not len(idx):
+        return idx
+    cells = np.floor(xy[idx] / spacing).astype(np.int64)
+    _, first = np.unique(cells[:, 0] * 1_000_003 + cells[:, 1], return_index=True)
+    return idx[np.sort(first)]
+
+
+def _fallbacks(config: LSMConfig) -> list[LSMConfig]:
+    """Simpler matchers tried, in turn, on the points a temporal match failed for: the affine
+    model (fewer parameters, converges where the second-order one oscillates), then a smaller
+    patch (less of it across an occluding contour)."""
+    out = []
+    if config.model != "affine":
+        out.append(replace(config, model="affine"))
+    if config.patch > 9:
+        out.append(replace(config, model="affine", patch=9))
+    return out
+
+
+def _mahalanobis(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """sqrt(d^T cov^-1 d) for (M, 2) and (M, 2, 2) (inf where cov is not positive definite)."""
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    det = a * c - b * b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / det
+        return np.where(det > 0, np.sqrt(np.maximum(q, 0.0)), np.inf)
+
+
+class _Chunk:
+    """The state of one chunk of points over the sequence."""
+
+    def __init__(self, rig: Rig, xy0: np.ndarray, template: int, n_rows: int, fps: float,
+                 config: TrackingConfig):
+        C, N = xy0.shape[:2]
+        self.rig, self.tpl, self.cfg = rig, template, config
+        self.C, self.N = C, N
+        self.xyz = np.full((n_rows, N, 3), np.nan)
+        self.cov = np.full((n_rows, N, 3, 3), np.nan)
+        self.xy = np.full((n_rows, C, N, 2), np.nan)
+        self.sigma0 = np.full((n_rows, N), np.nan)
+        self.status = np.full(N, TRACKED, np.int64)
+        self.alive = np.ones(N, bool)
+        self.first_xy = xy0.copy()
+        self.anchor_aff = np.tile([1.0, 0.0, 0.0, 1.0], (C, N, 1))
+        self.first: _Frame | None = None
+        self.spatial_aff = np.tile([1.0, 0.0, 0.0, 1.0], (C, N, 1))
+        self.fps = fps
+
+    def floor(self, cov: np.ndarray) -> np.ndarray:
+        s2 = self.cfg.min_sigma_px ** 2
+        return cov + s2 * np.eye(2)
+
+    # -- the first row: the given image points, checked by spatial LSM -----------------------
+    def start(self, frame: _Frame, xy0: np.ndarray) -> None:
+        self.first = frame
+        obs = xy0.copy()
+        cov = np.zeros((self.C, self.N, 2, 2))
+        ok_all = np.all(np.isfinite(xy0[self.tpl]), axis=1)
+        for s in range(self.C):
+            if s == self.tpl:
+                continue
+            sel = ok_all & np.all(np.isfinite(xy0[s]), axis=1)
+            r = self._spatial(frame, s, xy0[self.tpl], xy0[s], sel)
+            good = r[2]
+            obs[s, ~good] = np.nan
+            cov[s, good] = r[1][good]
+        self._intersect(0, obs, cov, ok_all)
+        self.status[self.alive & ~ok_all] = OUTSIDE
+        self.alive &= ok_all & np.isfinite(self.xyz[0, :, 0])
+
+    def _spatial(self, frame: _Frame, s: int, txy: np.ndarray, start: np.ndarray,
+                 sel: np.ndarray):
+        """Spatial LSM of the template camera's points ``txy`` into camera ``s`` (rows ``sel``)."""
+        cfg = self.cfg
+        xy = np.full((self.N, 2), np.nan)
+        cov = np.full((self.N, 2, 2), np.nan)
+        good = np.zeros(self.N, bool)
+        idx = np.nonzero(sel)[0]
+        if not len(idx):
+            return xy, cov, good
+        lines = (epipolar_tangents(self.rig[self.tpl], self.rig[s], txy[idx], start[idx])
+                 if cfg.epipolar else None)
+        if lines is not None:
+            ok_line = np.all(np.isfinite(lines), axis=1)
+            lines[~ok_line] = np.nan
+        r = match(frame.splines[self.tpl], frame.splines[s], txy[idx], start[idx],
+                  affine=self.spatial_aff[s, idx], epipolar=lines, config=cfg.spatial,
+                  prefiltered=True)
+        g = r.success & (r.ncc >= cfg.min_ncc)
+        xy[idx[g]] = r.xy[g]
+        cov[idx[g]] = r.cov_xy[g]
+        good[idx[g]] = True
+        self.spatial_aff[s, idx[g]] = r.params[g][:, [1, 2, 4, 5]]
+        return xy, cov, good
+
+    def _intersect(self, row: int, obs: np.ndarray, cov: np.ndarray, sel: np.ndarray) -> None:
+        idx = np.nonzero(sel)[0]
+        if not len(idx):
+            return
+        res = intersect(self.rig, obs[:, idx], cov=self.floor(cov[:, idx]))
+        ok = res.success & (np.isnan(res.sigma0) | (res.sigma0 <= self.cfg.max_sigma0))
+        bad_res = res.success & ~ok
+        j = idx[ok]
+        self.xyz[row, j] = res.xyz[ok]
+        self.cov[row, j] = res.cov[ok]
+        self.sigma0[row, j] = res.sigma0[ok]
+        self.xy[row][:, j] = obs[:, j]
+        self.status[idx[bad_res]] = RESIDUAL
+        self.status[idx[~res.success & ~bad_res]] = SPATIAL
+
+    # -- one step ---------------------------------------------------------------------------
+    def _predict(self, row: int, c: int, prev_xy: np.ndarray) -> np.ndarray:
+        """Prediction (N, 2) of every live point in camera ``c`` at ``row`` (NaN: none)."""
+        pred = np.full((self.N, 2), np.nan)
+        if row >= 2:
+            x1, x2 = self.xy[row - 1, c], self.xy[row - 2, c]
+            pred = 2 * x1 - x2
+            miss = ~np.all(np.isfinite(pred), axis=1)
+            if np.any(miss):
+                X = 2 * self.xyz[row - 1, miss] - self.xyz[row - 2, miss]
+                pred[miss] = self.rig[c].project(X)
+        return pred
+
+    def _temporal(self, row: int, prev: _Frame, cur: _Frame, c: int, prev_xy, start, sel):
+        """Temporal LSM in camera ``c`` into frame ``row`` starting at ``start``.
+
+        From the previous frame first (then, where that fails, with simpler models);
+        then, against drift, from the first frame with the warp found last time: the
+        anchored match replaces the frame-to-frame one where it converges and agrees
+        with it within their sigmas (on the studio walk this halves the drift after
+        five frames; an unchecked anchored match, or one re-anchored where it fails,
+        drifts more).
+        """
+        cfg = self.cfg
+        xy = np.full((self.N, 2), np.nan)
+        cov = np.full((self.N, 2, 2), np.nan)
+        ok = np.zeros(self.N, bool)
+        todo = np.nonzero(sel)[0]
+        for model in [cfg.temporal, *_fallbacks(cfg.temporal)]:
+            if not len(todo):
+                break
+            r = match(prev.splines[c], cur.splines[c], prev_xy[todo], start[todo], config=model,
+                      prefiltered=True)
+            g = r.success & (r.ncc >= cfg.min_ncc)
+            k = todo[g]
+            xy[k], cov[k], ok[k] = r.xy[g], r.cov_xy[g], True
+            todo = todo[~g]
+        j = np.nonzero(ok)[0]
+        if cfg.anchor and row > 1 and len(j):
+            a = match(self.first.splines[c], cur.splines[c], self.first_xy[c, j], xy[j],
+                      affine=self.anchor_aff[c, j], config=cfg.temporal, prefiltered=True)
+            d = a.xy - xy[j]
+            agree = a.success & (a.ncc >= cfg.min_ncc) & (
+                _mahalanobis(d, self.floor(a.cov_xy) + self.floor(cov[j])) <= cfg.agreement)
+            k = j[agree]
+            xy[k], cov[k] = a.xy[agree], a.cov_xy[agree]
+            self.anchor_aff[c, k] = a.params[agree][:, [1, 2, 4, 5]]
+        return xy, cov, ok
+
+    def _find(self, prev: _Frame, cur: _Frame, c: int, prev_xy, pred, sel, radius: int):
+        """Box search around ``pred``; (N, 2) best positions and (N,) bool found."""
+        xy = np.full((self.N, 2), np.nan)
+        idx = np.nonzero(sel & np.all(np.isfinite(pred), axis=1))[0]
+        if not len(idx):
+            return xy, np.zeros(self.N, bool)
+        b = ncc_search(prev.images[c], cur.images[c], prev_xy[idx], pred[idx], radius=radius,
+                       patch=self.cfg.temporal.patch, min_contrast=self.cfg.temporal.min_contrast)
+        g = b.score >= self.cfg.box_ncc
+        xy[idx[g]] = b.xy[g]
+        found = np.zeros(self.N, bool)
+        found[idx[g]] = True
+        return xy, found
+
+    def _find_leaders(self, prev: _Frame, cur: _Frame, c: int, prev_xy, idx, guess):
+        """Coarse-to-fine box search for the leaders ``idx`` from ``guess`` (M, 2)."""
+        cfg = self.cfg
+        L = cfg.leader_levels
+        f = 2.0 ** L
+        xy = guess.copy()
+        if L > 0:
+            b = ncc_search(prev.level(c, L), cur.level(c, L), prev_xy[idx] / f, guess / f,
+                           radius=cfg.leader_radius, patch=cfg.temporal.patch,
+                           min_contrast=cfg.temporal.min_contrast)
+            ok = b.score >= cfg.box_ncc
+            xy = np.where(ok[:, None], b.xy * f, np.nan)
+            radius = int(f)
+        else:
+            radius = cfg.leader_radius
+        b = ncc_search(prev.images[c], cur.images[c], prev_xy[idx], xy, radius=radius,
+                       patch=cfg.temporal.patch, min_contrast=cfg.temporal.min_contrast)
+        return np.where((b.score >= cfg.box_ncc)[:, None], b.xy, np.nan)
+
+    def step(self, row: int, prev: _Frame, cur: _Frame) -> None:
+        cfg, C, N = self.cfg, self.C, self.N
+        live = self.alive.copy()
+        if not live.any():
+            return
+        t_xy = np.full((C, N, 2), np.nan)
+        t_cov = np.full((C, N, 2, 2), np.nan)
+        t_ok = np.zeros((C, N), bool)
+        found_any = np.zeros((C, N), bool)
+        for c in range(C):
+            prev_xy = self.xy[row - 1, c].copy()
+            lost = live & ~np.all(np.isfinite(prev_xy), axis=1)
+            if np.any(lost):  # not measured in this camera last frame: where it should be
+                prev_xy[lost] = self.rig[c].project(self.xyz[row - 1, lost])
+            H, W = cur.images[c].shape
+            inside = live & (prev_xy[:, 0] >= 0) & (prev_xy[:, 1] >= 0) & \
+                (prev_xy[:, 0] <= W - 1) & (prev_xy[:, 1] <= H - 1)
+            pred = self._predict(row, c, prev_xy)
+            no_pred = inside & ~np.all(np.isfinite(pred), axis=1)
+            if np.any(no_pred):
+                pred[no_pred] = self._from_neighbours(prev, cur, c, prev_xy, pred, inside,
+                                                      no_pred)
+            start, found = self._find(prev, cur, c, prev_xy, pred, inside, cfg.radius)
+            # One retry with a larger box around the motion of the neighbours found.
+            again = inside & ~found
+            if np.any(again):
+                motion = start - prev_xy
+                nb = _neighbour_motion(prev_xy, found, motion, again, cfg.neighbours)
+                guess = np.full((N, 2), np.nan)
+                guess[again] = prev_xy[again] + np.where(np.isfinite(nb), nb,
+                                                         (pred - prev_xy)[again])
+                s2, f2 = self._find(prev, cur, c, prev_xy, guess, again, cfg.retry_radius)
+                start[f2], found[f2] = s2[f2], True
+            found_any[c] = found
+            t_xy[c], t_cov[c], t_ok[c] = self._temporal(row, prev, cur, c, prev_xy, start,
+                                                       found)
+        tpl = self.tpl
+        obs = np.full((C, N, 2), np.nan)
+        cov = np.zeros((C, N, 2, 2))
+        obs[tpl], cov[tpl] = t_xy[tpl], t_cov[tpl]
+        n_views = t_ok[tpl].astype(int)
+        disagree = np.zeros(N, bool)
+        for s in range(C):
+            if s == tpl:
+                continue
+            sel = t_ok[tpl] & t_ok[s]
+            sp_xy, sp_cov, sp_ok = self._spatial(cur, s, t_xy[tpl], t_xy[s], sel)
+            d = t_xy[s] - sp_xy
+            agree = sp_ok & (_mahalanobis(d, self.floor(t_cov[s]) + self.floor(sp_cov))
+                             <= cfg.agreement)
+            disagree |= sp_ok & ~agree
+            obs[s, agree], cov[s, agree] = sp_xy[agree], sp_cov[agree]
+            n_views += agree
+        go = live & t_ok[tpl] & (n_views >= 2)
+        self._intersect(row, obs, cov, go)
+        ended = live & ~np.isfinite(self.xyz[row, :, 0])
+        reason = np.where(~found_any[tpl], NO_CORRELATION,
+                          np.where(~t_ok[tpl], TEMPORAL,
+                                   np.where(disagree, DISAGREE, SPATIAL)))
+        fresh = ended & (self.status == TRACKED)
+        self.status[fresh] = reason[fresh]
+        self.alive &= ~ended
+
+    def _from_neighbours(self, prev: _Frame, cur: _Frame, c: int, prev_xy, pred, inside,
+                         want) -> np.ndarray:
+        """Predictions for the points ``want`` without history: leaders first, then their motion."""
+        cfg = self.cfg
+        have = inside & np.all(np.isfinite(pred), axis=1)
+        motion = pred - prev_xy
+        nb = _neighbour_motion(prev_xy, have, motion, want, cfg.neighbours)
+        base = np.where(np.isfinite(nb), nb, 0.0)
+        lead = _leaders(prev_xy, want, cfg.leader_spacing)
+        guess = prev_xy[lead] + base[np.searchsorted(np.nonzero(want)[0], lead)]
+        found = self._find_leaders(prev, cur, c, prev_xy, lead, guess)
+        ok = np.all(np.isfinite(found), axis=1)
+        lead_motion = np.full((self.N, 2), np.nan)
+        lead_motion[lead[ok]] = found[ok] - prev_xy[lead[ok]]
+        has = np.zeros(self.N, bool)
+        has[lead[ok]] = True
+        if np.any(have):  # the points with history also tell the neighbours' motion
+            lead_motion[have] = motion[have]
+            has |= have
+        nb2 = _neighbour_motion(prev_xy, has, lead_motion, want, cfg.neighbours)
+        out = prev_xy[want] + nb2
+        return out
+
+    def result(self, frames: np.ndarray, cameras: tuple) -> Trajectories:
+        return Trajectories(self.xyz, self.cov, self.xy, self.sigma0, self.status,
+                            np.asarray(frames), self.fps, self.tpl, cameras)
+
+
+def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndarray,
+                 fps: float, config: TrackingConfig, progress: Any = None) -> Trajectories:
+    """Track one chunk of points over the frames ``rows`` (a task of :func:`track`)."""
+    get = frames if callable(frames) else frames.__getitem__
+    levels = config.leader_levels
+    ch = _Chunk(rig, xy0, template, len(rows), fps, config)
+    first = _Frame(get(int(rows[0])), levels)
+    ch.start(first, xy0)
+    prev = first
+    for k in range(1, len(rows)):
+        cur = _Frame(get(int(rows[k])), levels)
+        ch.step(k, prev, cur)
+        prev = cur
+        if progress is not None:
+            progress.update(1)
+        if not ch.alive.any():
+            if progress is not None:
+                progress.update(len(rows) - 1 - k)
+            break
+    return ch.result(rows, tuple(rig.names))
+
+
+def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | None = None,
+          fps: float = 25.0, config: TrackingConfig = TrackingConfig(), executor=None,
+          progress: bool = False) -> Trajectories:
+    """Track N surface points through the frames ``start .. stop - 1``.
+
+    Parameters
+    ----------
+    frames : callable or sequence
+        ``frames(k)`` (or ``frames[k]``) gives frame ``k`` of every camera: a
+        sequence of C grey images (each camera may have its own size), e.g. a
+        (T, C, H, W) array.  With a process executor it must be picklable.
+    rig : Rig
+        The C cameras, in the images' coordinates (the field rig for interlaced video).
+    xy : array_like, shape (C, N, 2)
+        The points in frame ``start`` of every camera (NaN where unseen), e.g.
+        ``Cloud.xy`` of the surface measured in that frame.
+    template : int
+        The camera the points were defined in (``Cloud``'s template): it
+        leads the spatial matching.
+    start, stop : int
+        The frames tracked (``stop`` is required for a callable ``frames``).
+    fps : float
+        Frames per second (the time between the processed images).
+    config : TrackingConfig
+    executor : concurrent.futures.Executor, optional
+        Runs the chunks (e.g. a ``ProcessPoolExecutor`` or a Dask
+        ``Client``); serial without one.  Results do not depend on it.
+    progress : bool
+        A progress bar over the frames of every chunk.
+
+    Returns
+    -------
+    Trajectories
+        In the order of the input points; ``frames`` is ``start .. stop - 1``.
+
+    Raises
+    ------
+    ShapeError
+        ``xy`` not of shape (C, N, 2) for the rig's C cameras.
+    ConfigError
+        A bad frame range or template.
+    """
+    C = len(rig)
+    xy = check_array("xy", xy, (C, "N", 2))
+    if isinstance(template, bool) or not isinstance(template, int | np.integer) \
+            or not 0 <= template < C:
+        raise ConfigError(f"template: expected a camera index in 0..{C - 1}, got {template!r}")
+    if stop is None:
+        if callable(frames):
+            raise ConfigError("stop: required when frames is a callable")
+        stop = len(frames)
+    if not 0 <= start < stop:
+        raise ConfigError(f"start, stop: expected 0 <= start < stop, got {start}, {stop}")
+    if not np.isfinite(fps) or fps <= 0:
+        raise ConfigError(f"fps: expected a positive number, got {fps!r}")
+    if not callable(frames):
+        probe = frames[start]
+        if len(probe) != C:
+            raise ShapeError(f"frames: expected {C} images per frame (one per camera), got "
+                             f"{len(probe)}")
+    rows = np.arange(start, stop)
+    N = xy.shape[1]
+    order = _spatial_order(xy[template])
+    chunks = [order[i:i + config.chunk] for i in range(0, N, config.chunk)] or [order]
+    total = len(chunks) * (len(rows) - 1)
+    bar = progress_bar(total=total, desc="tracking", disable=not progress)
+    try:
+        if executor is None:
+            parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
+                                  config, bar) for idx in chunks]
+        else:
+            futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
+                                       rows, float(fps), config) for idx in chunks]
+            parts = []
+            for f in futures:
+                parts.append(f.result())
+                bar.update(len(rows) - 1)
+    finally:
+        bar.close()
+    out = Trajectories.concatenate(parts)
+    inverse = np.empty(N, np.int64)
+    inverse[np.concatenate(chunks)] = np.arange(N)
+    return out.take(inverse)
