@@ -28,10 +28,10 @@ from scipy.spatial.transform import Rotation
 from .body.skeleton import Skeleton
 from .body.skin import Skin
 from .dataset import atomic_write_bytes, atomic_write_text
-from .errors import ConfigError, ShapeError
+from .errors import ConfigError, ShapeError, check_array
 
 __all__ = ["YUP_FROM_ZUP", "bvh_text", "cloud_ply_bytes", "euler_zxy_from_matrix", "glb_bytes",
-           "ply_bytes", "write_bvh", "write_cloud_ply", "write_glb", "write_ply"]
+           "ply_bytes", "trc_text", "write_bvh", "write_cloud_ply", "write_glb", "write_ply"]
 
 YUP_FROM_ZUP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 YUP_FROM_ZUP.flags.writeable = False
@@ -660,3 +660,49 @@ def cloud_ply_bytes(cloud) -> bytes:
 def write_cloud_ply(path: str | Path, cloud) -> None:
     """:func:`cloud_ply_bytes` written atomically to ``path``, for MeshLab or CloudCompare."""
     atomic_write_bytes(path, cloud_ply_bytes(cloud))
+
+
+def trc_text(xyz, *, fps: float, names=None, units: str = "mm", start_frame: int = 1,
+             file_name: str = "trajectories.trc") -> str:
+    """Marker trajectories as an OpenSim/Motion Analysis ``.trc`` text (tab-separated).
+
+    Parameters
+    ----------
+    xyz : array_like, shape (T, M, 3)
+        Positions in metres (world frame, Z up), NaN where a marker is not tracked
+        (written as empty fields, the format's missing value).
+    fps : float
+        Frame rate.
+    names : sequence of str, optional
+        Marker names (default ``P0``, ``P1``, ...).
+    units : {"mm", "m"}
+    start_frame : int
+        Number of the first frame in the file (1 by convention).
+    file_name : str
+        The name written on the header's first line.
+
+    Returns
+    -------
+    str
+    """
+    X = check_array("xyz", xyz, ("T", "M", 3))
+    fps = _check_positive("fps", fps)
+    if units not in ("mm", "m"):
+        raise ConfigError(f"units: expected 'mm' or 'm', got {units!r}")
+    T, M = X.shape[:2]
+    names = [f"P{i}" for i in range(M)] if names is None else [str(n) for n in names]
+    if len(names) != M:
+        raise ShapeError(f"names: expected {M} marker names, got {len(names)}")
+    scale = 1000.0 if units == "mm" else 1.0
+    lines = [f"PathFileType\t4\t(X/Y/Z)\t{file_name}",
+             "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+             "OrigDataStartFrame\tOrigNumFrames",
+             f"{fps:.6g}\t{fps:.6g}\t{T}\t{M}\t{units}\t{fps:.6g}\t{start_frame}\t{T}",
+             "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in names).rstrip("\t"),
+             "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(M)),
+             ""]
+    for k in range(T):
+        vals = X[k] * scale
+        cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in vals.ravel()]
+        lines.append(f"{start_frame + k}\t{k / fps:.5f}\t" + "\t".join(cells))
+    return "\n".join(lines) + "\n"

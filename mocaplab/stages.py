@@ -19,11 +19,13 @@ from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError
-from .export import cloud_ply_bytes
+from .export import cloud_ply_bytes, trc_text
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
+from .tracking import STATUS, FilterConfig, TrackingConfig, Trajectories, filter_trajectories, track
 
-__all__ = ["CalibrationStageConfig", "SurfaceStageConfig", "cloud_warnings", "run_calibration", "run_surface"]
+__all__ = ["CalibrationStageConfig", "DatasetFrames", "SurfaceStageConfig", "TrackingStageConfig",
+           "cloud_warnings", "run_calibration", "run_surface", "run_tracking"]
 
 
 @dataclass(frozen=True)
@@ -199,4 +201,138 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
     said = [f"frame {f['frame']}: {w}" for f in frames for w in f.get("warnings", [])]
     report = {"stage": "surface", "key": key, "frames": frames, "warnings": said}
     dataset.save_report("surface", report)
+    return report
+
+
+@dataclass(frozen=True)
+class TrackingStageConfig:
+    start: int = 0                # the frame whose surface is tracked (measured by run_surface)
+    stop: int | None = None       # one past the last frame tracked (None: to the end)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    filters: FilterConfig = field(default_factory=FilterConfig)
+    rig: str = "rig.json"
+    trc: bool = True              # also write exports/tracking/trajectories.trc (OpenSim markers)
+    force: bool = False
+
+
+class DatasetFrames:
+    """Frame ``k`` of every camera of a dataset, read when asked (picklable: a process executor's
+    workers open the dataset themselves).
+
+    Parameters
+    ----------
+    dataset : Dataset or MemoryDataset
+    field : bool
+        The processed field of interlaced video (as the stages use), else whole frames.
+    """
+
+    def __init__(self, dataset, *, field: bool = True):
+        self.dataset = dataset
+        self.field = field
+        self.cameras = list(dataset.load_meta().cameras)
+
+    def __call__(self, k: int) -> list[np.ndarray]:
+        load = self.dataset.load_field if self.field else self.dataset.load_frames
+        return [load(c, frames=[int(k)])[0] for c in self.cameras]
+
+
+def _fingerprint(frames: DatasetFrames, rows) -> str:
+    """A digest of the images of the frames ``rows`` (read one frame at a time)."""
+    h = hashlib.sha256()
+    for k in rows:
+        for im in frames(k):
+            h.update(np.ascontiguousarray(im).data)
+    return h.hexdigest()[:16]
+
+
+def tracking_warnings(traj: Trajectories, n_start: int) -> list[str]:
+    """Why a tracking result is poor, in words (empty list: nothing to say)."""
+    out = []
+    if n_start == 0:
+        out.append("no points to track: the surface of the start frame is empty")
+        return out
+    surv = traj.survival()
+    if traj.n_frames > 1 and surv[-1] < 0.25:
+        out.append(f"only {100 * surv[-1]:.0f} % of the points reach the last frame: large "
+                   "motions or occlusions (try a larger TrackingConfig.radius), or a frame rate "
+                   "too low for the motion")
+    return out
+
+
+def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageConfig(), *,
+                 executor=None, progress: bool = False) -> dict:
+    """Track every point of the start frame's surface through the sequence (section 2.3).
+
+    Reads the cloud saved by :func:`run_surface` for ``config.start`` and the
+    calibrated rig; frames are read as the tracking needs them.  Saves
+    ``results/tracking/trajectories.npz`` (every trajectory as tracked) and
+    ``results/tracking/filtered.npz`` (after the filters), and the TRC
+    export.  A rerun with unchanged inputs (config, rig, cloud, images)
+    returns the saved report.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    config : TrackingStageConfig
+    executor : concurrent.futures.Executor, optional
+        Runs the chunks of points in parallel (results do not depend on it).
+    progress : bool
+
+    Returns
+    -------
+    dict
+        The report (also ``results/reports/tracking.json``): survival per
+        frame, why trajectories ended, what each filter removed, warnings.
+    """
+    meta = dataset.load_meta()
+    if not dataset.has_rig(config.rig):
+        raise DatasetError(f"{config.rig} not found: run the calibration stage first")
+    name = f"frame{config.start:06d}"
+    if not dataset.has_arrays(f"results/surface/{name}"):
+        raise DatasetError(f"results/surface/{name}.npz not found: run the surface stage for "
+                           f"frame {config.start} first (run_surface)")
+    rig = dataset.load_field_rig(dataset.load_rig(config.rig))
+    stop = meta.frame_count if config.stop is None else config.stop
+    if not 0 <= config.start < stop <= meta.frame_count:
+        raise ConfigError(f"start, stop: expected 0 <= start < stop <= {meta.frame_count} "
+                          f"(the dataset's frames), got {config.start}, {stop}")
+    saved = dataset.load_result("surface", name)
+    cloud = Cloud.from_arrays(saved)
+    frames = DatasetFrames(dataset)
+    rows = range(config.start, stop)
+    key = _key({"tracking": asdict(config.tracking), "filters": asdict(config.filters),
+                "rig": rig_to_dict(rig), "cloud": str(saved.get("key", "")),
+                "rows": [config.start, stop], "images": _fingerprint(frames, rows)})
+    if not config.force and dataset.has_arrays("results/tracking/filtered"):
+        try:
+            old = dataset.load_report("tracking")
+            if old.get("key") == key and dataset.has_arrays("results/tracking/trajectories"):
+                Trajectories.from_arrays(dataset.load_result("tracking", "filtered"))
+                return old
+        except DatasetError as e:
+            warnings.warn(f"tracking stage: {e}; tracking again", stacklevel=2)
+    t0 = time.perf_counter()
+    tpl = default_template(len(rig))
+    traj = track(frames, rig, cloud.xy, template=tpl, start=config.start, stop=stop,
+                 fps=meta.fps, config=config.tracking, executor=executor, progress=progress)
+    seconds = round(time.perf_counter() - t0, 2)
+    kept, filt = filter_trajectories(traj, config.filters)
+    dataset.save_result("tracking", "trajectories", traj.to_arrays())
+    dataset.save_result("tracking", "filtered", kept.to_arrays())
+    if config.trc:
+        alive = kept.tracked.any(0)
+        dataset.save_export("tracking/trajectories.trc", trc_text(
+            kept.xyz[:, alive], fps=meta.fps, names=[f"P{i}" for i in np.nonzero(alive)[0]],
+            start_frame=config.start + 1).encode())
+    ended = np.bincount(traj.status, minlength=len(STATUS))
+    report = {"stage": "tracking", "key": key, "points": len(cloud), "frames": [config.start, stop],
+              "seconds": seconds,
+              "survival": [round(float(x), 4) for x in traj.survival()],
+              "survival_filtered": [round(float(x), 4) for x in kept.survival()],
+              "ended": {STATUS[i]: int(n) for i, n in enumerate(ended) if n},
+              "filters": filt.to_dict(),
+              "median_sigma_mm": (float(1e3 * np.nanmedian(np.sqrt(np.trace(
+                  kept.cov, axis1=-2, axis2=-1)))) if kept.tracked.any() else None),
+              "warnings": tracking_warnings(traj, len(cloud))}
+    dataset.save_report("tracking", report)
     return report

@@ -6,7 +6,8 @@ import numpy as np
 
 from .camera import Camera
 
-__all__ = ["correlated_noise", "correlated_pair", "curved_pair", "points_in_front", "random_camera",
+__all__ = ["correlated_noise", "correlated_pair", "curved_pair", "moving_plane", "points_in_front",
+           "random_camera",
            "warped_pair", "wave_texture"]
 
 
@@ -164,3 +165,49 @@ def occlusion_pair(rng: np.random.Generator, *, front=(60, 100), shifts=(2.0, 6.
     S = np.where(inside, strip(x - shifts[1], y), back(x - shifts[0], y))
     labels = ((x >= a) & (x < b)).astype(int)
     return T, S, labels
+
+
+def moving_plane(rng: np.random.Generator, *, frames: int = 6, cameras: int = 3,
+                 size=(160, 120), focal: float = 300.0, depth: float = 2.0,
+                 baseline: float = 0.2, velocity=(8.0, 2.0), acceleration=(1.0, -0.5),
+                 noise: float = 0.0):
+    """A textured fronto-parallel plane moving in its own plane, seen by a row of cameras.
+
+    The cameras look down +Z (world2cam ``R = I``), ``baseline`` apart along x; the
+    plane ``Z = depth`` carries a band-limited texture (:func:`wave_texture`, sampled
+    exactly) that translates by ``velocity`` pixels per frame (in the image, at
+    frame 0) plus ``acceleration`` pixels per frame squared.
+
+    Returns
+    -------
+    images : ndarray, shape (frames, cameras, H, W), float64
+    rig : Rig
+    motion : callable
+        ``motion(k)`` gives the plane's displacement (3,) in metres at frame ``k``
+        (world points of the plane at frame 0 plus this are their positions then).
+    """
+    from .camera import Rig
+
+    W, H = size
+    tex = wave_texture(rng, fmax=0.2)
+    pix = depth / focal  # metres per pixel on the plane
+    cams = [Camera(f"c{i}", W, H, focal, focal, (W - 1) / 2, (H - 1) / 2,
+                   tvec=(-(i - (cameras - 1) / 2) * baseline, 0.0, 0.0)) for i in range(cameras)]
+    v = np.asarray(velocity, float)
+    a = np.asarray(acceleration, float)
+
+    def motion(k: int) -> np.ndarray:
+        d = (v * k + 0.5 * a * k * k) * pix
+        return np.array([d[0], d[1], 0.0])
+
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    images = np.empty((frames, cameras, H, W))
+    for k in range(frames):
+        m = motion(k)
+        for c, cam in enumerate(cams):
+            X = (xs - cam.cx) / focal * depth - cam.tvec[0]
+            Y = (ys - cam.cy) / focal * depth
+            images[k, c] = tex((X - m[0]) / pix, (Y - m[1]) / pix)
+    if noise:
+        images += rng.normal(0.0, noise, images.shape)
+    return images, Rig(tuple(cams)), motion

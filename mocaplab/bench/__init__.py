@@ -2,7 +2,7 @@
 
 A benchmark is a function ``bench_<stage>(dataset: Dataset | None) -> list[Figure]``,
 one module per stage (``synth``, ``calibration``, ``lsm``, ``surface``,
-``body``), registered in :data:`BENCHES`.  Without a dataset it uses (and,
+``track``, ``body``), registered in :data:`BENCHES`.  Without a dataset it uses (and,
 the first time, synthesizes) the default studio dataset; ``--dataset DIR``
 runs it on any studio dataset.  The peers run beside ours are in
 :mod:`~mocaplab.bench.peers`, the timing helper in
@@ -36,6 +36,7 @@ from .figures import Figure, Goal, format_table, goal_met, parse_goal
 from .lsm import bench_lsm
 from .surface import bench_surface
 from .synth import bench_synth
+from .track import bench_track
 
 __all__ = ["BENCHES", "Figure", "Goal", "format_table", "goal_met", "parse_goal", "run_bench"]
 
@@ -44,6 +45,7 @@ BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "calib": bench_calib,
     "lsm": bench_lsm,
     "surface": bench_surface,
+    "track": bench_track,
     "body": bench_body,
 }
 

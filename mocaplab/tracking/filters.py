@@ -42,7 +42,8 @@ class FilterConfig:
     time_window: int = 1          # frames on each side pooled with the frame
     min_neighbours: int = 8       # fewer trajectories in the neighbourhood: not tested
     k_sigma: float = 4.0          # departure, in robust standard deviations of the neighbourhood
-    min_departure: float = 0.5    # m/s: departures below this always pass
+    min_departure: float = 0.2    # m/s: departures below this always pass (a 2 cm slip
+    #                               between frames at 25 fps departs by 0.25 m/s)
     min_length: int = 3           # trajectories shorter than this after truncation are removed
     uniformity: bool = True
 

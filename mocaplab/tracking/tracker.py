@@ -74,7 +74,8 @@ class TrackingConfig:
     min_ncc: float = 0.7          # matches: lowest correlation accepted
     box_ncc: float = 0.5          # box search: lowest correlation of a candidate worth matching
     agreement: float = 4.0        # spatial vs temporal: largest Mahalanobis distance (sigmas)
-    min_sigma_px: float = 0.05    # floor under every image sigma in the tests and intersection
+    min_sigma_px: float = 0.05    # floor under every image sigma in the agreement tests
+    min_image_sigma_px: float = 0.02  # ... and in the forward intersection (as the surface's)
     max_sigma0: float = 5.0       # forward intersection: largest a-posteriori sigma0
     #                               (dimensionless, ~1 when the image sigmas explain the rays)
     epipolar: bool = True         # spatial matches on the epipolar lines
@@ -92,7 +93,8 @@ class TrackingConfig:
             raise ConfigError(f"TrackingConfig.leader_levels: expected an integer in 0..5, got "
                               f"{self.leader_levels!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("box_ncc", -1.0, 1.0), ("agreement", 0.0, np.inf),
-                             ("min_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
+                             ("min_sigma_px", 0.0, np.inf),
+                             ("min_image_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
                     or not lo <= v <= hi or (not name.endswith("ncc") and v <= 0):
@@ -195,9 +197,9 @@ class _Chunk:
         self.spatial_aff = np.tile([1.0, 0.0, 0.0, 1.0], (C, N, 1))
         self.fps = fps
 
-    def floor(self, cov: np.ndarray) -> np.ndarray:
-        s2 = self.cfg.min_sigma_px ** 2
-        return cov + s2 * np.eye(2)
+    def floor(self, cov: np.ndarray, sigma: float | None = None) -> np.ndarray:
+        s = self.cfg.min_sigma_px if sigma is None else sigma
+        return cov + s * s * np.eye(2)
 
     # -- the first row: the given image points, checked by spatial LSM -----------------------
     def start(self, frame: _Frame, xy0: np.ndarray) -> None:
@@ -246,7 +248,8 @@ class _Chunk:
         idx = np.nonzero(sel)[0]
         if not len(idx):
             return
-        res = intersect(self.rig, obs[:, idx], cov=self.floor(cov[:, idx]))
+        res = intersect(self.rig, obs[:, idx],
+                        cov=self.floor(cov[:, idx], self.cfg.min_image_sigma_px))
         ok = res.success & (np.isnan(res.sigma0) | (res.sigma0 <= self.cfg.max_sigma0))
         bad_res = res.success & ~ok
         j = idx[ok]

@@ -1,0 +1,229 @@
+"""Benchmark of the tracking (section 2.3) against the studio's true surface motion.
+
+Frame 0's surface (measured as ``bench surface`` does, with the true rig) is
+tracked through the sequence; every point's truth is the surface point its
+template pixel sees in frame 0, followed through the frames by the studio
+(each mesh triangle moves rigidly with its body part).  Beside ours, OpenCV's
+pyramidal Lucas-Kanade runs in every camera from the same points, and its
+tracks go through the same forward intersection.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import resource
+import time
+from concurrent.futures import ProcessPoolExecutor
+from itertools import pairwise
+
+import numpy as np
+
+from data_synth import StudioTruth
+
+from ..camera import Rig, default_template
+from ..dataset import Dataset
+from ..geometry import intersect
+from ..images import foreground_mask
+from ..surface import SurfaceConfig, auto_seeds, measure
+from ..tracking import TrackingConfig, Trajectories, filter_trajectories, track
+from .data import default_dataset, processed_view
+from .figures import Figure
+from .peers import lucas_kanade
+
+__all__ = ["bench_track"]
+
+FALSE_M = 0.02  # a trajectory is false where its error exceeds this anywhere
+
+
+class _Truth:
+    """True positions of the tracked surface points in every frame and camera."""
+
+    def __init__(self, truth: StudioTruth, xy0: np.ndarray, template: int, rows: np.ndarray):
+        meta = truth.meta
+        parity = meta.parity if meta.interlaced else 0
+        src = processed_view(meta, template, int(rows[0]))
+        tri, bary, _ = truth.surface_points(src, xy0[template])
+        self.xyz = np.stack([truth.pose_surface_points(tri, bary, int(k), parity) for k in rows])
+        C = len(meta.cameras)
+        self.visible = np.ones(xy0.shape[1], bool)
+        self.xy = np.full((len(rows), C, xy0.shape[1], 2), np.nan)
+        for i, k in enumerate(rows):
+            for c in range(C):
+                cr = truth.correspond(src, xy0[template], processed_view(meta, c, int(k)))
+                self.visible &= cr.visible
+                self.xy[i, c] = cr.xy
+        self.fps = meta.fps
+
+    def errors(self, traj: Trajectories) -> np.ndarray:
+        """(T, N) 3-D error of every tracked position (NaN where not tracked)."""
+        return np.linalg.norm(traj.xyz - self.xyz, axis=-1)
+
+
+def _false(err: np.ndarray) -> np.ndarray:
+    """(N,) the trajectory's error exceeds FALSE_M in some frame."""
+    return np.nanmax(np.where(np.isfinite(err), err, 0.0), axis=0) > FALSE_M
+
+
+def _lk_tracks(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, fps: float
+               ) -> Trajectories:
+    """OpenCV pyramidal LK frame to frame in every camera, the same unweighted intersection rule
+    (the template camera and at least one other), no filters."""
+    T, C = frames.shape[:2]
+    N = xy0.shape[1]
+    xy = np.full((T, C, N, 2), np.nan)
+    xy[0] = xy0
+    for c in range(C):
+        alive = np.all(np.isfinite(xy0[c]), axis=1)
+        for k in range(1, T):
+            idx = np.nonzero(alive)[0]
+            if not len(idx):
+                break
+            p, ok = lucas_kanade(frames[k - 1, c], frames[k, c], xy[k - 1, c, idx],
+                                 xy[k - 1, c, idx], max_level=3)
+            xy[k, c, idx[ok]] = p[ok]
+            alive[idx[~ok]] = False
+    xyz = np.full((T, N, 3), np.nan)
+    cov = np.full((T, N, 3, 3), np.nan)
+    s0 = np.full((T, N), np.nan)
+    alive = np.ones(N, bool)
+    for k in range(T):
+        seen = np.all(np.isfinite(xy[k]), axis=-1)
+        alive &= seen[template] & (seen.sum(0) >= 2)
+        res = intersect(rig, np.where(alive[None, :, None], xy[k], np.nan), sigma_px=0.1)
+        xyz[k, alive], cov[k, alive], s0[k, alive] = (res.xyz[alive], res.cov[alive],
+                                                      res.sigma0[alive])
+        alive &= np.isfinite(xyz[k, :, 0])
+    return Trajectories(xyz, cov, xy, s0, np.zeros(N, np.int64), np.arange(T), fps, template)
+
+
+def _round_trip(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, depth: int,
+                config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Template-camera round-trip error (N,) of ours and of LK, frames 0 .. depth .. 0."""
+    path = list(range(depth + 1)) + list(range(depth - 1, -1, -1))
+    seq = frames[path]
+    ours = track(seq, rig, xy0, template=template, config=config)
+    e_ours = np.linalg.norm(ours.xy[-1, template] - xy0[template], axis=1)
+    p = xy0[template].copy()
+    ok = np.all(np.isfinite(p), axis=1)
+    for a, b in pairwise(path):
+        idx = np.nonzero(ok)[0]
+        q, good = lucas_kanade(frames[a, template], frames[b, template], p[idx], p[idx],
+                               max_level=3)
+        p[idx[good]] = q[good]
+        ok[idx[~good]] = False
+    e_lk = np.where(ok, np.linalg.norm(p - xy0[template], axis=1), np.nan)
+    return e_ours, e_lk
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process and of its finished children, MB (Linux: KiB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, kids) / 1024.0
+
+
+def bench_track(dataset: Dataset | None) -> list[Figure]:
+    """Track frame 0's surface through the sequence against the true surface motion."""
+    ds = dataset if dataset is not None else default_dataset(progress=False)
+    truth = StudioTruth.load(ds)
+    meta = truth.meta
+    images = ds.load_field()
+    rig = ds.load_field_rig(truth.rig)
+    tpl = default_template(len(rig))
+    cfg = SurfaceConfig()
+    mask = foreground_mask(images[:, tpl], 0)
+    seeds = auto_seeds(images[0], rig, mask, config=cfg)
+    cloud = measure(images[0], rig, mask=mask, seeds=seeds, config=cfg)
+    xy0 = cloud.xy
+    N = xy0.shape[1]
+    T = len(images)
+    rows = np.arange(T)
+    config = TrackingConfig()
+    track(images[:2], rig, xy0[:, :20], template=tpl, config=config)  # compile, warm caches
+
+    half = xy0[:, ::2]
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        t0 = time.perf_counter()
+        track(images, rig, half, template=tpl, fps=meta.fps, config=config, executor=pool)
+        t_half = time.perf_counter() - t0
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        t0 = time.perf_counter()
+        traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, executor=pool)
+        t_all = time.perf_counter() - t0
+    peak = _peak_rss_mb()
+    kept, rep = filter_trajectories(traj)
+
+    gt = _Truth(truth, xy0, tpl, rows)
+    started = np.isfinite(traj.xyz[0, :, 0])
+    vis = gt.visible & started
+    err = gt.errors(traj)
+    err_kept = gt.errors(kept)
+    alive_last = np.isfinite(kept.xyz[-1, :, 0])
+    surv = [float(np.mean(np.isfinite(kept.xyz[k, vis, 0]))) for k in range(T)]
+    e = err_kept[np.isfinite(err_kept)]
+    rms = float(np.sqrt(np.mean(e**2)))
+    false_before = _false(err) & started
+    false_after = _false(err_kept) & kept.tracked.any(0)
+    good = started & ~false_before
+    removed_good = good & (kept.status >= 7)
+    # predicted against empirical 3-D error, over the kept positions
+    sig = np.sqrt(np.trace(kept.cov, axis1=-2, axis2=-1))
+    fin = np.isfinite(err_kept) & np.isfinite(sig)
+    honesty = float(np.sqrt(np.mean(err_kept[fin] ** 2)) / np.sqrt(np.mean(sig[fin] ** 2)))
+    v = kept.velocity()
+    v_true = np.gradient(gt.xyz, 1.0 / meta.fps, axis=0)
+    ve = np.linalg.norm(v - v_true, axis=-1)
+    v_rms = float(np.sqrt(np.nanmean(ve[np.isfinite(ve)] ** 2)))
+
+    lk = _lk_tracks(images, rig, xy0, tpl, meta.fps)
+    err_lk = gt.errors(lk)
+    e_lk = err_lk[np.isfinite(err_lk)]
+    rms_lk = float(np.sqrt(np.mean(e_lk**2)))
+    surv_lk = float(np.mean(np.isfinite(lk.xyz[-1, vis, 0])))
+    false_lk = float(np.mean(_false(err_lk)[started]))
+    sub = np.arange(0, N, max(1, N // 600))
+    trip_ours, trip_lk = _round_trip(images, rig, xy0[:, sub], tpl, min(5, T - 1), config)
+    both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
+    lk_name = "opencv_pyramidal_lk"
+    curve = ", ".join(f"{s:.2f}" for s in surv[:: max(1, T // 10)])
+    return [
+        Figure("points", N, "", note=f"frame 0 surface, 1-pixel grid, {T} frames, center field "
+                                     "template, the true rig"),
+        Figure("survival_visible", surv[-1], "", ">= 0.85",
+               peer={"name": lk_name, "value": surv_lk},
+               note=f"of {int(vis.sum())} points whose true surface point stays visible in all "
+                    f"cameras, the share tracked (after the filters) at the last frame; curve "
+                    f"every {max(1, T // 10)} frames: {curve}"),
+        Figure("survival_all", float(alive_last[started].mean()), "",
+               note="every first-frame point, visible or not"),
+        Figure("rms_3d_mm", 1e3 * rms, "mm", "<= 2", peer={"name": lk_name, "value": 1e3 * rms_lk},
+               note="all kept positions against the true surface point, every frame"),
+        Figure("median_3d_mm", 1e3 * float(np.median(e)), "mm",
+               peer={"name": lk_name, "value": 1e3 * float(np.median(e_lk))}),
+        Figure("rms_over_lk", rms / rms_lk, "x", "<= 0.5",
+               note="at no lower survival: see survival_visible and its peer"),
+        Figure("velocity_rms_mps", v_rms, "m/s", note="central differences against the true "
+                                                       "surface velocity"),
+        Figure("sigma_3d_empirical_over_predicted", honesty, "x", "0.7-1.5",
+               note="RMS 3-D error over RMS predicted sigma, kept positions"),
+        Figure("false_before_filters", float(false_before[started].mean()), "",
+               peer={"name": lk_name, "value": false_lk},
+               note=f"share of trajectories off by more than {1e3 * FALSE_M:.0f} mm in some "
+                    "frame"),
+        Figure("false_after_filters", float(np.mean(false_after[started])), "", "<= 0.005",
+               note=f"filters: {rep.to_dict()}"),
+        Figure("good_removed_by_filters", float(removed_good.sum() / max(good.sum(), 1)), "",
+               "<= 0.05", note="share of true trajectories the filters truncated or removed"),
+        Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
+               peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
+               note=f"template camera, frames 0..5..0, {int(both.sum())} points both tracked "
+                    "back (goal: no larger than the peer's)"),
+        Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
+                                           np.median(trip_lk[both])), "x", "<= 1"),
+        Figure("wall_time_s", t_all, "s", "<= 60",
+               note=f"all {N} points over {T} frames, 2 worker processes"),
+        Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
+               note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
+        Figure("peak_memory_mb", peak, "MB", note="largest resident set of the bench process or "
+                                                  "of a worker"),
+    ]

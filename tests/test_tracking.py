@@ -1,0 +1,320 @@
+"""Tracking (section 2.3): the box search, the tracking step, trajectories and filters."""
+
+from __future__ import annotations
+
+import pickle
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from mocaplab.errors import ConfigError, DatasetError, ShapeError
+from mocaplab.testing import moving_plane
+from mocaplab.tracking import (
+    STATUS,
+    FilterConfig,
+    TrackingConfig,
+    Trajectories,
+    filter_trajectories,
+    finite_differences,
+    ncc_search,
+    track,
+    uniformity_outliers,
+)
+from mocaplab.tracking.trajectories import FILTER_SPEED, FILTER_UNIFORMITY
+
+
+# -- the box search ---------------------------------------------------------------------------
+def _reference_search(T, S, txy, pxy, radius, half):
+    """Plain numpy: every candidate's Pearson correlation, the best integer one."""
+    tx, ty = np.rint(txy).astype(int)
+    sx, sy = np.rint(pxy).astype(int)
+    t = T[ty - half:ty + half + 1, tx - half:tx + half + 1].ravel().astype(float)
+    best, where = -np.inf, None
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            cy, cx = sy + dy, sx + dx
+            if cy - half < 0 or cx - half < 0 or cy + half >= S.shape[0] or cx + half >= S.shape[1]:
+                continue
+            s = S[cy - half:cy + half + 1, cx - half:cx + half + 1].ravel().astype(float)
+            r = np.corrcoef(t, s)[0, 1]
+            if r > best:
+                best, where = r, (cx, cy)
+    return best, where
+
+
+def _texture(rng, shape=(90, 110), blur=1.3):
+    return gaussian_filter(rng.normal(128, 45, shape), blur)
+
+
+def test_ncc_search_matches_a_plain_reference():
+    rng = np.random.default_rng(0)
+    T = _texture(rng)
+    S = np.roll(T, (3, -4), axis=(0, 1)) + rng.normal(0, 4, T.shape)
+    txy = rng.uniform(20, 70, (25, 2))
+    pxy = txy + rng.uniform(-3, 3, (25, 2))
+    r = ncc_search(T, S, txy, pxy, radius=5, patch=11)
+    for k in range(len(txy)):
+        best, (cx, cy) = _reference_search(T, S, txy[k], pxy[k], 5, 5)
+        assert r.score[k] == pytest.approx(best, abs=1e-9)
+        # the integer candidate plus the template's sub-pixel offset, within the parabola's half pixel
+        frac = txy[k] - np.rint(txy[k])
+        assert np.all(np.abs(r.xy[k] - (np.array([cx, cy]) + frac)) <= 0.5 + 1e-9)
+
+
+def test_ncc_search_scores_as_opencv_match_template():
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(1)
+    T = _texture(rng).astype(np.float32)
+    S = _texture(rng).astype(np.float32)
+    r = ncc_search(T, S, [[40.0, 30.0]], [[50.0, 45.0]], radius=6, patch=13)
+    res = cv2.matchTemplate(S[45 - 12:45 + 13, 50 - 12:50 + 13], T[24:37, 34:47],
+                            cv2.TM_CCOEFF_NORMED)
+    assert r.score[0] == pytest.approx(float(res.max()), abs=1e-5)
+
+
+def test_ncc_search_finds_a_shift_to_sub_pixel():
+    rng = np.random.default_rng(2)
+    from scipy.ndimage import shift
+
+    T = _texture(rng, blur=2.0)
+    S = shift(T, (1.3, -2.6), order=3, mode="nearest")  # content moves by (-2.6, +1.3)
+    txy = rng.uniform(25, 65, (40, 2))
+    r = ncc_search(T, S, txy, txy, radius=4)
+    err = r.xy - (txy + [-2.6, 1.3])
+    assert np.all(r.score > 0.95)  # the best integer candidate is up to half a pixel off
+    assert 0.01 < np.sqrt(np.mean(err**2)) < 0.25  # a parabola's bias, not zero: LSM refines
+
+
+def test_ncc_search_bad_points_and_bad_arguments():
+    rng = np.random.default_rng(3)
+    T = _texture(rng)
+    flat = np.full_like(T, 100.0)
+    r = ncc_search(T, T, [[np.nan, 5.0], [2.0, 2.0], [50.0, 40.0]], [[5.0, 5.0]] * 3, radius=3)
+    assert np.isnan(r.score[:2]).all()  # NaN input; patch leaves the image
+    assert np.isfinite(r.score[2])
+    assert np.isnan(ncc_search(flat, T, [[50.0, 40.0]], [[50.0, 40.0]], radius=2).score[0])
+    with pytest.raises(ConfigError, match="radius"):
+        ncc_search(T, T, [[50.0, 40.0]], [[50.0, 40.0]], radius=0)
+    with pytest.raises(ConfigError, match="patch"):
+        ncc_search(T, T, [[50.0, 40.0]], [[50.0, 40.0]], radius=2, patch=8)
+    with pytest.raises(ShapeError, match="predicted_xy"):
+        ncc_search(T, T, [[50.0, 40.0]], [[50.0, 40.0], [1.0, 1.0]], radius=2)
+
+
+# -- trajectories ---------------------------------------------------------------------------
+def _trajectories(rng, T=8, N=50, fps=25.0):
+    X = rng.normal(0, 0.3, (1, N, 3)) + np.arange(T)[:, None, None] * np.array([0.04, 0, 0.01])
+    cov = np.tile(np.eye(3) * 1e-6, (T, N, 1, 1))
+    xy = rng.normal(100, 10, (T, 3, N, 2))
+    return Trajectories(X, cov, xy, np.ones((T, N)), np.zeros(N, np.int64), np.arange(T), fps, 1,
+                        ("a", "b", "c"))
+
+
+def test_finite_differences_and_their_covariances():
+    dt = 0.02
+    t = np.arange(6)[:, None, None] * dt
+    X = np.concatenate([2.0 * t, -t, 3.0 * t**2], axis=2)
+    S = np.tile(np.diag([1e-6, 2e-6, 4e-6]), (6, 1, 1, 1))
+    v, vc, a, ac = finite_differences(X, S, dt)
+    assert np.allclose(v[:, 0], np.stack([2.0 + 0 * t[:, 0, 0], -1.0 + 0 * t[:, 0, 0],
+                                          6.0 * t[:, 0, 0]], 1)[:, :], atol=0.07)
+    assert np.allclose(v[2, 0], [2.0, -1.0, 6.0 * 2 * dt])
+    assert np.allclose(a[1:-1, 0, 2], 6.0)
+    assert np.isnan(a[0]).all() and np.isnan(a[-1]).all()
+    assert np.allclose(vc[2, 0], 2 * S[0, 0] / (4 * dt * dt))
+    assert np.allclose(ac[2, 0], 6 * S[0, 0] / dt**4)
+    # ends and gaps: one-sided velocities
+    X[4:, 0] = np.nan
+    v, _, _, _ = finite_differences(X, S, dt)
+    assert np.allclose(v[3, 0], (X[3, 0] - X[2, 0]) / dt)
+    assert np.isnan(v[4:, 0]).all()
+
+
+def test_trajectories_round_trip_and_reshape():
+    rng = np.random.default_rng(4)
+    tr = _trajectories(rng)
+    back = Trajectories.from_arrays(tr.to_arrays())
+    for a, b in zip(tr.to_arrays().values(), back.to_arrays().values(), strict=True):
+        assert np.array_equal(a, b)
+    assert back.cameras == ("a", "b", "c") and back.dt == pytest.approx(0.04)
+    cut = tr.truncate(np.where(np.arange(len(tr)) < 10, 5, -1), FILTER_SPEED)
+    assert cut.last[:10].tolist() == [4] * 10 and (cut.last[10:] == 7).all()
+    assert (cut.status[:10] == FILTER_SPEED).all() and (cut.status[10:] == 0).all()
+    assert cut.survival()[-1] == pytest.approx(0.8)
+    both = Trajectories.concatenate([tr.take(slice(0, 20)), tr.take(slice(20, None))])
+    assert np.array_equal(both.xyz, tr.xyz, equal_nan=True)
+    d = tr.to_arrays()
+    del d["xy"]
+    with pytest.raises(DatasetError, match="xy"):
+        Trajectories.from_arrays(d)
+    with pytest.raises(ShapeError, match="cov"):
+        Trajectories(tr.xyz, tr.cov[:, :3], tr.xy, tr.sigma0, tr.status, tr.frames, 25.0, 1)
+
+
+# -- tracking on a moving plane with known motion ---------------------------------------------
+@pytest.fixture(scope="module")
+def plane():
+    rng = np.random.default_rng(5)
+    images, rig, motion = moving_plane(rng, frames=6, size=(240, 140), noise=4.0)
+    # grid points of the middle camera, their true matches in the others at frame 0
+    ys, xs = np.mgrid[30:110:4, 40:150:4]
+    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    cam = rig[1]
+    X0 = np.concatenate([(txy - [cam.cx, cam.cy]) / cam.fx * 2.0, np.full((len(txy), 1), 2.0)], 1)
+    X0 -= np.asarray(cam.tvec)
+    xy0 = np.stack([c.project(X0) for c in rig])
+    truth = np.stack([X0 + motion(k) for k in range(len(images))])
+    return images, rig, xy0, truth
+
+
+def test_track_follows_a_moving_plane(plane):
+    images, rig, xy0, truth = plane
+    # first step 8.5 px: beyond the 4 px search box, found through the leaders' motion
+    tr = track(images, rig, xy0, template=1, fps=50.0)
+    seen = np.stack([np.stack([c.project(X) for c in rig]) for X in truth])  # (T, C, N, 2)
+    inside = np.all((seen > 10) & (seen < [230, 130]), axis=(0, 1, 3))  # far from the borders
+    assert inside.sum() > 100
+    assert tr.tracked[-1, inside].mean() > 0.97
+    err = np.linalg.norm(tr.xyz - truth, axis=-1)
+    e = err[:, inside][np.isfinite(err[:, inside])]
+    # depth dominates: 1 px of disparity over the 0.2 m baseline at 2 m is 67 mm
+    disparity_px = 2.0**2 / (300.0 * 0.2)
+    assert 0.002 * disparity_px < np.sqrt(np.mean(e**2)) < 0.05 * disparity_px  # noise: not zero
+    # the precision it reports explains the errors it makes
+    sig = np.sqrt(np.trace(tr.cov, axis1=-2, axis2=-1))[:, inside]
+    ratio = np.sqrt(np.mean(e**2)) / np.sqrt(np.nanmean(sig[np.isfinite(err[:, inside])] ** 2))
+    assert 0.3 < ratio < 3.0
+    ended = inside & ~tr.tracked[-1]
+    assert np.all(tr.status[ended] > 0) and np.all(tr.status[inside & tr.tracked[-1]] == 0)
+    v, vc, _, _ = tr.derivatives()
+    v_true = np.gradient(truth, 1 / 50.0, axis=0)  # exact for the quadratic motion
+    ve = np.linalg.norm(v - v_true, axis=-1)[1:-1, inside]
+    vs = np.sqrt(np.trace(vc, axis1=-2, axis2=-1))[1:-1, inside]
+    fin = np.isfinite(ve)
+    assert np.sqrt(np.mean(ve[fin] ** 2)) < 3 * np.sqrt(np.mean(vs[fin] ** 2))
+    assert np.median(ve[fin]) < 0.1  # m/s, for a plane moving at about 0.9 m/s
+
+
+def test_track_results_do_not_depend_on_chunks_or_executor(plane):
+    images, rig, xy0, _ = plane
+    cfg = TrackingConfig(chunk=1000)
+    a = track(images[:4], rig, xy0, template=1, config=cfg)
+    small = TrackingConfig(chunk=1000, leader_spacing=8)
+    with ThreadPoolExecutor(2) as ex:
+        b = track(images[:4], rig, xy0, template=1, config=small, executor=ex)
+    assert np.array_equal(a.xyz, b.xyz, equal_nan=True)
+    assert np.array_equal(a.status, b.status)
+
+
+def test_track_stops_points_that_leave_with_a_reason(plane):
+    images, rig, xy0, _ = plane
+    seq = images.copy()
+    seq[3:, :, :, 120:] = 128.0  # the right half goes blank from frame 3 on
+    tr = track(seq, rig, xy0, template=1)
+    right = xy0[1, :, 0] > 100
+    assert np.isnan(tr.xyz[-1, right, 0]).mean() > 0.9
+    lost = tr.status[right & ~np.isfinite(tr.xyz[-1, :, 0])]
+    assert lost.size and np.all(lost > 0)
+    assert {STATUS[s].split(":")[0] for s in lost} == {"lost"}
+    assert np.all(tr.last[right & (tr.status > 0)] == 2) or np.all(tr.last[right] <= 3)
+
+
+def test_track_reads_frames_through_a_callable(plane):
+    images, rig, xy0, _ = plane
+    asked = []
+
+    def frames(k):
+        asked.append(k)
+        return list(images[k])
+
+    a = track(frames, rig, xy0, template=1, start=1, stop=4)
+    assert sorted(set(asked)) == [1, 2, 3] and a.frames.tolist() == [1, 2, 3]
+    with pytest.raises(ConfigError, match="stop"):
+        track(frames, rig, xy0, template=1)
+
+
+def test_track_bad_arguments(plane):
+    images, rig, xy0, _ = plane
+    with pytest.raises(ShapeError, match="xy"):
+        track(images, rig, xy0[:2], template=1)
+    with pytest.raises(ConfigError, match="template"):
+        track(images, rig, xy0, template=3)
+    with pytest.raises(ConfigError, match="start, stop"):
+        track(images, rig, xy0, template=1, start=6)
+    with pytest.raises(ConfigError, match="radius"):
+        TrackingConfig(radius=0)
+    with pytest.raises(ConfigError, match="agreement"):
+        TrackingConfig(agreement=float("nan"))
+    assert pickle.loads(pickle.dumps(TrackingConfig())) == TrackingConfig()
+
+
+# -- filters ----------------------------------------------------------------------------------
+def _field_with_slips(rng, T=12, N=400, jump=0.03):
+    """Points on a body moving at 1.4 m/s; a few slip off by ``jump`` metres at a known frame."""
+    X0 = rng.uniform([-0.3, -0.2, 0.5], [0.3, 0.2, 1.5], (N, 3))
+    t = np.arange(T)[:, None, None] / 25.0
+    X = X0[None] + t * np.array([1.4, 0.0, 0.0])
+    X += rng.normal(0, 0.0005, X.shape)
+    slip = rng.choice(N, 12, replace=False)
+    at = rng.integers(4, T - 2, 12)
+    for n, k in zip(slip, at, strict=True):
+        X[k:, n] += [0.0, jump, 0.0]
+    cov = np.tile(np.eye(3) * 2.5e-7, (T, N, 1, 1))
+    tr = Trajectories(X, cov, np.zeros((T, 2, N, 2)), np.ones((T, N)), np.zeros(N, np.int64),
+                      np.arange(T), 25.0, 0)
+    return tr, slip, at
+
+
+def test_uniformity_filter_truncates_slips_and_keeps_the_rest():
+    rng = np.random.default_rng(6)
+    tr, slip, at = _field_with_slips(rng)
+    out, rep = filter_trajectories(tr, FilterConfig(max_speed=10.0, max_acceleration=1e4))
+    good = np.setdiff1d(np.arange(len(tr)), slip)
+    assert rep.uniformity_truncated + rep.uniformity_removed == len(slip)
+    assert (out.status[slip] == FILTER_UNIFORMITY).all()
+    # cut at or just before the slip (a central difference sees it one frame early)
+    assert np.all((out.last[slip] >= at - 3) & (out.last[slip] <= at - 1))
+    assert np.array_equal(out.xyz[:, good], tr.xyz[:, good])
+    assert rep.kept == len(tr) - rep.uniformity_removed
+
+
+def test_speed_and_acceleration_thresholds():
+    rng = np.random.default_rng(7)
+    tr, slip, _ = _field_with_slips(rng, jump=0.05)
+    out, rep = filter_trajectories(tr, FilterConfig(max_speed=1.47, uniformity=False))
+    assert (out.status[slip] == FILTER_SPEED).all()
+    # 5 cm in a central difference over 80 ms is 0.63 m/s across: 1.53 m/s in all
+    assert rep.speed_truncated + rep.speed_removed == len(slip)
+    _, rep = filter_trajectories(tr, FilterConfig(max_acceleration=30.0, uniformity=False))
+    assert rep.acceleration_truncated + rep.acceleration_removed == len(slip)
+    assert rep.speed_truncated == 0
+    with pytest.raises(ConfigError, match="max_speed"):
+        FilterConfig(max_speed=-1.0)
+
+
+def test_uniformity_outliers_match_a_brute_force_reference():
+    rng = np.random.default_rng(8)
+    tr, _, _ = _field_with_slips(rng, T=8, N=150)
+    cfg = FilterConfig(voxel=0.15, min_neighbours=4)
+    v = tr.velocity()
+    got = uniformity_outliers(tr.xyz, v, cfg)
+    want = np.zeros_like(got)
+    T, N = got.shape
+    for t in range(T):
+        for n in range(N):
+            vox = np.floor(tr.xyz[t, n] / cfg.voxel)
+            pool = []
+            for r in range(max(0, t - 1), min(T, t + 2)):
+                near = np.all(np.abs(np.floor(tr.xyz[r] / cfg.voxel) - vox) <= 1, axis=1)
+                pool.append(v[r, near])
+            pool = np.concatenate(pool)
+            if len(pool) < cfg.min_neighbours:
+                continue
+            med = np.median(pool, 0)
+            spread = 1.4826 * np.median(np.abs(pool - med))
+            dev = np.linalg.norm(v[t, n] - med)
+            want[t, n] = dev > max(cfg.k_sigma * spread * np.sqrt(3), cfg.min_departure)
+    assert np.array_equal(got, want)
+    assert want.any()
