@@ -98,13 +98,14 @@ def _lk_tracks(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, fps
 
 def _round_trip(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, depth: int,
                 config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Template-camera round-trip error (N,) of ours and of LK, frames 0 .. depth .. 0."""
-    path = list(range(depth + 1)) + list(range(depth - 1, -1, -1))
-    seq = frames[path]
-    ours = track(seq, rig, xy0, template=template, config=config)
-    e_ours = np.linalg.norm(ours.xy[-1, template] - xy0[template], axis=1)
+    """Template-camera round-trip error (N,) of ours and of LK: tracked over frames 0 .. depth,
+    then tracked anew (no history) from where they arrived back over depth .. 0."""
+    there = track(frames[: depth + 1], rig, xy0, template=template, config=config)
+    back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config)
+    e_ours = np.linalg.norm(back.xy[-1, template] - xy0[template], axis=1)
     p = xy0[template].copy()
     ok = np.all(np.isfinite(p), axis=1)
+    path = list(range(depth + 1)) + list(range(depth - 1, -1, -1))
     for a, b in pairwise(path):
         idx = np.nonzero(ok)[0]
         q, good = lucas_kanade(frames[a, template], frames[b, template], p[idx], p[idx],
@@ -216,8 +217,8 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
                "<= 0.05", note="share of true trajectories the filters truncated or removed"),
         Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
                peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
-               note=f"template camera, frames 0..5..0, {int(both.sum())} points both tracked "
-                    "back (goal: no larger than the peer's)"),
+               note=f"template camera, frames 0..5 and back to 0 (ours: anew from frame 5), "
+                    f"{int(both.sum())} points both tracked back (goal: no larger than the peer's)"),
         Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
                                            np.median(trip_lk[both])), "x", "<= 1"),
         Figure("wall_time_s", t_all, "s", "<= 60",

@@ -19,7 +19,8 @@ frame i+1 in each camera independently, then checked across the cameras:
    drift, from the point's first frame with the warp found last time (kept
    where it agrees with the frame-to-frame match within their sigmas);
 4. **spatial LSM** from the template camera into every other camera of frame
-   i+1, starting at the temporal results, on the epipolar lines;
+   i+1, starting at the temporal results, on the epipolar lines (retried
+   with simpler models where it fails);
 5. **agreement**: a camera's position is kept when its spatial and temporal
    results agree within their honest sigmas (a Mahalanobis distance); the
    point goes on while the template camera and at least one other keep it;
@@ -221,27 +222,31 @@ class _Chunk:
 
     def _spatial(self, frame: _Frame, s: int, txy: np.ndarray, start: np.ndarray,
                  sel: np.ndarray):
-        """Spatial LSM of the template camera's points ``txy`` into camera ``s`` (rows ``sel``)."""
+        """Spatial LSM of the template camera's points ``txy`` into camera ``s`` (rows ``sel``),
+        retried with the simpler models of :func:`_fallbacks` where it fails."""
         cfg = self.cfg
         xy = np.full((self.N, 2), np.nan)
         cov = np.full((self.N, 2, 2), np.nan)
         good = np.zeros(self.N, bool)
-        idx = np.nonzero(sel)[0]
-        if not len(idx):
+        todo = np.nonzero(sel)[0]
+        if not len(todo):
             return xy, cov, good
-        lines = (epipolar_tangents(self.rig[self.tpl], self.rig[s], txy[idx], start[idx])
-                 if cfg.epipolar else None)
-        if lines is not None:
-            ok_line = np.all(np.isfinite(lines), axis=1)
-            lines[~ok_line] = np.nan
-        r = match(frame.splines[self.tpl], frame.splines[s], txy[idx], start[idx],
-                  affine=self.spatial_aff[s, idx], epipolar=lines, config=cfg.spatial,
-                  prefiltered=True)
-        g = r.success & (r.ncc >= cfg.min_ncc)
-        xy[idx[g]] = r.xy[g]
-        cov[idx[g]] = r.cov_xy[g]
-        good[idx[g]] = True
-        self.spatial_aff[s, idx[g]] = r.params[g][:, [1, 2, 4, 5]]
+        lines = np.full((self.N, 3), np.nan)
+        if cfg.epipolar:
+            lines[todo] = epipolar_tangents(self.rig[self.tpl], self.rig[s], txy[todo],
+                                            start[todo])
+        for model in [cfg.spatial, *_fallbacks(cfg.spatial)]:
+            if not len(todo):
+                break
+            r = match(frame.splines[self.tpl], frame.splines[s], txy[todo], start[todo],
+                      affine=self.spatial_aff[s, todo],
+                      epipolar=lines[todo] if cfg.epipolar else None, config=model,
+                      prefiltered=True)
+            g = r.success & (r.ncc >= cfg.min_ncc)
+            k = todo[g]
+            xy[k], cov[k], good[k] = r.xy[g], r.cov_xy[g], True
+            self.spatial_aff[s, k] = r.params[g][:, [1, 2, 4, 5]]
+            todo = todo[~g]
         return xy, cov, good
 
     def _intersect(self, row: int, obs: np.ndarray, cov: np.ndarray, sel: np.ndarray) -> None:
