@@ -28,6 +28,9 @@ __all__ = [
     "show_detections",
     "show_images",
     "skeleton_trace",
+    "track_player",
+    "trajectory_traces",
+    "vector_field_trace",
 ]
 
 
@@ -300,4 +303,100 @@ def animation_figure(skeleton, thetas, scales=None, *, skin=None, fps: float = 2
                                   args=[[str(k)], dict(mode="immediate",
                                                        frame=dict(duration=0, redraw=True))])
                              for k in range(len(thetas))])])
+    return fig
+
+
+def trajectory_traces(xyz, *, speed=None, max_tracks: int = 1500, name: str = "trajectories",
+                      colorscale: str = "Turbo", cmax: float | None = None, rng=0):
+    """Trajectories (T, N, 3) as one plotly line trace, coloured by speed (T, N) when given.
+
+    Tracks are randomly thinned to ``max_tracks`` and separated by NaN breaks
+    (where a point is not tracked the line is broken, too).
+    """
+    import plotly.graph_objects as go
+
+    X = np.asarray(xyz, dtype=np.float64)
+    idx = np.arange(X.shape[1])
+    if len(idx) > max_tracks:
+        idx = np.sort(np.random.default_rng(rng).choice(len(idx), max_tracks, replace=False))
+    T = X.shape[0]
+    pts = np.full((len(idx), T + 1, 3), np.nan)
+    pts[:, :T] = X[:, idx].transpose(1, 0, 2)
+    line = dict(width=3)
+    if speed is not None:
+        v = np.full((len(idx), T + 1), np.nan)
+        v[:, :T] = np.asarray(speed)[:, idx].T
+        c = v.reshape(-1)
+        line.update(color=np.nan_to_num(c, nan=0.0).astype(np.float32), colorscale=colorscale,
+                    cmin=0.0, cmax=cmax if cmax is not None else float(np.nanpercentile(c, 99)),
+                    colorbar=dict(title="m/s"))
+    p = pts.reshape(-1, 3).astype(np.float32)
+    return go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="lines", line=line, name=name,
+                        hoverinfo="skip")
+
+
+def vector_field_trace(xyz, velocity, *, scale: float = 0.04, color: str = "#1f77b4",
+                       name: str = "velocity", max_vectors: int = 2000, rng=0):
+    """Velocities (N, 3) drawn as short segments from the points (N, 3), ``scale`` seconds long."""
+    import plotly.graph_objects as go
+
+    P = np.asarray(xyz, dtype=np.float64)
+    V = np.asarray(velocity, dtype=np.float64)
+    ok = np.nonzero(np.isfinite(P).all(1) & np.isfinite(V).all(1))[0]
+    if len(ok) > max_vectors:
+        ok = np.sort(np.random.default_rng(rng).choice(ok, max_vectors, replace=False))
+    seg = np.full((len(ok), 3, 3), np.nan)
+    seg[:, 0] = P[ok]
+    seg[:, 1] = P[ok] + scale * V[ok]
+    p = seg.reshape(-1, 3).astype(np.float32)
+    return go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="lines", name=name,
+                        line=dict(color=color, width=2), hoverinfo="skip")
+
+
+def track_player(images, xy, *, aspect: float = 1.0, title: str = "", color=None,
+                 max_points: int = 3000, height: int = 520, rng=0):
+    """One camera's images (T, H, W) with its tracked points (T, N, 2) and a frame slider.
+
+    Works in offline HTML: each frame carries its image as an embedded PNG and
+    its points.  ``aspect`` stretches the rows (2 for fields of interlaced video).
+    """
+    import base64
+
+    import cv2
+    import plotly.graph_objects as go
+
+    from .dataset import encode_png
+
+    imgs = np.asarray(images)
+    P = np.asarray(xy, dtype=np.float64)
+    T, H, W = imgs.shape
+    idx = np.arange(P.shape[1])
+    if len(idx) > max_points:
+        idx = np.sort(np.random.default_rng(rng).choice(len(idx), max_points, replace=False))
+    Hs = int(round(H * aspect))
+    c = None if color is None else np.asarray(color)[idx]
+
+    def traces(k):
+        im = cv2.resize(imgs[k], (W, Hs), interpolation=cv2.INTER_NEAREST) if Hs != H else imgs[k]
+        src = "data:image/png;base64," + base64.b64encode(encode_png(im)).decode()
+        pts = P[k, idx]
+        return [go.Image(source=src, hoverinfo="skip"),
+                go.Scatter(x=pts[:, 0], y=(pts[:, 1] + 0.5) * aspect - 0.5, mode="markers",
+                           marker=dict(size=3, color=c if c is not None else "#ff7f0e",
+                                       colorscale="Turbo"), hoverinfo="skip", name="tracked")]
+
+    fig = go.Figure(traces(0))
+    fig.frames = [go.Frame(data=traces(k), name=str(k)) for k in range(T)]
+    fig.update_layout(
+        title=title, height=height, margin=dict(l=10, r=10, t=40 if title else 10, b=10),
+        xaxis=dict(range=[-0.5, W - 0.5], visible=False),
+        yaxis=dict(range=[Hs - 0.5, -0.5], visible=False, scaleanchor="x"),
+        updatemenus=[dict(type="buttons", showactive=False, x=0.05, y=-0.02, buttons=[dict(
+            label="play", method="animate",
+            args=[None, dict(frame=dict(duration=120, redraw=True), fromcurrent=True)])])],
+        sliders=[dict(active=0, currentvalue=dict(prefix="frame "), pad=dict(t=30),
+                      steps=[dict(label=str(k), method="animate",
+                                  args=[[str(k)], dict(mode="immediate",
+                                                       frame=dict(duration=0, redraw=True))])
+                             for k in range(T)])])
     return fig
