@@ -65,6 +65,10 @@ class TrackingConfig:
     temporal: LSMConfig = field(default_factory=LSMConfig)  # frame to frame (and anchored)
     #                               matching in one camera (second order: half the drift of
     #                               the affine model on the studio walk)
+    check: LSMConfig = field(default_factory=lambda: LSMConfig(model="affine"))  # temporal
+    #                               matching in the other cameras: a start for the spatial
+    #                               match and a check of it (their positions are the spatial
+    #                               matches', so their drift does not add up)
     spatial: LSMConfig = field(default_factory=LSMConfig)  # template camera to the others
     radius: int = 4               # search box half side around the prediction, pixels
     retry_radius: int = 12        # the one retry, around the neighbours' motion
@@ -80,7 +84,8 @@ class TrackingConfig:
     max_sigma0: float = 5.0       # forward intersection: largest a-posteriori sigma0
     #                               (dimensionless, ~1 when the image sigmas explain the rays)
     epipolar: bool = True         # spatial matches on the epipolar lines
-    anchor: bool = True           # also match from the point's first frame (limits drift)
+    anchor: bool = True           # template camera: also match from the point's first frame
+    #                               (limits drift; the other cameras follow it spatially)
     chunk: int = 3000             # points per task
 
     def __post_init__(self):
@@ -282,7 +287,8 @@ class _Chunk:
         """Temporal LSM in camera ``c`` into frame ``row`` starting at ``start``.
 
         From the previous frame first (then, where that fails, with simpler models);
-        then, against drift, from the first frame with the warp found last time: the
+        in the template camera then, against drift, from the first frame with the warp
+        found last time (the other cameras' positions come from the spatial matches): the
         anchored match replaces the frame-to-frame one where it converges and agrees
         with it within their sigmas (on the studio walk this halves the drift after
         five frames; an unchecked anchored match, or one re-anchored where it fails,
@@ -293,7 +299,9 @@ class _Chunk:
         cov = np.full((self.N, 2, 2), np.nan)
         ok = np.zeros(self.N, bool)
         todo = np.nonzero(sel)[0]
-        for model in [cfg.temporal, *_fallbacks(cfg.temporal)]:
+        lead = c == self.tpl
+        first_model = cfg.temporal if lead else cfg.check
+        for model in [first_model, *_fallbacks(first_model)]:
             if not len(todo):
                 break
             r = match(prev.splines[c], cur.splines[c], prev_xy[todo], start[todo], config=model,
@@ -303,7 +311,7 @@ class _Chunk:
             xy[k], cov[k], ok[k] = r.xy[g], r.cov_xy[g], True
             todo = todo[~g]
         j = np.nonzero(ok)[0]
-        if cfg.anchor and row > 1 and len(j):
+        if cfg.anchor and lead and row > 1 and len(j):
             a = match(self.first.splines[c], cur.splines[c], self.first_xy[c, j], xy[j],
                       affine=self.anchor_aff[c, j], config=cfg.temporal, prefiltered=True)
             d = a.xy - xy[j]
