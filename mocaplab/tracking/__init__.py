@@ -14,16 +14,19 @@ module:
 - :mod:`~mocaplab.tracking.trajectories`: the :class:`Trajectories` result,
   velocities and accelerations with their covariances;
 - :mod:`~mocaplab.tracking.filters`: the filters that remove false
-  trajectories (speed, acceleration, local uniformity in space and time).
+  trajectories (speed, acceleration, local uniformity in space and time);
+- :mod:`~mocaplab.tracking.newpoints`: new points measured where no live
+  track is, so that the set of trajectories does not only shrink.
 """
 
 from __future__ import annotations
 
 from .filters import FilterConfig, FilterReport, filter_trajectories, uniformity_outliers
+from .newpoints import uncovered_points
 from .search import BoxSearch, ncc_search
 from .tracker import TrackingConfig, track
 from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
 
 __all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
            "Trajectories", "filter_trajectories", "finite_differences", "ncc_search", "track",
-           "uniformity_outliers"]
+           "uncovered_points", "uniformity_outliers"]
