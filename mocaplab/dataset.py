@@ -26,6 +26,7 @@ import tempfile
 import warnings
 import zipfile
 import zlib
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -34,12 +35,13 @@ from typing import Any
 import numpy as np
 
 from .camera import Rig
-from .errors import DatasetError, FrameCountError, ImageError, RigFileError
+from .errors import DatasetError, FrameCountError, ImageError, RigError, RigFileError
 from .rigfile import rig_from_dict, rig_from_toml, rig_to_dict, rig_to_toml
 
 __all__ = [
     "Dataset",
     "DatasetMeta",
+    "FrameSource",
     "MemoryDataset",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -51,7 +53,7 @@ __all__ = [
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
-KINDS = ("frames", "calibration")
+KINDS = ("frames", "calibration", "background")
 
 
 # -- atomic file writes ---------------------------------------------------------
@@ -150,6 +152,226 @@ def _image_files(folder: Path) -> list[Path]:
                   and not p.name.startswith("."))
 
 
+class FrameSource:
+    """One camera's images, read one at a time when asked for, with a small cache.
+
+    The way to stream a recording: memory holds the frames a stage asks for
+    and the ``cache`` most recent ones, never the whole sequence.  Videos
+    are decoded in order with a cursor (asking for the next frame, or one a
+    few frames ahead, costs one decode each) and seek otherwise; image
+    folders read one file per frame.  Colour is converted to 8-bit grey
+    by OpenCV (:func:`mocaplab.images.to_grey`).
+
+    Parameters
+    ----------
+    source : path or ndarray
+        A folder of images (sorted by name), a video file, or an array of
+        images (T, H, W) uint8 (what :class:`MemoryDataset` streams).
+    cache : int
+        How many decoded frames to keep (least recently used out first).
+    name : str, optional
+        How messages name the source (default: its path).
+
+    Attributes
+    ----------
+    kind : {"video", "images", "memory"}
+    fps : float or None
+        The frame rate a video's header gives (None for images).
+
+    Examples
+    --------
+    >>> src = FrameSource(np.zeros((3, 4, 5), np.uint8))
+    >>> len(src), src.size, src[2].shape
+    (3, (5, 4), (4, 5))
+
+    Notes
+    -----
+    ``src[i]`` is read-only (it is the cached frame itself): copy it to
+    change it.  The length of a video is its header's frame count; a video
+    whose header overstates it raises :class:`~mocaplab.errors.FrameCountError`
+    at the first frame it cannot decode.
+    """
+
+    def __init__(self, source, *, cache: int = 4, name: str | None = None):
+        import cv2
+
+        if isinstance(cache, bool) or not isinstance(cache, int) or cache < 0:
+            raise DatasetError(f"cache: expected a whole number of frames >= 0, got {cache!r}")
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._keep = cache
+        self._cap = None
+        self._next = 0
+        self.fps: float | None = None
+        self._size: tuple[int, int] | None = None
+        self._size_from = "the header"
+        if isinstance(source, np.ndarray):
+            self.kind, self.path, self._array = "memory", None, _check_frames(source)
+            self.name = name or "<memory>"
+            self._count = len(source)
+            self._size = (source.shape[2], source.shape[1])
+            return
+        path = Path(source)
+        self.path, self.name = path, name or str(path)
+        if path.is_dir():
+            self.kind, self._files = "images", _image_files(path)
+            if not self._files:
+                raise ImageError(f"{path}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+            self._count = len(self._files)
+        elif path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+            self.kind = "video"
+            self._open()
+            cap = self._cap
+            self._count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            fps = float(cap.get(cv2.CAP_PROP_FPS))
+            self.fps = fps if math.isfinite(fps) and fps > 0 else None
+            w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            self._size = (w, h) if w > 0 and h > 0 else None
+            if self._count <= 0:  # no count in the header: count by decoding
+                n = 0
+                while cap.grab():
+                    n += 1
+                self._count = n
+                self._rewind()
+            if self._count == 0:
+                raise ImageError(f"{path}: the video has no readable frames")
+        elif path.exists():
+            raise ImageError(f"{path}: expected an image folder or a video "
+                             f"({', '.join(VIDEO_SUFFIXES)})")
+        else:
+            raise DatasetError(f"{path}: not found")
+
+    @classmethod
+    def from_array(cls, images, *, cache: int = 4, name: str | None = None) -> FrameSource:
+        """Stream an array of images (T, H, W) uint8 (no copy)."""
+        return cls(_check_frames(images), cache=cache, name=name)
+
+    def __repr__(self) -> str:
+        return f"FrameSource({self.name!r}, {self.kind}, {len(self)} frames)"
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(width, height)`` of the frames."""
+        if self._size is None:
+            img = self[0]
+            self._size = (img.shape[1], img.shape[0])
+        return self._size
+
+    def _open(self) -> None:
+        import cv2
+
+        self._cap = cv2.VideoCapture(str(self.path))
+        self._next = 0
+        if not self._cap.isOpened():
+            self._cap = None
+            raise ImageError(f"{self.path}: cannot open video")
+
+    def _rewind(self) -> None:
+        self._cap.release()
+        self._open()
+
+    def _decode(self, i: int) -> np.ndarray:
+        import cv2
+
+        from .images import to_grey
+
+        if self.kind == "memory":
+            return self._array[i]
+        if self.kind == "images":
+            img = read_image(self._files[i])
+            if self._size is not None and img.shape != (self._size[1], self._size[0]):
+                raise ImageError(f"{self._files[i]}: image size {self._size} expected (as "
+                                 f"{self._size_from}), got {img.shape[::-1]}")
+            return img
+        if self._cap is None:
+            self._open()
+        cap = self._cap
+        if not self._next <= i <= self._next + 16:  # behind the cursor, or far ahead: seek
+            if i == 0:
+                self._rewind()
+            else:
+                cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+                self._next = i
+        while self._next < i:
+            if not cap.grab():
+                break
+            self._next += 1
+        ok, img = cap.read() if self._next == i else (False, None)
+        if not ok:
+            self._next = -(1 << 30)  # unknown position: seek next time
+            raise FrameCountError(f"{self.path}: cannot decode frame {i} (the header says "
+                                  f"{self._count} frames)")
+        self._next = i + 1
+        return to_grey(img, order="bgr")
+
+    def __getitem__(self, index) -> np.ndarray:
+        """Frame ``index`` (negative counts from the end), (H, W) uint8, read-only."""
+        if isinstance(index, bool) or not isinstance(index, int | np.integer):
+            raise DatasetError(f"index: expected a frame number, got {index!r}")
+        i = int(index) + (self._count if index < 0 else 0)
+        if not 0 <= i < self._count:
+            raise FrameCountError(f"{self.name}: asked for frame {int(index)}, there are "
+                                  f"{self._count} (0..{self._count - 1})")
+        img = self._cache.get(i)
+        if img is not None:
+            self._cache.move_to_end(i)
+            return img
+        img = self._decode(i)
+        if self.kind == "memory":
+            img = img.view()
+        if self._size is None:
+            self._size = (img.shape[1], img.shape[0])
+            if self.kind == "images":
+                self._size_from = self._files[i].name
+        img.flags.writeable = False
+        if self._keep:
+            self._cache[i] = img
+            while len(self._cache) > self._keep:
+                self._cache.popitem(last=False)
+        return img
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def read(self, frames: Sequence[int] | None = None) -> np.ndarray:
+        """Several frames as one array (T, H, W) uint8, decoded in order, written in place."""
+        idx = list(range(len(self))) if frames is None else [int(i) for i in frames]
+        if not idx:
+            return np.zeros((0, self.size[1], self.size[0]), np.uint8)
+        out = None
+        for pos in np.argsort(idx, kind="stable"):  # decode in order, place where asked
+            img = self[idx[pos]]
+            if out is None:
+                out = np.empty((len(idx), *img.shape), np.uint8)
+            out[pos] = img
+        return out
+
+    def close(self) -> None:
+        """Release the video decoder and the cache (reopened when asked again)."""
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+        self._cache.clear()
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        cap = getattr(self, "_cap", None)
+        if cap is not None:
+            cap.release()
+
+    def __getstate__(self):  # a decoder does not travel to another process; it is reopened
+        state = dict(self.__dict__)
+        state["_cap"], state["_cache"], state["_next"] = None, OrderedDict(), 0
+        return state
+
+
 def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> np.ndarray:
     """Read a camera's frames from an image folder or a video file.
 
@@ -163,53 +385,19 @@ def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> n
     Returns
     -------
     images : ndarray of uint8, shape (T, H, W)
+
+    See Also
+    --------
+    FrameSource : the same files one frame at a time.
     """
-    import cv2
-
-    from .images import to_grey
-
-    source = Path(source)
-    if source.is_dir():
-        files = _image_files(source)
-        if not files:
-            raise ImageError(f"{source}: no image files ({', '.join(IMAGE_SUFFIXES)})")
-        if frames is not None:
-            try:
-                files = [files[i] for i in frames]
-            except IndexError:
-                raise FrameCountError(f"{source}: asked for frames up to {max(frames)}, "
-                                      f"the folder has {len(files)}") from None
-        imgs = [read_image(f) for f in files]
-        shapes = {im.shape for im in imgs}
-        if len(shapes) > 1:
-            bad = next(f for f, im in zip(files, imgs, strict=True) if im.shape != imgs[0].shape)
-            raise ImageError(f"{bad}: image size {imgs[0].shape[::-1]} expected (as {files[0].name}),"
-                             f" got {read_image(bad).shape[::-1]}")
-        return np.stack(imgs)
-    if source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
-        cap = cv2.VideoCapture(str(source))
-        if not cap.isOpened():
-            raise ImageError(f"{source}: cannot open video")
-        out = []
-        want = None if frames is None else set(frames)
-        i = 0
-        while True:
-            ok, img = cap.read()
-            if not ok:
-                break
-            if want is None or i in want:
-                out.append(to_grey(img, order="bgr"))
-            i += 1
-        cap.release()
-        if i == 0:
-            raise ImageError(f"{source}: the video has no readable frames")
-        if want is not None and len(out) != len(want):
-            raise FrameCountError(f"{source}: asked for frames up to {max(want)}, the video has {i}")
-        return np.stack(out)
-    if source.exists():
-        raise ImageError(f"{source}: expected an image folder or a video "
-                         f"({', '.join(VIDEO_SUFFIXES)})")
-    raise DatasetError(f"{source}: not found")
+    src = FrameSource(source, cache=0)
+    try:
+        if frames is not None and any(not 0 <= int(i) < len(src) for i in frames):
+            raise FrameCountError(f"{source}: asked for frames up to {max(frames)}, the "
+                                  f"{'folder' if src.kind == 'images' else 'video'} has {len(src)}")
+        return src.read(frames)
+    finally:
+        src.close()
 
 
 # -- rig files ------------------------------------------------------------------------------
@@ -254,7 +442,9 @@ class DatasetMeta:
         Frames per second.
     frame_count : int
     image_size : tuple of int
-        ``(width, height)`` of a full frame.
+        ``(width, height)`` of a full frame; with cameras of different sizes,
+        the largest width and the largest height (the size of the padded
+        stacks of :meth:`Dataset.load_frames`).
     interlaced : bool
         Frames hold two fields exposed ``field_delay`` seconds apart.
     parity : int
@@ -267,6 +457,18 @@ class DatasetMeta:
         Distance between the reference bar's targets (metres), if recorded.
     source : str
         Where the data came from.
+    extra : mapping
+        Anything else (e.g. ``focal_guess``, pixels, for the calibration).
+    image_sizes : tuple of (int, int)
+        ``(width, height)`` per camera, in camera order, when the cameras'
+        sizes differ; empty when every camera has ``image_size``.  In
+        ``dataset.json``, ``image_size`` is then an object naming each camera's
+        size: ``{"left": [1920, 1080], "center": [1916, 1080], ...}``.
+        Use :meth:`size_of` for one camera's size.
+    files : mapping
+        Image folders or videos kept outside the usual places, by kind and
+        camera: ``{"frames": {"left": "/data/left.mp4"}}``; a relative path
+        is relative to the dataset folder.  Written by ``mocaplab new``.
     """
 
     name: str
@@ -282,11 +484,48 @@ class DatasetMeta:
     calibration_count: int = 0
     source: str = ""
     extra: Mapping[str, Any] = field(default_factory=dict)
+    image_sizes: tuple[tuple[int, int], ...] = ()
+    files: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+
+    def __post_init__(self):
+        cams = tuple(self.cameras)
+        object.__setattr__(self, "cameras", cams)
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        sizes = tuple(tuple(int(v) for v in wh) for wh in self.image_sizes)
+        if sizes and len(sizes) != len(cams):
+            raise DatasetError(f"image_sizes: expected one (width, height) per camera "
+                               f"({len(cams)}), got {len(sizes)}")
+        if sizes and any(len(wh) != 2 or min(wh) <= 0 for wh in sizes):
+            raise DatasetError(f"image_sizes: expected (width, height) pairs > 0, got {sizes}")
+        if sizes and len(set(sizes)) == 1:
+            sizes = ()
+        if sizes:
+            largest = (max(w for w, _ in sizes), max(h for _, h in sizes))
+            if self.image_size != largest:
+                raise DatasetError(f"image_size: expected the largest width and height of "
+                                   f"image_sizes {largest}, got {self.image_size}")
+        elif self.image_sizes and self.image_size != tuple(self.image_sizes[0]):
+            raise DatasetError(f"image_size: expected the cameras' size {tuple(self.image_sizes[0])}"
+                               f", got {self.image_size}")
+        object.__setattr__(self, "image_sizes", sizes)
+        object.__setattr__(self, "files", {k: dict(v) for k, v in self.files.items()})
+
+    def size_of(self, camera: str) -> tuple[int, int]:
+        """``(width, height)`` of one camera's full frames."""
+        if camera not in self.cameras:
+            raise DatasetError(f"camera {camera!r} is not in dataset.json "
+                               f"(cameras: {list(self.cameras)})")
+        return self.image_sizes[self.cameras.index(camera)] if self.image_sizes else self.image_size
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["cameras"] = list(self.cameras)
-        d["image_size"] = list(self.image_size)
+        del d["image_sizes"]
+        d["image_size"] = ({c: list(wh) for c, wh in zip(self.cameras, self.image_sizes,
+                                                         strict=True)}
+                           if self.image_sizes else list(self.image_size))
+        if not self.files:
+            del d["files"]
         d["format"] = "mocaplab-dataset"
         d["version"] = 1
         return d
@@ -340,9 +579,28 @@ class DatasetMeta:
                 or len(set(cams)) != len(cams)):
             raise bad("cameras", "a list of unique non-empty names", cams)
         size = need("image_size", "[width, height]")
-        if (not isinstance(size, list) or len(size) != 2
-                or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)):
-            raise bad("image_size", "[width, height] in whole pixels > 0", size)
+
+        def pair(v):
+            return (isinstance(v, list) and len(v) == 2
+                    and all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in v))
+
+        sizes = ()
+        if isinstance(size, Mapping):
+            if set(size) != set(cams) or not all(pair(v) for v in size.values()):
+                raise bad("image_size", f"[width, height] in whole pixels > 0, or an object of "
+                          f"such pairs for exactly the cameras {cams}", size)
+            sizes = tuple(tuple(size[c]) for c in cams)
+            size = [max(w for w, _ in sizes), max(h for _, h in sizes)]
+        elif not pair(size):
+            raise bad("image_size", "[width, height] in whole pixels > 0 (or an object of such "
+                      "pairs, one per camera)", size)
+        files = d.get("files", {})
+        if (not isinstance(files, Mapping)
+                or not all(k in KINDS and isinstance(v, Mapping) and set(v) <= set(cams)
+                           and all(isinstance(f, str) and f for f in v.values())
+                           for k, v in files.items())):
+            raise bad("files", f"an object {{kind: {{camera: path}}}} with kinds in {KINDS} and "
+                      "cameras of 'cameras'", files)
         fps = number("fps", need("fps", "frames per second"), "frames per second > 0")
         if fps <= 0:
             raise bad("fps", "frames per second > 0", fps)
@@ -372,7 +630,8 @@ class DatasetMeta:
             name=name, cameras=tuple(cams), fps=float(fps), frame_count=count,
             image_size=(size[0], size[1]), interlaced=interlaced, parity=parity, first_field=first,
             field_delay=float(delay), bar_length=None if bar is None else float(bar),
-            calibration_count=calib, source=src, extra=dict(extra))
+            calibration_count=calib, source=src, extra=dict(extra), image_sizes=sizes,
+            files=files)
 
 
 _META_KEYS = frozenset(f.name for f in fields(DatasetMeta)) | {"format", "version"}
@@ -380,42 +639,147 @@ _META_KEYS = frozenset(f.name for f in fields(DatasetMeta)) | {"format", "versio
 
 # -- the dataset ----------------------------------------------------------------------------
 class _Base:
-    """What :class:`Dataset` and :class:`MemoryDataset` share: checks over the raw accessors."""
+    """What :class:`Dataset` and :class:`MemoryDataset` share: checks over the raw accessors.
 
-    def load_frames(self, camera: str | None = None, *, kind: str = "frames",
-                    frames: Sequence[int] | None = None) -> np.ndarray:
-        """Images of one camera (T, H, W) or of all cameras (T, C, H, W), uint8.
+    Images are read through one :class:`FrameSource` per kind and camera,
+    opened on first use and kept (:meth:`source`); :meth:`close` releases
+    them.
+    """
 
-        Raises :class:`FrameCountError` when cameras disagree on the number of
-        frames (or with ``dataset.json``) and :class:`ImageError` when sizes do.
+    #: Decoded frames each camera's source keeps (see :class:`FrameSource`).
+    frame_cache = 4
+    #: The background model is the median of at most this many images, evenly spaced.
+    background_frames = 100
+
+    # -- streaming: one frame at a time -------------------------------------------------
+    def _sources(self) -> dict:
+        return self.__dict__.setdefault("_open_sources", {})
+
+    def source(self, camera: str, *, kind: str = "frames") -> FrameSource:
+        """The lazy sequence of one camera's images (opened once, then kept).
+
+        Checked on opening against ``dataset.json``: the number of images
+        (:class:`~mocaplab.errors.FrameCountError`) and the image size
+        (:class:`~mocaplab.errors.ImageError`), each naming the camera's
+        folder or file.
         """
         meta = self.load_meta()
         if kind not in KINDS:
             raise DatasetError(f"kind: expected one of {KINDS}, got {kind!r}")
-        if camera is not None:
-            if camera not in meta.cameras:
-                raise DatasetError(f"camera {camera!r} is not in dataset.json "
-                                   f"(cameras: {list(meta.cameras)})")
-            imgs = self._read_camera(kind, camera, frames)
-            self._check_images(kind, camera, imgs, meta, frames)
-            return imgs
-        per = [self.load_frames(c, kind=kind, frames=frames) for c in meta.cameras]
-        counts = {c: len(x) for c, x in zip(meta.cameras, per, strict=True)}
+        if camera not in meta.cameras:
+            raise DatasetError(f"camera {camera!r} is not in dataset.json "
+                               f"(cameras: {list(meta.cameras)})")
+        cache = self._sources()
+        src = cache.get((kind, camera))
+        if src is None:
+            src = self._open_source(kind, camera)
+            W, H = meta.size_of(camera)
+            if src.size != (W, H):
+                raise ImageError(f"{src.name}: images are {src.size[0]}x{src.size[1]}, "
+                                 f"dataset.json says image_size {W}x{H}"
+                                 + (f" for camera {camera!r}" if meta.image_sizes else ""))
+            want = {"frames": meta.frame_count, "calibration": meta.calibration_count}.get(kind)
+            if want and len(src) != want:
+                raise FrameCountError(f"{src.name}: {len(src)} images, dataset.json says {want}")
+            cache[(kind, camera)] = src
+        return src
+
+    def _check_cameras_agree(self, kind: str) -> list[FrameSource]:
+        """Every camera's source, after checking that counts and video rates agree."""
+        meta = self.load_meta()
+        srcs = [self.source(c, kind=kind) for c in meta.cameras]
+        counts = {c: len(x) for c, x in zip(meta.cameras, srcs, strict=True)}
         if len(set(counts.values())) > 1:
             raise FrameCountError(f"{self._where(kind)}: cameras disagree on the number of "
                                   f"images: {counts}")
-        return np.stack(per, axis=1)
+        rates = [(c, x) for c, x in zip(meta.cameras, srcs, strict=True) if x.fps is not None]
+        for c, x in rates[1:]:
+            c0, x0 = rates[0]
+            if abs(x.fps / x0.fps - 1) > 1e-4:
+                raise FrameCountError(f"{x.name}: camera {c!r} records {x.fps:g} frames per "
+                                      f"second, camera {c0!r} ({x0.name}) {x0.fps:g}: the "
+                                      "cameras' videos must have one frame rate")
+        return srcs
 
-    def _check_images(self, kind, camera, imgs, meta: DatasetMeta, frames) -> None:
+    def frame(self, camera: str, index: int, *, kind: str = "frames") -> np.ndarray:
+        """One full frame of one camera, (H, W) uint8, read-only (see :class:`FrameSource`)."""
+        return self.source(camera, kind=kind)[index]
+
+    def field(self, camera: str, index: int, *, kind: str = "frames") -> np.ndarray:
+        """One processed image: the field ``frame[parity::2]`` of interlaced video, else the frame.
+
+        The image the stages measure in, in the coordinates of
+        :meth:`load_field_rig`.
+        """
+        from .images import field as take_field
+
+        meta = self.load_meta()
+        img = self.frame(camera, index, kind=kind)
+        return take_field(img, meta.parity) if meta.interlaced else img
+
+    def frames_at(self, index: int, *, kind: str = "frames") -> list[np.ndarray]:
+        """Frame ``index`` of every camera, in camera order: C arrays (H_c, W_c) uint8.
+
+        A list, since cameras may differ in size; ``np.stack`` it when they
+        do not, or :func:`mocaplab.images.stack_padded`.  A stage that walks
+        through the sequence (frame i and i + 1 of every camera, then i + 1
+        and i + 2, ...) reads each frame once: the sources cache the latest
+        few.
+        """
+        self._check_cameras_agree(kind)
+        return [self.frame(c, index, kind=kind) for c in self.load_meta().cameras]
+
+    def fields_at(self, index: int, *, kind: str = "frames") -> list[np.ndarray]:
+        """The processed image (see :meth:`field`) of every camera at frame ``index``."""
+        self._check_cameras_agree(kind)
+        return [self.field(c, index, kind=kind) for c in self.load_meta().cameras]
+
+    def close(self) -> None:
+        """Release every open video decoder and frame cache (they reopen when needed)."""
+        for src in self._sources().values():
+            src.close()
+        self._sources().clear()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _forget(self, kind: str, camera: str) -> None:
+        """Images of ``camera`` changed: drop its open source and its kept background."""
+        src = self._sources().pop((kind, camera), None)
+        if src is not None:
+            src.close()
+        self.__dict__.setdefault("_backgrounds", {}).pop(camera, None)
+
+    # -- whole sequences ------------------------------------------------------------------
+    def load_frames(self, camera: str | None = None, *, kind: str = "frames",
+                    frames: Sequence[int] | None = None) -> np.ndarray:
+        """Images of one camera (T, H, W) or of all cameras (T, C, H, W), uint8.
+
+        Cameras of different sizes are stacked padded: each camera's image
+        sits at the top left of the (T, C, H, W) array, whose H and W are the
+        largest of all cameras (``dataset.json``'s ``image_size``), and the
+        rest is 0.  Pixel coordinates are those of each camera's own image;
+        its size is ``meta.size_of(camera)`` (and the rig's ``Camera.size``).
+
+        Raises :class:`FrameCountError` when cameras disagree on the number of
+        frames (or with ``dataset.json``), or their videos on the frame rate,
+        and :class:`ImageError` when sizes disagree with ``dataset.json``.
+        """
+        if camera is not None:
+            return self.source(camera, kind=kind).read(frames)
+        meta = self.load_meta()
+        srcs = self._check_cameras_agree(kind)
+        idx = list(range(len(srcs[0]))) if frames is None else [int(i) for i in frames]
         W, H = meta.image_size
-        if imgs.shape[1:] != (H, W):
-            raise ImageError(f"{self._where(kind, camera)}: images are {imgs.shape[2]}x"
-                             f"{imgs.shape[1]}, dataset.json says image_size {W}x{H}")
-        if frames is None:
-            want = meta.frame_count if kind == "frames" else meta.calibration_count
-            if want and len(imgs) != want:
-                raise FrameCountError(f"{self._where(kind, camera)}: {len(imgs)} images, "
-                                      f"dataset.json says {want}")
+        out = (np.zeros if meta.image_sizes else np.empty)((len(idx), len(srcs), H, W), np.uint8)
+        for c, src in enumerate(srcs):
+            w, h = src.size
+            for pos in np.argsort(idx, kind="stable"):
+                out[pos, c, :h, :w] = src[idx[pos]]
+        return out
 
     def load_field(self, camera: str | None = None, **kw) -> np.ndarray:
         """The processed field ``frame[parity::2]`` of the frames (see :meth:`load_frames`)."""
@@ -430,6 +794,99 @@ class _Base:
         meta = self.load_meta()
         rig = self.load_rig() if rig is None else rig
         return rig.field(meta.parity) if meta.interlaced else rig
+
+    # -- the background model ---------------------------------------------------------------
+    def has_images(self, camera: str, *, kind: str = "frames") -> bool:
+        """Whether the dataset holds images of ``kind`` for ``camera`` (without reading them)."""
+        return self._has_source(kind, camera)
+
+    def background(self, camera: str) -> np.ndarray:
+        """The empty scene as one camera sees it, in processed images: (H, W) float32.
+
+        The temporal median (:func:`mocaplab.images.median_background`) of
+        the camera's empty-scene recording ``background/<camera>/`` (or
+        ``background/<camera>.mp4``) when there is one, else of its frames;
+        of at most :attr:`background_frames` images, evenly spaced.
+        Computed once and kept in ``results/background/<camera>.npz`` with a
+        fingerprint of the images it came from: changed images are computed
+        again, and a file that does not read back is computed again with a
+        warning.
+        """
+        from .images import field as take_field
+        from .images import median_background
+
+        meta = self.load_meta()
+        kind = "background" if self.has_images(camera, kind="background") else "frames"
+        src = self.source(camera, kind=kind)
+        n = len(src)
+        idx = (np.arange(n) if n <= self.background_frames else
+               np.unique(np.linspace(0, n - 1, self.background_frames).round().astype(int)))
+        key = _key_text(self._fingerprint(kind, camera), meta.interlaced, meta.parity, idx.tolist())
+        kept = self.__dict__.setdefault("_backgrounds", {})
+        if kept.get(camera, (None,))[0] == key:
+            return kept[camera][1]
+        rel = f"results/background/{camera}"
+        bg = None
+        if self.has_arrays(rel):
+            try:
+                old = self.load_arrays(rel)
+                if str(old.get("key", "")) == key and old["background"].shape[::-1] == (
+                        src.size[0], (src.size[1] - meta.parity + 1) // 2 if meta.interlaced
+                        else src.size[1]):
+                    bg = old["background"].astype(np.float32)
+            except (DatasetError, KeyError) as e:
+                warnings.warn(f"{rel}.npz: {e}; computing the background again", stacklevel=2)
+        if bg is None:
+            w, h = src.size
+            rows = (h - meta.parity + 1) // 2 if meta.interlaced else h
+            stack = np.empty((len(idx), rows, w), np.uint8)
+            for pos, i in enumerate(idx):
+                img = src[int(i)]
+                stack[pos] = take_field(img, meta.parity) if meta.interlaced else img
+            bg = median_background(stack)
+            del stack
+            self.save_arrays(rel, {"background": bg, "key": np.array(key),
+                                   "source": np.array(kind)})
+        kept[camera] = (key, bg)
+        return bg
+
+    def foreground_mask(self, camera: str, index: int, *, threshold: float = 12.0,
+                        min_area: int = 200) -> np.ndarray:
+        """The subject in one processed image (see :meth:`field`): (H, W) bool.
+
+        :func:`mocaplab.images.subtract_background` of the camera's kept
+        :meth:`background`; equal to :func:`mocaplab.images.foreground_mask`
+        of the whole processed sequence when there is no empty-scene
+        recording and the sequence is no longer than :attr:`background_frames`.
+        """
+        from .images import subtract_background
+
+        return subtract_background(self.field(camera, index), self.background(camera),
+                                   threshold=threshold, min_area=min_area)
+
+    # -- the rig against the dataset ------------------------------------------------------
+    def check_rig(self, rig: Rig, name: str = "rig.json") -> Rig:
+        """``rig`` if its cameras are the dataset's (names, order, full-frame sizes), else a
+        :class:`~mocaplab.errors.RigError` naming the rig file and ``dataset.json``."""
+        meta = self.load_meta()
+        where = f"{self._path(name)} against {self._path('dataset.json')}"
+        if rig.names != list(meta.cameras):
+            what = ("the same cameras in another order" if sorted(rig.names) == sorted(meta.cameras)
+                    else "other cameras")
+            raise RigError(f"{where}: the rig has cameras {rig.names}, the dataset "
+                           f"{list(meta.cameras)} ({what})")
+        for cam in rig:
+            if cam.size != meta.size_of(cam.name):
+                W, H = meta.size_of(cam.name)
+                raise RigError(f"{where}: camera {cam.name!r} is {cam.width}x{cam.height} in the "
+                               f"rig, {W}x{H} in the dataset")
+        return rig
+
+
+def _key_text(*parts) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:20]
 
 
 class Dataset(_Base):
@@ -460,8 +917,17 @@ class Dataset(_Base):
     def save_meta(self, meta: DatasetMeta) -> None:
         atomic_write_text(self.root / "dataset.json", json.dumps(meta.to_dict(), indent=2) + "\n")
 
+    def _path(self, name: str) -> str:
+        return str(self.root / name)
+
     # images
     def _camera_source(self, kind: str, camera: str) -> Path:
+        files = self.load_meta().files.get(kind, {})
+        if camera in files:
+            path = self.root / files[camera]  # an absolute path stays itself
+            if not path.exists():
+                raise DatasetError(f"{path}: not found (dataset.json's files.{kind}.{camera})")
+            return path
         folder = self.root / kind / camera
         if folder.is_dir():
             return folder
@@ -472,8 +938,21 @@ class Dataset(_Base):
         raise DatasetError(f"{folder}: missing camera folder (or {camera}.mp4/.avi) for camera "
                            f"{camera!r} of dataset.json")
 
-    def _read_camera(self, kind, camera, frames):
-        return read_frames(self._camera_source(kind, camera), frames=frames)
+    def _has_source(self, kind: str, camera: str) -> bool:
+        try:
+            self._camera_source(kind, camera)
+        except DatasetError:
+            return False
+        return True
+
+    def _open_source(self, kind: str, camera: str) -> FrameSource:
+        return FrameSource(self._camera_source(kind, camera), cache=self.frame_cache)
+
+    def _fingerprint(self, kind: str, camera: str) -> list:
+        """Names, sizes and modification times of the files a camera's images come from."""
+        path = self._camera_source(kind, camera)
+        files = _image_files(path) if path.is_dir() else [path]
+        return [str(path)] + [(f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files]
 
     def save_frames(self, camera: str, images: np.ndarray, *, kind: str = "frames",
                     start: int = 0) -> None:
@@ -483,11 +962,14 @@ class Dataset(_Base):
             self.save_image(camera, start + i, img, kind=kind)
 
     def save_image(self, camera: str, index: int, image: np.ndarray, *, kind: str = "frames"):
+        self._forget(kind, camera)
         atomic_write_bytes(self.root / kind / camera / f"{index:06d}.png", encode_png(image))
 
     # rig
     def load_rig(self, name: str = "rig.json") -> Rig:
-        return read_rig(self.root / name)
+        """Read a rig file of the dataset, checked against ``dataset.json`` (:meth:`check_rig`)."""
+        rig = read_rig(self.root / name)
+        return self.check_rig(rig, name) if (self.root / "dataset.json").is_file() else rig
 
     def save_rig(self, rig: Rig, name: str = "rig.json") -> None:
         write_rig(self.root / name, rig)
@@ -575,6 +1057,7 @@ class MemoryDataset(_Base):
         self._json: dict[str, Any] = {}
         self._rigs: dict[str, Rig] = {}
         self._exports: dict[str, bytes] = {}
+        self._versions: dict[tuple[str, str], int] = {}
 
     @classmethod
     def from_dataset(cls, source: Dataset | MemoryDataset, *, rigs: Sequence[str] = ("rig.json",)
@@ -616,17 +1099,27 @@ class MemoryDataset(_Base):
     def save_meta(self, meta: DatasetMeta) -> None:
         self._meta = meta
 
-    def _read_camera(self, kind, camera, frames):
+    def _path(self, name: str) -> str:
+        return f"<memory>/{name}"
+
+    def _has_source(self, kind: str, camera: str) -> bool:
+        return (kind, camera) in self._images
+
+    def _open_source(self, kind: str, camera: str) -> FrameSource:
         key = (kind, camera)
         if key not in self._images:
             raise DatasetError(f"{self._where(kind, camera)}: missing camera images for "
                                f"camera {camera!r}")
-        imgs = self._images[key]
-        return imgs.copy() if frames is None else imgs[list(frames)].copy()
+        return FrameSource.from_array(self._images[key], cache=0, name=self._where(kind, camera))
+
+    def _fingerprint(self, kind: str, camera: str) -> list:
+        return [self._where(kind, camera), self._versions.get((kind, camera), 0)]
 
     def save_frames(self, camera: str, images: np.ndarray, *, kind: str = "frames",
                     start: int = 0) -> None:
         images = _check_frames(images)
+        self._forget(kind, camera)
+        self._versions[(kind, camera)] = self._versions.get((kind, camera), 0) + 1
         old = self._images.get((kind, camera))
         if old is None or (start == 0 and len(images) >= len(old)):
             self._images[(kind, camera)] = images.copy()
@@ -640,7 +1133,7 @@ class MemoryDataset(_Base):
     def load_rig(self, name: str = "rig.json") -> Rig:
         if name not in self._rigs:
             raise RigFileError(f"<memory>/{name}: rig file not found")
-        return self._rigs[name]
+        return self._rigs[name] if self._meta is None else self.check_rig(self._rigs[name], name)
 
     def save_rig(self, rig: Rig, name: str = "rig.json") -> None:
         # Through the dictionary form, so that the twin validates as the folder does.

@@ -1,4 +1,4 @@
-"""Image arrays: grey conversion, interlaced fields, gradients.
+"""Image arrays: grey conversion, interlaced fields, gradients, background subtraction.
 
 Convention: images are ``uint8`` arrays indexed ``image[row, col]``; a stack of
 one camera's frames is (T, H, W) and of several cameras (T, C, H, W).  Pixel
@@ -11,7 +11,16 @@ import numpy as np
 
 from .errors import ConfigError, ShapeError, check_array
 
-__all__ = ["field", "foreground_mask", "gradients", "ncc", "sample_patches", "to_grey"]
+__all__ = [
+    "field",
+    "foreground_mask",
+    "gradients",
+    "median_background",
+    "ncc",
+    "sample_patches",
+    "subtract_background",
+    "to_grey",
+]
 
 
 def to_grey(image, *, order: str = "rgb") -> np.ndarray:
@@ -19,32 +28,36 @@ def to_grey(image, *, order: str = "rgb") -> np.ndarray:
 
     Parameters
     ----------
-    image : ndarray, shape (H, W), (H, W, 3) or (H, W, 4)
+    image : ndarray, shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)
         uint8 (or float in [0, 255], rounded).
     order : {"rgb", "bgr"}
         Channel order of colour input (OpenCV reads BGR).
 
     Notes
     -----
-    ITU-R BT.601 luma weights (0.299, 0.587, 0.114), as video cameras use.
+    ITU-R BT.601 luma weights (0.299, 0.587, 0.114), as video cameras use,
+    computed by OpenCV's ``cvtColor`` in 8-bit fixed point (within one grey
+    level of the rounded floating-point sum) without a floating-point copy of
+    the image.
     """
+    import cv2
+
+    if order not in ("rgb", "bgr"):
+        raise ConfigError(f"order: expected 'rgb' or 'bgr', got {order!r}")
     a = np.asarray(image)
-    if a.ndim == 2:
-        g = a
-    elif a.ndim == 3 and a.shape[2] in (3, 4):
-        c = a[..., :3].astype(np.float64)
-        if order == "bgr":
-            c = c[..., ::-1]
-        elif order != "rgb":
-            raise ConfigError(f"order: expected 'rgb' or 'bgr', got {order!r}")
-        g = c @ np.array([0.299, 0.587, 0.114])
-    elif a.ndim == 3 and a.shape[2] == 1:
-        g = a[..., 0]
-    else:
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim != 2 and not (a.ndim == 3 and a.shape[2] in (3, 4)):
         raise ShapeError(f"image: expected shape (H, W) or (H, W, 3|4), got {a.shape}")
-    if g.dtype == np.uint8:
-        return np.ascontiguousarray(g)
-    return np.clip(np.rint(g), 0, 255).astype(np.uint8)
+    if a.dtype != np.uint8:
+        if a.dtype.kind not in "biuf":
+            raise ShapeError(f"image: expected numbers, got dtype {a.dtype}")
+        a = np.clip(np.rint(a), 0, 255).astype(np.uint8)
+    if a.ndim == 2:
+        return np.ascontiguousarray(a)
+    code = {("rgb", 3): cv2.COLOR_RGB2GRAY, ("bgr", 3): cv2.COLOR_BGR2GRAY,
+            ("rgb", 4): cv2.COLOR_RGBA2GRAY, ("bgr", 4): cv2.COLOR_BGRA2GRAY}[order, a.shape[2]]
+    return cv2.cvtColor(np.ascontiguousarray(a), code)
 
 
 def field(frames, parity: int) -> np.ndarray:
@@ -112,22 +125,50 @@ def ncc(a, b) -> np.ndarray:
         return np.where(den > 0, (a * b).sum(axis=(-2, -1)) / den, np.nan)
 
 
-def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: int = 200
-                    ) -> np.ndarray:
-    """The moving person in one image of a sequence, by background subtraction.
+def median_background(frames) -> np.ndarray:
+    """The background model of a sequence: the temporal median of every pixel.
 
-    The background is the temporal median of the sequence (the person walks
-    across, so every background pixel is free in most frames); pixels that
-    differ from it by more than ``threshold`` grey levels, cleaned by a
-    morphological opening and closing, with holes filled and specks smaller
-    than ``min_area`` dropped.
+    A person who walks across the view leaves every background pixel free in
+    most images, so the median is the empty scene.  For a subject who stays
+    in place, record the empty scene instead and take its median.
 
     Parameters
     ----------
-    frames : ndarray, shape (T, H, W)
+    frames : ndarray of uint8, shape (T, H, W)
         One camera's images (fields, for interlaced video).
-    index : int
-        Which image to segment.
+
+    Returns
+    -------
+    background : ndarray of float32, shape (H, W)
+        Grey levels; a median of an even count is the mean of the two middle
+        values (exact in float32).
+    """
+    f = check_array("frames", frames, ("T", "H", "W"), dtype=None)
+    if f.dtype != np.uint8:
+        raise ShapeError(f"frames: expected uint8 images, got dtype {f.dtype}")
+    if len(f) == 0:
+        raise ShapeError("frames: expected at least one image, got none")
+    out = np.empty(f.shape[1:], np.float32)
+    band = max(1, (1 << 22) // max(1, f.shape[0] * f.shape[2]))  # about 4 MB of pixels at a time
+    for r in range(0, f.shape[1], band):
+        out[r:r + band] = np.median(f[:, r:r + band], axis=0)
+    return out
+
+
+def subtract_background(image, background, *, threshold: float = 12.0, min_area: int = 200
+                        ) -> np.ndarray:
+    """The foreground of one image: where it differs from the background model.
+
+    Pixels that differ from ``background`` by more than ``threshold`` grey
+    levels (after a Gaussian blur of one pixel), cleaned by a morphological
+    opening and closing, with holes filled and specks smaller than
+    ``min_area`` pixels dropped.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+    background : ndarray, shape (H, W)
+        E.g. :func:`median_background` of the sequence.
 
     Returns
     -------
@@ -136,9 +177,11 @@ def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: in
     import cv2
     from scipy import ndimage
 
-    f = check_array("frames", frames, ("T", "H", "W"), dtype=None)
-    bg = np.median(f, axis=0)
-    diff = np.abs(f[index].astype(np.float64) - bg)
+    img = check_array("image", image, ("H", "W"), dtype=None)
+    bg = check_array("background", background, img.shape, dtype=np.float64, finite=True)
+    if not np.isfinite(threshold) or threshold < 0:
+        raise ConfigError(f"threshold: expected grey levels >= 0, got {threshold!r}")
+    diff = np.abs(img.astype(np.float64) - bg)
     m = (cv2.GaussianBlur(diff, (0, 0), 1.0) > threshold).astype(np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
@@ -151,3 +194,30 @@ def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: in
         keep[0] = False
         m = keep[lab]
     return m
+
+
+def foreground_mask(frames, index: int, *, threshold: float = 12.0, min_area: int = 200
+                    ) -> np.ndarray:
+    """The moving person in one image of a sequence, by background subtraction.
+
+    :func:`subtract_background` of image ``index`` from the sequence's
+    :func:`median_background`.  The median is computed on every call: a
+    dataset computes it once per camera and keeps it
+    (:meth:`mocaplab.dataset.Dataset.foreground_mask`).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+        One camera's images (fields, for interlaced video).
+    index : int
+        Which image to segment.
+
+    Returns
+    -------
+    mask : ndarray of bool, shape (H, W)
+    """
+    f = check_array("frames", frames, ("T", "H", "W"), dtype=None)
+    if not -len(f) <= index < len(f):
+        raise ShapeError(f"index: expected an image of the sequence (0..{len(f) - 1}), got {index}")
+    bg = median_background(f) if f.dtype == np.uint8 else np.median(f, axis=0)
+    return subtract_background(f[index], bg, threshold=threshold, min_area=min_area)

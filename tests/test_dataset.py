@@ -213,7 +213,7 @@ def test_unknown_dataset_json_keys_are_a_warning(tmp_path, rng):
 def test_memory_twin_of_a_folder_dataset(tmp_path, rng):
     ds = Dataset(tmp_path / "d")
     _, rig = fill(ds, rng)
-    true = Rig((Camera("left", 32, 24, 30.0, 30.0, 16.0, 12.0),))
+    true = Rig(tuple(Camera(c, 32, 24, 31.0, 31.0, 16.0, 12.0) for c in rig.names))
     ds.save_rig(true, "truth/rig.json")
     twin = MemoryDataset.from_dataset(ds, rigs=("rig.json", "truth/rig.json"))
     assert twin.load_meta() == ds.load_meta()
