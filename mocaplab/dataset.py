@@ -187,7 +187,9 @@ class FrameSource:
     Notes
     -----
     ``src[i]`` is read-only (it is the cached frame itself): copy it to
-    change it.  The length of a video is its header's frame count; a video
+    change it.  A cached frame whose file has changed since (size or
+    modification time) is read again; :meth:`changed` says whether images
+    were added, removed or a video rewritten.  The length of a video is its header's frame count; a video
     whose header overstates it raises :class:`~mocaplab.errors.FrameCountError`
     at the first frame it cannot decode.
     """
@@ -197,7 +199,7 @@ class FrameSource:
 
         if isinstance(cache, bool) or not isinstance(cache, int) or cache < 0:
             raise DatasetError(f"cache: expected a whole number of frames >= 0, got {cache!r}")
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cache: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()
         self._keep = cache
         self._cap = None
         self._next = 0
@@ -212,6 +214,11 @@ class FrameSource:
             return
         path = Path(source)
         self.path, self.name = path, name or str(path)
+        try:
+            st = path.stat()
+            self._opened = (st.st_size, st.st_mtime_ns)
+        except OSError:
+            self._opened = None
         if path.is_dir():
             self.kind, self._files = "images", _image_files(path)
             if not self._files:
@@ -272,6 +279,27 @@ class FrameSource:
         self._cap.release()
         self._open()
 
+    def _stamp(self, i: int):
+        """What changes when frame ``i``'s file does (size and modification time)."""
+        if self.kind == "memory":
+            return None
+        try:
+            st = (self._files[i] if self.kind == "images" else self.path).stat()
+        except OSError:
+            return None
+        return (st.st_size, st.st_mtime_ns)
+
+    def changed(self) -> bool:
+        """Whether the files changed since the source was opened (new, removed or rewritten
+        images; a rewritten video): open a new source then."""
+        if self.kind == "memory":
+            return False
+        try:
+            st = self.path.stat()
+        except OSError:
+            return True
+        return (st.st_size, st.st_mtime_ns) != self._opened
+
     def _decode(self, i: int) -> np.ndarray:
         import cv2
 
@@ -314,10 +342,13 @@ class FrameSource:
         if not 0 <= i < self._count:
             raise FrameCountError(f"{self.name}: asked for frame {int(index)}, there are "
                                   f"{self._count} (0..{self._count - 1})")
-        img = self._cache.get(i)
-        if img is not None:
+        stamp = self._stamp(i)
+        hit = self._cache.get(i)
+        if hit is not None and hit[0] == stamp:
             self._cache.move_to_end(i)
-            return img
+            return hit[1]
+        if hit is not None and self.kind == "video":  # the video was rewritten: decode anew
+            self.close()
         img = self._decode(i)
         if self.kind == "memory":
             img = img.view()
@@ -327,7 +358,7 @@ class FrameSource:
                 self._size_from = self._files[i].name
         img.flags.writeable = False
         if self._keep:
-            self._cache[i] = img
+            self._cache[i] = (stamp, img)
             while len(self._cache) > self._keep:
                 self._cache.popitem(last=False)
         return img
@@ -671,6 +702,9 @@ class _Base:
                                f"(cameras: {list(meta.cameras)})")
         cache = self._sources()
         src = cache.get((kind, camera))
+        if src is not None and src.changed():
+            src.close()
+            src = None
         if src is None:
             src = self._open_source(kind, camera)
             W, H = meta.size_of(camera)

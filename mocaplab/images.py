@@ -18,6 +18,7 @@ __all__ = [
     "median_background",
     "ncc",
     "sample_patches",
+    "stack_padded",
     "subtract_background",
     "to_grey",
 ]
@@ -73,6 +74,38 @@ def field(frames, parity: int) -> np.ndarray:
     if a.ndim < 2:
         raise ShapeError(f"frames: expected at least 2 dimensions, got {a.shape}")
     return np.ascontiguousarray(a[..., parity::2, :])
+
+
+def stack_padded(images) -> np.ndarray:
+    """Images of different sizes as one array (C, H, W): each at the top left, zeros around.
+
+    H and W are the largest height and width.  Pixel coordinates stay those
+    of each image (nothing moves), so a camera model of each image's own
+    size still applies; pixels beyond an image's own size are 0 and carry no
+    texture.  Images of one size are simply stacked.
+
+    Parameters
+    ----------
+    images : sequence of ndarray, each (H_c, W_c)
+
+    Returns
+    -------
+    stack : ndarray, shape (C, max H_c, max W_c), the images' dtype
+    """
+    arrs = [np.asarray(a) for a in images]
+    if not arrs:
+        raise ShapeError("images: expected at least one image, got none")
+    for c, a in enumerate(arrs):
+        if a.ndim != 2:
+            raise ShapeError(f"images[{c}]: expected shape (H, W), got {a.shape}")
+        if a.dtype != arrs[0].dtype:
+            raise ShapeError(f"images[{c}]: expected dtype {arrs[0].dtype} (as images[0]), got "
+                             f"{a.dtype}")
+    H, W = max(a.shape[0] for a in arrs), max(a.shape[1] for a in arrs)
+    out = np.zeros((len(arrs), H, W), arrs[0].dtype)
+    for c, a in enumerate(arrs):
+        out[c, :a.shape[0], :a.shape[1]] = a
+    return out
 
 
 def gradients(image) -> tuple[np.ndarray, np.ndarray]:

@@ -70,9 +70,11 @@ def run_calibration(dataset: Dataset, config: CalibrationStageConfig = Calibrati
         except DatasetError:
             pass
     t0 = time.perf_counter()
-    images = dataset.load_frames(kind="calibration")  # (P, C, H, W)
+    images = dataset.load_frames(kind="calibration")  # (P, C, H, W), padded for mixed sizes
     cal, obs, det, _ = calibrate_bar(images, length, meta.cameras, focal=float(focal),
-                                  config=config.adjustment, targets=config.targets)
+                                  config=config.adjustment, targets=config.targets,
+                                  sizes=[meta.size_of(c) for c in meta.cameras])
+    del images
     dataset.save_rig(cal.rig)
     dataset.save_result("calibration", "observations", {
         "xy": obs.xy, "points": cal.points, "residuals": cal.residuals,
@@ -144,30 +146,35 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
 
     Uses the processed images (the field of interlaced video) and the rig of
     the calibration stage in their coordinates; the person is found by
-    background subtraction over the sequence; seeds are automatic.  Frames
+    background subtraction (the dataset's background model of the template
+    camera, :meth:`~mocaplab.dataset.Dataset.foreground_mask`); seeds are
+    automatic.  Only the measured frame's images are in memory at a time;
+    cameras of different sizes are stacked padded
+    (:func:`mocaplab.images.stack_padded`).  Frames
     already measured with the same config are not measured again, so an
     interrupted run resumes where it stopped.
 
     Returns the report (also saved as ``results/reports/surface.json``).
     """
-    from .images import foreground_mask
+    from .images import stack_padded
 
     meta = dataset.load_meta()
     if not dataset.has_rig(config.rig):
         raise DatasetError(f"{config.rig} not found: run the calibration stage first "
                            "(run_calibration) or save a rig")
     rig = dataset.load_field_rig(dataset.load_rig(config.rig))
-    images = dataset.load_field()  # (T, C, H, W)
     key = _key({"matching": asdict(config.matching), "mask": config.mask_threshold,
                 "rig": rig_to_dict(rig), "source": meta.source})
     tpl = default_template(len(rig))
+    count = len(dataset.source(meta.cameras[0]))
     frames = []
     for k in config.frames:
-        if not 0 <= k < len(images):
-            raise ConfigError(f"frames: frame {k} is not in the dataset (0..{len(images) - 1})")
+        if not 0 <= k < count:
+            raise ConfigError(f"frames: frame {k} is not in the dataset (0..{count - 1})")
         name = f"frame{k:06d}"
         ply = f"surface/{name}.ply"
-        frame_key = _key(key, k, hashlib.sha256(np.ascontiguousarray(images[k]).data).hexdigest())
+        images = stack_padded(dataset.fields_at(k))  # (C, H, W)
+        frame_key = _key(key, k, hashlib.sha256(np.ascontiguousarray(images).data).hexdigest())
         if not config.force and dataset.has_arrays(f"results/surface/{name}"):
             try:
                 old = dataset.load_result("surface", name)
@@ -182,13 +189,17 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
                     dataset.save_export(ply, cloud_ply_bytes(Cloud.from_arrays(old)))
                 continue
         t0 = time.perf_counter()
-        mask = None if config.mask_threshold is None else foreground_mask(
-            images[:, tpl], k, threshold=config.mask_threshold)
-        seeds = auto_seeds(images[k], rig, mask, template=tpl, config=config.matching)
-        cloud = measure(images[k], rig, mask=mask, seeds=seeds, config=config.matching,
+        mask = None if config.mask_threshold is None else dataset.foreground_mask(
+            meta.cameras[tpl], k, threshold=config.mask_threshold)
+        if mask is not None and mask.shape != images.shape[1:]:  # a smaller template camera
+            full = np.zeros(images.shape[1:], bool)
+            full[:mask.shape[0], :mask.shape[1]] = mask
+            mask = full
+        seeds = auto_seeds(images, rig, mask, template=tpl, config=config.matching)
+        cloud = measure(images, rig, mask=mask, seeds=seeds, config=config.matching,
                         progress=progress)
         row = _frame_row(k, cloud, len(seeds), round(time.perf_counter() - t0, 2),
-                         cloud_warnings(images[k, tpl], mask, len(seeds), len(cloud),
+                         cloud_warnings(images[tpl], mask, len(seeds), len(cloud),
                                         config.matching.grid))
         dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(frame_key),
                                               "seeds": seeds.template_xy, "mask": mask,

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..camera import Rig
-from ..errors import check_array
+from ..errors import ShapeError, check_array
 from .adjustment import Calibration, CalibrationConfig, bundle_adjust
 from .observations import BarObservations, CalibrationError, bar_observations
 from .orientation import initial_rig
@@ -42,6 +42,7 @@ class BarCalibration(NamedTuple):
 def calibrate_bar(images, length: float, names, *, focal: float,
                   config: CalibrationConfig | None = None,
                   targets: TargetConfig | None = None,
+                  sizes=None,
                   rng: int | np.random.Generator = 0) -> BarCalibration:
     """From bar images (P, C, H, W) to a calibrated rig: detection, matching, orientation, adjustment.
 
@@ -58,6 +59,10 @@ def calibrate_bar(images, length: float, names, *, focal: float,
         The adjustment (default: ``CalibrationConfig()``).
     targets : TargetConfig, optional
         The detector (default: ``TargetConfig()``).
+    sizes : sequence of (width, height), length C, optional
+        Each camera's own image size, when cameras differ and the images are
+        stacked padded (:func:`mocaplab.images.stack_padded`); default (W, H)
+        for every camera.
     rng : int or numpy.random.Generator
         Drives the RANSAC of the relative orientation (:func:`initial_rig`).
 
@@ -88,7 +93,14 @@ def calibrate_bar(images, length: float, names, *, focal: float,
     det = tuple(tuple(flat[p * C:(p + 1) * C]) for p in range(P))
     acc = [[d.accepted for d in per] for per in det]
     rough = bar_observations(acc, length, names)
-    rig0 = initial_rig(rough, [(W, H)] * C, focal, reference=config.reference, rng=rng)
+    if sizes is None:
+        sizes = [(W, H)] * C
+    sizes = [tuple(int(v) for v in wh) for wh in sizes]
+    if len(sizes) != C or any(len(wh) != 2 or not (0 < wh[0] <= W and 0 < wh[1] <= H)
+                              for wh in sizes):
+        raise ShapeError(f"sizes: expected {C} (width, height) pairs within the images' {W}x{H}, "
+                         f"got {sizes}")
+    rig0 = initial_rig(rough, sizes, focal, reference=config.reference, rng=rng)
     obs = bar_observations(acc, length, names, rig=rig0, reference=config.reference)
     first = bundle_adjust(obs, rig0, replace(config, snooping=False, distortion=()))
     # re-match with the better rig (distortion still unknown: generous tolerance)
