@@ -1,4 +1,4 @@
-"""The ``mocaplab`` command: ``synth``, ``demo`` and ``bench``."""
+"""The ``mocaplab`` command: ``new``, ``synth``, ``demo`` and ``bench``."""
 
 from __future__ import annotations
 
@@ -25,6 +25,19 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_new(args) -> int:
+    from .dataset import create_dataset
+
+    _, notes = create_dataset(
+        args.dataset, args.frames, calibration=args.calibration or (), names=args.names,
+        rig=args.rig, interlaced=args.interlaced, first_field=args.first_field, fps=args.fps,
+        bar_length=args.bar_length, focal=args.focal, name=args.name, copy=args.copy,
+        overwrite=args.overwrite)
+    for line in notes:
+        print(line)
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from .bench import format_table, run_bench
 
@@ -48,6 +61,30 @@ def _cmd_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mocaplab", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+
+    n = sub.add_parser("new", help="write dataset.json for your own recording, by looking into "
+                       "its videos or image folders")
+    n.add_argument("dataset", help="dataset folder (made if missing)")
+    n.add_argument("--frames", nargs="+", required=True, metavar="PATH",
+                   help="one video or image folder per camera, of the subject")
+    n.add_argument("--calibration", nargs="+", metavar="PATH",
+                   help="the reference-bar recording, one per camera in the same order")
+    n.add_argument("--names", nargs="+", metavar="NAME",
+                   help="camera names (default: the files' names)")
+    n.add_argument("--rig", help="calibration.toml (anipose, Pose2Sim) or rig.json of these "
+                   "cameras, written as rig.json")
+    n.add_argument("--interlaced", type=int, choices=[0, 1], metavar="PARITY",
+                   help="the frames are interlaced; process the field of this parity (0 or 1)")
+    n.add_argument("--first-field", type=int, choices=[0, 1], help="the field exposed first")
+    n.add_argument("--fps", type=float, help="frames per second (default: the videos')")
+    n.add_argument("--bar-length", type=float, metavar="M", help="reference bar length, metres")
+    n.add_argument("--focal", type=float, metavar="PX",
+                   help="focal length guess for the calibration, pixels")
+    n.add_argument("--name", help="dataset name (default: the folder's)")
+    n.add_argument("--copy", action="store_true",
+                   help="copy the files into the dataset (default: refer to them where they are)")
+    n.add_argument("--overwrite", action="store_true", help="replace an existing dataset.json")
+    n.set_defaults(func=_cmd_new)
 
     s = sub.add_parser("synth", help="synthesize a studio dataset with full ground truth")
     s.add_argument("dir", help="dataset folder to create")

@@ -43,8 +43,11 @@ __all__ = [
     "DatasetMeta",
     "FrameSource",
     "MemoryDataset",
+    "Probe",
     "atomic_write_bytes",
     "atomic_write_text",
+    "create_dataset",
+    "probe",
     "read_frames",
     "read_image",
     "read_rig",
@@ -315,13 +318,13 @@ class FrameSource:
             return img
         if self._cap is None:
             self._open()
-        cap = self._cap
         if not self._next <= i <= self._next + 16:  # behind the cursor, or far ahead: seek
             if i == 0:
                 self._rewind()
             else:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
                 self._next = i
+        cap = self._cap
         while self._next < i:
             if not cap.grab():
                 break
@@ -1212,3 +1215,234 @@ class MemoryDataset(_Base):
     load_result = Dataset.load_result
     save_report = Dataset.save_report
     load_report = Dataset.load_report
+
+
+# -- a dataset for one's own recording ---------------------------------------------------------
+@dataclass(frozen=True)
+class Probe:
+    """What a camera's image folder or video holds (see :func:`probe`)."""
+
+    path: Path
+    kind: str                    # "video" or "images"
+    size: tuple[int, int]        # (width, height)
+    count: int
+    fps: float | None            # the video's frame rate, None for images
+    codec: str = ""              # the video's FourCC
+
+    def describe(self) -> str:
+        what = (f"video {self.codec or '?'}, {self.fps:g} fps" if self.kind == "video"
+                else "image folder")
+        return f"{self.path} ({what}): {self.count} frames of {self.size[0]}x{self.size[1]}"
+
+
+def probe(path: str | Path) -> Probe:
+    """Look into an image folder or video: its size, frame count, rate and codec.
+
+    Reads the header of a video (and decodes its first frame), or the first
+    image of a folder.  Raises :class:`~mocaplab.errors.ImageError` for what
+    OpenCV cannot read.
+    """
+    import cv2
+
+    src = FrameSource(path, cache=0)
+    try:
+        size, codec = src.size, ""
+        if src.kind == "video":
+            code = int(src._cap.get(cv2.CAP_PROP_FOURCC)) if src._cap is not None else 0
+            codec = "".join(chr((code >> 8 * k) & 0xFF) for k in range(4)).strip("\0 ")
+            first = src[0]
+            size = (first.shape[1], first.shape[0])
+        return Probe(Path(path), src.kind, size, len(src), src.fps, codec)
+    finally:
+        src.close()
+
+
+def _standard_place(root: Path, kind: str, camera: str, path: Path) -> Path:
+    return root / kind / (camera if path.is_dir() else f"{camera}{path.suffix.lower()}")
+
+
+def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
+                   calibration: Sequence[str | Path] = (), names: Sequence[str] | None = None,
+                   rig: str | Path | None = None, interlaced: int | None = None,
+                   first_field: int | None = None, fps: float | None = None,
+                   bar_length: float | None = None, focal: float | None = None,
+                   name: str | None = None, copy: bool = False, overwrite: bool = False
+                   ) -> tuple[DatasetMeta, list[str]]:
+    """Write ``dataset.json`` for one's own recording by looking into its files.
+
+    Parameters
+    ----------
+    root : path
+        The dataset folder (made if missing).
+    frames : sequence of path, length C
+        One image folder or video per camera, of the subject.
+    calibration : sequence of path, length C or 0
+        The reference-bar recording, one per camera in the same order.
+    names : sequence of str, optional
+        Camera names (default: the files' names without suffix).  With a
+        rig the cameras take the rig's order, matched by name.
+    rig : path, optional
+        A rig of these cameras: the project's ``rig.json`` or an
+        anipose/Pose2Sim ``calibration.toml``; checked against the files
+        (names, image sizes) and written as ``<root>/rig.json``.
+    interlaced : {0, 1}, optional
+        The frames are interlaced and this field is processed
+        (``frame[parity::2]``).
+    first_field : {0, 1}, optional
+        The field exposed first (default 0).
+    fps : float, optional
+        Frames per second; default the videos' rate, which must then agree.
+        Needed for image folders.
+    bar_length, focal : float, optional
+        The bar's length (metres) and a focal length guess (pixels) for
+        the calibration stage.
+    name : str, optional
+        The dataset's name (default the folder's).
+    copy : bool
+        Copy the files into ``frames/`` and ``calibration/``; by default a
+        file outside its usual place is referenced where it is
+        (``dataset.json``'s ``files``), and nothing is copied or linked.
+    overwrite : bool
+        Replace an existing ``dataset.json`` (and ``rig.json`` with ``rig``).
+
+    Returns
+    -------
+    meta : DatasetMeta
+        What was written.
+    notes : list of str
+        What was found and done, in words.
+
+    Raises
+    ------
+    DatasetError
+        An existing ``dataset.json`` without ``overwrite``; cameras that
+        disagree on frame counts (:class:`FrameCountError`), frame rates or
+        between their calibration and subject images (:class:`ImageError`),
+        each naming the camera and the file; bad options (naming the option).
+    RigError
+        A rig whose cameras are not these (names, sizes), naming the rig file.
+    """
+    from .errors import ConfigError
+
+    root = Path(root)
+    frames = [Path(p) for p in frames]
+    calibration = [Path(p) for p in calibration]
+    if not frames:
+        raise ConfigError("frames: expected one image folder or video per camera, got none")
+    if calibration and len(calibration) != len(frames):
+        raise ConfigError(f"calibration: expected one recording per camera ({len(frames)}, in "
+                          f"the order of frames), got {len(calibration)}")
+    for opt, v in (("fps", fps), ("bar_length", bar_length), ("focal", focal)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or not math.isfinite(v) or v <= 0):
+            raise ConfigError(f"{opt}: expected a number > 0, got {v!r}")
+    for opt, v in (("interlaced", interlaced), ("first_field", first_field)):
+        if v is not None and (isinstance(v, bool) or v not in (0, 1)):
+            raise ConfigError(f"{opt}: expected the field parity 0 or 1, got {v!r}")
+    if (root / "dataset.json").exists() and not overwrite:
+        raise DatasetError(f"{root / 'dataset.json'}: already there (overwrite=True, "
+                           "or --overwrite, replaces it)")
+    names = list(names) if names is not None else [p.stem if p.is_file() else p.name
+                                                   for p in frames]
+    if len(names) != len(frames):
+        raise ConfigError(f"names: expected one per camera ({len(frames)}), got {len(names)}")
+    if len(set(names)) != len(names) or not all(names):
+        raise ConfigError(f"names: expected unique camera names, got {names} (the files' names;"
+                          " give --names)")
+    notes: list[str] = []
+    found = {c: probe(p) for c, p in zip(names, frames, strict=True)}
+    bar = {c: probe(p) for c, p in zip(names, calibration, strict=False)}  # none, or C
+    for c in names:
+        notes.append(f"camera {c!r}: {found[c].describe()}")
+        if c in bar:
+            notes.append(f"camera {c!r} calibration: {bar[c].describe()}")
+            if bar[c].size != found[c].size:
+                raise ImageError(f"{bar[c].path}: camera {c!r}'s calibration images are "
+                                 f"{bar[c].size[0]}x{bar[c].size[1]}, its frames "
+                                 f"({found[c].path}) {found[c].size[0]}x{found[c].size[1]}")
+    for probes, what in ((found, "frames"), (bar, "calibration images")):
+        first = next(iter(probes), None)
+        for c, pr in probes.items():
+            if pr.count != probes[first].count:
+                raise FrameCountError(f"{pr.path}: camera {c!r} has {pr.count} {what}, camera "
+                                      f"{first!r} ({probes[first].path}) {probes[first].count}")
+        videos = [(c, pr) for c, pr in probes.items() if pr.fps is not None]
+        for c, pr in videos[1:]:
+            c0, p0 = videos[0]
+            if abs(pr.fps / p0.fps - 1) > 1e-4:
+                raise FrameCountError(f"{pr.path}: camera {c!r} records {pr.fps:g} frames per "
+                                      f"second, camera {c0!r} ({p0.path}) {p0.fps:g}")
+    rates = [pr.fps for pr in found.values() if pr.fps is not None]
+    if fps is None:
+        if not rates:
+            raise ConfigError("fps: image folders carry no frame rate: give it (--fps)")
+        fps = rates[0]
+    elif rates and abs(rates[0] / fps - 1) > 1e-4:
+        notes.append(f"the videos say {rates[0]:g} frames per second; dataset.json says {fps:g}"
+                     " (as asked)")
+    rig_obj = None
+    if rig is not None:
+        rig_obj = read_rig(rig)
+        if sorted(rig_obj.names) != sorted(names):
+            raise RigError(f"{rig}: the rig has cameras {rig_obj.names}, the files give "
+                           f"{names} (name the cameras as the rig does with --names)")
+        if rig_obj.names != names:
+            notes.append(f"cameras in the rig's order: {rig_obj.names}")
+        names = rig_obj.names
+        for cam in rig_obj:
+            if cam.size != found[cam.name].size:
+                raise RigError(f"{rig}: camera {cam.name!r} is {cam.width}x{cam.height} in the "
+                               f"rig, {found[cam.name].size[0]}x{found[cam.name].size[1]} in "
+                               f"{found[cam.name].path}")
+        if (root / "rig.json").exists() and not overwrite and \
+                Path(rig).resolve() != (root / "rig.json").resolve():
+            raise DatasetError(f"{root / 'rig.json'}: already there (overwrite=True, "
+                               f"or --overwrite, replaces it with the rig of {rig})")
+    sizes = [found[c].size for c in names]
+    files: dict[str, dict[str, str]] = {}
+    root.mkdir(parents=True, exist_ok=True)
+    for kind, probes in (("frames", found), ("calibration", bar)):
+        for c, pr in probes.items():
+            place = _standard_place(root, kind, c, pr.path)
+            if place.exists() and place.resolve() == pr.path.resolve():
+                notes.append(f"{kind} of {c!r}: in place ({place})")
+            elif copy:
+                import shutil
+
+                if place.exists():
+                    raise DatasetError(f"{place}: already there; not copying {pr.path} over it")
+                place.parent.mkdir(parents=True, exist_ok=True)
+                tmp = place.with_name(f".{place.name}.partial")
+                (shutil.copytree if pr.path.is_dir() else shutil.copy2)(pr.path, tmp)
+                os.replace(tmp, place)
+                notes.append(f"{kind} of {c!r}: copied to {place}")
+            else:
+                ref = pr.path.resolve()
+                try:
+                    ref = ref.relative_to(root.resolve())
+                except ValueError:
+                    pass
+                files.setdefault(kind, {})[c] = str(ref)
+                notes.append(f"{kind} of {c!r}: referenced where it is ({ref}), not copied")
+    if len(set(sizes)) > 1:
+        notes.append("cameras of different sizes: " + ", ".join(
+            f"{c} {w}x{h}" for c, (w, h) in zip(names, sizes, strict=True)))
+    if rig_obj is not None:
+        write_rig(root / "rig.json", rig_obj)
+        notes.append(f"rig: {rig} written as {root / 'rig.json'}")
+    largest = (max(w for w, _ in sizes), max(h for _, h in sizes))
+    meta = DatasetMeta(
+        name=name or root.resolve().name, cameras=tuple(names), fps=float(fps),
+        frame_count=found[names[0]].count, image_size=largest, image_sizes=tuple(sizes),
+        interlaced=interlaced is not None, parity=interlaced or 0,
+        first_field=first_field or 0, bar_length=None if bar_length is None else float(bar_length),
+        calibration_count=bar[names[0]].count if bar else 0,
+        source=f"mocaplab new: {len(names)} cameras",
+        extra={} if focal is None else {"focal_guess": float(focal)}, files=files)
+    Dataset(root).save_meta(meta)
+    ds = Dataset(root)
+    for kind in ("frames", "calibration") if bar else ("frames",):
+        ds._check_cameras_agree(kind)  # read back as every stage will
+    ds.close()
+    notes.append(f"written: {root / 'dataset.json'}")
+    return meta, notes
