@@ -1,13 +1,14 @@
 import json
 import shutil
+from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 
 from mocaplab.camera import Camera, Rig
-from mocaplab.dataset import Dataset, DatasetMeta, MemoryDataset, read_frames, read_rig
-from mocaplab.errors import DatasetError, FrameCountError, ImageError, RigFileError
+from mocaplab.dataset import Dataset, DatasetMeta, FrameSource, MemoryDataset, read_frames, read_rig
+from mocaplab.errors import DatasetError, FrameCountError, ImageError, RigError, RigFileError
 
 
 def meta(**kw):
@@ -235,3 +236,252 @@ def test_exports_round_trip(tmp_path, kind):
         assert (tmp_path / "d" / "exports" / "surface" / "frame000000.ply").is_file()
     with pytest.raises(DatasetError):
         ds.load_export("surface/missing.ply")
+
+
+# -- cameras of different sizes ----------------------------------------------------------------
+SIZES = {"left": (32, 24), "center": (30, 24), "right": (32, 22)}
+
+
+def mixed(ds, rng):
+    m = meta(image_size=(32, 24), image_sizes=tuple(SIZES.values()))
+    ds.save_meta(m)
+    imgs = {c: rng.integers(1, 256, (3, h, w), dtype=np.uint8) for c, (w, h) in SIZES.items()}
+    for c, x in imgs.items():
+        ds.save_frames(c, x)
+    return m, imgs
+
+
+@pytest.mark.parametrize("kind", ["folder", "memory"])
+def test_cameras_of_different_sizes(tmp_path, rng, kind):
+    ds = Dataset(tmp_path / "d") if kind == "folder" else MemoryDataset()
+    m, imgs = mixed(ds, rng)
+    assert ds.load_meta() == m and m.size_of("center") == (30, 24)
+    per = ds.frames_at(1)
+    assert [p.shape for p in per] == [(24, 32), (24, 30), (22, 32)]
+    assert all(np.array_equal(p, imgs[c][1]) for p, c in zip(per, m.cameras, strict=True))
+    stack = ds.load_frames()  # padded at the right and bottom with zeros, nothing moved
+    assert stack.shape == (3, 3, 24, 32)
+    assert np.array_equal(stack[:, 1, :, :30], imgs["center"]) and not stack[:, 1, :, 30:].any()
+    assert np.array_equal(stack[:, 2, :22], imgs["right"]) and not stack[:, 2, 22:].any()
+    assert stack[:, 0].min() > 0  # the largest camera is not padded
+    assert [f.shape for f in ds.fields_at(2)] == [(12, 32), (12, 30), (11, 32)]
+    assert np.array_equal(ds.load_field()[:, 2, :11], imgs["right"][:, 0::2])
+    assert ds.load_field("center").shape == (3, 12, 30)
+
+
+def test_per_camera_sizes_in_dataset_json(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    mixed(ds, rng)
+    d = json.loads((tmp_path / "d" / "dataset.json").read_text())
+    assert d["image_size"] == {c: list(wh) for c, wh in SIZES.items()}
+    assert "image_sizes" not in d
+    ds.save_meta(meta())  # one size for all: the plain pair, as before
+    assert json.loads((tmp_path / "d" / "dataset.json").read_text())["image_size"] == [32, 24]
+    for bad in ({"left": [32, 24], "center": [30, 24]}, {**d["image_size"], "top": [1, 1]},
+                {**d["image_size"], "left": [32.5, 24]}):
+        (tmp_path / "d" / "dataset.json").write_text(json.dumps({**d, "image_size": bad}))
+        with pytest.raises(DatasetError, match="field 'image_size': expected .* for exactly the "
+                                               "cameras"):
+            ds.load_meta()
+    with pytest.raises(DatasetError, match="image_sizes: expected one"):
+        meta(image_sizes=((32, 24),))
+    with pytest.raises(DatasetError, match="image_size: expected the largest"):
+        meta(image_size=(30, 24), image_sizes=tuple(SIZES.values()))
+
+
+def test_a_camera_of_another_size_than_dataset_json_says(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    mixed(ds, rng)
+    ds.save_frames("center", rng.integers(0, 256, (3, 24, 32), dtype=np.uint8))
+    with pytest.raises(ImageError, match=r"frames/center: images are 32x24, dataset.json says "
+                                         r"image_size 30x24 for camera 'center'"):
+        ds.frames_at(0)
+
+
+def test_the_rig_is_checked_against_the_dataset(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    _, rig = fill(ds, rng)
+    cams = list(rig.cameras)
+    both = r"rig.json against .*d/dataset.json: "
+    ds.save_rig(Rig((cams[1], cams[0], cams[2])))
+    with pytest.raises(RigError, match=both + r"the rig has cameras \['center', 'left', 'right'\]"
+                                              r".*another order"):
+        ds.load_rig()
+    ds.save_rig(Rig((cams[0], cams[1], replace(cams[2], name="top"))))
+    with pytest.raises(RigError, match=both + ".*other cameras"):
+        ds.load_rig()
+    ds.save_rig(Rig((cams[0], replace(cams[1], width=30), cams[2])))
+    with pytest.raises(RigError, match=both + "camera 'center' is 30x24 in the rig, 32x24 in the "
+                                              "dataset"):
+        ds.load_rig()
+    twin = MemoryDataset(ds.load_meta())
+    twin.save_rig(Rig((cams[1], cams[0], cams[2])))
+    with pytest.raises(RigError, match=r"<memory>/rig.json against <memory>/dataset.json"):
+        twin.load_rig()
+
+
+# -- streaming -------------------------------------------------------------------------------------
+def write_video(path, frames, fourcc, fps=25.0, colour=True):
+    h, w = frames.shape[1:]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h), isColor=colour)
+    assert out.isOpened()
+    for f in frames:
+        out.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) if colour else f)
+    out.release()
+
+
+def textured(rng, n, h=48, w=64):
+    """Frames that differ from each other (a moving bar over smooth texture)."""
+    base = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (0, 0), 2)
+    frames = np.repeat(base[None], n, 0)
+    for i in range(n):
+        frames[i, :, (3 * i) % w] = 255
+        frames[i, (2 * i) % h] = 0
+    return frames
+
+
+def decoded_by_opencv(path):
+    """The slow, obviously correct reference: every frame in order, converted by cvtColor."""
+    cap, out = cv2.VideoCapture(str(path)), []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        out.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    cap.release()
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("fourcc, suffix", [("mp4v", ".mp4"), ("MJPG", ".avi")])
+def test_frame_source_seeks_and_streams_as_opencv_decodes(tmp_path, rng, fourcc, suffix):
+    path = tmp_path / f"cam{suffix}"
+    write_video(path, textured(rng, 60), fourcc)
+    ref = decoded_by_opencv(path)
+    assert len(ref) == 60
+    src = FrameSource(path, cache=3)
+    assert (len(src), src.size, src.kind) == (60, (64, 48), "video") and src.fps == 25.0
+    order = [0, 1, 2, 3, 40, 41, 10, 59, 58, 5, 5, 30, 22, 0, 33]  # cursor, skips and seeks
+    for i in order:
+        assert np.array_equal(src[i], ref[i]), i
+        assert len(src._cache) <= 3
+    assert np.array_equal(src[-1], ref[59])
+    assert np.array_equal(src.read([7, 3, 7]), ref[[7, 3, 7]])
+    with pytest.raises(ValueError, match="read-only"):
+        src[3][0, 0] = 1
+    with pytest.raises(FrameCountError, match="asked for frame 60, there are 60"):
+        src[60]
+    src.close()
+    assert np.array_equal(src[12], ref[12])  # reopened when asked again
+
+
+def test_frame_source_of_an_image_folder_reads_changed_files_again(tmp_path, rng):
+    frames = rng.integers(0, 256, (4, 12, 16), dtype=np.uint8)
+    folder = tmp_path / "cam"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    src = FrameSource(folder)
+    assert np.array_equal(src[2], frames[2]) and src.fps is None
+    cv2.imwrite(str(folder / "002.png"), 255 - frames[2])
+    assert np.array_equal(src[2], 255 - frames[2])  # not the cached frame of the old file
+    assert not src.changed()
+    cv2.imwrite(str(folder / "004.png"), frames[0])
+    assert src.changed()  # a new file: the dataset opens the folder again
+
+
+def test_streamed_frames_of_a_dataset(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    imgs, _ = fill(ds, rng)
+    for i in range(3):
+        assert np.array_equal(ds.frame("center", i), imgs["center"][i])
+        assert np.array_equal(ds.field("center", i), imgs["center"][i, 0::2])
+    both = ds.fields_at(1)
+    assert [f.shape for f in both] == [(12, 32)] * 3
+    assert all(len(s._cache) <= ds.frame_cache for s in ds._sources().values())
+    ds.save_frames("left", 255 - imgs["left"])  # the dataset's own writes are seen at once
+    assert np.array_equal(ds.frame("left", 1), 255 - imgs["left"][1])
+    with pytest.raises(FrameCountError, match="asked for frame 3, there are 3"):
+        ds.frame("left", 3)
+    import pickle  # datasets with open decoders travel to worker processes
+
+    again = pickle.loads(pickle.dumps(ds))
+    assert np.array_equal(again.frame("right", 2), imgs["right"][2])
+    ds.close()
+    assert not ds._sources()
+
+
+def test_videos_of_other_frame_rates_are_an_error(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    ds.save_meta(meta(frame_count=5, image_size=(64, 48)))
+    frames = textured(rng, 5)
+    (tmp_path / "d" / "frames").mkdir()
+    for c, fps in (("left", 25.0), ("center", 25.0), ("right", 30.0)):
+        write_video(tmp_path / "d" / "frames" / f"{c}.avi", frames, "MJPG", fps)
+    with pytest.raises(FrameCountError, match=r"right.avi: camera 'right' records 30 frames per "
+                                              r"second, camera 'left' \(.*left.avi\) 25"):
+        ds.fields_at(0)
+    write_video(tmp_path / "d" / "frames" / "right.avi", frames[:4], "MJPG", 25.0)
+    with pytest.raises(FrameCountError, match=r"right.avi: 4 images, dataset.json says 5"):
+        ds.fields_at(0)
+
+
+# -- the background model ------------------------------------------------------------------------
+def walker(rng, n=9, h=40, w=60, still=False):
+    """A textured scene and a bright square that walks across it (or stands in the middle)."""
+    scene = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (0, 0), 1.5)
+    frames = np.repeat(scene[None], n, 0)
+    for i in range(n):
+        x = w // 2 - 8 if still else 2 + i * (w - 18) // (n - 1)
+        frames[i, 12:28, x:x + 16] = np.clip(scene[12:28, x:x + 16].astype(int) + 60, 0, 255)
+    return scene, frames
+
+
+@pytest.mark.parametrize("kind", ["folder", "memory"])
+def test_background_model_is_computed_once_and_kept(tmp_path, rng, kind):
+    from mocaplab.images import foreground_mask
+
+    ds = Dataset(tmp_path / "d") if kind == "folder" else MemoryDataset()
+    _, frames = walker(rng)
+    ds.save_meta(meta(frame_count=9, image_size=(60, 40), cameras=("a", "b")))
+    for c in ("a", "b"):
+        ds.save_frames(c, frames)
+    fields = frames[:, 0::2]
+    bg = ds.background("a")
+    assert bg.dtype == np.float32 and np.array_equal(bg, np.median(fields, axis=0))
+    assert ds.has_arrays("results/background/a")
+    for k in (0, 4, 8):
+        m = ds.foreground_mask("a", k, min_area=20)
+        assert np.array_equal(m, foreground_mask(fields, k, min_area=20))
+        assert 0.8 < m.sum() / (8 * 16) < 1.6  # the square's field (8 rows of 16), blurred
+    again = Dataset(tmp_path / "d") if kind == "folder" else ds
+    if kind == "folder":
+        import mocaplab.images as images
+
+        calls = []
+        real = images.median_background
+        images.median_background = lambda f: calls.append(1) or real(f)
+        try:
+            assert np.array_equal(again.background("a"), bg)  # read back, not recomputed
+        finally:
+            images.median_background = real
+        assert not calls
+    ds.save_frames("a", 255 - frames)  # other images: computed again
+    assert np.array_equal(ds.background("a"), np.median(255 - fields, axis=0))
+
+
+def test_background_from_an_empty_scene_recording(tmp_path, rng):
+    ds = Dataset(tmp_path / "d")
+    scene, frames = walker(rng, still=True)  # the subject stays in place: the median keeps it
+    ds.save_meta(meta(frame_count=9, image_size=(60, 40), cameras=("a",), interlaced=False))
+    ds.save_frames("a", frames)
+    hole = ds.foreground_mask("a", 4, min_area=20)
+    assert hole.sum() < 0.2 * 16 * 16
+    ds.save_frames("a", scene[None].repeat(3, 0), kind="background")
+    full = ds.foreground_mask("a", 4, min_area=20)
+    assert 0.8 < full.sum() / (16 * 16) < 1.6
+    assert str(ds.load_arrays("results/background/a")["source"]) == "background"
+    p = tmp_path / "d" / "results" / "background" / "a.npz"
+    p.write_bytes(p.read_bytes()[:50])
+    fresh = Dataset(tmp_path / "d")
+    with pytest.warns(UserWarning, match="a.npz: not a readable .npz file"):
+        assert np.array_equal(fresh.background("a"), scene.astype(np.float32))
