@@ -975,6 +975,10 @@ class Dataset(_Base):
         raise DatasetError(f"{folder}: missing camera folder (or {camera}.mp4/.avi) for camera "
                            f"{camera!r} of dataset.json")
 
+    def camera_path(self, camera: str, *, kind: str = "frames") -> Path:
+        """The image folder or video file ``camera``'s images of ``kind`` are read from."""
+        return self._camera_source(kind, camera)
+
     def _has_source(self, kind: str, camera: str) -> bool:
         try:
             self._camera_source(kind, camera)

@@ -2,9 +2,10 @@
 
 A benchmark is a function ``bench_<stage>(dataset: Dataset | None) -> list[Figure]``,
 one module per stage (``synth``, ``calibration``, ``lsm``, ``surface``,
-``body``), registered in :data:`BENCHES`.  Without a dataset it uses (and,
-the first time, synthesizes) the default studio dataset; ``--dataset DIR``
-runs it on any studio dataset.  The peers run beside ours are in
+``body``; ``loading`` for reading recordings), registered in
+:data:`BENCHES`.  Without a dataset it uses (and, the first time,
+synthesizes) the default studio dataset; ``--dataset DIR`` runs it on any
+studio dataset.  The peers run beside ours are in
 :mod:`~mocaplab.bench.peers`, the timing helper in
 :mod:`~mocaplab.bench.timing`, the figure type and table in
 :mod:`~mocaplab.bench.figures`; the metrics against truth are
@@ -33,6 +34,7 @@ from .body import bench_body
 from .calibration import bench_calib
 from .data import default_dataset
 from .figures import Figure, Goal, format_table, goal_met, parse_goal
+from .loading import bench_loading
 from .lsm import bench_lsm
 from .surface import bench_surface
 from .synth import bench_synth
@@ -45,6 +47,7 @@ BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "lsm": bench_lsm,
     "surface": bench_surface,
     "body": bench_body,
+    "loading": bench_loading,
 }
 
 
