@@ -192,9 +192,11 @@ class FrameSource:
     ``src[i]`` is read-only (it is the cached frame itself): copy it to
     change it.  A cached frame whose file has changed since (size or
     modification time) is read again; :meth:`changed` says whether images
-    were added, removed or a video rewritten.  The length of a video is its header's frame count; a video
-    whose header overstates it raises :class:`~mocaplab.errors.FrameCountError`
-    at the first frame it cannot decode.
+    were added, removed or a video rewritten.  The length of a video is its
+    header's frame count (counted by decoding when the header has none); a
+    video whose header overstates it raises
+    :class:`~mocaplab.errors.FrameCountError` at the first frame it cannot
+    decode.
     """
 
     def __init__(self, source, *, cache: int = 4, name: str | None = None):
