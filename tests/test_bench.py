@@ -113,7 +113,7 @@ def test_run_bench_gives_the_json_form(monkeypatch):
 
 
 def test_run_bench_names_the_stages_it_knows():
-    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "body"]
+    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "body", "loading"]
     with pytest.raises(ConfigError, match="stage: expected one of .*'calib'.*'all'.*got 'nope'"):
         run_bench("nope")
 
@@ -130,3 +130,21 @@ def test_lucas_kanade_recovers_a_shift():
     assert np.median(np.linalg.norm(xy[ok] - (txy[ok] + shift), axis=1)) < 0.1
     with pytest.raises(ShapeError, match="start"):
         lucas_kanade(T8, S8, txy, txy[:3], 0)
+
+
+# -- loading -------------------------------------------------------------------------------------
+def test_bench_loading_measures_memory_and_decoding(tmp_path, rng):
+    from mocaplab.bench.loading import bench_loading
+    from mocaplab.dataset import Dataset, DatasetMeta
+
+    ds = Dataset(tmp_path / "d")
+    ds.save_meta(DatasetMeta("tiny", ("a", "b"), 25.0, 6, (160, 120)))
+    for c in ("a", "b"):
+        ds.save_frames(c, rng.integers(0, 256, (6, 120, 160), dtype=np.uint8))
+    figs = {f.name: f for f in bench_loading(ds)}
+    assert figs["one_frame_all_cameras_pixels_mb"].value == 2 * 160 * 120 / 1e6
+    assert figs["whole_sequence_pixels_mb"].value == 6 * 2 * 160 * 120 / 1e6
+    assert figs["whole_sequence_peak_mb"].value >= 0 and figs["one_frame_all_cameras_s"].value > 0
+    assert 0.2 < figs["decode_grey_speed_vs_opencv"].value < 5
+    assert figs["decode_grey_fps"].peer["name"] == "opencv_read_cvtcolor"
+    assert "surface_one_frame_s" not in figs  # no true rig: no surface stage

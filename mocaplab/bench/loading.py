@@ -144,7 +144,10 @@ def bench_loading(dataset: Dataset | None = None) -> list[Figure]:
     with tempfile.TemporaryDirectory(prefix="mocaplab-bench-") as tmp:
         tmp = Path(tmp)
         _videos(ds, tmp)
-        runs = {w: [_run(w, root, str(tmp)) for _ in range(2)] for w in ("opencv", "ours")}
+        runs = {"opencv": [], "ours": []}
+        for _ in range(2):  # alternating, so that both see the same load of the machine
+            for w in runs:
+                runs[w].append(_run(w, root, str(tmp)))
         best = {w: min(r["seconds"] for r in rs) for w, rs in runs.items()}
         n = runs["ours"][0]["frames"]
         ok = n == runs["opencv"][0]["frames"] and n > 0
