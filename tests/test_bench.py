@@ -147,4 +147,5 @@ def test_bench_loading_measures_memory_and_decoding(tmp_path, rng):
     assert figs["whole_sequence_peak_mb"].value >= 0 and figs["one_frame_all_cameras_s"].value > 0
     assert 0.2 < figs["decode_grey_speed_vs_opencv"].value < 5
     assert figs["decode_grey_fps"].peer["name"] == "opencv_read_cvtcolor"
+    assert figs["background_model_s"].value > 0 and figs["foreground_mask_kept_model_s"].value > 0
     assert "surface_one_frame_s" not in figs  # no true rig: no surface stage

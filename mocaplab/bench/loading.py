@@ -7,8 +7,10 @@ imports) is its own: what it holds, OpenCV's decoders included.
 - one frame of every camera (:meth:`~mocaplab.dataset.Dataset.frames_at`)
   against the whole sequence (:meth:`~mocaplab.dataset.Dataset.load_frames`),
   each beside the size of the grey pixels it returns;
+- the background model of the template camera (computed, then kept) and a
+  foreground mask with it kept;
 - the surface stage for one frame (the true rig, the default configuration),
-  which reads that frame and the template camera's background model;
+  which reads that frame and the template camera's kept background model;
 - decoding the same videos (each camera's frames written once as colour
   MJPG) to grey by :class:`~mocaplab.dataset.FrameSource` and by plain
   OpenCV (``cv2.VideoCapture.read`` and ``cv2.cvtColor``), best of two.
@@ -23,6 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ..camera import default_template
 from ..dataset import Dataset
 from .data import default_dataset
 from .figures import Figure
@@ -61,6 +64,15 @@ def _child(what: str, root: str, arg: str) -> dict:
         nbytes = sum(a.nbytes for a in imgs)
     elif what == "sequence":
         nbytes = ds.load_frames().nbytes
+    elif what == "background":  # the model of one camera, then one frame's mask with it kept
+        cam = ds.load_meta().cameras[int(arg)]
+        nbytes = ds.background(cam).nbytes
+        seconds = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        ds.foreground_mask(cam, 0)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        return {"seconds": seconds, "peak_bytes": max(0, peak - base), "nbytes": nbytes,
+                "mask_seconds": time.perf_counter() - t1}
     elif what == "surface":
         run_surface(ds, SurfaceStageConfig(frames=(int(arg),), ply=False, force=True))
     elif what in ("ours", "opencv"):
@@ -112,14 +124,15 @@ def _videos(ds: Dataset, out: Path) -> None:
 
 
 def _surface_copy(ds: Dataset, out: Path) -> Path:
-    """A dataset that refers to ``ds``'s frames and holds its true rig as rig.json."""
+    """A dataset that refers to ``ds``'s frames (and holds its true rig as rig.json)."""
     from dataclasses import replace
 
     meta = ds.load_meta()
     files = {"frames": {c: str(ds.camera_path(c).resolve()) for c in meta.cameras}}
     copy = Dataset(out / "surface")
     copy.save_meta(replace(meta, files=files, calibration_count=0))
-    copy.save_rig(ds.load_rig("truth/rig.json"))
+    if ds.has_rig("truth/rig.json"):
+        copy.save_rig(ds.load_rig("truth/rig.json"))
     return copy.root
 
 
@@ -158,8 +171,18 @@ def bench_loading(dataset: Dataset | None = None) -> list[Figure]:
             Figure("decode_grey_speed_vs_opencv", best["opencv"] / best["ours"] if ok else None,
                    "", ">= 0.9", note="ours / plain OpenCV, frames per second"),
         ]
+        copy = _surface_copy(ds, tmp)
+        tpl = str(default_template(len(meta.cameras)))
+        bg = _run("background", copy, tpl)
+        figs += [Figure("background_model_s", bg["seconds"], "s",
+                        note=f"median of {min(meta.frame_count, Dataset.background_frames)} "
+                             "processed images of the template camera, kept for every later "
+                             "call"),
+                 Figure("background_model_peak_mb", bg["peak_bytes"] / _MB, "MB",
+                        note="holds the images the median is taken of"),
+                 Figure("foreground_mask_kept_model_s", bg["mask_seconds"], "s")]
         if ds.has_rig("truth/rig.json"):
-            surf = _run("surface", _surface_copy(ds, tmp), str(meta.frame_count // 2))
+            surf = _run("surface", copy, str(meta.frame_count // 2))
             figs += [Figure("surface_one_frame_s", surf["seconds"], "s"),
                      Figure("surface_one_frame_peak_mb", surf["peak_bytes"] / _MB, "MB",
                             note=f"one frame's grey pixels: {one['nbytes'] / _MB:.1f} MB; "
