@@ -485,3 +485,32 @@ def test_background_from_an_empty_scene_recording(tmp_path, rng):
     fresh = Dataset(tmp_path / "d")
     with pytest.warns(UserWarning, match="a.npz: not a readable .npz file"):
         assert np.array_equal(fresh.background("a"), scene.astype(np.float32))
+
+
+def test_surface_stage_on_cameras_of_different_sizes(tmp_path, small_dataset):
+    """The right camera 8 columns narrower: the stage stacks padded and matches in each camera's
+    own image only."""
+    from mocaplab.stages import SurfaceStageConfig, run_surface
+    from mocaplab.surface import Cloud, half_size_config
+
+    meta0 = small_dataset.load_meta()
+    W, H = meta0.image_size
+    files = {"frames": {c: str(small_dataset.camera_path(c)) for c in meta0.cameras[:2]}}
+    sizes = ((W, H), (W, H), (W - 8, H))
+    ds = Dataset(tmp_path / "mixed")
+    ds.save_meta(replace(meta0, image_sizes=sizes, files=files, calibration_count=0))
+    ds.save_frames("right", np.ascontiguousarray(small_dataset.load_frames("right")[:, :, :W - 8]))
+    truth = small_dataset.load_rig("truth/rig.json")
+    ds.save_rig(Rig((truth[0], truth[1], replace(truth[2], width=W - 8))))
+    same = Dataset(tmp_path / "same")
+    same.save_meta(replace(meta0, files={"frames": {c: str(small_dataset.camera_path(c))
+                                                    for c in meta0.cameras}},
+                           calibration_count=0))
+    same.save_rig(truth)
+    cfg = SurfaceStageConfig(frames=(1,), matching=half_size_config(n_seeds=12), ply=False)
+    rep, ref = run_surface(ds, cfg), run_surface(same, cfg)
+    n, n_ref = rep["frames"][0]["points"], ref["frames"][0]["points"]
+    assert n_ref > 1000 and 0.9 * n_ref <= n <= n_ref
+    cloud = Cloud.from_arrays(ds.load_result("surface", "frame000001"))
+    right = cloud.xy[2][np.isfinite(cloud.xy[2, :, 0])]
+    assert len(right) > 0.5 * n and right[:, 0].max() <= W - 8 - 0.5
