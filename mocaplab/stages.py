@@ -22,7 +22,15 @@ from .errors import ConfigError, DatasetError
 from .export import cloud_ply_bytes, trc_text
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
-from .tracking import STATUS, FilterConfig, TrackingConfig, Trajectories, filter_trajectories, track
+from .tracking import (
+    STATUS,
+    FilterConfig,
+    TrackingConfig,
+    Trajectories,
+    filter_trajectories,
+    track,
+    uncovered_points,
+)
 
 __all__ = ["CalibrationStageConfig", "DatasetFrames", "SurfaceStageConfig", "TrackingStageConfig",
            "cloud_warnings", "run_calibration", "run_surface", "run_tracking"]
@@ -221,6 +229,12 @@ class TrackingStageConfig:
     stop: int | None = None       # one past the last frame tracked (None: to the end)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filters: FilterConfig = field(default_factory=FilterConfig)
+    new_every: int | None = 10    # every this many frames, new points where no live track is
+    #                               (None: only the start frame's points)
+    matching: SurfaceConfig = field(default_factory=SurfaceConfig)  # ... measured with this
+    mask_threshold: float = 12.0  # ... inside the person (background subtraction, grey levels)
+    keypoints: str = "keypoints.json"  # points of interest to track too, when the file exists
+    #                               (written by save_keypoints, e.g. from the point picker)
     rig: str = "rig.json"
     trc: bool = True              # also write exports/tracking/trajectories.trc (OpenSim markers)
     force: bool = False
@@ -253,6 +267,65 @@ def _fingerprint(frames: DatasetFrames, rows) -> str:
         for im in frames(k):
             h.update(np.ascontiguousarray(im).data)
     return h.hexdigest()[:16]
+
+
+def save_keypoints(dataset: Dataset, names, xy, *, frame: int = 0) -> None:
+    """Write ``keypoints.json``: points of interest the tracking stage follows too.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    names : sequence of str, length K
+    xy : array_like, shape (C, K, 2)
+        Their positions in every camera's processed image of ``frame`` (e.g.
+        ``SeedPicker.seeds().xy`` after clicking them), NaN where unseen.
+    frame : int
+    """
+    from .errors import ShapeError, check_array
+
+    meta = dataset.load_meta()
+    xy = check_array("xy", xy, (len(meta.cameras), "K", 2))
+    names = [str(n) for n in names]
+    if len(names) != xy.shape[1] or len(set(names)) != len(names):
+        raise ShapeError(f"names: expected {xy.shape[1]} distinct names, got {names}")
+    if not 0 <= frame < meta.frame_count:
+        raise ConfigError(f"frame: expected 0..{meta.frame_count - 1}, got {frame}")
+    dataset.save_json("keypoints.json", {
+        "frame": int(frame), "names": names,
+        "xy": [[[None if not np.isfinite(v) else float(v) for v in p] for p in cam] for cam in xy]})
+
+
+def _load_keypoints(dataset: Dataset, name: str, n_cameras: int):
+    """``(frame, names, xy (C, K, 2))`` from the key points file, or None when there is none."""
+    try:
+        d = dataset.load_json(name)
+    except DatasetError:
+        return None
+    try:
+        xy = np.array([[[np.nan if v is None else float(v) for v in p] for p in cam]
+                       for cam in d["xy"]], dtype=np.float64).reshape(n_cameras, -1, 2)
+        names = [str(n) for n in d["names"]]
+        frame = int(d["frame"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{name}: expected frame, names and xy (C, K, 2) as written by "
+                           f"save_keypoints ({e})") from None
+    if len(names) != xy.shape[1]:
+        raise DatasetError(f"{name}: {len(names)} names for {xy.shape[1]} points")
+    return frame, names, xy
+
+
+def _pad_rows(t: Trajectories, rows: np.ndarray) -> Trajectories:
+    """``t`` over the frames ``rows`` (a superset of its own), NaN where it has none."""
+    from dataclasses import replace
+
+    at = np.searchsorted(rows, t.frames)
+    T, N, C = len(rows), len(t), t.xy.shape[1]
+    xyz = np.full((T, N, 3), np.nan)
+    cov = np.full((T, N, 3, 3), np.nan)
+    xy = np.full((T, C, N, 2), np.nan)
+    s0 = np.full((T, N), np.nan)
+    xyz[at], cov[at], xy[at], s0[at] = t.xyz, t.cov, t.xy, t.sigma0
+    return replace(t, xyz=xyz, cov=cov, xy=xy, sigma0=s0, frames=np.asarray(rows))
 
 
 def tracking_warnings(traj: Trajectories, n_start: int) -> list[str]:
@@ -310,7 +383,13 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     cloud = Cloud.from_arrays(saved)
     frames = DatasetFrames(dataset)
     rows = range(config.start, stop)
+    try:
+        keyfile = dataset.load_json(config.keypoints)
+    except DatasetError:
+        keyfile = None
     key = _key({"tracking": asdict(config.tracking), "filters": asdict(config.filters),
+                "new": [config.new_every, asdict(config.matching), config.mask_threshold],
+                "keypoints": keyfile,
                 "rig": rig_to_dict(rig), "cloud": str(saved.get("key", "")),
                 "rows": [config.start, stop], "images": _fingerprint(frames, rows)})
     if not config.force and dataset.has_arrays("results/tracking/filtered"):
@@ -321,10 +400,36 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 return old
         except DatasetError as e:
             warnings.warn(f"tracking stage: {e}; tracking again", stacklevel=2)
+    from .images import stack_padded
+
     t0 = time.perf_counter()
     tpl = default_template(len(rig))
-    traj = track(frames, rig, cloud.xy, template=tpl, start=config.start, stop=stop,
-                 fps=meta.fps, config=config.tracking, executor=executor, progress=progress)
+    run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, executor=executor,
+               progress=progress)
+    traj = track(frames, rig, cloud.xy, start=config.start, **run)
+    all_rows = np.arange(config.start, stop)
+    parts, new_counts = [traj], []
+    if config.new_every:
+        for k in range(config.start + config.new_every, stop - 1, config.new_every):
+            row = k - config.start
+            live = np.concatenate([p.xy[row] for p in parts], axis=1)
+            mask = (None if config.mask_threshold is None else dataset.foreground_mask(
+                meta.cameras[tpl], k, threshold=config.mask_threshold))
+            new = uncovered_points(stack_padded(frames(k)), rig, live, template=tpl, mask=mask,
+                                   config=config.matching)
+            new_counts.append({"frame": k, "points": int(new.shape[1])})
+            if new.shape[1]:
+                parts.append(_pad_rows(track(frames, rig, new, start=k, **run), all_rows))
+        traj = Trajectories.concatenate(parts)
+    keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
+    if keypoints is not None:
+        kf, names, kxy = keypoints
+        if not config.start <= kf < stop - 1:
+            raise ConfigError(f"{config.keypoints}: frame {kf} is outside the tracked frames "
+                              f"{config.start}..{stop - 1}")
+        keys = _pad_rows(track(frames, rig, kxy, start=kf, **run), all_rows)
+        dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
+                                                       "names": np.array(names)})
     seconds = round(time.perf_counter() - t0, 2)
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", traj.to_arrays())
@@ -335,12 +440,18 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             kept.xyz[:, alive], fps=meta.fps, names=[f"P{i}" for i in np.nonzero(alive)[0]],
             start_frame=config.start + 1).encode())
     ended = np.bincount(traj.status, minlength=len(STATUS))
-    report = {"stage": "tracking", "key": key, "points": len(cloud), "frames": [config.start, stop],
+    report = {"stage": "tracking", "key": key, "points": len(traj), "start_points": len(cloud),
+              "frames": [config.start, stop],
               "seconds": seconds,
               "survival": [round(float(x), 4) for x in traj.survival()],
               "survival_filtered": [round(float(x), 4) for x in kept.survival()],
               "ended": {STATUS[i]: int(n) for i, n in enumerate(ended) if n},
               "filters": filt.to_dict(),
+              "new_points": new_counts,
+              "keypoints": ({n: [None if not np.isfinite(p).all() else [round(float(v), 5)
+                                                                       for v in p]
+                                 for p in keys.xyz[:, i]] for i, n in enumerate(keypoints[1])}
+                            if keypoints is not None else {}),
               "median_sigma_mm": (float(1e3 * np.nanmedian(np.sqrt(np.trace(
                   kept.cov, axis1=-2, axis2=-1)))) if kept.tracked.any() else None),
               "warnings": tracking_warnings(traj, len(cloud))}

@@ -85,3 +85,36 @@ def test_dataset_frames_reads_one_frame_and_pickles(small_dataset):
     assert np.array_equal(one[0], small_dataset.load_field(meta.cameras[0])[1])
     back = pickle.loads(pickle.dumps(frames))
     assert np.array_equal(back(1)[2], one[2])
+
+
+def test_tracking_stage_adds_new_points_and_tracks_key_points(small_dataset):
+    from mocaplab.stages import save_keypoints
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    truth = StudioTruth.load(small_dataset)
+    twin.save_rig(truth.rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    cloud = twin.load_result("surface", "frame000000")
+    pick = np.nonzero(np.all(np.isfinite(cloud["xy"]), axis=(0, 2)))[0][[10, 500, 1000]]
+    save_keypoints(twin, ["a", "b", "c"], cloud["xy"][:, pick])
+    rep = run_tracking(twin, TrackingStageConfig(new_every=2, matching=half_size_config()))
+    meta = twin.load_meta()
+    assert rep["new_points"][0]["frame"] == 2 and rep["new_points"][0]["points"] > 20
+    traj = Trajectories.from_arrays(twin.load_result("tracking", "trajectories"))
+    added = np.arange(len(traj)) >= rep["start_points"]
+    assert added.sum() == rep["new_points"][0]["points"] == rep["points"] - rep["start_points"]
+    assert set(traj.first[added].tolist()) <= {2, -1}  # never before their frame
+    new = added & (traj.first == 2)
+    assert new.sum() > 0.7 * added.sum()  # most pass the spatial check of their first frame
+    # the new points are surface points of frame 2, tracked to frame 3
+    tri, bary, _ = truth.surface_points(ViewKey(1, 2, meta.parity), traj.xy[2, 1, new])
+    true3 = truth.pose_surface_points(tri, bary, 3, meta.parity)
+    err = np.linalg.norm(traj.xyz[3, new] - true3, axis=1)
+    # they lie where tracks were lost (silhouettes, fast hands and feet): fewer go on
+    assert np.nanmedian(err) < 0.01 and np.isfinite(err).mean() > 0.15
+    keys = rep["keypoints"]
+    assert list(keys) == ["a", "b", "c"] and len(keys["a"]) == meta.frame_count
+    k = Trajectories.from_arrays(twin.load_result("tracking", "keypoints"))
+    assert np.allclose(k.xyz[0], traj.xyz[0, pick], equal_nan=True)
+    with pytest.raises(ConfigError, match="frame"):
+        save_keypoints(twin, ["a"], cloud["xy"][:, pick[:1]], frame=99)
