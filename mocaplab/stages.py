@@ -135,7 +135,7 @@ def _frame_row(k: int, cloud: Cloud, n_seeds: int, seconds, warnings: list[str])
             "triplets": float(np.mean(cloud.n_views == 3)) if n else 0.0,
             "median_residual_px": float(np.median(cloud.residual)) if n else None,
             "median_sigma0": float(np.median(cloud.sigma0)) if n else None,
-            "seconds": seconds, "warnings": warnings}
+            "rejected": dict(cloud.rejected), "seconds": seconds, "warnings": warnings}
 
 
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),

@@ -18,12 +18,19 @@ method as a list of steps, each a function of this module:
    on large batches;
 4. the matches merged by template position into triplets (pairs are kept and
    counted by ``Cloud.n_views``), optionally checked by matching back;
-5. forward intersection (:func:`mocaplab.geometry.intersect`);
-6. an occlusion pass: points whose patch reaches another surface or the
-   background are matched again with only their own surface's pixels;
+5. an occlusion pass: points whose patch reaches another surface or the
+   background are matched again with only their own surface's pixels (from
+   a window shifted onto that surface where the centred one fails);
+6. acceptance by statistics (:func:`_statistical_tests`): each match's
+   distance from its epipolar line, and the agreement of the cameras in the
+   weighted forward intersection (:func:`mocaplab.geometry.intersect`),
+   chi-square tests against the matcher's covariances;
 7. a consistency filter: a point must lie on the surface its grid
-   neighbours describe;
-8. the :class:`Cloud`.
+   neighbours describe, within a disparity step;
+8. the :class:`Cloud`, with the count of matches each test removed.
+
+Every threshold is in image terms or a significance, so a scene and rig
+twice as large give the same cloud, twice as large.
 
 Convention: images and cameras are those of the processed images (a field
 of an interlaced frame, with ``Rig.field``); ``xy`` arrays are (C, N, 2) with
@@ -45,7 +52,7 @@ from .camera import Camera, Rig, default_template
 from .errors import ConfigError, DatasetError, ShapeError, check_array
 from .geometry import Intersection, epipolar_tangents, intersect
 from .images import ncc as patch_ncc
-from .lsm import LSMConfig, match, prefilter
+from .lsm import LSMConfig, LSMResult, match, prefilter
 from .progress import progress_bar
 
 __all__ = [
@@ -77,7 +84,11 @@ class SurfaceConfig:
     max_std_px: float = 0.3      # largest accepted shift standard deviation (the matcher's
     #                              honest one, residual correlation included)
     epipolar: bool = True        # constrain matches to the epipolar lines (needs a rig)
-    max_residual_px: float = 1.0  # forward intersection: reject larger image residuals
+    significance: float = 1e-5   # false-rejection rate of each chi-square acceptance test of
+    #                              a match against its own covariance (epipolar, consistency):
+    #                              small, as the covariances are still optimistic at contours
+    #                              (1e-3 there: RMS 2.35 mm and 1 % outliers, but coverage 0.85)
+    max_residual_px: float = 1.0  # seeds: reject larger image residuals of their intersection
     min_image_sigma_px: float = 0.02  # floor under every image point's standard deviation in
     #                                   the weighted intersection: the calibration's precision
     #                                   across epipolar lines, where the constrained matcher
@@ -92,32 +103,52 @@ class SurfaceConfig:
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in footprints of a grid step (depth * grid / focal)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
+    shifted_windows: bool = True  # there, a point whose rematch fails is tried once more from
+    #                               a window shifted onto its own surface
     occlusion_trim_px: int = 0   # also leave out this many pixels along the measured surface's
     #                              border there: fewer points at the silhouette, far fewer
     #                              outliers (see the README's surface benchmark)
-    max_depth_jump: float = 0.005  # reject points this far (metres, along the template ray)
-    #                                from the median depth of their 5x5 grid neighbours
+    max_jump_px: float | None = 0.5  # reject points whose depth along the template ray is
+    #                                   this far from the median of their 5x5 grid neighbours,
+    #                                   as a disparity: pixels in the search images (0.5 px is
+    #                                   1 cm at the default studio's 3.5 m); None: no test
     n_seeds: int = 20            # automatic seeds
     # with more than three cameras: the template camera is matched against these cameras,
     # or by default against the n_search whose viewing directions are nearest its own
     search_cameras: tuple | None = None
     n_search: int = 2
-    depth_range: tuple = (1.5, 7.0)  # metres from the template camera, for the seed search
+    # (near, far) metres from the template camera, for the seed search; None: where the
+    # template rays project inside the search images (from the rig)
+    depth_range: tuple | None = None
     seed_min_ncc: float = 0.9
     max_waves: int = 10000
+
+    def __post_init__(self):
+        if not 0.0 < self.significance < 1.0:
+            raise ConfigError(f"config.significance: expected a probability in (0, 1), got "
+                              f"{self.significance!r}")
+        if self.max_jump_px is not None and not self.max_jump_px > 0:
+            raise ConfigError(f"config.max_jump_px: expected a positive number of pixels or "
+                              f"None, got {self.max_jump_px!r}")
+        if self.depth_range is not None:
+            ok = len(self.depth_range) == 2 and all(np.isfinite(self.depth_range))
+            if not ok or not 0 < self.depth_range[0] < self.depth_range[1]:
+                raise ConfigError(f"config.depth_range: expected (near, far) in metres with "
+                                  f"0 < near < far, or None, got {self.depth_range!r}")
 
 
 def half_size_config(**changes) -> SurfaceConfig:
     """Matching settings for half-size images (fields about 384 pixels wide, the small studio).
 
     The body spans half as many pixels there, so 9-pixel second-order
-    patches (retried at 15), a 2 cm depth tolerance, and no occlusion pass:
+    patches (retried at 15), a depth tolerance of half a pixel of disparity
+    (2 cm at the small studio's 3.5 m), and no occlusion pass:
     nearly every patch reaches a silhouette, and the pass, made for
     full-size fields, would leave too few pixels in them.  ``changes``
     override any field.
     """
     base = SurfaceConfig(lsm=LSMConfig(patch=9), retry_patch=15,
-                         max_depth_jump=0.02, occlusion_pass=False)
+                         max_jump_px=0.5, occlusion_pass=False)
     return replace(base, **changes)
 
 
@@ -229,6 +260,15 @@ class Cloud:
         The intersection's standard deviation of unit weight: about 1 where
         the image precisions explain the rays' disagreement, larger where a
         match is worse than its matcher reported.
+    rejected : dict of str to int
+        How many matches (a template grid point in one search image) each
+        acceptance test removed, in the order they ran: the growth's
+        ("unreached": no matched neighbour to start from; "matcher": no
+        convergence; "ncc"; "precision": the shift sigma above
+        ``max_std_px``), then "back_check", "occlusion" (rematches at contours
+        that failed), "epipolar" and "consistency" (the tests against the
+        matches' covariances, see :func:`measure`) and "depth_jump".  Not
+        part of :meth:`to_arrays` (empty after :meth:`from_arrays`).
     """
 
     xyz: np.ndarray
@@ -239,6 +279,7 @@ class Cloud:
     grey: np.ndarray
     n_views: np.ndarray
     sigma0: np.ndarray
+    rejected: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -288,8 +329,24 @@ def search_cameras(rig: Rig | None, template: int, *, config: SurfaceConfig = Su
     return sorted(others[k] for k in np.argsort(angle, kind="stable")[:config.n_search])
 
 
+# why a grid point is not matched in a search image: the test its last try failed
+_UNREACHED, _MATCHER, _NCC, _PRECISION = 0, 1, 2, 3
+_GROWTH_REASONS = {_UNREACHED: "unreached", _MATCHER: "matcher", _NCC: "ncc",
+                   _PRECISION: "precision"}
+
+
+def _verdict(r, cfg: SurfaceConfig) -> np.ndarray:
+    """The first test each match (N,) fails: 0 none (a good match), else ``_MATCHER`` (no
+    convergence, divergence, ... see :data:`mocaplab.lsm.REASONS`), ``_NCC`` (below
+    ``cfg.min_ncc``) or ``_PRECISION`` (a shift standard deviation above ``cfg.max_std_px``)."""
+    with np.errstate(invalid="ignore"):
+        return np.select([~r.success, ~(r.ncc >= cfg.min_ncc),
+                          ~(np.max(r.std_xy, axis=1) <= cfg.max_std_px)],
+                         [_MATCHER, _NCC, _PRECISION], 0).astype(np.int8)
+
+
 def _good(r, cfg: SurfaceConfig) -> np.ndarray:
-    return r.success & (r.ncc >= cfg.min_ncc) & (np.max(r.std_xy, axis=1) <= cfg.max_std_px)
+    return _verdict(r, cfg) == 0
 
 
 def refine_seeds(images, rig: Rig | None, approx, *, template: int | None = None,
@@ -408,15 +465,13 @@ def _best_along_epipolar(template: np.ndarray, search: np.ndarray, cam_t: Camera
     d = np.concatenate([xn, np.ones((len(xy), 1))], 1) @ cam_t.R
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tmpl = _patches(template, xy, half)
-    # candidate positions along the epipolar curve, about one pixel apart
-    dmin, dmax = config.depth_range
-    n_steps = 400
-    depths = dmin * (dmax / dmin) ** np.linspace(0, 1, n_steps)
+    depths = _ray_depths(cam_t, cam_s, d, search.shape, half, config.depth_range)
+    n_steps = len(depths)
     X = cam_t.centre + depths[None, :, None] * d[:, None, :]
     p = cam_s.project(X.reshape(-1, 3)).reshape(len(xy), n_steps, 2)
     best = np.full((len(xy), 2), np.nan)
     score = np.full(len(xy), -1.0)
-    for k in range(0, n_steps, 2):
+    for k in range(n_steps):
         q = p[:, k]
         ok = np.isfinite(q).all(1) & (q[:, 0] > half + 2) & (q[:, 0] < W - half - 3) & \
             (q[:, 1] > half + 2) & (q[:, 1] < H - half - 3)
@@ -428,6 +483,45 @@ def _best_along_epipolar(template: np.ndarray, search: np.ndarray, cam_t: Camera
         score[better] = val[better]
         best[better] = q[better]
     return best
+
+
+def _ray_depths(cam_t: Camera, cam_s: Camera, d: np.ndarray, shape, half: int,
+                depth_range, step_px: float = 1.5, max_steps: int = 2000) -> np.ndarray:
+    """Distances along the template rays (unit directions ``d``, (M, 3)) at which the seed
+    search correlates: the rays' points about ``step_px`` apart in the search image.
+
+    ``depth_range`` (near, far) in metres from the template camera, or None: derived from
+    the rig, as the part of the rays whose projection lies inside the search image (a
+    patch's half-width ``half`` from its border) in front of the search camera.  Depths are
+    spaced evenly in inverse depth, as disparities are for parallel cameras.  Without the
+    range the rays are scanned from a hundredth of the baseline to a million baselines,
+    which nothing in a studio is nearer or farther than, so no setting depends on the
+    scene's size.
+    """
+    H, W = shape
+    if depth_range is not None:
+        near, far = depth_range
+    else:
+        base = np.linalg.norm(cam_s.centre - cam_t.centre)
+        inv = np.logspace(-6.0, 2.0, 4000) / base
+        rays = d[np.linspace(0, len(d) - 1, min(len(d), 64)).astype(int)]
+        p = cam_s.project(cam_t.centre + (1.0 / inv)[None, :, None] * rays[:, None, :])
+        with np.errstate(invalid="ignore"):
+            inside = (p[..., 0] >= half) & (p[..., 0] <= W - 1 - half) & (p[..., 1] >= half) \
+                & (p[..., 1] <= H - 1 - half)
+        hit = inside.any(0)
+        if not hit.any():
+            return np.zeros(0)
+        k = np.nonzero(hit)[0]
+        lo, hi = max(k[0] - 1, 0), min(k[-1] + 1, len(inv) - 1)
+        near, far = 1.0 / inv[hi], 1.0 / inv[lo]
+    # the longest projected path sets the number of samples
+    probe = 1.0 / np.linspace(1.0 / far, 1.0 / near, 64)
+    p = cam_s.project(cam_t.centre + probe[None, :, None] * d[:, None, :])
+    with np.errstate(invalid="ignore"):
+        length = np.nansum(np.linalg.norm(np.diff(p, axis=1), axis=-1), axis=1)
+    n = int(np.clip(np.ceil(np.max(length, initial=0.0) / step_px), 2, max_steps))
+    return 1.0 / np.linspace(1.0 / far, 1.0 / near, n)
 
 
 def _patches(img, xy, half):
@@ -498,6 +592,9 @@ class Growth(NamedTuple):
     xy: np.ndarray   # (Hg, Wg, 2) matched search positions, NaN where unmatched
     ncc: np.ndarray  # (Hg, Wg) normalised cross-correlation of each match
     cov: np.ndarray  # (Hg, Wg, 2, 2) the matcher's covariance of each position (pixels^2)
+    sigma0: np.ndarray  # (Hg, Wg) the matcher's sigma0 of each match (grey levels)
+    reason: np.ndarray  # (Hg, Wg) int8: where unmatched, the test its last try failed
+    #                     (``_GROWTH_REASONS``; 0: never tried, no matched neighbour)
 
 
 @dataclass
@@ -516,6 +613,11 @@ class GrowthState:
     ncc : ndarray, shape (Hg, Wg)
     cov : ndarray, shape (Hg, Wg, 2, 2)
         The matcher's covariance of each matched position (pixels squared).
+    sigma0 : ndarray, shape (Hg, Wg)
+        The matcher's standard deviation of unit weight of each match (grey levels).
+    reason : ndarray of int8, shape (Hg, Wg)
+        The test the last try of each point failed (:func:`_verdict`; 0 where it passed
+        or was never tried).
     tried : ndarray of int8, shape (Hg, Wg)
         The last growth stage (1, 2, 3) that tried the point; 0 for none.
     """
@@ -525,6 +627,8 @@ class GrowthState:
     linear: np.ndarray
     ncc: np.ndarray
     cov: np.ndarray
+    sigma0: np.ndarray
+    reason: np.ndarray
     tried: np.ndarray
 
     @classmethod
@@ -533,7 +637,7 @@ class GrowthState:
         shape = regions.shape
         return cls(regions, np.full(shape + (2,), np.nan), np.zeros(shape + (4,)),
                    np.full(shape, np.nan), np.full(shape + (2, 2), np.nan),
-                   np.zeros(shape, np.int8))
+                   np.full(shape, np.nan), np.zeros(shape, np.int8), np.zeros(shape, np.int8))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -624,7 +728,7 @@ def grow(template, search, seeds_t, seeds_s, regions, *, cameras=(None, None),
                 # untried points next to failures have no matched neighbour yet: done
                 break
     bar.close()
-    return Growth(state.xy, state.ncc, state.cov)
+    return Growth(state.xy, state.ncc, state.cov, state.sigma0, state.reason)
 
 
 def _image_pair(template, search, regions, cameras, config: SurfaceConfig) -> _ImagePair:
@@ -651,12 +755,14 @@ def _match_seeds(pair: _ImagePair, state: GrowthState, seeds_t, seeds_s,
     if not len(si):
         return
     r = pair.match(si, ss, np.tile([1.0, 0, 0, 1.0], (len(si), 1)), config.lsm)
-    good = _good(r, config)
+    verdict = _verdict(r, config)
+    good = verdict == 0
+    state.reason[si[:, 0], si[:, 1]] = verdict
     cov = r.cov_xy
     for k, ((i, j), gd) in enumerate(zip(si, good, strict=True)):
         if gd:  # in seed order: of two seeds on one grid point the later one counts
             state.xy[i, j], state.linear[i, j], state.ncc[i, j] = r.xy[k], r.params[k, _LINEAR], r.ncc[k]
-            state.cov[i, j] = cov[k]
+            state.cov[i, j], state.sigma0[i, j] = cov[k], r.sigma0[k]
 
 
 def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
@@ -670,16 +776,20 @@ def _wave(pair: _ImagePair, state: GrowthState, stage: _GrowthStage,
         return 0
     pts, start, linear = cand
     r = pair.match(pts, start, linear, stage.lsm)
-    good = _good(r, config)
+    verdict = _verdict(r, config)
+    good = verdict == 0
     if stage.cross_regions:
         # a hole point tried from several sides keeps its best match
         good &= _best_per_point(pts, np.where(good, r.ncc, -np.inf), state.shape[1])
     state.tried[pts[:, 0], pts[:, 1]] = stage.level
+    state.reason[pts[:, 0], pts[:, 1]] = verdict
+    state.reason[pts[good, 0], pts[good, 1]] = 0
     gi, gj = pts[good, 0], pts[good, 1]
     state.xy[gi, gj] = r.xy[good]
     state.linear[gi, gj] = r.params[good][:, _LINEAR]
     state.ncc[gi, gj] = r.ncc[good]
     state.cov[gi, gj] = r.cov_xy[good]
+    state.sigma0[gi, gj] = r.sigma0[good]
     return int(good.sum())
 
 
@@ -798,10 +908,11 @@ class _Matches(NamedTuple):
     ki: np.ndarray   # (N,) grid row
     kj: np.ndarray   # (N,) grid column
     cov: np.ndarray  # (C, N, 2, 2): the matcher's covariance of each image point (template: 0)
+    sigma0: np.ndarray  # (S, N): the matcher's sigma0 per search camera (grey levels)
 
     def take(self, keep) -> _Matches:
         return _Matches(self.xy[:, keep], self.ncc[:, keep], self.ki[keep], self.kj[keep],
-                        self.cov[:, keep])
+                        self.cov[:, keep], self.sigma0[:, keep])
 
     def with_two_views(self) -> _Matches:
         """The points still matched in at least two cameras (the template counts)."""
@@ -813,7 +924,7 @@ class _Points(NamedTuple):
 
     res: Intersection
     residual: np.ndarray  # (N,) largest image residual, pixels
-    ok: np.ndarray        # (N,) intersected within config.max_residual_px
+    ok: np.ndarray        # (N,) intersected
 
 
 def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
@@ -855,17 +966,30 @@ def measure(images, rig: Rig, *, mask=None, seeds: Seeds | None = None,
     grids = [grow(images[tpl], images[c], seeds.template_xy, seeds.xy[c], regions,
                   cameras=(rig[tpl], rig[c]), config=config, progress=progress) for c in cams]
     matches = _merge_grids(grids, regions, tpl, cams, C, config.grid)
+    rejected = _growth_rejections(grids, regions[::config.grid, ::config.grid])
     if config.back_check_px is not None:
-        matches = _back_check(images, tpl, cams, matches, config)
-    points = _forward_intersection(rig, matches, config)
+        matches = _count(rejected, "back_check", matches,
+                         _back_check(images, tpl, cams, matches, config))
     grid_shape = grids[0].xy.shape[:2]
-    if config.occlusion_pass and points.ok.any():
-        matches = _occlusion_pass(images, rig, tpl, cams, matches, points, grid_shape, config)
-        points = _forward_intersection(rig, matches, config)
+    if config.occlusion_pass:
+        # the consistent points of the first pass split the template into surfaces; the
+        # rematched points are tested afterwards with all the others
+        first = _statistical_tests(rig, tpl, cams, matches, config)
+        points = _forward_intersection(rig, first.matches, config, first.consistent)
+        if points.ok.any():
+            matches = _count(rejected, "occlusion", first.matches, _occlusion_pass(
+                images, rig, tpl, cams, first.matches, points, grid_shape, config))
+    tested = _statistical_tests(rig, tpl, cams, matches, config)
+    rejected["epipolar"] = _n_matches(matches) - _n_matches(tested.matches)
+    rejected["consistency"] = _n_matches(tested.matches, ~tested.consistent)
+    points = _forward_intersection(rig, tested.matches, config, tested.consistent)
+    matches = tested.matches
     ok = points.ok
-    if config.max_depth_jump is not None and ok.any():
-        ok = ok & _on_local_surface(rig[tpl], matches, points, grid_shape, config.max_depth_jump)
-    return _cloud(images[tpl], cams, matches, points, ok, config.grid)
+    if config.max_jump_px is not None and ok.any():
+        ok = ok & _on_local_surface(rig, tpl, cams, matches, points, grid_shape,
+                                    config.max_jump_px)
+        rejected["depth_jump"] = int(_n_matches(matches, points.ok & ~ok))
+    return _cloud(images[tpl], cams, matches, points, ok, config.grid, rejected)
 
 
 def _measure_template(template, seeds: Seeds | None, n_cameras: int) -> int:
@@ -896,7 +1020,115 @@ def _merge_grids(grids: list[Growth], regions: np.ndarray, tpl: int, cams: list[
     for gr, c in zip(grids, cams, strict=True):
         xy[c] = gr.xy[ki, kj]
         cov[c] = gr.cov[ki, kj]
-    return _Matches(xy, np.stack([gr.ncc[ki, kj] for gr in grids]), ki, kj, cov)
+    return _Matches(xy, np.stack([gr.ncc[ki, kj] for gr in grids]), ki, kj, cov,
+                    np.stack([gr.sigma0[ki, kj] for gr in grids]))
+
+
+def _growth_rejections(grids: list[Growth], regions: np.ndarray) -> dict[str, int]:
+    """The masked grid points each growth left unmatched (summed over the search images), by
+    the test their last try failed (``_GROWTH_REASONS``; "unreached": never tried)."""
+    inside = regions >= 0
+    out = dict.fromkeys(_GROWTH_REASONS.values(), 0)
+    for gr in grids:
+        missing = inside & ~np.isfinite(gr.xy[..., 0])
+        for code, name in _GROWTH_REASONS.items():
+            out[name] += int(np.count_nonzero(missing & (gr.reason == code)))
+    return out
+
+
+def _n_matches(matches: _Matches, points=None) -> int:
+    """How many search-image matches ``matches`` holds (of the ``points`` picked, by default all)."""
+    seen = np.isfinite(matches.xy[..., 0]).sum(0) - 1  # the template's row is always finite
+    return int(seen.sum() if points is None else seen[points].sum())
+
+
+def _count(rejected: dict[str, int], test: str, before: _Matches, after: _Matches) -> _Matches:
+    """``after``, with the matches it lost since ``before`` added to ``rejected[test]``."""
+    rejected[test] = rejected.get(test, 0) + _n_matches(before) - _n_matches(after)
+    return after
+
+
+def _chi2_limit(dof, significance: float) -> np.ndarray:
+    """The chi-square quantile a statistic of ``dof`` degrees of freedom exceeds with
+    probability ``significance`` when the covariances are right."""
+    from scipy.stats import chi2
+
+    return chi2.isf(significance, np.maximum(dof, 1))
+
+
+def _image_covariances(matches: _Matches, config: SurfaceConfig) -> np.ndarray:
+    """(C, N, 2, 2): the matcher's covariance of every image point plus the floor
+    ``config.min_image_sigma_px`` (the calibration's precision, and across the epipolar line
+    where a constrained match has none), NaN where unmatched."""
+    floor = config.min_image_sigma_px ** 2 * np.eye(2)
+    return np.where(np.isfinite(matches.xy[..., :1, None]), matches.cov + floor, np.nan)
+
+
+class _Tested(NamedTuple):
+    """Matches after :func:`_statistical_tests`."""
+
+    matches: _Matches      # without the search-camera matches that failed the epipolar test
+    consistent: np.ndarray  # (N,) bool: passed the consistency test (or had none)
+
+
+def _statistical_tests(rig: Rig, tpl: int, cams: list[int], matches: _Matches,
+                       config: SurfaceConfig) -> _Tested:
+    """Accept or reject the matches by tests against their own covariances.
+
+    1. Epipolar: each search camera's match, at distance ``e`` from the
+       template point's epipolar line (the local tangent of the curve,
+       :func:`~mocaplab.geometry.epipolar_tangents`), is rejected when
+       ``e^2 / (n^T Sigma n + 2 s_f^2)`` exceeds the chi-square quantile of one
+       degree of freedom at ``config.significance`` (``n`` the line's normal,
+       ``Sigma`` the match's covariance, ``s_f`` the floor
+       ``config.min_image_sigma_px`` for the template point and the
+       calibration).  A constrained match lies on its line and always passes;
+       the test is for free matches and for the curvature of a distorted
+       epipolar curve.
+    2. Consistency across cameras: the weighted forward intersection's
+       ``v^T W v = sigma0^2 (2n - 3)`` (n rays) against the chi-square quantile
+       of its degrees of freedom: ``2n - 3`` for free matches, ``n - 2`` for
+       epipolar-constrained ones (their residuals across the lines vanish, so
+       only the depths along the template ray can disagree: with three
+       cameras, the point of the template and camera A against that of the
+       template and camera B).  It is the intersection's ``sigma0`` against
+       its expectation 1.  A point that fails is removed whole: which camera
+       is wrong cannot be told (on the studio, dropping the match of the
+       larger matcher sigma0 keeps a wrong pair one time in four).  Pairs of
+       constrained matches have no redundancy and are not tested.  Points
+       whose intersection fails count as inconsistent.
+
+    Notes
+    -----
+    The tests are Baarda's (1968, "A testing procedure for use in geodetic
+    networks") global test of the adjustment and its one-dimensional form,
+    with the covariances of :func:`mocaplab.lsm.match` (widened for the
+    residuals' spatial correlation) as the a-priori precision: they reject
+    about ``config.significance`` of the true matches when those covariances
+    are honest, and more where they are not (near contours).
+    """
+    xy = matches.xy.copy()
+    cov = _image_covariances(matches, config)
+    limit1 = _chi2_limit(1, config.significance)
+    floor2 = config.min_image_sigma_px ** 2
+    for c in cams:
+        seen = np.nonzero(np.isfinite(xy[c, :, 0]))[0]
+        if not len(seen):
+            continue
+        lines = epipolar_tangents(rig[tpl], rig[c], xy[tpl, seen], xy[c, seen])
+        e = np.einsum("nk,nk->n", lines[:, :2], xy[c, seen]) + lines[:, 2]
+        var = np.einsum("nk,nkl,nl->n", lines[:, :2], cov[c, seen], lines[:, :2]) + 2 * floor2
+        with np.errstate(invalid="ignore"):
+            off = ~(e * e <= limit1 * var)  # NaN (a failed tangent) fails too
+        xy[c, seen[off]] = np.nan
+    tested = matches._replace(xy=xy).with_two_views()
+    n = np.isfinite(tested.xy[..., 0]).sum(0)
+    dof = n - 2 if config.epipolar else 2 * n - 3
+    res = intersect(rig, tested.xy, cov=_image_covariances(tested, config))
+    with np.errstate(invalid="ignore"):
+        stat = res.sigma0 ** 2 * (2 * n - 3)
+        fails = (dof >= 1) & ~(stat <= _chi2_limit(dof, config.significance))
+    return _Tested(tested, res.success & ~fails)
 
 
 def _back_check(images: np.ndarray, tpl: int, cams: list[int], matches: _Matches,
@@ -918,18 +1150,17 @@ def _back_check(images: np.ndarray, tpl: int, cams: list[int], matches: _Matches
     return matches._replace(xy=xy).with_two_views()
 
 
-def _forward_intersection(rig: Rig, matches: _Matches, config: SurfaceConfig) -> _Points:
+def _forward_intersection(rig: Rig, matches: _Matches, config: SurfaceConfig,
+                          accepted: np.ndarray) -> _Points:
     """Step 5: forward intersection "using the orientation and calibration data of the
     cameras", weighted by the matcher's covariance of every image point (with a floor of
     ``config.min_image_sigma_px``), so each 3-D point carries the propagated precision of its
-    matches.  Points whose rays disagree by more than ``config.max_residual_px`` (the largest
-    image residual of the unweighted intersection: a geometric test that does not depend on
-    the reported precisions) fail."""
-    floor = config.min_image_sigma_px ** 2 * np.eye(2)
-    cov = np.where(np.isfinite(matches.xy[..., :1, None]), matches.cov + floor, np.nan)
-    res = intersect(rig, matches.xy, cov=cov)
-    resid = np.nanmax(intersect(rig, matches.xy).residual_norm, axis=0)
-    return _Points(res, resid, res.success & (resid <= config.max_residual_px))
+    matches.  ``accepted`` (N,): the points that passed :func:`_statistical_tests`."""
+    res = intersect(rig, matches.xy, cov=_image_covariances(matches, config))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # failed points: all-NaN residuals
+        resid = np.nanmax(res.residual_norm, axis=0)
+    return _Points(res, resid, res.success & accepted)
 
 
 def _depth_grid(cam: Camera, matches: _Matches, points: _Points, grid_shape) -> np.ndarray:
@@ -965,7 +1196,8 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     redo = points.ok & mixed[matches.ki, matches.kj] & (own >= 0)
     pixels, inside = _surface_pixels(labels, images.shape[1:], config)
     lenient = replace(config, min_ncc=config.occlusion_min_ncc)
-    xy, ncc, cov = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy()
+    xy, ncc, cov, s0 = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy(), \
+        matches.sigma0.copy()
     T = prefilter(images[tpl])
     for j, c in enumerate(cams):
         S = prefilter(images[c])
@@ -975,14 +1207,72 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
                 continue
             txy, start = matches.xy[tpl, idx], matches.xy[c, idx]
             lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
-            res = match(T, S, txy, start, epipolar=lines, template_mask=(pixels == lab) & inside,
+            own_pixels = (pixels == lab) & inside
+            res = match(T, S, txy, start, epipolar=lines, template_mask=own_pixels,
                         config=config.lsm, prefiltered=True)
             good = _good(res, lenient)
+            if config.shifted_windows and not good.all():
+                again = np.nonzero(~good)[0]
+                res = _merge_results(res, again, _shifted_match(
+                    T, S, rig[tpl], rig[c], txy[again], start[again], own_pixels, config))
+                good = _good(res, lenient)
             xy[c, idx[good]] = res.xy[good]
             cov[c, idx[good]] = res.cov_xy[good]
             xy[c, idx[~good]] = np.nan
             ncc[j, idx] = np.where(good, res.ncc, np.nan)
-    return matches._replace(xy=xy, ncc=ncc, cov=cov).with_two_views()
+            s0[j, idx] = np.where(good, res.sigma0, np.nan)
+    return matches._replace(xy=xy, ncc=ncc, cov=cov, sigma0=s0).with_two_views()
+
+
+def _merge_results(res: LSMResult, idx: np.ndarray, part: LSMResult) -> LSMResult:
+    """``res`` with rows ``idx`` replaced by ``part``'s."""
+    out = [a.copy() for a in res]
+    for full, p in zip(out, part, strict=True):
+        full[idx] = p
+    return LSMResult(*out)
+
+
+def _shifted_match(T: np.ndarray, S: np.ndarray, cam_t: Camera, cam_s: Camera, txy: np.ndarray,
+                   start: np.ndarray, own: np.ndarray, config: SurfaceConfig) -> LSMResult:
+    """Match template points (M, 2) from windows shifted onto their own surface.
+
+    A point next to an occluding contour or the silhouette has few of its own
+    surface's pixels (``own``, (H, W) bool) in its patch.  The patch is moved
+    by the offset of those pixels' centroid (at most half a patch), so that
+    more of it lies on the surface, matched there with only its own pixels, and
+    the point is carried back through the patch's geometric model (affine and
+    second-order terms, template pixels relative to the patch centre): its
+    match is the model at ``-shift``, put on the point's own epipolar line
+    when matches are constrained.  The shifted window's covariance is kept
+    (the model's own uncertainty over the shift is not added).
+    """
+    half = config.lsm.patch // 2
+    H, W = own.shape
+    d = np.arange(-half, half + 1)
+    cx = np.clip(np.rint(txy[:, 0]).astype(int)[:, None, None] + d[None, None, :], 0, W - 1)
+    cy = np.clip(np.rint(txy[:, 1]).astype(int)[:, None, None] + d[None, :, None], 0, H - 1)
+    w = own[cy, cx].astype(np.float64)                       # (M, P, P)
+    n = np.maximum(w.sum((1, 2)), 1.0)
+    centroid = np.stack([(w * d[None, None, :]).sum((1, 2)), (w * d[None, :, None]).sum((1, 2))],
+                        1) / n[:, None]
+    shift = np.clip(np.rint(centroid), -half, half)
+    use_epi = config.epipolar
+    lines = epipolar_tangents(cam_t, cam_s, txy + shift, start + shift) if use_epi else None
+    r = match(T, S, txy + shift, start + shift, epipolar=lines, template_mask=own,
+              config=config.lsm, prefiltered=True)
+    x, y = -shift[:, 0], -shift[:, 1]
+    a, q = r.params, r.quadratic
+    back = np.stack([a[:, 0] + a[:, 1] * x + a[:, 2] * y + q[:, 0] * x * x + q[:, 1] * x * y
+                     + q[:, 2] * y * y,
+                     a[:, 3] + a[:, 4] * x + a[:, 5] * y + q[:, 3] * x * x + q[:, 4] * x * y
+                     + q[:, 5] * y * y], 1)
+    if use_epi:
+        ok = np.isfinite(back).all(1)
+        line = np.full((len(txy), 3), np.nan)
+        if ok.any():
+            line[ok] = epipolar_tangents(cam_t, cam_s, txy[ok], back[ok])
+        back = back - line[:, :2] * (np.einsum("nk,nk->n", line[:, :2], back) + line[:, 2])[:, None]
+    return r._replace(xy=back)
 
 
 def _surface_pixels(labels: np.ndarray, image_shape, config: SurfaceConfig):
@@ -999,27 +1289,39 @@ def _surface_pixels(labels: np.ndarray, image_shape, config: SurfaceConfig):
     return pixels, inside
 
 
-def _on_local_surface(cam: Camera, matches: _Matches, points: _Points, grid_shape,
-                      max_jump: float) -> np.ndarray:
-    """Step 7: local consistency.  Which points (N,) lie within ``max_jump`` (metres, along
-    the template ray) of the median depth of their 5x5 grid neighbours (a lone point does)."""
+def _on_local_surface(rig: Rig, tpl: int, cams: list[int], matches: _Matches, points: _Points,
+                      grid_shape, max_jump_px: float) -> np.ndarray:
+    """Step 7: local consistency.  Which points (N,) lie near the median depth of their 5x5
+    grid neighbours (a lone point does): moved along its template ray to that depth, the point
+    projects within ``max_jump_px`` of where it projects now, in every search camera that
+    matched it.  A disparity, not a distance, so that the test does not depend on the
+    scene's size (a scene and rig twice as large give the same images)."""
     ki, kj = matches.ki, matches.kj
-    z = _depth_grid(cam, matches, points, grid_shape)
+    z = _depth_grid(rig[tpl], matches, points, grid_shape)
     zp = np.pad(z, 2, constant_values=np.nan)
     d = np.arange(-2, 3)
     nb = zp[(ki + 2)[:, None, None] + d[None, :, None], (kj + 2)[:, None, None] + d[None, None, :]]
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # lone points: all-NaN windows
         med = np.nanmedian(nb.reshape(len(ki), -1), axis=1)
-    return ~(np.abs(z[ki, kj] - med) > max_jump)
+    X = points.res.xyz
+    o = rig[tpl].centre
+    moved = o + (X - o) * (med / z[ki, kj])[:, None]  # depth along the axis scales along a ray
+    jump = np.zeros(len(ki))
+    for c in cams:
+        seen = np.isfinite(matches.xy[c, :, 0])
+        with np.errstate(invalid="ignore"):
+            step = np.linalg.norm(rig[c].project(moved) - rig[c].project(X), axis=1)
+        jump = np.where(seen & (step > jump), step, jump)
+    return ~(jump > max_jump_px)
 
 
 def _cloud(template: np.ndarray, cams: list[int], matches: _Matches, points: _Points,
-           ok: np.ndarray, g: int) -> Cloud:
+           ok: np.ndarray, g: int, rejected: dict[str, int]) -> Cloud:
     """Step 8: the accepted points with their precision, quality and template grey value."""
     seen = np.isfinite(matches.xy[cams, :, 0])
     ncc_min = np.nanmin(np.where(seen, matches.ncc, np.nan), axis=0)  # every point has a camera
     grey = template[matches.ki * g, matches.kj * g].astype(np.float64)
     n_views = np.isfinite(matches.xy[..., 0]).sum(0)
     return Cloud(points.res.xyz[ok], matches.xy[:, ok], points.res.cov[ok], points.residual[ok],
-                 ncc_min[ok], grey[ok], n_views[ok], points.res.sigma0[ok])
+                 ncc_min[ok], grey[ok], n_views[ok], points.res.sigma0[ok], dict(rejected))

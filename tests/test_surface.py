@@ -125,6 +125,9 @@ def test_surface_stage_resumes(small_dataset, tmp_path):
     rep = run_surface(small_dataset, replace(cfg, force=True))
     assert [f["frame"] for f in rep["frames"]] == [0, 1]
     assert all(f["points"] > 1000 and not f.get("cached") for f in rep["frames"])
+    # what each acceptance test removed, per frame
+    assert all(set(f["rejected"]) >= {"ncc", "occlusion", "consistency", "depth_jump"}
+               and f["rejected"]["ncc"] > 0 for f in rep["frames"])
     ply = small_dataset.root / "exports" / "surface" / "frame000001.ply"
     assert ply.stat().st_size > 1000 * 20  # every point with its quality, for point-cloud tools
     ply.unlink()
@@ -364,3 +367,108 @@ def test_surface_stage_says_when_frames_are_blank(small_dataset):
     assert any("blank" in w for w in rep["warnings"]) and any("seeds" in w for w in rep["warnings"])
     again = run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
     assert again["frames"][0]["cached"] and again["frames"][0]["warnings"] == rep["frames"][0]["warnings"]
+
+
+# -- acceptance by statistics ---------------------------------------------------------------------
+def _planted_matches(rng, n=3000, sigma=0.1):
+    """Studio-like triplets of true matches with noise of a known covariance along the
+    epipolar lines (as constrained matches have), and the private _Matches holding them."""
+    from data_synth.cameras import studio_rig
+    from data_synth.config import CameraConfig
+    from mocaplab.geometry import epipolar_tangents
+    from mocaplab.surface import _Matches
+
+    rig, _, _ = studio_rig(CameraConfig(count=3), np.random.default_rng(0))
+    cam = rig[1]
+    txy = np.stack([rng.uniform(0.25, 0.75, n) * cam.width, rng.uniform(0.25, 0.75, n) * cam.height], 1)
+    d = np.concatenate([cam.pixel_to_normalized(txy), np.ones((n, 1))], 1) @ cam.R
+    X = cam.centre + d * (rng.uniform(3.2, 3.8, n) / np.linalg.norm(d, axis=1))[:, None]
+    xy = rig.project(X)
+    cov = np.zeros((3, n, 2, 2))
+    for c in (0, 2):
+        lines = epipolar_tangents(rig[1], rig[c], xy[1], xy[c])
+        t = np.stack([-lines[:, 1], lines[:, 0]], 1)       # along the line
+        xy[c] += t * rng.normal(0, sigma, (n, 1))
+        cov[c] = sigma**2 * t[:, :, None] * t[:, None, :]
+    m = _Matches(xy, np.ones((2, n)), np.arange(n), np.zeros(n, int), cov, np.ones((2, n)))
+    return rig, m
+
+
+def test_true_matches_pass_the_tests_at_their_significance(rng):
+    from mocaplab.surface import _statistical_tests
+
+    rig, m = _planted_matches(rng)
+    cfg = SurfaceConfig(significance=0.01, min_image_sigma_px=1e-4)
+    out = _statistical_tests(rig, 1, [0, 2], m, cfg)
+    assert len(out.matches.ki) == len(m.ki)                 # on their lines: none off
+    rate = 1 - out.consistent.mean()
+    assert 0.005 < rate < 0.016                             # about 1 %: a chi-square of 1 dof
+    assert 0.0005 < 1 - _statistical_tests(rig, 1, [0, 2], m, replace(
+        cfg, significance=0.002)).consistent.mean() < 0.005
+
+
+def test_planted_false_matches_are_rejected_by_their_tests(rng):
+    from mocaplab.geometry import epipolar_tangents
+    from mocaplab.surface import _statistical_tests
+
+    rig, m = _planted_matches(rng, n=400)
+    cfg = SurfaceConfig(significance=1e-5, min_image_sigma_px=0.02)
+    xy = m.xy.copy()
+    lines = epipolar_tangents(rig[1], rig[0], xy[1], xy[0])
+    along = np.stack([-lines[:, 1], lines[:, 0]], 1)
+    slid, off = np.arange(0, 100), np.arange(100, 200)
+    xy[0, slid] += 2.0 * along[slid]          # a false match on the line: 20 sigma along it
+    xy[0, off] += 0.3 * lines[off, :2]        # a match 0.3 px off its epipolar line
+    pair = np.arange(200, 300)
+    xy[2, pair] = np.nan                      # pairs
+    xy[0, pair] += 1.0 * along[pair]          # ... with a false match: untestable
+    out = _statistical_tests(rig, 1, [0, 2], m._replace(xy=xy), cfg)
+    kept0 = np.isfinite(out.matches.xy[0, :, 0])
+    assert not kept0[off].any() and kept0[slid].all()      # off the line: that camera goes
+    assert not out.consistent[slid].any()                  # inconsistent triplets go whole
+    assert out.consistent[pair].all()                      # constrained pairs: no redundancy
+    rest = np.arange(300, 400)
+    assert out.consistent[rest].mean() > 0.98 and kept0[rest].all()
+
+
+def test_measure_reports_what_each_test_removed(small_cloud):
+    cloud = small_cloud[3]
+    rej = cloud.rejected
+    assert list(rej) == ["unreached", "matcher", "ncc", "precision", "epipolar", "consistency",
+                         "depth_jump"]
+    assert all(isinstance(v, int) and v >= 0 for v in rej.values())
+    assert rej["ncc"] > 0 and rej["consistency"] > 0 and rej["epipolar"] == 0  # constrained
+    assert Cloud.from_arrays(cloud.to_arrays()).rejected == {}
+
+
+def test_density_does_not_depend_on_the_scene_size(small_dataset):
+    """The same images with a rig twice as large are a scene twice as large: the same cloud,
+    scaled, since no setting is a distance (a depth range given in metres loses it)."""
+    from mocaplab.camera import Rig
+
+    tr = StudioTruth.load(small_dataset)
+    fields = list(small_dataset.load_field()[0])
+    rig = tr.rig.field(0)
+    big = Rig(tuple(replace(c, tvec=tuple(2.0 * np.array(c.tvec))) for c in rig), rig.meta)
+    mask = tr.body_mask(ViewKey("center", 0, 0))
+    cfg = half_size_config(n_seeds=12)
+    small = measure(fields, rig, mask=mask, config=cfg)
+    large = measure(fields, big, mask=mask, config=cfg)
+    assert len(small) > 0.6 * mask.sum()
+    assert abs(len(large) - len(small)) <= 0.01 * len(small)
+    d = tr.distance_to_mesh(large.xyz / 2.0, 0, 0)
+    assert 0.5e-3 < np.median(d) < 8e-3
+    fixed = measure(fields, big, mask=mask, config=replace(cfg, depth_range=(1.5, 5.0)))
+    assert len(fixed) < 0.1 * len(small)                 # the body is 7 m away: no seeds
+
+
+def test_surface_config_says_what_it_expected():
+    from mocaplab.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="significance"):
+        SurfaceConfig(significance=0.0)
+    with pytest.raises(ConfigError, match="max_jump_px"):
+        SurfaceConfig(max_jump_px=-1.0)
+    with pytest.raises(ConfigError, match="depth_range"):
+        SurfaceConfig(depth_range=(3.0, 1.0))
+    assert SurfaceConfig(max_jump_px=None, depth_range=(0.5, 9.0)).depth_range == (0.5, 9.0)
