@@ -103,11 +103,15 @@ class SurfaceConfig:
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in footprints of a grid step (depth * grid / focal)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
+    occlusion_patch: int | None = None  # patch side there (None: lsm.patch; 9 on the default
+    #                                     studio: RMS 2.4 mm, outliers 1.1 %, coverage 0.899)
     shifted_windows: bool = True  # there, a point whose rematch fails is tried once more from
     #                               a window shifted onto its own surface
     occlusion_trim_px: int = 0   # also leave out this many pixels along the measured surface's
-    #                              border there: fewer points at the silhouette, far fewer
-    #                              outliers (see the README's surface benchmark)
+    #                              border there, where a surface curving away from the camera
+    #                              is seen at grazing angles (1: on the default studio RMS
+    #                              2.8 -> 2.5 mm, outliers 1.8 -> 1.2 %, coverage 0.91 -> 0.905,
+    #                              but 3.3 % fewer points: see the surface benchmark)
     max_jump_px: float | None = 0.5  # reject points whose depth along the template ray is
     #                                   this far from the median of their 5x5 grid neighbours,
     #                                   as a disparity: pixels in the search images (0.5 px is
@@ -1195,7 +1199,9 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     own = labels[matches.ki, matches.kj]
     redo = points.ok & mixed[matches.ki, matches.kj] & (own >= 0)
     pixels, inside = _surface_pixels(labels, images.shape[1:], config)
-    lenient = replace(config, min_ncc=config.occlusion_min_ncc)
+    lsm = config.lsm if config.occlusion_patch is None else replace(config.lsm,
+                                                                    patch=config.occlusion_patch)
+    lenient = replace(config, min_ncc=config.occlusion_min_ncc, lsm=lsm)
     xy, ncc, cov, s0 = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy(), \
         matches.sigma0.copy()
     T = prefilter(images[tpl])
@@ -1209,13 +1215,18 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
             lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
             own_pixels = (pixels == lab) & inside
             res = match(T, S, txy, start, epipolar=lines, template_mask=own_pixels,
-                        config=config.lsm, prefiltered=True)
+                        config=lsm, prefiltered=True)
             good = _good(res, lenient)
-            if config.shifted_windows and not good.all():
-                again = np.nonzero(~good)[0]
-                res = _merge_results(res, again, _shifted_match(
-                    T, S, rig[tpl], rig[c], txy[again], start[again], own_pixels, config))
-                good = _good(res, lenient)
+            if config.shifted_windows:
+                # where the centred window fails, one shifted onto the surface; then, with a
+                # trimmed border, the same with the border's pixels
+                for window in (own_pixels, pixels == lab)[:1 + (config.occlusion_trim_px > 0)]:
+                    again = np.nonzero(~good)[0]
+                    if not len(again):
+                        break
+                    res = _merge_results(res, again, _shifted_match(
+                        T, S, rig[tpl], rig[c], txy[again], start[again], window, lenient))
+                    good = _good(res, lenient)
             xy[c, idx[good]] = res.xy[good]
             cov[c, idx[good]] = res.cov_xy[good]
             xy[c, idx[~good]] = np.nan

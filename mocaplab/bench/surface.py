@@ -60,6 +60,23 @@ def _mm(metres: float) -> float:
     return 1000 * metres
 
 
+_REJECTIONS = {
+    "unreached": "growth: masked grid points never tried (no matched neighbour)",
+    "matcher": "growth: the matcher's last try did not converge",
+    "ncc": "growth: the last try's NCC below SurfaceConfig.min_ncc",
+    "precision": "growth: the last try's shift sigma above SurfaceConfig.max_std_px",
+    "occlusion": "the occlusion pass's rematch with the own surface's pixels failed",
+    "epipolar": "chi-square test of the distance from the epipolar line",
+    "consistency": "chi-square test of the weighted intersection (the cameras disagree)",
+    "depth_jump": "off the local surface by more than SurfaceConfig.max_jump_px of disparity",
+}
+
+
+def _rejections(rejected: dict) -> list[tuple[str, int, str]]:
+    """(test, matches removed, what the test is) for the cloud's counts, in their order."""
+    return [(k, int(v), _REJECTIONS.get(k, k)) for k, v in rejected.items()]
+
+
 def bench_surface(dataset: Dataset | None) -> list[Figure]:
     """Dense surface of frame 0 (processed field) against the true mesh, and SGBM beside it.
 
@@ -98,7 +115,7 @@ def _surface_figures(ds: Dataset) -> list[Figure]:
     cloud = measure(fields, rig, mask=mask, seeds=seeds, config=cfg)
     seconds = time.perf_counter() - t0
     d = truth.distance_to_mesh(cloud.xyz, 0, mesh_parity)
-    trim = measure(fields, rig, mask=mask, seeds=seeds, config=replace(cfg, occlusion_trim_px=2))
+    trim = measure(fields, rig, mask=mask, seeds=seeds, config=replace(cfg, occlusion_trim_px=1))
     d_trim = truth.distance_to_mesh(trim.xyz, 0, mesh_parity)
 
     sg = sgbm_cloud(rig, fields, left, centre)
@@ -146,8 +163,8 @@ def _surface_figures(ds: Dataset) -> list[Figure]:
                note=f"share of the >10 mm outliers within {edge_px} px of a silhouette or "
                     f"occluding contour ({int(at_edge.sum())} points are)"),
         Figure("trimmed_coverage", coverage(all3, trim.xy[centre]), "",
-               note="SurfaceConfig(occlusion_trim_px=2): the occlusion pass also leaves out the "
-                    "measured surface's outer 2 px (accuracy before coverage)"),
+               note="SurfaceConfig(occlusion_trim_px=1): the occlusion pass also leaves out the "
+                    "measured surface's outer pixel (accuracy before coverage)"),
         Figure("trimmed_rms_to_truth_mm", _mm(trimmed.rms), "mm"),
         Figure("trimmed_outliers_10mm_fraction", trimmed.outlier_fraction, ""),
         Figure("sigma_3d_empirical_over_predicted",
@@ -163,6 +180,9 @@ def _surface_figures(ds: Dataset) -> list[Figure]:
                note="median predicted standard deviation across the surface"),
         Figure("rms_over_sgbm", _mm(ours.rms) / _mm(peer.rms), "x", "<= 0.5",
                note="at no less coverage: see coverage and its peer"),
+        *[Figure(f"rejected_{test}", n, "matches",
+                 note=f"{what} (a template grid point in one search image)")
+          for test, n, what in _rejections(cloud.rejected)],
         Figure("wall_time_s", seconds, "s", "<= 10",
                note=f"seeds, mask and matching of one triplet at a 1-pixel grid, {len(cloud)} "
                     "points, 2 threads"),
