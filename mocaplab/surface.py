@@ -87,7 +87,8 @@ class SurfaceConfig:
     significance: float = 1e-5   # false-rejection rate of each chi-square acceptance test of
     #                              a match against its own covariance (epipolar, consistency):
     #                              small, as the covariances are still optimistic at contours
-    #                              (1e-3 there: RMS 2.35 mm and 1 % outliers, but coverage 0.85)
+    #                              (1e-3 with max_jump_px=0.25 on the default studio: RMS
+    #                              2.35 mm and 1 % outliers, but coverage 0.85)
     max_residual_px: float = 1.0  # seeds: reject larger image residuals of their intersection
     min_image_sigma_px: float = 0.02  # floor under every image point's standard deviation in
     #                                   the weighted intersection: the calibration's precision

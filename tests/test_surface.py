@@ -472,3 +472,28 @@ def test_surface_config_says_what_it_expected():
     with pytest.raises(ConfigError, match="depth_range"):
         SurfaceConfig(depth_range=(3.0, 1.0))
     assert SurfaceConfig(max_jump_px=None, depth_range=(0.5, 9.0)).depth_range == (0.5, 9.0)
+
+
+def test_a_window_shifted_onto_its_own_surface_carries_the_match_back(rng):
+    """A point at the edge of its surface, matched from a window moved onto the surface and
+    carried back through the patch's affine map, lands where the true map puts it."""
+    from mocaplab.lsm import prefilter
+    from mocaplab.surface import _shifted_match
+    from mocaplab.testing import warped_pair
+
+    A = np.array([[1.08, 0.06], [-0.04, 0.95]])
+    T, S = warped_pair(rng, A, (3.0, -2.0), size=(120, 160))
+    own = np.zeros(T.shape, bool)
+    own[:, :80] = True                        # the point's surface ends at x = 79.5
+    txy = np.stack([np.full(20, 78.0), np.linspace(30, 90, 20)], 1)
+    true = txy @ A.T + [3.0, -2.0]
+    start = true + rng.normal(0, 0.3, true.shape)
+    cfg = SurfaceConfig(epipolar=False, lsm=replace(SurfaceConfig().lsm, model="affine"))
+    r = _shifted_match(prefilter(T), prefilter(S), None, None, txy, start, own, cfg)
+    assert r.success.all()
+    err = np.linalg.norm(r.xy - true, axis=1)
+    assert np.median(err) < 0.02 and err.max() < 0.05
+    # the window really moved: the centred one, on the same pixels, is the reference
+    centred = match(T, S, txy, start, template_mask=own, config=cfg.lsm)
+    assert np.median(np.linalg.norm(centred.xy - true, axis=1)) < 0.02
+    assert not np.allclose(r.params[:, [0, 3]], centred.xy, atol=0.5)
