@@ -38,7 +38,10 @@ def test_tracking_stage_follows_the_true_surface(tracked):
     meta = twin.load_meta()
     traj = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
     assert traj.n_frames == meta.frame_count and len(traj) == rep["points"] > 500
-    tri, bary, _ = truth.surface_points(ViewKey(1, 0, meta.parity), traj.xy[0, 1])
+    seen = np.isfinite(traj.xy[0, 1]).all(1)
+    tri, bary, _ = truth.surface_points(ViewKey(1, 0, meta.parity), np.where(seen[:, None],
+                                                                            traj.xy[0, 1], 0.0))
+    tri[~seen] = -1
     err = np.stack([np.linalg.norm(traj.xyz[k] - truth.pose_surface_points(tri, bary, k, meta.parity),
                                    axis=1) for k in range(traj.n_frames)])
     last = err[-1][np.isfinite(err[-1])]
@@ -107,7 +110,7 @@ def test_tracking_stage_adds_new_points_and_tracks_key_points(small_dataset):
     new = added & (traj.first == 2)
     assert new.sum() > 0.7 * added.sum()  # most pass the spatial check of their first frame
     # the new points are surface points of frame 2, tracked to frame 3
-    tri, bary, _ = truth.surface_points(ViewKey(1, 2, meta.parity), traj.xy[2, 1, new])
+    tri, bary, _ = truth.surface_points(ViewKey(1, 2, meta.parity), traj.xy[2, 1, new])  # finite
     true3 = truth.pose_surface_points(tri, bary, 3, meta.parity)
     err = np.linalg.norm(traj.xyz[3, new] - true3, axis=1)
     # they lie where tracks were lost (silhouettes, fast hands and feet): fewer go on
