@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig
+from mocaplab.lsm import FLAT, OUTSIDE, SCALE, LSMConfig, LSMResult
 from mocaplab.lsm import match as lsm_match
 from mocaplab.testing import warped_pair
 
@@ -236,3 +236,56 @@ def test_arguments_are_named_not_reshaped():
         match(img, np.zeros((2, 30, 30)), [[15.0, 15.0]], [[15.0, 15.0]])
     with pytest.raises(ConfigError, match="model"):
         match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], config=LSMConfig(model="cubic"))
+
+
+def _same_results(a, b, atol=1e-9):
+    assert np.array_equal(a.reason, b.reason) and np.array_equal(a.iterations, b.iterations)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(np.isnan(x), np.isnan(y))
+        assert np.allclose(x, y, atol=atol, rtol=0, equal_nan=True)
+
+
+@pytest.mark.parametrize("model", ["affine", "quadratic"])
+def test_region_prefilter_gives_the_whole_images_results(rng, model):
+    """Images prefiltered over the region the points need match as whole ones, to rounding."""
+    from mocaplab.lsm import prefilter, prefilter_region, search_region, template_region
+
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=1.0, size=(300, 400))
+    t = np.stack([rng.uniform(150, 230, 60), rng.uniform(100, 160, 60)], 1)
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1.5, 1.5, truth.shape)
+    start[:3] += [[4.0, 3.0], [-6.5, 0.0], [40.0, 0.0]]  # some fail: out of the search radius
+    ang = rng.uniform(0, np.pi, len(t))
+    n = np.stack([-np.sin(ang), np.cos(ang)], 1)
+    lines = np.concatenate([n, -np.sum(n * truth, 1, keepdims=True)], 1)
+    mask = np.ones(T.shape, bool)
+    mask[:, 190:] = False
+    cfg = LSMConfig(model=model)
+    whole_T, whole_S = prefilter(T), prefilter(S)
+    for kw in ({}, {"epipolar": lines}, {"template_mask": mask}):
+        whole = match(whole_T, whole_S, t, start, config=cfg, prefiltered=True, **kw)
+        part = match(T, S, t, start, config=cfg, **kw)
+        assert whole.success.mean() > 0.5  # most match (the mask leaves some flat)
+        _same_results(whole, part)
+    # prefiltered once over the region of all points, reused by batches of a few points
+    PT = prefilter_region(T, template_region(t, config=cfg))
+    PS = prefilter_region(S, search_region(start, config=cfg))
+    assert PS.coef.size < 0.5 * S.size
+    whole = match(whole_T, whole_S, t, start, config=cfg, prefiltered=True)
+    for i in range(0, len(t), 7):
+        _same_results(LSMResult(*(a[i:i + 7] for a in whole)),
+                      match(PT, PS, t[i:i + 7], start[i:i + 7], config=cfg))
+
+
+def test_patches_that_leave_the_valid_region_are_outside(rng):
+    from mocaplab.lsm import OK, prefilter_region
+
+    T, S = pair(rng, A0, C0, size=(200, 200))
+    t = np.array([[100.0, 100.0], [60.0, 100.0]])
+    truth = t @ A0.T + C0
+    PS = prefilter_region(S, (80, 60, 140, 140))  # holds the first match, not the second
+    r = match(T, PS, t, truth + 0.3)
+    assert r.reason.tolist() == [OK, OUTSIDE]
+    assert np.allclose(r.xy[0], truth[0], atol=0.01)
+    PT = prefilter_region(T, (0, 0, 80, 200))  # holds the second template patch only
+    assert match(PT, S, t, truth + 0.3).reason.tolist() == [OUTSIDE, OK]

@@ -13,7 +13,8 @@ holds one step of the method per module:
 - :mod:`~mocaplab.lsm.quadratic`: the second-order geometric model, which
   removes the bias of an affine patch on a curved surface;
 - :mod:`~mocaplab.lsm.spline`: the cubic B-spline prefilter (Unser 1999)
-  and the sampling of the spline and its gradient;
+  of a whole image or of the region a batch needs (:class:`Prefiltered`,
+  reused across calls) and the sampling of the spline and its gradient;
 - :mod:`~mocaplab.lsm.linalg`: the small Cholesky factorisation and
   triangular solves of the normal equations.
 
@@ -32,8 +33,9 @@ Examples
 from __future__ import annotations
 
 from .kernel import FLAT, NOT_CONVERGED, OK, OUTSIDE, REASONS, SCALE, SHIFT, SINGULAR
-from .matching import LSMConfig, LSMResult, match
-from .spline import prefilter
+from .matching import LSMConfig, LSMResult, match, search_region, template_region
+from .spline import MARGIN, Prefiltered, prefilter, prefilter_region
 
-__all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT", "SINGULAR",
-           "LSMConfig", "LSMResult", "match", "prefilter"]
+__all__ = ["FLAT", "MARGIN", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT",
+           "SINGULAR", "LSMConfig", "LSMResult", "Prefiltered", "match", "prefilter",
+           "prefilter_region", "search_region", "template_region"]

@@ -63,7 +63,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "0d0e2d0eb8efd2f2"
+INLINED_DIGEST = "a5a77c186dacc4aa"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -345,7 +345,7 @@ def _compose(d0, d1, d2, d3, d4, d5, A11, A12, A21, A22, cx, cy):
 
 
 @numba.njit(inline="always")
-def _iterate(f, H, W, cfg, w, A11, A12, A21, A22, cx, cy, line):
+def _iterate(f, W, box, cfg, w, A11, A12, A21, A22, cx, cy, line):
     """Inverse compositional iterations from the start ``x' = A x + c``.
 
     Each step resamples the search patch (separably when the warp has no
@@ -354,7 +354,8 @@ def _iterate(f, H, W, cfg, w, A11, A12, A21, A22, cx, cy, line):
     epipolar line the update moves the match along the line only.  Returns
     ``(reason, iterations, A11, A12, A21, A22, cx, cy, x0, y0)``: the reason
     code, the warp reached and the start (on the line when one is given).
-    ``f`` is the search image's coefficients flattened, (H, W) its shape.
+    ``f`` is the search image's coefficients flattened, W its width, ``box``
+    where samples may lie (:func:`mocaplab.lsm.spline.sample_box`).
     """
     la, lb, lc = line
     half = cfg.half
@@ -372,7 +373,7 @@ def _iterate(f, H, W, cfg, w, A11, A12, A21, A22, cx, cy, line):
     it = 0
     while it < cfg.max_iter:
         it += 1
-        if not patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
+        if not patch_inside(box, A11, A12, A21, A22, cx, cy, half):
             reason = OUTSIDE
             break
         if not (A12 == 0.0 and A21 == 0.0
@@ -498,7 +499,7 @@ def _along_line(vxx, vxy, vyy, la, lb):
 
 
 @numba.njit(inline="always")
-def _second_order(f, H, W, cfg, w, sw, p, x0, y0, line):
+def _second_order(f, W, box, cfg, w, sw, p, x0, y0, line):
     """Continue a converged affine match ``p`` (``a0, a1, a2, b0, b1, b2, r0, r1``) with the
     second-order model.
 
@@ -512,7 +513,7 @@ def _second_order(f, H, W, cfg, w, sw, p, x0, y0, line):
     q[0], q[1], q[2] = p[0], p[1], p[2]
     q[6], q[7], q[8] = p[3], p[4], p[5]
     q[12], q[13] = p[6], p[7]
-    ok2, s0q, cov = gauss_newton(f, W, H, w.t, w.wk, sw, 4, cfg.tol * 0.1, line, w.second)
+    ok2, s0q, cov = gauss_newton(f, W, box, w.t, w.wk, sw, 4, cfg.tol * 0.1, line, w.second)
     p2 = (q[0], q[1], q[2], q[6], q[7], q[8], q[12], q[13])
     quad = (q[3], q[4], q[5], q[9], q[10], q[11])
     if not ok2:
@@ -523,13 +524,15 @@ def _second_order(f, H, W, cfg, w, sw, p, x0, y0, line):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _match_point(T, S, fT, f, mask, point, cfg, w):
+def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
     """Match one point: ``(reason, iterations, params, quadratic, sigma0, cov, ncc)``.
 
     ``point`` holds ``(tx, ty, a1, a2, b1, b2, x, y, la, lb, lc)``: the template
     position, the approximate linear part and search position, and the
     epipolar line (zeros for none).  ``T``, ``S`` are the coefficient images
-    and ``fT``, ``f`` the same flattened; ``mask`` the template pixel weights.
+    and ``fT``, ``f`` the same flattened, ``tbox``, ``sbox`` where their samples
+    may lie (:func:`mocaplab.lsm.spline.sample_box`); ``mask`` the template
+    pixel weights.
     The results are scalars and tuples of them, as one row of
     :class:`mocaplab.lsm.LSMResult` (``params`` of 8, ``quadratic`` of 6); what
     a failed point did not reach is NaN (zero for ``quadratic``).
@@ -539,11 +542,11 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
     tx, ty, A11, A12, A21, A22, cx, cy, la, lb, lc = point
     line = (la, lb, lc)
     half = cfg.half
-    H, W = S.shape
-    HT, WT = T.shape
+    W = S.shape[1]
+    WT = T.shape[1]
     unmatched = (nan, nan, nan, nan, nan, nan, nan, nan)
     nan3 = (nan, nan, nan)
-    if not (inside(HT, WT, tx - half, ty - half) and inside(HT, WT, tx + half, ty + half)):
+    if not (inside(tbox, tx - half, ty - half) and inside(tbox, tx + half, ty + half)):
         return OUTSIDE, 0, unmatched, zero6, nan, nan3, nan
     _sample_template(fT, WT, mask, half, tx, ty, w)
     textured, sw, mean, var = _template_statistics(w, cfg.min_contrast)
@@ -555,9 +558,9 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
         return SINGULAR, 0, unmatched, zero6, nan, nan3, nan
     for c in range(6):
         Ld[c] = 1.0 / L[c, c]
-    reason, it, A11, A12, A21, A22, cx, cy, x0, y0 = _iterate(f, H, W, cfg, w, A11, A12, A21, A22,
+    reason, it, A11, A12, A21, A22, cx, cy, x0, y0 = _iterate(f, W, sbox, cfg, w, A11, A12, A21, A22,
                                                              cx, cy, line)
-    if reason == OUTSIDE or not patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
+    if reason == OUTSIDE or not patch_inside(sbox, A11, A12, A21, A22, cx, cy, half):
         return OUTSIDE, it, (cx, A11, A12, cy, A21, A22, nan, nan), zero6, nan, nan3, nan
     r0, r1, ncc, s0 = _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy)
     p = (cx, A11, A12, cy, A21, A22, r0, r1)
@@ -566,7 +569,7 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
     cov = (s2 * vxx, s2 * vxy, s2 * vyy)
     if not (cfg.quadratic and reason == OK):
         return reason, it, p, zero6, s0, cov, ncc
-    reason2, p2, quad, s0q, cov2 = _second_order(f, H, W, cfg, w, sw, p, x0, y0, line)
+    reason2, p2, quad, s0q, cov2 = _second_order(f, W, sbox, cfg, w, sw, p, x0, y0, line)
     if reason2 != OK:
         return reason2, it, p, zero6, s0, cov, ncc
     if la * la + lb * lb > 0.5:
@@ -575,7 +578,7 @@ def _match_point(T, S, fT, f, mask, point, cfg, w):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def match_batch(template, search, mask, points, cfg, out):
+def match_batch(template, search, tbox, sbox, mask, points, cfg, out):
     """Match a batch of points in parallel, writing the preallocated ``out`` in place.
 
     Parameters
@@ -583,6 +586,8 @@ def match_batch(template, search, mask, points, cfg, out):
     template, search : ndarray, shape (HT, WT), (H, W)
         Cubic B-spline coefficients (:func:`mocaplab.lsm.spline.prefilter`),
         C-contiguous float64.
+    tbox, sbox : tuple of 4 float
+        Where the samples of each may lie (:func:`mocaplab.lsm.spline.sample_box`).
     mask : ndarray, shape (HT, WT) or (1, 1)
         Template pixel weights (0 or 1); (1, 1) for all ones.
     points : Batch
@@ -613,8 +618,8 @@ def match_batch(template, search, mask, points, cfg, out):
         for i in range(ch, N, chunks):
             point = (txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3], sxy[i, 0],
                      sxy[i, 1], lines[i, 0], lines[i, 1], lines[i, 2])
-            reason, it, p, q, s0, cov, ncc = _match_point(template, search, fT, f, mask, point,
-                                                           cfg, w)
+            reason, it, p, q, s0, cov, ncc = _match_point(template, search, fT, f, tbox, sbox, mask,
+                                                           point, cfg, w)
             orsn[i] = reason
             oit[i] = it
             oxy[i, 0], oxy[i, 1] = p[0], p[3]

@@ -25,9 +25,9 @@ import numpy as np
 
 from ..errors import ConfigError, ShapeError, check_array
 from .kernel import OK, OUTSIDE, Batch, Settings, match_batch
-from .spline import prefilter
+from .spline import Prefiltered, as_prefiltered, prefilter_region, sample_box
 
-__all__ = ["LSMConfig", "LSMResult", "match"]
+__all__ = ["LSMConfig", "LSMResult", "match", "search_region", "template_region"]
 
 
 @dataclass(frozen=True)
@@ -110,6 +110,118 @@ def _settings(config: LSMConfig) -> Settings:
                     config.model == "quadratic")
 
 
+def template_region(template_xy, *, config: LSMConfig = LSMConfig()) -> tuple[int, int, int, int]:
+    """The template pixels the patches of a batch read: ``(x0, y0, x1, y1)`` for :func:`prefilter_region`.
+
+    Parameters
+    ----------
+    template_xy : array_like, shape (N, 2)
+        Patch centres (rows with NaN are left out).
+    config : LSMConfig
+
+    Returns
+    -------
+    (int, int, int, int)
+        The pixels ``[x0, x1) x [y0, y1)`` (not clipped to the image) that
+        hold every patch's 4 x 4 spline taps; ``(0, 0, 0, 0)`` when no row is
+        finite.
+    """
+    txy = check_array("template_xy", template_xy, ("N", 2))
+    txy = txy[_finite_rows(txy)]
+    if len(txy) == 0:
+        return (0, 0, 0, 0)
+    half = _settings(config).half
+    lo = np.floor(txy.min(axis=0)).astype(int) - half - 2
+    hi = np.floor(txy.max(axis=0)).astype(int) + half + 5
+    return (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
+
+
+def search_region(search_xy, *, affine=None, epipolar=None,
+                  config: LSMConfig = LSMConfig()) -> tuple[int, int, int, int]:
+    """The search pixels that matching a batch may read: ``(x0, y0, x1, y1)`` for :func:`prefilter_region`.
+
+    Every start (moved onto its epipolar line when one is given) with a
+    reach of ``config.max_shift`` (farther the match fails by ``SHIFT``), the
+    patch's half diagonal scaled by ``config.max_scale`` or the start's
+    larger linear part (beyond it by ``SCALE``), a patch side more for the
+    second-order terms and the spline's taps.  Matching from a
+    :func:`prefilter_region` of this region gives the whole image's results
+    (to rounding), except that a point which fails by ``SHIFT`` or ``SCALE``
+    with a last step out of the region is reported ``OUTSIDE``.
+
+    Parameters
+    ----------
+    search_xy : array_like, shape (N, 2)
+        Approximate positions (rows with NaN are left out).
+    affine : array_like, shape (N, 4), optional
+        Approximate linear parts ``(a1, a2, b1, b2)`` (default identity).
+    epipolar : array_like, shape (N, 3), optional
+        Lines ``a x + b y + c = 0`` the matches are kept on.
+    config : LSMConfig
+
+    Returns
+    -------
+    (int, int, int, int)
+        The pixels ``[x0, x1) x [y0, y1)`` (not clipped to the image);
+        ``(0, 0, 0, 0)`` when no row is finite.
+    """
+    sxy = check_array("search_xy", search_xy, ("N", 2))
+    N = len(sxy)
+    aff = None if affine is None else check_array("affine", affine, (N, 4))
+    lines = None if epipolar is None else check_array("epipolar", epipolar, (N, 3))
+    return _search_region(sxy, aff, lines, _settings(config))
+
+
+def _search_region(sxy, aff, lines, settings: Settings) -> tuple[int, int, int, int]:
+    """:func:`search_region` of checked arrays (``aff``, ``lines`` None or (N, 4), (N, 3))."""
+    ok = _finite_rows(sxy)
+    scale = settings.max_scale
+    if aff is not None:
+        ok &= _finite_rows(aff)
+        a = aff[ok]
+        if len(a):  # the largest singular value of each start's linear part
+            sq = np.sum(a * a, axis=1) / 2.0
+            det = a[:, 0] * a[:, 3] - a[:, 1] * a[:, 2]
+            smax = np.sqrt(sq + np.sqrt(np.maximum(sq * sq - det * det, 0.0)))
+            scale = max(scale, float(smax.max()))
+    xy = sxy
+    if lines is not None:
+        norm = np.hypot(lines[:, 0], lines[:, 1])
+        ok &= _finite_rows(lines) & (norm > 0)
+        n = lines / np.where(norm > 0, norm, 1.0)[:, None]
+        dist = np.sum(n[:, :2] * sxy, axis=1) + n[:, 2]
+        xy = sxy - n[:, :2] * dist[:, None]
+    xy = xy[ok]
+    if len(xy) == 0:
+        return (0, 0, 0, 0)
+    half = settings.half
+    reach = settings.max_shift + scale * half * np.sqrt(2.0) + 2 * half + 4
+    lo = np.floor(xy.min(axis=0) - reach).astype(int)
+    hi = np.ceil(xy.max(axis=0) + reach).astype(int) + 1
+    return (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
+
+
+def _coefficients(name: str, image, prefiltered: bool, region) -> Prefiltered:
+    """The image argument ``name`` of :func:`match` as :class:`Prefiltered` coefficients.
+
+    A :class:`Prefiltered` as it is; with ``prefiltered`` an array of a
+    whole image's coefficients; else an image, prefiltered over ``region``
+    (a callable giving the region, called only then).
+    """
+    if isinstance(image, Prefiltered):
+        return as_prefiltered(name, image)
+    if prefiltered:
+        coef = np.ascontiguousarray(check_array(name, image, ("H", "W")))
+        H, W = coef.shape
+        return Prefiltered(coef, (0, 0), (0, 0, W, H), (H, W))
+    img = check_array(name, image, ("H", "W"), dtype=None)
+    x0, y0, x1, y1 = region()
+    H, W = img.shape
+    if max(x0, 0) >= min(x1, W) or max(y0, 0) >= min(y1, H):
+        x0, y0, x1, y1 = 0, 0, 1, 1  # no point is inside: a corner, where every sample is outside
+    return prefilter_region(img, (x0, y0, x1, y1))
+
+
 def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
           template_mask=None, config: LSMConfig = LSMConfig(),
           prefiltered: bool = False) -> LSMResult:
@@ -117,8 +229,12 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
 
     Parameters
     ----------
-    template, search : ndarray, shape (HT, WT), (H, W)
-        Grey images (any real dtype; converted to float64 once).
+    template, search : ndarray, shape (HT, WT), (H, W), or Prefiltered
+        Grey images (any real dtype), prefiltered here over the region the
+        points need (:func:`template_region`, :func:`search_region`); or
+        :func:`prefilter_region` coefficients made once and reused across
+        calls (a patch whose taps leave their ``valid`` region is
+        ``OUTSIDE``).
     template_xy : array_like, shape (N, 2)
         Patch centres in the template image (sub-pixel allowed).
     search_xy : array_like, shape (N, 2)
@@ -138,7 +254,8 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         (weighted least squares with weights 0 outside the mask).
     config : LSMConfig
     prefiltered : bool
-        The images are already :func:`prefilter` output.
+        The image arrays are already the whole images' :func:`prefilter`
+        output.
 
     Returns
     -------
@@ -153,6 +270,13 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     ConfigError
         An even or too small ``config.patch``, or an unknown ``config.model``.
 
+    Notes
+    -----
+    Tracking matches a frame many times, a few points at a time: prefilter
+    each image once with :func:`prefilter_region` (over the region all its
+    points need, or the whole image) and pass the :class:`Prefiltered`
+    coefficients to every call.
+
     Examples
     --------
     >>> rng = np.random.default_rng(0)
@@ -163,14 +287,6 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     >>> bool(r.success[0]), np.round(r.xy[0] - 40.0, 1).tolist()
     (True, [-0.7, 0.3])
     """
-    if prefiltered:
-        T = np.ascontiguousarray(check_array("template", template, ("H", "W")))
-        S = np.ascontiguousarray(check_array("search", search, ("H", "W")))
-    else:
-        check_array("template", template, ("H", "W"), dtype=None)
-        check_array("search", search, ("H", "W"), dtype=None)
-        T = prefilter(template)
-        S = T if search is template else prefilter(search)
     txy = np.ascontiguousarray(check_array("template_xy", template_xy, ("N", 2)))
     sxy = np.ascontiguousarray(check_array("search_xy", search_xy, ("N", 2)))
     if txy.shape != sxy.shape:
@@ -190,17 +306,40 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         norm = np.hypot(lines[:, 0], lines[:, 1])
         finite &= _finite_rows(lines) & (norm > 0)
         lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
+    T = _coefficients("template", template, prefiltered,
+                      lambda: template_region(txy[finite], config=config))
+    S = _coefficients("search", search, prefiltered,
+                      lambda: _search_region(sxy[finite], aff[finite],
+                                             None if epipolar is None else lines[finite], settings))
     if template_mask is None:
         mask = np.ones((1, 1))
     else:
-        mask = np.ascontiguousarray(check_array("template_mask", template_mask, T.shape))
+        mask = check_array("template_mask", template_mask, T.shape)
+        (ox, oy), (h, w) = T.origin, T.coef.shape
+        mask = np.ascontiguousarray(mask[oy:oy + h, ox:ox + w])
     out = _empty_result(N)
+    if not finite.any():
+        return out
+    # the kernel works in the pixels of the coefficient arrays
+    (tx0, ty0), (sx0, sy0) = T.origin, S.origin
+    txy = txy - [tx0, ty0]
+    sxy = sxy - [sx0, sy0]
+    if epipolar is not None:
+        lines = lines.copy()
+        lines[:, 2] += lines[:, 0] * sx0 + lines[:, 1] * sy0
+    boxes = (T.coef, S.coef, sample_box(T), sample_box(S), mask)
     if finite.all():
-        match_batch(T, S, mask, Batch(txy, sxy, aff, lines), settings, out)
-    elif finite.any():
+        match_batch(*boxes, Batch(txy, sxy, aff, lines), settings, out)
+    else:
         idx = np.nonzero(finite)[0]
         part = LSMResult(*(a[idx] for a in out))
-        match_batch(T, S, mask, Batch(txy[idx], sxy[idx], aff[idx], lines[idx]), settings, part)
+        match_batch(*boxes, Batch(np.ascontiguousarray(txy[idx]), np.ascontiguousarray(sxy[idx]),
+                                  np.ascontiguousarray(aff[idx]), np.ascontiguousarray(lines[idx])),
+                    settings, part)
         for full, p in zip(out, part, strict=True):
             full[idx] = p
+    if sx0 or sy0:
+        out.xy[:] += [sx0, sy0]
+        out.params[:, 0] += sx0
+        out.params[:, 3] += sy0
     return out

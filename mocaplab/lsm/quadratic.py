@@ -33,7 +33,7 @@ __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 # correlation.py, linalg.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
-INLINED_DIGEST = "2f162559dfbfd1d4"
+INLINED_DIGEST = "06c47f9a85f84aa9"
 
 
 SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
@@ -66,15 +66,17 @@ def monomials(half, mono):
 
 
 @numba.njit(cache=True, fastmath=True)
-def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
+def gauss_newton(f, W, box, t, wk, sw, iters, tol, line, work):
     """Gruen's forward Gauss-Newton with the second-order geometric model, from ``work.q``'s start.
 
     Parameters
     ----------
     f : ndarray, shape (H * W,)
         Spline coefficients of the search image, flattened row by row.
-    W, H : int
-        The search image's width and height.
+    W : int
+        The search image's width.
+    box : tuple of 4 float
+        Where samples may lie (:func:`mocaplab.lsm.spline.sample_box`).
     t : ndarray, shape (n,)
         The template patch (row by row, as ``work.mono``).
     wk : ndarray, shape (n,)
@@ -124,7 +126,7 @@ def gauss_newton(f, W, H, t, wk, sw, iters, tol, line, work):
             x, y = mono[1, k], mono[2, k]
             X = q[0] + q[1] * x + q[2] * y + q[3] * mono[3, k] + q[4] * mono[4, k] + q[5] * mono[5, k]
             Y = q[6] + q[7] * x + q[8] * y + q[9] * mono[3, k] + q[10] * mono[4, k] + q[11] * mono[5, k]
-            within &= inside(H, W, X, Y)
+            within &= inside(box, X, Y)
             spline_weights(W, X, Y, wts, idx, k)
         if not within:
             return False, s0, (np.nan, np.nan, np.nan)

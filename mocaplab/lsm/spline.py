@@ -24,23 +24,31 @@ the end.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 
-from ..errors import check_array
+from ..errors import ConfigError, ShapeError, check_array
 
-__all__ = ["inside", "patch_inside", "prefilter", "resample", "resample_axes", "spline_weights",
-           "taps_grad"]
+__all__ = ["MARGIN", "Prefiltered", "as_prefiltered", "inside", "patch_inside", "prefilter",
+           "prefilter_region", "resample", "resample_axes", "sample_box", "spline_weights", "taps_grad"]
+
+_POLE = np.sqrt(3.0) - 2.0  # the pole z of the cubic B-spline's recursive filter (Unser 1999)
+# Columns and rows of image around a region that its prefilter also reads: the recursive
+# filter's response to the signal k pixels away falls as |z|^k, below 1e-14 here, so that
+# the region's coefficients equal the whole image's to about 1e-11 grey levels
+MARGIN = int(np.ceil(np.log(1e-14) / np.log(abs(_POLE))))
 
 
 @numba.njit(inline="always")
-def inside(H, W, x, y):
-    """The 4 x 4 taps of a sample at (x, y) lie in an (H, W) image."""
-    return x >= 1.0 and y >= 1.0 and x < W - 3.0 and y < H - 3.0
+def inside(box, x, y):
+    """The 4 x 4 taps of a sample at (x, y) lie in the valid coefficients ``box`` (:func:`sample_box`)."""
+    return x >= box[0] and y >= box[1] and x < box[2] and y < box[3]
 
 
 @numba.njit(inline="always")
-def patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
+def patch_inside(box, A11, A12, A21, A22, cx, cy, half):
     """All samples of the patch are :func:`inside` (the warp is affine: its corners decide).
 
     The patch is the square ``[-half, half]^2`` mapped by ``x' = A x + c``.
@@ -50,7 +58,8 @@ def patch_inside(H, W, A11, A12, A21, A22, cx, cy, half):
         for sy in (-half, half):
             X = A11 * sx + A12 * sy + cx
             Y = A21 * sx + A22 * sy + cy
-            if not (X >= 1.0 + 1e-9 and Y >= 1.0 + 1e-9 and X < W - 3.0 - 1e-9 and Y < H - 3.0 - 1e-9):
+            if not (X >= box[0] + 1e-9 and Y >= box[1] + 1e-9 and X < box[2] - 1e-9
+                    and Y < box[3] - 1e-9):
                 return False
     return True
 
@@ -305,8 +314,124 @@ def prefilter(image) -> np.ndarray:
     """
     a = np.array(check_array("image", image, ("H", "W"), dtype=None), dtype=np.float64, order="C",
                  copy=True)
-    z = np.sqrt(3.0) - 2.0
+    return _prefilter_in_place(a)
+
+
+def _prefilter_in_place(a: np.ndarray) -> np.ndarray:
+    """:func:`prefilter` of a C-contiguous float64 array, in place; returns it."""
+    z = _POLE
     horizon = int(np.ceil(np.log(1e-12) / np.log(abs(z))))
     _filter_rows(a, z, horizon)
     _filter_columns(a, z, horizon)
     return a
+
+
+class Prefiltered(NamedTuple):
+    """Cubic B-spline coefficients of a region of an image, for :func:`mocaplab.lsm.match`.
+
+    Made by :func:`prefilter_region`; passed to :func:`mocaplab.lsm.match` as
+    the template or search image, it is reused across calls (tracking
+    matches one frame many times, a few points at a time).  Matching reads
+    only the coefficients of ``valid``: a patch whose taps leave it is
+    ``OUTSIDE``.
+
+    coef : ndarray, shape (h, w)
+        The coefficients of the image pixels ``[x0, x0 + w) x [y0, y0 + h)``,
+        C-contiguous float64.
+    origin : (int, int)
+        ``(x0, y0)``, the image pixel of ``coef[0, 0]``.
+    valid : (int, int, int, int)
+        ``(x0, y0, x1, y1)``: the image pixels ``[x0, x1) x [y0, y1)`` whose
+        coefficients equal the whole image's :func:`prefilter` (to 1e-11 grey
+        levels; :data:`MARGIN` pixels of the image around them were read).
+    shape : (int, int)
+        ``(H, W)`` of the whole image.
+    """
+
+    coef: np.ndarray
+    origin: tuple[int, int]
+    valid: tuple[int, int, int, int]
+    shape: tuple[int, int]
+
+
+def prefilter_region(image, region=None) -> Prefiltered:
+    """Cubic B-spline coefficients of a region of an image: :func:`prefilter` over the region alone.
+
+    The recursive filter runs over the region and :data:`MARGIN` pixels of
+    the image around it (fewer where the image ends), so that the
+    coefficients of the region are those of the whole image's prefilter
+    (Unser 1999, mirror boundaries at the image's border) to 1e-11 grey
+    levels: on a large image with few points it costs a fraction of the
+    whole prefilter.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        Grey image of any real dtype.
+    region : (int, int, int, int), optional
+        ``(x0, y0, x1, y1)``: the pixels ``[x0, x1) x [y0, y1)`` wanted,
+        clipped to the image (default the whole image);
+        :func:`mocaplab.lsm.template_region` and
+        :func:`mocaplab.lsm.search_region` give the regions a batch of points
+        needs.
+
+    Returns
+    -------
+    Prefiltered
+
+    Raises
+    ------
+    ShapeError
+        ``image`` is not two-dimensional.
+    ConfigError
+        ``region`` is not four integers or does not overlap the image.
+
+    Examples
+    --------
+    >>> img = np.random.default_rng(0).normal(100.0, 20.0, (300, 400))
+    >>> part = prefilter_region(img, (150, 100, 200, 140))
+    >>> x0, y0 = part.origin
+    >>> inner = part.coef[100 - y0:140 - y0, 150 - x0:200 - x0]
+    >>> bool(np.abs(inner - prefilter(img)[100:140, 150:200]).max() < 1e-11)
+    True
+    """
+    img = check_array("image", image, ("H", "W"), dtype=None)
+    H, W = img.shape
+    if region is None:
+        region = (0, 0, W, H)
+    try:
+        x0, y0, x1, y1 = (int(v) for v in region)
+    except (TypeError, ValueError):
+        raise ConfigError(f"region: expected four integers (x0, y0, x1, y1), got {region!r}") from None
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if x0 >= x1 or y0 >= y1:
+        raise ConfigError(f"region: expected (x0, y0, x1, y1) with x0 < x1, y0 < y1 overlapping the "
+                          f"{W} x {H} image, got {tuple(region)!r}")
+    cx0, cy0 = max(x0 - MARGIN, 0), max(y0 - MARGIN, 0)
+    cx1, cy1 = min(x1 + MARGIN, W), min(y1 + MARGIN, H)
+    a = np.array(img[cy0:cy1, cx0:cx1], dtype=np.float64, order="C", copy=True)
+    return Prefiltered(_prefilter_in_place(a), (cx0, cy0), (x0, y0, x1, y1), (H, W))
+
+
+def as_prefiltered(name: str, value) -> Prefiltered:
+    """``value`` (a :class:`Prefiltered`) checked, or a :class:`ShapeError` naming ``name``."""
+    coef = np.ascontiguousarray(check_array(f"{name}.coef", value.coef, ("h", "w")))
+    (ox, oy), (x0, y0, x1, y1), (H, W) = value.origin, value.valid, value.shape
+    h, w = coef.shape
+    if not (0 <= ox <= x0 < x1 <= ox + w <= W and 0 <= oy <= y0 < y1 <= oy + h <= H):
+        raise ShapeError(f"{name}: expected coefficients of shape (h, w) at origin (x0, y0) that "
+                         f"cover valid within the image shape, got coef {coef.shape}, origin "
+                         f"{value.origin}, valid {value.valid}, shape {value.shape}")
+    return Prefiltered(coef, (int(ox), int(oy)), (int(x0), int(y0), int(x1), int(y1)),
+                       (int(H), int(W)))
+
+
+def sample_box(p: Prefiltered) -> tuple[float, float, float, float]:
+    """``(xlo, ylo, xhi, yhi)``: where a sample's 4 x 4 taps lie in ``p.valid``, in ``p.coef``'s pixels.
+
+    A sample at (x, y) of ``p.coef`` is :func:`inside` when ``xlo <= x <
+    xhi`` and ``ylo <= y < yhi``; for a whole image of (H, W) pixels the box
+    is ``(1, 1, W - 3, H - 3)``.
+    """
+    (ox, oy), (x0, y0, x1, y1) = p.origin, p.valid
+    return (float(x0 - ox) + 1.0, float(y0 - oy) + 1.0, float(x1 - ox) - 3.0, float(y1 - oy) - 3.0)
