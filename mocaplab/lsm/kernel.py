@@ -50,7 +50,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from .correlation import correlated_products, lag_one
+from .correlation import correlated_products, lag_one, padded_scratch
 from .linalg import cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
@@ -63,7 +63,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "a5a77c186dacc4aa"
+INLINED_DIGEST = "be8584e13a96dd48"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -88,7 +88,7 @@ lines : (N, 3) epipolar lines ``a x + b y + c = 0`` with ``a^2 + b^2 = 1``, or
 """
 
 
-Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx cw second")
+Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx cw pad second")
 Work.__doc__ = """Scratch space of one thread for patches of n = P^2 pixels, P = 2 half + 1.
 
 The patch pixels run row by row (y outer, x inner).
@@ -105,8 +105,8 @@ wxs : (P, 4), ixs : (P,) int, rows : (2 P + 6, P) the separable resampling's wei
     taps and partial sums
 wts : (16, n), idx : (n,) spline weights and tap offsets of every sample
 cw : (4, n) the residuals and the shift rows of the estimator for
-    :func:`mocaplab.lsm.correlation.correlated_products`
-second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts``, ``idx`` and ``cw``
+    :func:`mocaplab.lsm.correlation.correlated_products`, ``pad`` its padded scratch
+second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts``, ``idx``, ``cw``, ``pad``
 """
 
 
@@ -143,6 +143,7 @@ def _allocate_work(half):
     wts = np.empty((16, n))
     idx = np.empty(n)
     cw = np.empty((4, n))
+    pad = padded_scratch(P)
     k = 0
     for yy in range(-half, half + 1):
         for xx in range(-half, half + 1):
@@ -152,7 +153,7 @@ def _allocate_work(half):
             k += 1
     monomials(half, mono)
     return Work(t, wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, hs, hd, wxs, ixs, rows, wts, idx, cw,
-                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw))
+                pad, SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw, pad))
 
 
 @numba.njit(inline="always")
@@ -473,15 +474,13 @@ def _shift_covariance(w, half, A11, A12, A21, A22, line):
         g[c] = 1.0 if c == 5 else 0.0
     solve(w.L, g, e5, 6)
     rx, ry = lag_one(cw[2], w.wk, P)
+    a0, a1, a2, a3, a4, a5 = e4[0], e4[1], e4[2], e4[3], e4[4], e4[5]
+    b0, b1, b2, b3, b4, b5 = e5[0], e5[1], e5[2], e5[3], e5[4], e5[5]
     for k in range(n):
-        a = 0.0
-        b = 0.0
-        for c in range(6):
-            a += e4[c] * sd[c, k]
-            b += e5[c] * sd[c, k]
-        cw[0, k] = a
-        cw[1, k] = b
-    q44, q45, q55 = correlated_products(cw, P, rx, ry)
+        s0, s1, s2, s3, s4, s5 = sd[0, k], sd[1, k], sd[2, k], sd[3, k], sd[4, k], sd[5, k]
+        cw[0, k] = a0 * s0 + a1 * s1 + a2 * s2 + a3 * s3 + a4 * s4 + a5 * s5
+        cw[1, k] = b0 * s0 + b1 * s1 + b2 * s2 + b3 * s3 + b4 * s4 + b5 * s5
+    q44, q45, q55 = correlated_products(cw, P, rx, ry, w.pad)
     vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
     vxy = A11 * A21 * q44 + (A11 * A22 + A12 * A21) * q45 + A12 * A22 * q55
@@ -578,7 +577,7 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def match_batch(template, search, tbox, sbox, mask, points, cfg, out):
+def match_batch(template, search, tbox, sbox, mask, points, cfg, out, chunks):
     """Match a batch of points in parallel, writing the preallocated ``out`` in place.
 
     Parameters
@@ -596,6 +595,9 @@ def match_batch(template, search, tbox, sbox, mask, points, cfg, out):
     out : LSMResult
         Arrays of N rows (see :class:`mocaplab.lsm.LSMResult`), every row
         written.
+    chunks : int
+        Parts of the batch run in parallel, each with one scratch space
+        (the number of threads: the loop is split statically among them).
 
     Notes
     -----
@@ -605,16 +607,15 @@ def match_batch(template, search, tbox, sbox, mask, points, cfg, out):
     for.
     """
     N = points.template_xy.shape[0]
-    chunks = min(N, 64)
+    chunks = max(1, min(N, chunks))
     fT = template.reshape(template.size)
     f = search.reshape(search.size)
     for ch in numba.prange(chunks):
-        w = _allocate_work(cfg.half)  # scratch space once per chunk, not per point
+        w = _allocate_work(cfg.half)
         txy, sxy, aff, lines = points.template_xy, points.search_xy, points.affine, points.lines
         oxy, op, oq, os0, ostd, ocov, oncc, oit, orsn = out
-        # every chunks-th point: each thread gets a sample of the whole batch, so a batch
-        # sorted by position (a growth front, a grid) whose hard points cluster stays
-        # balanced; contiguous blocks measured no faster from shared cache lines
+        # every chunks-th point: a batch sorted by position (a growth front, a grid) whose
+        # hard points cluster stays balanced; contiguous blocks measured no faster
         for i in range(ch, N, chunks):
             point = (txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3], sxy[i, 0],
                      sxy[i, 1], lines[i, 0], lines[i, 1], lines[i, 2])

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from ..errors import ConfigError, ShapeError, check_array
@@ -328,14 +329,15 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         lines = lines.copy()
         lines[:, 2] += lines[:, 0] * sx0 + lines[:, 1] * sy0
     boxes = (T.coef, S.coef, sample_box(T), sample_box(S), mask)
+    threads = numba.get_num_threads()
     if finite.all():
-        match_batch(*boxes, Batch(txy, sxy, aff, lines), settings, out)
+        match_batch(*boxes, Batch(txy, sxy, aff, lines), settings, out, threads)
     else:
         idx = np.nonzero(finite)[0]
         part = LSMResult(*(a[idx] for a in out))
         match_batch(*boxes, Batch(np.ascontiguousarray(txy[idx]), np.ascontiguousarray(sxy[idx]),
                                   np.ascontiguousarray(aff[idx]), np.ascontiguousarray(lines[idx])),
-                    settings, part)
+                    settings, part, threads)
         for full, p in zip(out, part, strict=True):
             full[idx] = p
     if sx0 or sy0:
