@@ -289,3 +289,32 @@ def test_patches_that_leave_the_valid_region_are_outside(rng):
     assert np.allclose(r.xy[0], truth[0], atol=0.01)
     PT = prefilter_region(T, (0, 0, 80, 200))  # holds the second template patch only
     assert match(PT, S, t, truth + 0.3).reason.tolist() == [OUTSIDE, OK]
+
+
+@pytest.mark.parametrize("model", ["affine", "quadratic"])
+def test_results_are_bit_identical_run_to_run_and_batch_to_batch(rng, model):
+    """No state of one point reaches another: the scratch space a thread reuses is rewritten."""
+    from mocaplab.lsm import prefilter_region
+
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=1.0, size=(200, 200))
+    t = np.stack([rng.uniform(30, 170, 90), rng.uniform(30, 170, 90)], 1)
+    t[::2] = np.round(t[::2])  # whole pixels take the template's separable path
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    start[::9] += 8.0  # some fail
+    mask = np.ones(T.shape, bool)
+    mask[:, 120:] = False
+    PT, PS = prefilter_region(T), prefilter_region(S)
+    cfg = LSMConfig(model=model)
+    first = match(PT, PS, t, start, template_mask=mask, config=cfg)
+    assert 0.3 < first.success.mean() < 0.95
+    again = match(PT, PS, t, start, template_mask=mask, config=cfg)
+    rev = np.arange(len(t))[::-1]
+    reversed_ = match(PT, PS, t[rev], start[rev], template_mask=mask, config=cfg)
+    small = [match(PT, PS, t[i:i + 4], start[i:i + 4], template_mask=mask, config=cfg)
+             for i in range(0, len(t), 4)]
+    for k, field in enumerate(first):
+        assert np.array_equal(field, again[k], equal_nan=field.dtype.kind == "f")
+        assert np.array_equal(field, reversed_[k][rev], equal_nan=field.dtype.kind == "f")
+        assert np.array_equal(field, np.concatenate([b[k] for b in small]),
+                              equal_nan=field.dtype.kind == "f")

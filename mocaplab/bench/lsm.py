@@ -3,7 +3,9 @@
 Center-field body points are matched to the left and right fields from
 starts within a pixel of the truth with the paper's affine model, the
 second-order model and the epipolar-constrained model, and timed beside
-OpenCV's Lucas-Kanade on the same points and starts.
+OpenCV's Lucas-Kanade on the same points and starts.  A 1920 x 1080 pair
+with 100 points times the case of few points in a large image, where the
+spline prefilter of the region the points need decides.
 """
 
 from __future__ import annotations
@@ -28,15 +30,40 @@ from .timing import best_time
 
 __all__ = ["bench_lsm"]
 
+_DATASET_FREE = ("synthetic_", "time_1080p_", "prefilter_1080p_")  # figures of synthetic images
+
 _MODELS = {"affine": " (the paper's affine model)",
            "quadratic": " (second-order geometric model)",
            "epipolar": " (affine, constrained to the true rig's epipolar lines)"}
 
 
-def _prefiltered_match(T8, S8, template_xy, start, config, epipolar):
-    """LSM as a caller does it: the spline prefilter of both images, then the kernel."""
-    return match(prefilter(T8), prefilter(S8), template_xy, start, prefiltered=True,
-                 config=config, epipolar=epipolar)
+def _image_match(T8, S8, template_xy, start, config, epipolar):
+    """LSM as a caller does it from images: the spline prefilter of the region the points need
+    in both, then the kernel."""
+    return match(T8, S8, template_xy, start, config=config, epipolar=epipolar)
+
+
+def _large_image_figures(rng: np.random.Generator) -> list[Figure]:
+    """100 points of a person-sized box of a 1920 x 1080 pair: match's time from the images,
+    and the whole image's prefilter for scale."""
+    A = np.array([[1.02, 0.01], [-0.01, 0.99]])
+    cvec = np.array([2.3, -1.4])
+    T, S = warped_pair(rng, A, cvec, noise=1.0, size=(1080, 1920))
+    T8, S8 = (np.clip(np.round(im), 0, 255).astype(np.uint8) for im in (T, S))
+    t = rng.uniform((760.0, 100.0), (1160.0, 980.0), (100, 2))
+    gt = t @ A.T + cvec
+    start = gt + rng.uniform(-1.0, 1.0, gt.shape)
+    cfg = LSMConfig(model="affine")
+    seconds, r = best_time(_image_match, T8, S8, t, start, cfg, None, repeat=5)
+    whole = best_time(prefilter, S8, repeat=5)[0]
+    return [
+        Figure("time_1080p_100_points_ms", 1e3 * seconds, "ms",
+               note="1920x1080 uint8 pair, 100 points in a 400x880 box, affine model, from the "
+                    f"images (prefilter of the region they need included); {r.success.mean():.2f} "
+                    "converged; best of 5"),
+        Figure("prefilter_1080p_ms", 1e3 * whole, "ms",
+               note="the spline prefilter of one whole 1920x1080 image, for scale"),
+    ]
 
 
 def _model_figures(model: str, acc: dict, note: str) -> list[Figure]:
@@ -126,14 +153,15 @@ def bench_lsm(dataset: Dataset | None) -> list[Figure]:
     and its speed beside OpenCV's Lucas-Kanade on the same points and starts.
 
     ``dataset`` None: the default studio's figures, then the photo variant's with the suffix
-    ``_photo`` (the synthetic patches do not depend on the dataset and are not repeated).
+    ``_photo`` (the synthetic patches and the large pair do not depend on the dataset and are
+    not repeated).
     """
     if dataset is not None:
         return _lsm_figures(dataset)
     default = _lsm_figures(default_dataset(progress=False))
     photo = [replace(f, name=f.name + "_photo", met=None)
              for f in _lsm_figures(photo_dataset(progress=False))
-             if not f.name.startswith("synthetic_")]
+             if not f.name.startswith(_DATASET_FREE)]
     return default + photo
 
 
@@ -169,7 +197,7 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
         lines = epipolar_tangents(frig[centre], frig[c], t, start)
         for model, acc in runs.items():
             cfg_m = LSMConfig(model="quadratic" if model == "quadratic" else "affine")
-            seconds, r = best_time(_prefiltered_match, T8, S8, t, start, cfg_m,
+            seconds, r = best_time(_image_match, T8, S8, t, start, cfg_m,
                                    lines if model == "epipolar" else None)
             acc["t"] += seconds
             acc["err"].append(np.linalg.norm(r.xy - gt, axis=1))
@@ -190,6 +218,7 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
         figs += _model_figures(model, acc, note)
     figs += _synthetic_figures(rng, cfg)
     figs += _correlated_figures(rng)
+    figs += _large_image_figures(rng)
     us = 1e6 * runs["affine"]["t"] / n_pts
     lk0 = 1e6 * t_lk0 / n_pts
     lk3 = 1e6 * t_lk3 / n_pts
@@ -197,8 +226,10 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
         Figure("time_per_point_us", us, "us", f"<= {4 * lk0:.4g}",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=0", "value": lk0},
                note="goal: at most 4x OpenCV's time; best of 3 each, OpenCV timed after our "
-                    "threads went idle; ours includes the spline prefilter of both images, "
-                    "8-parameter affine+radiometric LSM with precision; 2 threads"),
+                    "threads went idle; ours includes the spline prefilter of the region the "
+                    "points need in both images, 8-parameter affine+radiometric LSM with "
+                    "precision; 2 threads"),
+        Figure("points_per_second", 1e6 / us, "1/s", note="affine, from the images, as above"),
         Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
         Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
