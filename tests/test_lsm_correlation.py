@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import map_coordinates, spline_filter
 
 from mocaplab.lsm import LSMConfig, match
-from mocaplab.lsm.correlation import LAGS, MAX_R, correlated_products, lag_one, padded_scratch
+from mocaplab.lsm.correlation import LAGS, MAX_R, correlated_products, lag_one
 from mocaplab.testing import correlated_noise, correlated_pair, warped_pair
 
 A0 = np.array([[1.06, 0.05], [-0.04, 0.95]])
@@ -53,16 +53,9 @@ def test_correlated_products_agree_with_the_explicit_matrix(rng):
         cw[:2] = rng.normal(size=(2, P * P))
         C = cw[:2].copy()
         R = reference_correlation_matrix(P, rx, ry)
-        pad = padded_scratch(P)
-        m = correlated_products(cw, P, rx, ry, pad)
+        m = correlated_products(cw, P, rx, ry)
         ref = C @ R @ C.T
         assert np.allclose(m, (ref[0, 0], ref[0, 1], ref[1, 1]), rtol=1e-12)
-        # the scratch's padding stays zero: the next call sees no state of this one
-        Q = P + 2 * LAGS
-        inner = np.zeros((Q, Q), bool)
-        inner[LAGS:LAGS + P, LAGS:LAGS + P] = True
-        assert not pad[:2].reshape(2, Q, Q)[:, ~inner].any()
-        assert not pad[2:].reshape(2, Q, Q)[:, ~inner[:, LAGS]].any()
 
 
 def reference_covariance(T, S, t, p, half=6):

@@ -48,12 +48,11 @@ pixels.
 from __future__ import annotations
 
 import numba
-import numpy as np
 
-__all__ = ["LAGS", "MAX_R", "correlated_products", "lag_one", "padded_scratch"]
+__all__ = ["LAGS", "MAX_R", "correlated_products", "lag_one"]
 
 LAGS = 4      # correlation truncated beyond this many pixels (rho(5) < 0.01 for r <= 0.83)
-# (:func:`correlated_products` unrolls its four taps)
+# (:func:`_smooth` unrolls its four taps)
 MAX_R = 0.95  # lag-one correlations above this are taken as this (r^(d^2) then still decays)
 
 
@@ -83,39 +82,49 @@ def lag_one(v, wk, P):
 
 
 @numba.njit(inline="always")
-def padded_scratch(P):
-    """Zeroed scratch of :func:`correlated_products` for patches of P x P pixels: (4, (P + 2 LAGS)^2)."""
-    Q = P + 2 * LAGS
-    return np.zeros((4, Q * Q))
+def _smooth(c, P, rx, ry, tmp, out):
+    """``out = R c`` for the separable Gaussian correlation of :func:`lag_one`'s ``(rx, ry)``.
+
+    ``c``, ``tmp``, ``out`` are (n,) patch images; pixels beyond the patch
+    count as zero.
+    """
+    kx1, ky1 = rx, ry
+    kx2, ky2 = rx ** 4, ry ** 4
+    kx3, ky3 = rx ** 9, ry ** 9
+    kx4, ky4 = rx ** 16, ry ** 16
+    for j in range(P):
+        b = j * P
+        for i in range(P):
+            s = c[b + i]
+            for d, f in ((1, kx1), (2, kx2), (3, kx3), (4, kx4)):
+                if i - d >= 0:
+                    s += f * c[b + i - d]
+                if i + d < P:
+                    s += f * c[b + i + d]
+            tmp[b + i] = s
+    for j in range(P):
+        for i in range(P):
+            s = tmp[j * P + i]
+            for d, f in ((1, ky1), (2, ky2), (3, ky3), (4, ky4)):
+                if j - d >= 0:
+                    s += f * tmp[(j - d) * P + i]
+                if j + d < P:
+                    s += f * tmp[(j + d) * P + i]
+            out[j * P + i] = s
 
 
 @numba.njit(inline="always")
-def _lag_weights(r):
-    """``r^(d^2)`` for the lags d = 1..4 (:data:`LAGS`), by products."""
-    r2 = r * r
-    r4 = r2 * r2
-    r8 = r4 * r4
-    return r, r4, r8 * r, r8 * r8
-
-
-@numba.njit(inline="always")
-def correlated_products(cw, P, rx, ry, pad):
+def correlated_products(cw, P, rx, ry):
     """``(m_xx, m_xy, m_yy)``: ``c_a^T R c_b`` of the shift rows ``c_x = cw[0]``, ``c_y = cw[1]``.
 
     ``cw`` is (4, n) scratch: rows 0 and 1 hold ``c_x`` and ``c_y`` (the
     shift estimate's weights of the pixel errors, see the module's
-    derivation).  ``pad`` is :func:`padded_scratch`.  Multiplied by
-    ``sigma^2`` the result is the shift covariance under the correlation
-    ``R`` of ``(rx, ry)``.
-
-    ``R c`` is the separable convolution of the patch image ``c`` by
-    ``r^(d^2)`` along x, then along y, the patch padded by :data:`LAGS`
-    zeros on every side (``Q`` pixels to a padded row) that stand for the
-    pixels beyond it: no test per tap, and the loops vectorise.  The
-    padding of ``pad`` is never written, so it stays zero from call to call.
+    derivation), rows 2 and 3 are overwritten.  Multiplied by ``sigma^2``
+    the result is the shift covariance under the correlation ``R`` of
+    ``(rx, ry)``.
     """
-    n = P * P
-    ca, cb = cw[0], cw[1]
+    n = cw.shape[1]
+    ca, cb, tmp, rc = cw[0], cw[1], cw[2], cw[3]
     if rx == 0.0 and ry == 0.0:
         mxx = mxy = myy = 0.0
         for k in range(n):
@@ -123,30 +132,13 @@ def correlated_products(cw, P, rx, ry, pad):
             mxy += ca[k] * cb[k]
             myy += cb[k] * cb[k]
         return mxx, mxy, myy
-    Q = P + 2 * LAGS
-    pa, pb, ta, tb = pad[0], pad[1], pad[2], pad[3]
-    for j in range(P):
-        b = (j + LAGS) * Q + LAGS
-        for i in range(P):
-            pa[b + i] = ca[j * P + i]
-            pb[b + i] = cb[j * P + i]
-    lo = LAGS * Q  # the patch's rows, padding columns included
-    hi = (LAGS + P) * Q
-    f1, f2, f3, f4 = _lag_weights(rx)
-    for k in range(lo, hi):
-        ta[k] = (pa[k] + f1 * (pa[k - 1] + pa[k + 1]) + f2 * (pa[k - 2] + pa[k + 2])
-                 + f3 * (pa[k - 3] + pa[k + 3]) + f4 * (pa[k - 4] + pa[k + 4]))
-        tb[k] = (pb[k] + f1 * (pb[k - 1] + pb[k + 1]) + f2 * (pb[k - 2] + pb[k + 2])
-                 + f3 * (pb[k - 3] + pb[k + 3]) + f4 * (pb[k - 4] + pb[k + 4]))
-    f1, f2, f3, f4 = _lag_weights(ry)
-    q1, q2, q3, q4 = Q, 2 * Q, 3 * Q, 4 * Q
-    mxx = mxy = myy = 0.0
-    for k in range(lo, hi):
-        ra = (ta[k] + f1 * (ta[k - q1] + ta[k + q1]) + f2 * (ta[k - q2] + ta[k + q2])
-              + f3 * (ta[k - q3] + ta[k + q3]) + f4 * (ta[k - q4] + ta[k + q4]))
-        rb = (tb[k] + f1 * (tb[k - q1] + tb[k + q1]) + f2 * (tb[k - q2] + tb[k + q2])
-              + f3 * (tb[k - q3] + tb[k + q3]) + f4 * (tb[k - q4] + tb[k + q4]))
-        mxx += pa[k] * ra
-        mxy += pb[k] * ra
-        myy += pb[k] * rb
+    _smooth(ca, P, rx, ry, tmp, rc)
+    mxx = mxy = 0.0
+    for k in range(n):
+        mxx += ca[k] * rc[k]
+        mxy += cb[k] * rc[k]
+    _smooth(cb, P, rx, ry, tmp, rc)
+    myy = 0.0
+    for k in range(n):
+        myy += cb[k] * rc[k]
     return mxx, mxy, myy

@@ -50,7 +50,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from .correlation import correlated_products, lag_one, padded_scratch
+from .correlation import correlated_products, lag_one
 from .linalg import cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
@@ -63,7 +63,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "be8584e13a96dd48"
+INLINED_DIGEST = "a5a77c186dacc4aa"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -88,7 +88,7 @@ lines : (N, 3) epipolar lines ``a x + b y + c = 0`` with ``a^2 + b^2 = 1``, or
 """
 
 
-Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx cw pad second")
+Work = namedtuple("Work", "t wk px py sd gs Hm L g Ld dp e4 e5 hs hd wxs ixs rows wts idx cw second")
 Work.__doc__ = """Scratch space of one thread for patches of n = P^2 pixels, P = 2 half + 1.
 
 The patch pixels run row by row (y outer, x inner).
@@ -105,8 +105,8 @@ wxs : (P, 4), ixs : (P,) int, rows : (2 P + 6, P) the separable resampling's wei
     taps and partial sums
 wts : (16, n), idx : (n,) spline weights and tap offsets of every sample
 cw : (4, n) the residuals and the shift rows of the estimator for
-    :func:`mocaplab.lsm.correlation.correlated_products`, ``pad`` its padded scratch
-second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts``, ``idx``, ``cw``, ``pad``
+    :func:`mocaplab.lsm.correlation.correlated_products`
+second : :class:`mocaplab.lsm.quadratic.SecondOrderWork`, sharing ``wts``, ``idx`` and ``cw``
 """
 
 
@@ -143,7 +143,6 @@ def _allocate_work(half):
     wts = np.empty((16, n))
     idx = np.empty(n)
     cw = np.empty((4, n))
-    pad = padded_scratch(P)
     k = 0
     for yy in range(-half, half + 1):
         for xx in range(-half, half + 1):
@@ -153,7 +152,7 @@ def _allocate_work(half):
             k += 1
     monomials(half, mono)
     return Work(t, wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, hs, hd, wxs, ixs, rows, wts, idx, cw,
-                pad, SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw, pad))
+                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw))
 
 
 @numba.njit(inline="always")
@@ -480,7 +479,7 @@ def _shift_covariance(w, half, A11, A12, A21, A22, line):
         s0, s1, s2, s3, s4, s5 = sd[0, k], sd[1, k], sd[2, k], sd[3, k], sd[4, k], sd[5, k]
         cw[0, k] = a0 * s0 + a1 * s1 + a2 * s2 + a3 * s3 + a4 * s4 + a5 * s5
         cw[1, k] = b0 * s0 + b1 * s1 + b2 * s2 + b3 * s3 + b4 * s4 + b5 * s5
-    q44, q45, q55 = correlated_products(cw, P, rx, ry, w.pad)
+    q44, q45, q55 = correlated_products(cw, P, rx, ry)
     vxx = A11 * A11 * q44 + 2 * A11 * A12 * q45 + A12 * A12 * q55
     vyy = A21 * A21 * q44 + 2 * A21 * A22 * q45 + A22 * A22 * q55
     vxy = A11 * A21 * q44 + (A11 * A22 + A12 * A21) * q45 + A12 * A22 * q55

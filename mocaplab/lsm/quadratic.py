@@ -33,10 +33,10 @@ __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 # correlation.py, linalg.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
-INLINED_DIGEST = "d13f46cfd73d62ab"
+INLINED_DIGEST = "06c47f9a85f84aa9"
 
 
-SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw pad")
+SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
 SecondOrderWork.__doc__ = """Scratch space of :func:`gauss_newton` for patches of n pixels.
 
 mono : (15, n) the monomials ``x^a y^b`` (a + b <= 4) of the patch pixels, row
@@ -46,7 +46,7 @@ N, L : (14, 14) normal matrix and its Cholesky factor
 rhs, sol : (14,) right-hand side and solution
 q : (14,) the parameters ``a0..a5, b0..b5, r0, r1``: the start in, the solution out
 wts, idx : (16, n), (n,) spline weights and tap offsets (may be shared with other kernels)
-cw : (4, n), pad : scratch of :func:`mocaplab.lsm.correlation.correlated_products` (may be shared)
+cw : (4, n) scratch of :func:`mocaplab.lsm.correlation.correlated_products` (may be shared)
 """
 
 
@@ -231,6 +231,6 @@ def gauss_newton(f, W, box, t, wk, sw, iters, tol, line, work):
     for k in range(n):
         cw[2, k] = per[12, k]
     rx, ry = lag_one(cw[2], wk, P)
-    mxx, mxy, myy = correlated_products(cw, P, rx, ry, work.pad)
+    mxx, mxy, myy = correlated_products(cw, P, rx, ry)
     s2 = s0 * s0
     return True, s0, (s2 * mxx, s2 * mxy, s2 * myy)
