@@ -181,6 +181,7 @@ CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
 }
 #: Closed ranges of the bounded numeric keys, by (section, key).
 RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("motion", "frames"): (1, 1_000_000),
     ("subject", "photo_texel_mm"): (0.1, 100.0),
     ("render", "photo_texel_mm"): (0.1, 100.0),
     ("render", "panels"): (0, 16),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -53,6 +54,10 @@ def run_calibration(dataset: Dataset, config: CalibrationStageConfig = Calibrati
     Returns the precision report (also saved as ``results/reports/calibration.json``).
     """
     meta = dataset.load_meta()
+    for name, v in (("focal", config.focal), ("bar_length", config.bar_length)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not v > 0
+                              or not math.isfinite(v)):
+            raise ConfigError(f"CalibrationStageConfig.{name}: expected a positive number, got {v!r}")
     length = config.bar_length or meta.bar_length
     if not length:
         raise DatasetError("dataset.json has no bar_length; pass CalibrationStageConfig(bar_length=...)")
