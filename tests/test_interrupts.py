@@ -135,3 +135,33 @@ def test_a_run_killed_while_publishing_leaves_no_work_folder(tmp_path):
     assert child.exitcode == -signal.SIGKILL
     synthesize(target, tiny(), progress=False, overwrite=True)
     assert temporary_files(tmp_path) == []
+
+
+def synth_child_killed_removing_the_old_dataset(folder: str) -> None:
+    import shutil
+
+    rmtree = shutil.rmtree
+
+    def killed(path, *args, **kwargs):
+        if ".old-" in str(path):
+            os.kill(os.getpid(), signal.SIGKILL)
+        rmtree(path, *args, **kwargs)
+
+    synthesize(folder, tiny(), progress=False)
+    shutil.rmtree = killed  # the new dataset is in place, the old one half removed
+    synthesize(folder, tiny(), progress=False, overwrite=True)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="a run killed while removing the dataset it replaced leaves "
+                   "<folder>.old-*, and no later run removes it")
+def test_a_run_killed_while_removing_the_old_dataset_leaves_nothing_behind(tmp_path):
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["data_synth"])
+    target = tmp_path / "ds"
+    child = ctx.Process(target=synth_child_killed_removing_the_old_dataset, args=(str(target),))
+    child.start()
+    child.join()
+    assert child.exitcode == -signal.SIGKILL
+    synthesize(target, tiny(), progress=False, overwrite=True)
+    assert temporary_files(tmp_path) == []
