@@ -208,21 +208,41 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _remove_stale_partials(folder: Path) -> None:
-    """Remove ``<folder>.partial-*`` work folders of synth runs that died on this machine.
+def _sibling_mark(work: Path) -> Path:
+    """The marker beside a work folder, kept while the folder is moved into or out of place."""
+    return work.parent / (work.name + _PARTIAL_MARK)
 
-    Only folders that carry this module's marker, written by a process that
-    no longer exists, are removed: nothing another program (or a live run)
-    wrote is touched.
+
+def _dead_owner(mark: Path) -> bool:
+    """True when ``mark`` names a process of this machine that no longer exists."""
+    try:
+        pid = int(mark.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return False
+    return not _pid_alive(pid)
+
+
+def _remove_stale_partials(folder: Path) -> None:
+    """Remove the work folders (``<folder>.partial-*``, ``<folder>.old-*``) of synth runs that
+    died on this machine, and their markers.
+
+    Only folders that carry this module's marker (inside them while rendering,
+    beside them while they are moved), written by a process that no longer
+    exists, are removed: nothing another program (or a live run) wrote is touched.
     """
-    for work in folder.parent.glob(glob.escape(folder.name) + ".partial-*"):
-        mark = work / _PARTIAL_MARK
-        try:
-            pid = int(mark.read_text().split()[0])
-        except (OSError, ValueError, IndexError):
-            continue
-        if not _pid_alive(pid):
-            shutil.rmtree(work, ignore_errors=True)
+    stem = glob.escape(folder.name)
+    for pattern in (".partial-*", ".old-*"):
+        for work in folder.parent.glob(stem + pattern):
+            if not work.is_dir():
+                continue
+            beside = _sibling_mark(work)
+            if _dead_owner(work / _PARTIAL_MARK) or _dead_owner(beside):
+                shutil.rmtree(work, ignore_errors=True)
+                beside.unlink(missing_ok=True)
+    for mark in folder.parent.glob(stem + ".*" + _PARTIAL_MARK):  # a run died just after a move
+        if mark.is_file() and not (mark.parent / mark.name[: -len(_PARTIAL_MARK)]).exists() \
+                and _dead_owner(mark):
+            mark.unlink(missing_ok=True)
 
 
 def _check_target(folder: Path, overwrite: bool) -> None:
@@ -254,9 +274,11 @@ def _publish(work: Path, folder: Path, overwrite: bool) -> None:
         shutil.rmtree(work)
         return
     old = Path(tempfile.mkdtemp(prefix=folder.name + ".old-", dir=folder.parent))
+    _sibling_mark(old).write_text(f"{os.getpid()}\n")
     os.replace(folder, old / folder.name)
     os.replace(work, folder)
     shutil.rmtree(old)
+    _sibling_mark(old).unlink()
 
 
 def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress: bool = True,
@@ -289,12 +311,16 @@ def synthesize(folder: str | Path, cfg: StudioConfig | None = None, *, progress:
     _remove_stale_partials(folder)
     work = Path(tempfile.mkdtemp(prefix=folder.name + ".partial-", dir=folder.parent))
     (work / _PARTIAL_MARK).write_text(f"{os.getpid()}\n")
+    beside = _sibling_mark(work)
     try:
         _render_dataset(work, cfg, progress)
+        beside.write_text(f"{os.getpid()}\n")  # the marker goes beside while the folder moves
         (work / _PARTIAL_MARK).unlink()
         _publish(work, folder, overwrite)
+        beside.unlink()
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
+        beside.unlink(missing_ok=True)
         raise
     return Dataset(folder)
 

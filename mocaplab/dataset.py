@@ -949,6 +949,8 @@ class Dataset(_Base):
             d = json.loads(path.read_text())
         except FileNotFoundError:
             raise DatasetError(f"{path}: missing (every dataset folder has a dataset.json)") from None
+        except UnicodeDecodeError:
+            raise DatasetError(f"{path}: not UTF-8 text (expected JSON)") from None
         except json.JSONDecodeError as e:
             raise DatasetError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
         return DatasetMeta.from_dict(d, source=str(path))
@@ -1042,6 +1044,8 @@ class Dataset(_Base):
             return json.loads(path.read_text())
         except FileNotFoundError:
             raise DatasetError(f"{path}: file not found") from None
+        except UnicodeDecodeError:
+            raise DatasetError(f"{path}: not UTF-8 text (expected JSON)") from None
         except json.JSONDecodeError as e:
             raise DatasetError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
 

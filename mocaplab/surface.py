@@ -129,6 +129,21 @@ class SurfaceConfig:
     max_waves: int = 10000
 
     def __post_init__(self):
+        for name in ("grid", "retry_patch", "n_seeds", "n_search", "max_waves",
+                     "patch_mask_erosion", "occlusion_trim_px"):
+            v = getattr(self, name)
+            low = 0 if name in ("patch_mask_erosion", "occlusion_trim_px") else 1
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
+                raise ConfigError(f"config.{name}: expected an integer >= {low}, got {v!r}")
+        for name in ("min_ncc", "occlusion_min_ncc", "seed_min_ncc"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not -1.0 <= v <= 1.0:
+                raise ConfigError(f"config.{name}: expected a correlation in [-1, 1], got {v!r}")
+        for name in ("max_std_px", "max_residual_px", "min_image_sigma_px", "occlusion_jump_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
+                    or v < 0:
+                raise ConfigError(f"config.{name}: expected a finite number >= 0, got {v!r}")
         if not 0.0 < self.significance < 1.0:
             raise ConfigError(f"config.significance: expected a probability in (0, 1), got "
                               f"{self.significance!r}")

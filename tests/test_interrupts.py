@@ -88,10 +88,10 @@ def test_killed_synthesis_reruns_to_identical_files_and_leaves_no_temporary_ones
         if child.exitcode is None:
             os.kill(child.pid, signal.SIGKILL)
             child.join()
-            assert child.exitcode == -signal.SIGKILL
+        if child.exitcode == -signal.SIGKILL:
             kills += 1
             moments.append(moment)
-        else:
+        else:  # it ended before the kill reached it
             assert child.exitcode == 0
             finished += 1
         if target.exists():  # never half a dataset under the real name
@@ -100,15 +100,8 @@ def test_killed_synthesis_reruns_to_identical_files_and_leaves_no_temporary_ones
 
     synthesize(target, tiny(), progress=False, overwrite=True)
     assert files(target) == want
-    left = temporary_files(tmp_path / "runs")
-    # Only what the known window leaves (see the xfail below): work folders past their marker.
-    assert [n for n in left if not unmarked_work_folder(tmp_path / "runs" / n)] == []
+    assert temporary_files(tmp_path / "runs") == []
     assert not [p for p in (tmp_path / "runs").rglob("*.tmp")]
-
-
-def unmarked_work_folder(p: Path) -> bool:
-    return p.is_dir() and (".partial-" in p.name or ".old-" in p.name) \
-        and not (p / ".mocaplab-synth-partial").exists()
 
 
 def synth_child_killed_at_publish(folder: str) -> None:
@@ -117,14 +110,11 @@ def synth_child_killed_at_publish(folder: str) -> None:
     def killed(*args):
         os.kill(os.getpid(), signal.SIGKILL)
 
-    studio._publish = killed  # the work folder is complete, its marker removed
+    studio._publish = killed  # the work folder is complete, its marker moved beside it
     synthesize(folder, tiny(), progress=False, overwrite=True)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a run killed after its work folder is complete and before it "
-                   "is moved into place leaves <folder>.partial-* without its marker, and no later "
-                   "run removes it")
 def test_a_run_killed_while_publishing_leaves_no_work_folder(tmp_path):
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["data_synth"])
@@ -153,8 +143,6 @@ def synth_child_killed_removing_the_old_dataset(folder: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a run killed while removing the dataset it replaced leaves "
-                   "<folder>.old-*, and no later run removes it")
 def test_a_run_killed_while_removing_the_old_dataset_leaves_nothing_behind(tmp_path):
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["data_synth"])

@@ -182,7 +182,6 @@ CASES = [
         "dataset.json of random bytes (not UTF-8)",
         r"dataset\.json",
         lambda r: (r / "dataset.json").write_bytes(bytes(range(256)) * 4),
-        xfail="load_meta reads with read_text: UnicodeDecodeError escapes",
     ),
     meta_case(
         "meta-truncated",
@@ -410,7 +409,6 @@ CASES = [
         r"left.*right",
         lambda r: Dataset(r).save_rig(tiny_rig(CAMERAS[::-1])),
         surface,
-        xfail="no check of the rig's camera names and order against dataset.json",
     ),
     Case(
         "rig-renamed",
@@ -419,7 +417,6 @@ CASES = [
         r"cam0",
         lambda r: Dataset(r).save_rig(tiny_rig(("cam0", "cam1", "cam2"))),
         surface,
-        xfail="no check of the rig's camera names against dataset.json",
     ),
     Case(
         "rig-other-size",
@@ -428,7 +425,6 @@ CASES = [
         r"64.*48",
         lambda r: Dataset(r).save_rig(tiny_rig(size=(64, 48))),
         surface,
-        xfail="no check of the rig's image sizes against dataset.json",
     ),
     # -- images -----------------------------------------------------------------------------
     Case(
@@ -496,9 +492,8 @@ CASES = [
         "image-mask-frame",
         "foreground_mask of a frame not in the sequence",
         MocaplabError,
-        r"\bk\b",
+        r"index",
         lambda: foreground_mask(np.zeros((2, 8, 8), np.uint8), 5),
-        xfail="foreground_mask does not check its frame index (IndexError)",
     ),
     # -- result files ---------------------------------------------------------------------
     Case(
@@ -562,7 +557,6 @@ CASES = [
         ShapeError,
         r"template",
         lambda: lsm(template=nan_pixel(textured())),
-        xfail="a NaN pixel is not refused at lsm.match's entry (every point fails instead)",
     ),
     call(
         "lsm-points-3",
@@ -584,7 +578,6 @@ CASES = [
         ConfigError,
         r"tol",
         lambda: lsm(config=LSMConfig(tol=math.nan)),
-        xfail="LSMConfig's tol is not checked: NaN 'converges'",
     ),
     call(
         "lsm-patch-even",
@@ -650,7 +643,6 @@ CASES = [
         ConfigError,
         r"grid",
         lambda: measure(np.zeros((1, 3, 36, 48), np.uint8)[0], tiny_rig(), config=SurfaceConfig(grid=0)),
-        xfail="SurfaceConfig's values are not validated",
     ),
     call(
         "surface-min-ncc",
@@ -658,7 +650,6 @@ CASES = [
         ConfigError,
         r"min_ncc",
         lambda: SurfaceConfig(min_ncc=2.0),
-        xfail="SurfaceConfig's values are not validated",
     ),
     Case(
         "surface-frame",
@@ -902,7 +893,6 @@ def test_random_text_as_dataset_json(tmp_path_factory, text):
     only_mocaplab_errors(Dataset(root).load_meta)
 
 
-@pytest.mark.xfail(strict=True, reason="load_meta reads with read_text: UnicodeDecodeError escapes")
 @FEW
 @given(st.binary(max_size=300))
 def test_random_bytes_as_dataset_json(tmp_path_factory, data):

@@ -49,6 +49,19 @@ class LSMConfig:
     # interior), at about 3 times the affine time per point
     model: str = "quadratic"
 
+    def __post_init__(self):
+        for name in ("tol", "max_shift", "min_scale", "max_scale", "min_contrast"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
+                    or v < 0 or (name != "min_contrast" and v == 0):
+                raise ConfigError(f"config.{name}: expected a finite positive number, got {v!r}")
+        if not self.min_scale < self.max_scale:
+            raise ConfigError(f"config.min_scale, max_scale: expected min < max, got "
+                              f"{self.min_scale!r}, {self.max_scale!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) \
+                or self.max_iter < 1:
+            raise ConfigError(f"config.max_iter: expected an integer >= 1, got {self.max_iter!r}")
+
 
 class LSMResult(NamedTuple):
     """Per point results of :func:`match` (N points).
@@ -212,7 +225,7 @@ def _coefficients(name: str, image, prefiltered: bool, region) -> Prefiltered:
     if isinstance(image, Prefiltered):
         return as_prefiltered(name, image)
     if prefiltered:
-        coef = np.ascontiguousarray(check_array(name, image, ("H", "W")))
+        coef = np.ascontiguousarray(check_array(name, image, ("H", "W"), finite=True))
         H, W = coef.shape
         return Prefiltered(coef, (0, 0), (0, 0, W, H), (H, W))
     img = check_array(name, image, ("H", "W"), dtype=None)
@@ -220,7 +233,11 @@ def _coefficients(name: str, image, prefiltered: bool, region) -> Prefiltered:
     H, W = img.shape
     if max(x0, 0) >= min(x1, W) or max(y0, 0) >= min(y1, H):
         x0, y0, x1, y1 = 0, 0, 1, 1  # no point is inside: a corner, where every sample is outside
-    return prefilter_region(img, (x0, y0, x1, y1))
+    out = prefilter_region(img, (x0, y0, x1, y1))
+    if not np.isfinite(out.coef).all():  # a NaN pixel spreads over its whole row and column
+        raise ShapeError(f"{name}: expected finite grey values, got NaN or infinite pixels "
+                         "where the points are")
+    return out
 
 
 def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
