@@ -73,7 +73,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # the writer's process id in the name: a file left by a killed writer is recognised as such
+    # (remove_stale_temporaries) and a live writer's is never touched
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.",
+                               suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -82,6 +85,31 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temporaries(root: str | Path) -> list[Path]:
+    """Remove the temporary files of :func:`atomic_write_bytes` whose writer died, under ``root``.
+
+    Only files named ``.<name>.<pid>.<random>.tmp`` whose process no longer
+    exists on this machine are removed; returns them.
+    """
+    out = []
+    for p in Path(root).rglob(".*.tmp"):
+        parts = p.name.split(".")
+        try:
+            pid = int(parts[-3])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+            continue
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        p.unlink(missing_ok=True)
+        out.append(p)
+    return out
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -828,6 +856,18 @@ class _Base:
         imgs = self.load_frames(camera, **kw)
         return take_field(imgs, meta.parity) if meta.interlaced else imgs
 
+    def input_fingerprint(self, kind: str = "frames") -> str:
+        """A digest of every camera's input files of ``kind`` (names, sizes, modification
+        times; in memory, a version counter): changes when any image changes."""
+        meta = self.load_meta()
+        parts = [(c, self._fingerprint(kind, c)[1:]) for c in meta.cameras]
+        return _key_text(parts)
+
+    def remove_stale_temporaries(self) -> list:
+        """Remove the temporary files interrupted writes into this dataset left behind
+        (nothing to do in memory)."""
+        return []
+
     def load_field_rig(self, rig: Rig | None = None) -> Rig:
         """The rig in the coordinates of the processed images (field or frame)."""
         meta = self.load_meta()
@@ -1075,6 +1115,10 @@ class Dataset(_Base):
 
     def has_export(self, relpath: str) -> bool:
         return (self.root / "exports" / relpath).is_file()
+
+    def remove_stale_temporaries(self) -> list[Path]:
+        """Remove the temporary files interrupted writes into this dataset left behind."""
+        return remove_stale_temporaries(self.root)
 
     def size_on_disk(self) -> int:
         """Bytes of every file below the root."""

@@ -19,7 +19,7 @@ import numpy as np
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
-from .errors import ConfigError, DatasetError
+from .errors import ConfigError, DatasetError, MocaplabError
 from .export import cloud_ply_bytes, trc_text
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
@@ -34,7 +34,8 @@ from .tracking import (
 )
 
 __all__ = ["CalibrationStageConfig", "DatasetFrames", "SurfaceStageConfig", "TrackingStageConfig",
-           "cloud_warnings", "run_calibration", "run_surface", "run_tracking"]
+           "cloud_warnings", "run_calibration", "run_surface", "run_tracking", "save_keypoints",
+           "saved_report"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,36 @@ def _key(*parts) -> str:
     for p in parts:
         h.update(json.dumps(p, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
+
+
+def saved_report(dataset: Dataset, stage: str, key: str, *, force: bool = False,
+                 reads_back=None) -> dict | None:
+    """The saved report of ``stage`` when it is up to date, else None: the one cache rule of
+    every stage.
+
+    Up to date means: not ``force``d, made with this ``key`` (each stage's key
+    covers its whole config, the whole rig and a fingerprint of its input
+    images), and its results read back (``reads_back()`` loads them; a
+    truncated, garbage or missing result raises a :mod:`mocaplab.errors` type
+    and the stage is computed again, with a warning).  Temporary files of
+    interrupted writes are removed first.
+    """
+    dataset.remove_stale_temporaries()
+    if force:
+        return None
+    try:
+        old = dataset.load_report(stage)
+    except DatasetError:
+        return None
+    if old.get("key") != key:
+        return None
+    try:
+        if reads_back is not None:
+            reads_back()
+    except MocaplabError as e:
+        warnings.warn(f"{stage} stage: {e}; computing it again", stacklevel=3)
+        return None
+    return old
 
 
 def run_calibration(dataset: Dataset, config: CalibrationStageConfig = CalibrationStageConfig()
@@ -75,15 +106,13 @@ def run_calibration(dataset: Dataset, config: CalibrationStageConfig = Calibrati
                           "CalibrationStageConfig(focal=...) or set extra.focal_guess in dataset.json")
     cfg_dict = {"focal": focal, "length": length, "adjustment": asdict(config.adjustment),
                 "targets": asdict(config.targets), "cameras": list(meta.cameras),
-                "count": meta.calibration_count, "source": meta.source}
+                "count": meta.calibration_count, "source": meta.source,
+                "images": dataset.input_fingerprint("calibration")}
     key = _key(cfg_dict)
-    if not config.force and dataset.has_rig():
-        try:
-            old = dataset.load_report("calibration")
-            if old.get("key") == key:
-                return old
-        except DatasetError:
-            pass
+    old = saved_report(dataset, "calibration", key, force=config.force, reads_back=lambda: (
+        dataset.load_rig(), dataset.load_result("calibration", "observations")))
+    if old is not None:
+        return old
     t0 = time.perf_counter()
     images = dataset.load_frames(kind="calibration")  # (P, C, H, W), padded for mixed sizes
     cal, obs, det, _ = calibrate_bar(images, length, meta.cameras, focal=float(focal),
@@ -178,6 +207,7 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
         raise DatasetError(f"{config.rig} not found: run the calibration stage first "
                            "(run_calibration) or save a rig")
     rig = dataset.load_field_rig(dataset.load_rig(config.rig))
+    dataset.remove_stale_temporaries()  # per frame below, the rule of saved_report
     key = _key({"matching": asdict(config.matching), "mask": config.mask_threshold,
                 "rig": rig_to_dict(rig), "source": meta.source})
     tpl = default_template(len(rig))
@@ -397,14 +427,11 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 "keypoints": keyfile,
                 "rig": rig_to_dict(rig), "cloud": str(saved.get("key", "")),
                 "rows": [config.start, stop], "images": _fingerprint(frames, rows)})
-    if not config.force and dataset.has_arrays("results/tracking/filtered"):
-        try:
-            old = dataset.load_report("tracking")
-            if old.get("key") == key and dataset.has_arrays("results/tracking/trajectories"):
-                Trajectories.from_arrays(dataset.load_result("tracking", "filtered"))
-                return old
-        except DatasetError as e:
-            warnings.warn(f"tracking stage: {e}; tracking again", stacklevel=2)
+    old = saved_report(dataset, "tracking", key, force=config.force, reads_back=lambda: [
+        Trajectories.from_arrays(dataset.load_result("tracking", n))
+        for n in ("trajectories", "filtered")])
+    if old is not None:
+        return old
     from .images import stack_padded
 
     t0 = time.perf_counter()

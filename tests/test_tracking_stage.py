@@ -60,6 +60,13 @@ def test_tracking_stage_resumes_and_recomputes_when_the_images_change(tracked):
     twin, _, rep = tracked
     again = run_tracking(twin, TrackingStageConfig())
     assert again == rep
+    good = twin.load_result("tracking", "filtered")
+    twin.save_result("tracking", "filtered", {"xyz": np.zeros(3)})  # does not read back
+    with pytest.warns(UserWarning, match="tracking stage"):
+        redone = run_tracking(twin, TrackingStageConfig())
+    assert redone["key"] == rep["key"]
+    assert np.array_equal(twin.load_result("tracking", "filtered")["xyz"], good["xyz"],
+                          equal_nan=True)
     meta = twin.load_meta()
     imgs = twin.load_frames(meta.cameras[0])
     imgs[2] = 255 - imgs[2]
@@ -121,3 +128,46 @@ def test_tracking_stage_adds_new_points_and_tracks_key_points(small_dataset):
     assert np.allclose(k.xyz[0], traj.xyz[0, pick], equal_nan=True)
     with pytest.raises(ConfigError, match="frame"):
         save_keypoints(twin, ["a"], cloud["xy"][:, pick[:1]], frame=99)
+
+
+def test_stage_caches_recompute_what_does_not_read_back(small_dataset, tmp_path):
+    """One cache rule (stages.saved_report): garbage rig.json, changed calibration images and a
+    truncated tracking result are computed again; killed writers' temporary files go."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import warnings
+
+    from mocaplab.dataset import Dataset
+    from mocaplab.stages import run_calibration
+
+    root = tmp_path / "ds"
+    shutil.copytree(small_dataset.root, root)
+    ds = Dataset(root)
+    rep = run_calibration(ds)
+    assert run_calibration(ds) == rep
+    (root / "rig.json").write_text("garbage")
+    with pytest.warns(UserWarning, match="calibration stage"):
+        again = run_calibration(ds)
+    assert again["key"] == rep["key"] and ds.load_rig()  # a rig again
+    meta = ds.load_meta()
+    cam = meta.cameras[0]
+    first = sorted((root / "calibration" / cam).iterdir())[0]
+    img = ds.frame(cam, 0, kind="calibration").copy()
+    img[:10] = 0
+    ds.save_image(cam, 0, img, kind="calibration")
+    assert first.exists()
+    changed = run_calibration(ds)
+    assert changed["key"] != rep["key"]
+    # a temporary file of a writer that died is removed; a live writer's is kept
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    stale = root / "results" / f".rig.json.{dead}.abcd.tmp"
+    live = root / "results" / f".rig.json.{os.getpid()}.abcd.tmp"
+    stale.write_text("x")
+    live.write_text("x")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run_calibration(ds)
+    assert not stale.exists() and live.exists()
