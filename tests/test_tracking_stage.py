@@ -171,3 +171,25 @@ def test_stage_caches_recompute_what_does_not_read_back(small_dataset, tmp_path)
         warnings.simplefilter("error")
         run_calibration(ds)
     assert not stale.exists() and live.exists()
+
+
+def test_tracking_progressive_frames(small_progressive):
+    """Progressive frames (no fields): the frames themselves and the frame rig."""
+    from mocaplab.surface import auto_seeds, measure
+    from mocaplab.tracking import track
+
+    truth = StudioTruth.load(small_progressive)
+    meta = small_progressive.load_meta()
+    assert not meta.interlaced
+    rig = small_progressive.load_field_rig(truth.rig)  # the frame rig itself
+    frames = DatasetFrames(small_progressive)
+    images = np.stack(frames(0))
+    cfg = replace(half_size_config(), grid=4)
+    cloud = measure(images, rig, seeds=auto_seeds(images, rig, config=cfg), config=cfg)
+    traj = track(frames, rig, cloud.xy, template=1, stop=meta.frame_count, fps=meta.fps)
+    seen = np.isfinite(traj.xy[0, 1]).all(1)
+    tri, bary, _ = truth.surface_points(ViewKey(1, 0), np.where(seen[:, None], traj.xy[0, 1], 0.0))
+    tri[~seen] = -1
+    err = np.linalg.norm(traj.xyz[1] - truth.pose_surface_points(tri, bary, 1), axis=1)
+    assert np.isfinite(err).mean() > 0.8
+    assert 0.2e-3 < np.nanmedian(err) < 2e-3  # full-size frames at 3.5 m: under a millimetre
