@@ -295,15 +295,6 @@ class DatasetFrames:
         return (self.dataset.fields_at if self.field else self.dataset.frames_at)(int(k))
 
 
-def _fingerprint(frames: DatasetFrames, rows) -> str:
-    """A digest of the images of the frames ``rows`` (read one frame at a time)."""
-    h = hashlib.sha256()
-    for k in rows:
-        for im in frames(k):
-            h.update(np.ascontiguousarray(im).data)
-    return h.hexdigest()[:16]
-
-
 def save_keypoints(dataset: Dataset, names, xy, *, frame: int = 0) -> None:
     """Write ``keypoints.json``: points of interest the tracking stage follows too.
 
@@ -417,7 +408,6 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     saved = dataset.load_result("surface", name)
     cloud = Cloud.from_arrays(saved)
     frames = DatasetFrames(dataset)
-    rows = range(config.start, stop)
     try:
         keyfile = dataset.load_json(config.keypoints)
     except DatasetError:
@@ -426,7 +416,7 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 "new": [config.new_every, asdict(config.matching), config.mask_threshold],
                 "keypoints": keyfile,
                 "rig": rig_to_dict(rig), "cloud": str(saved.get("key", "")),
-                "rows": [config.start, stop], "images": _fingerprint(frames, rows)})
+                "rows": [config.start, stop], "images": dataset.input_fingerprint("frames")})
     old = saved_report(dataset, "tracking", key, force=config.force, reads_back=lambda: [
         Trajectories.from_arrays(dataset.load_result("tracking", n))
         for n in ("trajectories", "filtered")])

@@ -64,6 +64,7 @@ __all__ = [
     "SurfaceConfig",
     "auto_seeds",
     "depth_segments",
+    "farthest_points",
     "grow",
     "half_size_config",
     "measure",
@@ -456,7 +457,7 @@ def auto_seeds(images, rig: Rig, mask=None, *, template: int | None = None,
     seeds = seeds.take(good)
     res = intersect(rig, seeds.xy)
     seeds = seeds.take(res.success & (np.nanmax(res.residual_norm, axis=0) < config.max_residual_px))
-    return seeds.take(_farthest(seeds.template_xy, config.n_seeds, rng))
+    return seeds.take(farthest_points(seeds.template_xy, config.n_seeds, rng))
 
 
 def _corners(image: np.ndarray, mask, config: SurfaceConfig) -> np.ndarray:
@@ -551,8 +552,9 @@ def _patches(img, xy, half):
                                         xi[:, 0, None, None] + d[None, None, :]]
 
 
-def _farthest(xy, k, rng):
-    """Indices of k points spread by farthest-point sampling."""
+def farthest_points(xy, k: int, rng) -> np.ndarray:
+    """Indices of ``k`` of the points ``xy`` (N, 2) spread by farthest-point sampling (all of
+    them when N <= k), starting from a random one drawn from ``rng``."""
     n = len(xy)
     if n <= k:
         return np.arange(n)

@@ -116,15 +116,20 @@ def synth_child_killed_at_publish(folder: str) -> None:
 
 @pytest.mark.slow
 def test_a_run_killed_while_publishing_leaves_no_work_folder(tmp_path):
+    kill_then_rerun(tmp_path, synth_child_killed_at_publish)
+    assert temporary_files(tmp_path) == []
+
+
+def kill_then_rerun(tmp_path: Path, child_target) -> None:
+    """Run ``child_target(folder)`` in a child that kills itself, then synthesize there anew."""
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["data_synth"])
     target = tmp_path / "ds"
-    child = ctx.Process(target=synth_child_killed_at_publish, args=(str(target),))
+    child = ctx.Process(target=child_target, args=(str(target),))
     child.start()
     child.join()
     assert child.exitcode == -signal.SIGKILL
     synthesize(target, tiny(), progress=False, overwrite=True)
-    assert temporary_files(tmp_path) == []
 
 
 def synth_child_killed_removing_the_old_dataset(folder: str) -> None:
@@ -144,12 +149,5 @@ def synth_child_killed_removing_the_old_dataset(folder: str) -> None:
 
 @pytest.mark.slow
 def test_a_run_killed_while_removing_the_old_dataset_leaves_nothing_behind(tmp_path):
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["data_synth"])
-    target = tmp_path / "ds"
-    child = ctx.Process(target=synth_child_killed_removing_the_old_dataset, args=(str(target),))
-    child.start()
-    child.join()
-    assert child.exitcode == -signal.SIGKILL
-    synthesize(target, tiny(), progress=False, overwrite=True)
+    kill_then_rerun(tmp_path, synth_child_killed_removing_the_old_dataset)
     assert temporary_files(tmp_path) == []

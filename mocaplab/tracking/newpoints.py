@@ -14,23 +14,9 @@ import numpy as np
 
 from ..camera import Rig
 from ..errors import ConfigError, check_array
-from ..surface import Seeds, SurfaceConfig, measure
+from ..surface import Seeds, SurfaceConfig, farthest_points, measure
 
 __all__ = ["uncovered_points"]
-
-
-def _spread(xy: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of ``k`` points spread over ``xy`` (N, 2) by farthest-point sampling."""
-    n = len(xy)
-    if n <= k:
-        return np.arange(n)
-    out = [int(rng.integers(n))]
-    d = np.linalg.norm(xy - xy[out[0]], axis=1)
-    for _ in range(k - 1):
-        j = int(np.argmax(d))
-        out.append(j)
-        d = np.minimum(d, np.linalg.norm(xy - xy[j], axis=1))
-    return np.array(sorted(out))
 
 
 def uncovered_points(images, rig: Rig, live_xy, *, template: int, mask=None, min_gap: float = 2.0,
@@ -72,11 +58,10 @@ def uncovered_points(images, rig: Rig, live_xy, *, template: int, mask=None, min
         raise ConfigError(f"template: expected a camera index in 0..{C - 1}, got {template!r}")
     if not np.isfinite(min_gap) or min_gap < 0:
         raise ConfigError(f"min_gap: expected a number >= 0, got {min_gap!r}")
-    rng = np.random.default_rng(rng)
     full = np.all(np.isfinite(live), axis=(0, 2))
     if full.sum() < 3:
         return np.zeros((C, 0, 2))
-    pick = np.nonzero(full)[0][_spread(live[template, full], n_seeds, rng)]
+    pick = np.nonzero(full)[0][np.sort(farthest_points(live[template, full], n_seeds, rng))]
     cloud = measure(images, rig, mask=mask, seeds=Seeds(live[:, pick], template),
                     config=SurfaceConfig() if config is None else config)
     if not len(cloud):
