@@ -442,6 +442,7 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
         "strays": np.array(strays, dtype=np.float64).reshape(-1, 4),
         "gains": gains, "offsets": offsets,
     })
+    ds.save_json("clicks.json", simulated_clicks(skeleton, scales, states, rig, cfg))
     ds.save_json("truth/studio.json", {"config": cfg.to_dict(), "digest": cfg.digest(),
                                        "code": code_digest(),
                                        "seconds": round(time.perf_counter() - t_start, 2)})
@@ -452,6 +453,36 @@ def _render_dataset(work: Path, cfg: StudioConfig, progress: bool) -> None:
         bar_length=cfg.bar.length, calibration_count=len(bt.targets),
         source=f"mocaplab synthetic studio, seed {cfg.seed}, config {cfg.digest()}",
         extra={"focal_guess": cfg.cameras.focal}))
+
+
+#: Standard deviation of the simulated clicks' 3-D error, metres, per coordinate.
+CLICK_NOISE = 0.03
+
+
+def simulated_clicks(skeleton, scales, states, rig, cfg: StudioConfig, *, frame: int = 0) -> dict:
+    """``clicks.json``: the joints a user would click in one frame, simulated.
+
+    The true joints of ``frame`` (the proximal ends of the parts the fitting
+    asks for, ``mocaplab.fitting.initial.CLICK_JOINTS``) with an independent
+    3-D error of :data:`CLICK_NOISE` per coordinate (a person clicks a few
+    centimetres off: a joint's centre is inside the body), projected into
+    every camera's processed image (the first field of interlaced frames),
+    as ``mocaplab.fitting.initial.clicks_to_dict`` writes them.
+    """
+    from mocaplab.fitting.initial import CLICK_JOINTS, Clicks, clicks_to_dict
+
+    parity = 0 if cfg.render.interlaced else None
+    column = 0
+    W = skeleton.forward(states[frame, column], scales)
+    X = np.array([W[skeleton.parts[skeleton.part_index(p)].node, :3, 3] for p in CLICK_JOINTS])
+    rng = np.random.default_rng([cfg.seed, 7, frame])
+    X = X + rng.normal(0.0, CLICK_NOISE, X.shape)
+    view = rig.field(parity) if parity is not None else rig
+    xy = np.stack([cam.project(X) for cam in view])
+    clicks = Clicks(frame, CLICK_JOINTS, xy, note=(
+        f"simulated clicks: the studio's true joints with a {100 * CLICK_NOISE:.0f} cm "
+        "(per coordinate) 3-D error, projected into every camera"))
+    return clicks_to_dict(clicks, list(rig.names))
 
 
 def describe(ds: Dataset) -> str:

@@ -104,7 +104,9 @@ def test_pose_jacobian_matches_finite_differences(model, rng):
     theta = walking_pose(model, rng)
     X = sk.part_ends(theta).reshape(-1, 3).repeat(4, axis=0) + rng.normal(0, 0.05, (136, 3))
     for parts in (None, [sk.part_index("forearm_r")]):
-        F, J, dL = model.field_jacobian(X, theta, parts=parts)
+        fj = model.field_jacobian(X, theta, parts=parts)
+        F, J, dL = fj.value, fj.theta, fj.radii
+        assert np.allclose(fj.gradient, model.field_derivatives(X, theta, parts=parts).gradient)
         assert np.allclose(F, model.field(X, theta, parts=parts), rtol=1e-12)
         dL_ref = model.field_derivatives(X, theta, parts=parts, radius_derivatives=True).radii
         assert np.allclose(dL, dL_ref)
@@ -121,6 +123,43 @@ def test_pose_jacobian_matches_finite_differences(model, rng):
             moved = np.abs(J).max(axis=0) > 0
             assert not moved[sk.dof_index("elbow_l_flex")] and not moved[sk.dof_index("knee_r_flex")]
             assert moved[sk.dof_index("elbow_r_flex")] and moved[sk.dof_index("root_rz")]
+
+
+def test_length_jacobian_matches_finite_differences(model, rng):
+    sk = model.skeleton
+    theta = walking_pose(model, rng)
+    s = rng.uniform(0.9, 1.1, len(sk.parts))
+    X = sk.part_ends(theta, s).reshape(-1, 3).repeat(4, axis=0) + rng.normal(0, 0.05, (136, 3))
+    for parts in (None, [sk.part_index("shank_l")]):
+        dS = model.field_jacobian(X, theta, s, parts=parts, scale_derivatives=True).scales
+        h = 1e-6
+        num = np.empty_like(dS)
+        for q in range(len(s)):
+            e = np.zeros(len(s))
+            e[q] = h
+            num[:, q] = (model.field(X, theta, s + e, parts=parts)
+                         - model.field(X, theta, s - e, parts=parts)) / (2 * h)
+        assert np.abs(num).max() > 1.0
+        assert np.allclose(dS, num, atol=1e-6 * np.abs(num).max())
+
+
+def test_per_point_parts_match_one_part_at_a_time(model, rng):
+    """The one-pass kernel with every point's own part against a loop over the parts."""
+    sk = model.skeleton
+    theta = walking_pose(model, rng)
+    X = sk.part_ends(theta).reshape(-1, 3).repeat(6, axis=0) + rng.normal(0, 0.05, (204, 3))
+    own = rng.integers(0, len(sk.parts), len(X))
+    fj = model.field_jacobian(X, theta, point_parts=own, scale_derivatives=True)
+    for p in np.unique(own):
+        sel = own == p
+        ref = model.field_jacobian(X[sel], theta, parts=[p], scale_derivatives=True)
+        for name in ("value", "theta", "radii", "scales", "gradient"):
+            assert np.allclose(getattr(fj, name)[sel], getattr(ref, name), rtol=1e-10,
+                               atol=1e-12), name
+    with pytest.raises(ConfigError, match="parts or point_parts"):
+        model.field_jacobian(X, theta, parts=[0], point_parts=own)
+    with pytest.raises(ShapeError, match="point_parts"):
+        model.field_jacobian(X, theta, point_parts=own[:3])
 
 
 def sphere(radius_L=0.2, weight=1.0):

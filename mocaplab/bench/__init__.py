@@ -2,7 +2,7 @@
 
 A benchmark is a function ``bench_<stage>(dataset: Dataset | None) -> list[Figure]``,
 one module per stage (``synth``, ``calibration``, ``lsm``, ``surface``,
-``track``, ``body``; ``loading`` for reading recordings), registered in
+``track``, ``body``, ``fit``; ``loading`` for reading recordings), registered in
 :data:`BENCHES`.  Without a dataset it uses (and, the first time,
 synthesizes) the default studio dataset; ``--dataset DIR`` runs it on any
 studio dataset.  The peers run beside ours are in
@@ -34,6 +34,7 @@ from .body import bench_body
 from .calibration import bench_calib
 from .data import default_dataset
 from .figures import Figure, Goal, format_table, goal_met, parse_goal
+from .fit import bench_fit
 from .loading import bench_loading
 from .lsm import bench_lsm
 from .surface import bench_surface
@@ -49,6 +50,7 @@ BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "surface": bench_surface,
     "track": bench_track,
     "body": bench_body,
+    "fit": bench_fit,
     "loading": bench_loading,
 }
 

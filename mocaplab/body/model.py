@@ -22,6 +22,7 @@ surface at ``0.589 L`` for the default threshold 0.5.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,11 +64,18 @@ class FieldJacobian(NamedTuple):
         ``dF/dtheta`` for the D degrees of freedom of ``S_motion``.
     radii : ndarray, shape (N, M, 3) or None
         ``dF/dL`` for the M primitives' radii; None unless requested.
+    scales : ndarray, shape (N, P) or None
+        ``dF/ds`` for the P length coefficients of ``S_skel``; None unless
+        requested.
+    gradient : ndarray, shape (N, 3) or None
+        ``dF/dX``, the spatial gradient.
     """
 
     value: np.ndarray
     theta: np.ndarray
     radii: np.ndarray | None
+    scales: np.ndarray | None = None
+    gradient: np.ndarray | None = None
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -191,7 +199,8 @@ class BodyModel:
                                  radius_derivatives=radius_derivatives)
 
     def field_jacobian(self, points, theta, scales=None, shape=None, *, parts=None,
-                       radii=None, radius_derivatives: bool = True) -> FieldJacobian:
+                       radii=None, radius_derivatives: bool = True,
+                       scale_derivatives: bool = False, point_parts=None) -> FieldJacobian:
         """The field and its derivatives with respect to the pose and the radii.
 
         Parameters
@@ -204,8 +213,23 @@ class BodyModel:
             As for :meth:`metaballs`.
         parts : sequence of int, optional
             Use only these parts' primitives (the observation's body part, eq. 15).
+        point_parts : array_like of int, shape (N,), optional
+            Each point's own body part: its field is that part's primitives
+            alone (eq. 15 for observations segmented into parts), in one pass.
+            Excludes ``parts``.
         radius_derivatives : bool
             Also return ``dF/dL``.
+        scale_derivatives : bool
+            Also return ``dF/ds`` for the length coefficients.  A coefficient
+            moves the centres of its part's primitives along the bone
+            (``at * s * bone``), stretches their radii along it (``Lz`` is
+            proportional to ``s``, as in :meth:`shaped_radii`; given ``radii``
+            are taken to scale the same way) and shifts every node whose
+            offset it scales, with everything below it:
+            ``dF/ds_q = sum_i [-grad f_i . R_p (at_i bone_p) + dF/dLz_i Lz_i / s_q]``
+            over the primitives i of part q, plus
+            ``-sum_p grad F_p . R_parent(j) offset_j`` over the nodes j scaled
+            by q and the parts p below them.
 
         Returns
         -------
@@ -218,7 +242,8 @@ class BodyModel:
             rotation about the world axis ``omega_k`` through ``o_k``, and
             ``omega_k`` for a translation (eq. 2-3).
             ``radii`` ``dF/dL`` (N, M, 3), zero for primitives not used;
-            None unless ``radius_derivatives``.
+            None unless ``radius_derivatives``.  ``scales`` ``dF/ds`` (N, P)
+            or None.  ``gradient`` ``dF/dX`` (N, 3).
         """
         sk = self.skeleton
         theta = np.asarray(theta, dtype=np.float64)
@@ -226,18 +251,49 @@ class BodyModel:
         W = sk.forward(theta, scales)
         T = W[[p.node for p in sk.parts]]
         X = np.ascontiguousarray(check_array("points", points, ("N", 3)))
+        if point_parts is not None:
+            if parts is not None:
+                raise ConfigError("field_jacobian: give parts or point_parts, not both")
+            pp = np.asarray(point_parts, dtype=np.int64)
+            if pp.shape != (len(X),):
+                raise ShapeError(f"point_parts: expected shape ({len(X)},), got {pp.shape}")
+        else:
+            pp = np.full(1, -1, dtype=np.int64)
         use = balls.indices(parts)
         R, c = (np.ascontiguousarray(a[use]) for a in balls.world(T))
         axis, pivot, kind = _dof_axes(sk, W)
         anc = _part_ancestors(sk)
         N, D = len(X), sk.n_dofs
+        want_d = radius_derivatives or scale_derivatives
         F, J = np.zeros(N), np.zeros((N, D))
-        dL = np.zeros((N, len(self), 3) if radius_derivatives else (1, 1, 3))
+        dL = np.zeros((N, len(self), 3) if want_d else (1, 1, 3))
+        G = np.zeros((N, len(self), 3) if scale_derivatives else (1, 1, 3))
+        Gx = np.zeros((N, 3))
         _pose_kernel(X, R, c, np.ascontiguousarray(balls.radii[use]),
                      np.ascontiguousarray(balls.weight[use]), self.part[use].astype(np.int64),
                      use.astype(np.int64), len(sk.parts), anc, axis, pivot, kind,
-                     radius_derivatives, F, J, dL)
-        return FieldJacobian(F, J, dL if radius_derivatives else None)
+                     want_d, scale_derivatives, pp, F, J, dL, G, Gx)
+        dS = self._scale_terms(sk, W, T, balls, dL, G, scales) if scale_derivatives else None
+        return FieldJacobian(F, J, dL if radius_derivatives else None, dS, Gx)
+
+    def _scale_terms(self, sk: Skeleton, W, T, balls: Metaballs, dL, G, scales) -> np.ndarray:
+        """``dF/ds`` (N, P) from the per-primitive world gradients G and ``dF/dL`` (N, M, 3)."""
+        s = sk.unit_scales() if scales is None else np.asarray(scales, np.float64)
+        P = len(sk.parts)
+        bones = np.array([p.bone for p in sk.parts])
+        # own primitives: centre along the bone and the radius along it
+        move = np.einsum("mij,mj->mi", T[self.part, :3, :3], self.at[:, None] * bones[self.part])
+        own = -(G * move[None]).sum(axis=2) + dL[:, :, 2] * (balls.radii[:, 2] / s[self.part])
+        onehot = np.zeros((len(self), P))
+        onehot[np.arange(len(self)), self.part] = 1.0
+        out = own @ onehot
+        # nodes whose offset the coefficient scales shift everything below them
+        per_part = np.tensordot(G, onehot, axes=([1], [0])).transpose(0, 2, 1)  # (N, P, 3)
+        for j, below in _scaled_nodes(sk):
+            d = sk.dofs[j]
+            Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
+            out[:, d.scale] -= per_part[:, below].sum(axis=1) @ (Rp @ np.array(d.offset))
+        return out
 
 
 def _dof_axes(sk: Skeleton, W: np.ndarray):
@@ -248,6 +304,16 @@ def _dof_axes(sk: Skeleton, W: np.ndarray):
         axis[i] = Rp @ np.array(d.axis)
     kind = np.array([d.kind == "translation" for d in sk.dofs], dtype=np.int64)
     return axis, np.ascontiguousarray(W[:, :3, 3]), kind
+
+
+@functools.lru_cache(maxsize=8)
+def _scaled_nodes(sk: Skeleton) -> list[tuple[int, list[int]]]:
+    """The nodes whose offset a length coefficient scales, each with the parts below it."""
+    out = []
+    for j, d in enumerate(sk.dofs):
+        if d.scale >= 0 and any(d.offset):
+            out.append((j, [q for q, p in enumerate(sk.parts) if j in sk.ancestors(p.node)]))
+    return out
 
 
 def _part_ancestors(sk: Skeleton) -> np.ndarray:
@@ -261,12 +327,15 @@ def _part_ancestors(sk: Skeleton) -> np.ndarray:
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot, kind, want_d,
-                 F, J, dL):
+                 want_g, point_part, F, J, dL, Gm, Gx):
     N = X.shape[0]
+    own = point_part[0] >= 0
     for n in numba.prange(N):
         G = np.zeros((n_parts, 3))
         acc = 0.0
         for i in range(R.shape[0]):
+            if own and ball_part[i] != point_part[n]:
+                continue
             f, u0, u1, u2 = primitive_field(X[n, 0], X[n, 1], X[n, 2], R, c, L, w, i)
             g0, g1, g2 = primitive_gradient(R, L, i, f, u0, u1, u2)
             acc += f
@@ -274,10 +343,15 @@ def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot
             G[p, 0] += g0
             G[p, 1] += g1
             G[p, 2] += g2
+            Gx[n, 0] += g0
+            Gx[n, 1] += g1
+            Gx[n, 2] += g2
+            m = ball_index[i]
             if want_d:
-                m = ball_index[i]
                 d0, d1, d2 = primitive_radius_derivatives(L, i, f, u0, u1, u2)
                 dL[n, m, 0], dL[n, m, 1], dL[n, m, 2] = d0, d1, d2
+            if want_g:
+                Gm[n, m, 0], Gm[n, m, 1], Gm[n, m, 2] = g0, g1, g2
         F[n] = acc
         for p in range(n_parts):
             g0, g1, g2 = G[p, 0], G[p, 1], G[p, 2]

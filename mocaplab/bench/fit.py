@@ -1,0 +1,173 @@
+"""Benchmark of the body-model fitting (section 4) against the studio's true skeleton and body.
+
+Frame 0's surface is measured and tracked through the sequence as ``bench
+track`` does (every third point of the 1-pixel-grid cloud: the fit takes at
+most ``SequenceConfig.motion.max_points`` per frame), the clicks are the
+studio's simulated ones (``clicks.json``: true joints with 3 cm of noise),
+and :func:`~mocaplab.fitting.sequence.fit_sequence` fits the default model.
+Truth: the studio's joints (the parts' proximal ends), limb lengths, joint
+angles and mesh.  Baselines in the same run: the clicked joints tracked as
+key points and triangulated (a skeleton without a body model), and the fit of
+the body in the clicked frame with skeleton and primitives alternating
+against all at once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+
+from data_synth import StudioTruth
+
+from ..body.mesh import isosurface
+from ..body.model import default_model
+from ..camera import default_template
+from ..dataset import Dataset
+from ..evaluate import distance_summary, point_mesh_distance
+from ..fitting import fit
+from ..fitting.initial import clicks_from_dict, initial_posture, triangulate_clicks
+from ..fitting.observations import Joints2D
+from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations
+from ..images import foreground_mask
+from ..surface import SurfaceConfig, auto_seeds, measure
+from ..tracking import TrackingConfig, filter_trajectories, track
+from .data import default_dataset
+from .figures import Figure
+
+__all__ = ["bench_fit", "joint_errors"]
+
+SAGITTAL = ("hip_l_flex", "hip_r_flex", "knee_l_flex", "knee_r_flex", "elbow_l_flex",
+            "elbow_r_flex")
+
+
+def joint_errors(model, thetas, scales, truth_joints, parts) -> np.ndarray:
+    """Distances (F, K) between the model's and the true joints of ``parts``, metres."""
+    sk = model.skeleton
+    nodes = [sk.parts[sk.part_index(p)].node for p in parts]
+    J = sk.joint_positions(np.asarray(thetas), scales)[:, nodes]
+    return np.linalg.norm(J - truth_joints[:, nodes], axis=-1)
+
+
+def _surface_distance(model, state, truth, k: int, column: int) -> float:
+    """Mean of studio-to-model and model-to-studio distances of frame k, mm."""
+    T = model.part_transforms(state.theta[k], state.scales)
+    balls = model.metaballs(state.scales, state.shape, state.model_radii(model))
+    iso = isosurface(balls, T, model.threshold, groups=[[p] for p in range(len(T))])
+    to_model = point_mesh_distance(truth.posed_vertices(k, column), iso.vertices, iso.faces)
+    to_studio = truth.distance_to_mesh(iso.vertices, k, column)
+    return 1000 * 0.5 * (distance_summary(to_model).mean + distance_summary(to_studio).mean)
+
+
+def bench_fit(dataset: Dataset | None) -> list[Figure]:
+    """Fit the default model to the tracked studio walk from the simulated clicks."""
+    ds = dataset if dataset is not None else default_dataset(progress=False)
+    truth = StudioTruth.load(ds)
+    meta = truth.meta
+    column = truth.time_index(meta.parity)
+    images = ds.load_field()
+    rig = ds.load_field_rig(truth.rig)
+    tpl = default_template(len(rig))
+    model = default_model()
+    sk = model.skeleton
+    clicks = clicks_from_dict(ds.load_json("clicks.json"), list(rig.names))
+    k0 = clicks.frame
+    cfg = SurfaceConfig()
+    mask = foreground_mask(images[:, tpl], k0)
+    cloud = measure(images[k0], rig, mask=mask, seeds=auto_seeds(images[k0], rig, mask, config=cfg),
+                    config=cfg)
+    xy0 = cloud.xy[:, ::3]
+    T = len(images)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        traj = track(images, rig, xy0, template=tpl, start=k0, fps=meta.fps,
+                     config=TrackingConfig(), executor=pool)
+        kept, _ = filter_trajectories(traj)
+        keys = track(images, rig, clicks.xy, template=tpl, start=k0, fps=meta.fps,
+                     config=TrackingConfig())
+        t0 = time.perf_counter()
+        seq = fit_sequence(model, list(rig), kept, clicks, SequenceConfig(), executor=pool)
+        t_seq = time.perf_counter() - t0
+    true_joints = truth.joints[:, column]                       # (T, D, 3)
+    true_theta = truth.states[:, column]
+    parts = sk.part_names
+    err = joint_errors(model, seq.state.theta, seq.state.scales, true_joints, parts)
+    per_part = 1000 * err.mean(axis=0)
+    arms = {side: float(1000 * err[:, [parts.index(f"{p}_{side}") for p in
+                                       ("upper_arm", "forearm", "hand")]].mean())
+            for side in ("l", "r")}
+    worst_arm = max(arms, key=arms.get)
+    click_parts = list(clicks.parts)
+    err_fit_clicked = joint_errors(model, seq.state.theta, seq.state.scales, true_joints,
+                                   click_parts)
+    # baseline: the clicked joints tracked and triangulated, no body model
+    nodes = [sk.parts[sk.part_index(p)].node for p in click_parts]
+    kerr = np.linalg.norm(keys.xyz - true_joints[:, nodes], axis=-1)
+    k_fin = np.isfinite(kerr)
+    init_err = joint_errors(model, seq.initial.theta, seq.initial.scales,
+                            true_joints[k0:k0 + 1], parts)
+    lengths = sk.bone_lengths(seq.state.scales)
+    true_lengths = sk.bone_lengths(truth.scales)
+    len_err = 1000 * np.abs(lengths - true_lengths)
+    sag = [sk.dof_index(n) for n in SAGITTAL]
+    ang = np.rad2deg(np.abs(seq.state.theta[:, sag] - true_theta[:, sag]))
+    shape_after = _surface_distance(model, seq.state, truth, k0, column)
+    true_state = seq.state.with_theta(true_theta)
+    default_body = replace(true_state, scales=truth.scales, shape=model.unit_shape(),
+                           radii=np.ones((len(model), 3)))
+    shape_before = _surface_distance(model, default_body, truth, k0, column)
+    # alternation against joint optimisation, the clicked frame's body fit
+    j2 = Joints2D(tuple(rig), clicks.parts, clicks.xy, SequenceConfig().click_sigma_px)
+    init = initial_posture(model, triangulate_clicks(list(rig), clicks), clicks=j2)
+    obs0 = frame_observations(kept, k0 - int(kept.frames[0]), clicks=j2)
+    compare = {}
+    for name, alternate in (("alternating", True), ("joint", False)):
+        t1 = time.perf_counter()
+        res = fit(model, [obs0], init, replace(SequenceConfig().body, alternate=alternate))
+        e = joint_errors(model, res.state.theta, res.state.scales, true_joints[k0:k0 + 1], parts)
+        compare[name] = (float(1000 * e.mean()), time.perf_counter() - t1, res.cost[-1])
+    per_frame_s = float(np.mean([f["seconds"] for f in seq.per_frame]))
+    worst = int(np.argmax(per_part))
+    part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
+    return [
+        Figure("frames", T, "", note=f"{T} frames, {xy0.shape[1]} tracked points (every third of "
+                                     f"frame {k0}'s cloud), clicks in frame {k0}, the true rig"),
+        Figure("mpjpe_mm", float(1000 * err.mean()), "mm", "<= 15",
+               peer={"name": "tracked key points, triangulated (no model)",
+                     "value": float(1000 * kerr[k_fin].mean()) if k_fin.any() else None},
+               note=f"mean 3-D error of the {len(parts)} joints (the parts' proximal ends) over "
+                    f"all frames; per part: {part_note}; the peer is scored on the "
+                    f"{len(click_parts)} clicked joints where tracked ({100 * k_fin.mean():.0f} % of "
+                    f"them), where the fit's is {1000 * err_fit_clicked.mean():.1f} mm"),
+        Figure("worst_part_mpjpe_mm", float(per_part[worst]), "mm",
+               note=f"{parts[worst]}"),
+        Figure("occluded_arm_mpjpe_mm", arms[worst_arm], "mm", "<= 25",
+               note=f"the worse arm ({'left' if worst_arm == 'l' else 'right'}; shoulder, elbow, "
+                    f"wrist); the other {arms['r' if worst_arm == 'l' else 'l']:.1f} mm"),
+        Figure("initial_mpjpe_mm", float(1000 * init_err.mean()), "mm",
+               note=f"frame {k0}: the posture from the clicks alone (inverse kinematics), "
+                    "before any fit"),
+        Figure("limb_length_mae_mm", float(len_err.mean()), "mm", "<= 5",
+               note="bone lengths of the 17 parts against the studio's; worst "
+                    f"{parts[int(np.argmax(len_err))]} {len_err.max():.1f} mm"),
+        Figure("shape_mean_distance_mm", shape_after, "mm", "<= 5",
+               peer={"name": "default model at the true pose and lengths", "value": shape_before},
+               note=f"frame {k0}: mean of fitted-model-to-studio and studio-to-model distances "
+                    "(per-part surfaces, eq. 15)"),
+        Figure("sagittal_angle_mae_deg", float(ang.mean()), "deg", "<= 3",
+               note="hips, knees, elbows flexion over all frames; per DoF " +
+                    ", ".join(f"{n} {v:.1f}" for n, v in zip(SAGITTAL, ang.mean(0), strict=True))),
+        Figure("seconds_per_frame", per_frame_s, "s", "<= 1",
+               note="one frame's motion fit (two passes: fit and smoothing; the mean of the "
+                    "second), in a worker of 2"),
+        Figure("sequence_seconds", t_seq, "s",
+               note="clicks to the whole sequence's fit (initial posture, body, every frame "
+                    "twice), 2 worker processes"),
+        Figure("alternating_mpjpe_mm", compare["alternating"][0], "mm",
+               peer={"name": "all groups at once", "value": compare["joint"][0]},
+               note=f"frame {k0}'s body fit from the clicks: alternating {compare['alternating'][1]:.1f} s "
+                    f"cost {compare['alternating'][2]:.0f}; at once {compare['joint'][1]:.1f} s cost "
+                    f"{compare['joint'][2]:.0f}"),
+    ]
