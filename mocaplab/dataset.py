@@ -1151,9 +1151,10 @@ class MemoryDataset(_Base):
         self._versions: dict[tuple[str, str], int] = {}
 
     @classmethod
-    def from_dataset(cls, source: Dataset | MemoryDataset, *, rigs: Sequence[str] = ("rig.json",)
-                     ) -> MemoryDataset:
-        """An in-memory copy of a dataset's metadata, images and rigs (not its results).
+    def from_dataset(cls, source: Dataset | MemoryDataset, *, rigs: Sequence[str] = ("rig.json",),
+                     inputs: Sequence[str] = ("clicks.json", "keypoints.json")) -> MemoryDataset:
+        """An in-memory copy of a dataset's metadata, images, rigs and clicked inputs (not its
+        results).
 
         Stages run on the copy exactly as on the folder, and write nothing to
         disk: the way to try a configuration on a recording, or to run a
@@ -1164,6 +1165,9 @@ class MemoryDataset(_Base):
         source : Dataset or MemoryDataset
         rigs : sequence of str
             Rig files to copy where they exist (e.g. ``"truth/rig.json"`` too).
+        inputs : sequence of str
+            JSON files a person made to copy where they exist (the clicked
+            joints and key points).
         """
         meta = source.load_meta()
         twin = cls(meta)
@@ -1177,6 +1181,11 @@ class MemoryDataset(_Base):
         for name in rigs:
             if source.has_rig(name):
                 twin._rigs[name] = source.load_rig(name)
+        for name in inputs:
+            try:
+                twin.save_json(name, source.load_json(name))
+            except DatasetError:
+                pass
         return twin
 
     def _where(self, kind: str, camera: str | None = None) -> str:

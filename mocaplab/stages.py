@@ -13,6 +13,7 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError, MocaplabError
 from .export import cloud_ply_bytes, trc_text
+from .fitting.sequence import SequenceConfig
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 from .tracking import (
@@ -33,9 +35,9 @@ from .tracking import (
     uncovered_points,
 )
 
-__all__ = ["CalibrationStageConfig", "DatasetFrames", "SurfaceStageConfig", "TrackingStageConfig",
-           "cloud_warnings", "run_calibration", "run_surface", "run_tracking", "save_keypoints",
-           "saved_report"]
+__all__ = ["CalibrationStageConfig", "DatasetFrames", "FittingStageConfig", "SurfaceStageConfig",
+           "TrackingStageConfig", "cloud_warnings", "fitting_warnings", "run_calibration",
+           "run_fitting", "run_surface", "run_tracking", "save_keypoints", "saved_report"]
 
 
 @dataclass(frozen=True)
@@ -478,4 +480,151 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                   kept.cov, axis1=-2, axis2=-1)))) if kept.tracked.any() else None),
               "warnings": tracking_warnings(traj, len(cloud))}
     dataset.save_report("tracking", report)
+    return report
+
+
+@dataclass(frozen=True)
+class FittingStageConfig:
+    clicks: str = "clicks.json"   # the clicked joints (the joint placer, or the studio's simulated)
+    trajectories: str = "filtered"  # results/tracking/<this>.npz: the tracked points fitted to
+    sequence: SequenceConfig = field(default_factory=lambda: SequenceConfig())
+    model: str | None = None      # a body model TOML (default: the packaged adult)
+    rig: str = "rig.json"
+    bvh: bool = True              # exports/fitting/motion.bvh
+    glb: bool = True              # exports/fitting/body.glb: the skinned model and its motion
+    meshes: bool = True           # exports/fitting/meshes/frameNNNNNN.ply: the model per frame
+    force: bool = False
+
+
+def fitting_warnings(per_frame: list, body_residuals: dict, n_points: int) -> list[str]:
+    """Why a fit is poor, in words (empty list: nothing to say)."""
+    out = []
+    failed = [i for i, f in enumerate(per_frame) if not f["success"]]
+    if failed:
+        out.append(f"{len(failed)} of {len(per_frame)} frames did not converge "
+                   f"(rows {failed[:8]}{'...' if len(failed) > 8 else ''})")
+    rms = (body_residuals.get("attractors") or {}).get("rms_sigma")
+    if rms is not None and rms > 2.0:
+        out.append(f"the surface points sit {rms:.1f} sigma from the fitted model on average: "
+                   "a poor initial posture (check the clicks) or a body the model cannot take")
+    if n_points < 200:
+        out.append(f"only {n_points} tracked points in the clicked frame: the shape is weakly "
+                   "determined")
+    return out
+
+
+def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfig(), *,
+                executor=None, progress: bool = False) -> dict:
+    """Fit the body model to the tracked sequence from the clicked joints (section 4).
+
+    Reads the calibrated rig, the tracking stage's trajectories and the
+    clicks file (``clicks.json``: written by the joint placer, or by the
+    studio as simulated clicks); saves ``results/fitting/motion.npz`` (the
+    body: lengths, shape, radii; the motion of every frame), and the exports:
+    the motion as BVH, the skinned layered skin with its animation as glTF,
+    the fitted model of every frame as a PLY mesh.  A rerun with unchanged
+    inputs returns the saved report.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    config : FittingStageConfig
+    executor : concurrent.futures.Executor, optional
+        Fits the frames in parallel (results do not depend on it).
+    progress : bool
+
+    Returns
+    -------
+    dict
+        The report (also ``results/reports/fitting.json``): lengths and shape
+        by name, per-frame success and residuals, the body fit's cost per
+        round and residuals by type, warnings.
+    """
+    from .body.model import default_model, load_model
+    from .fitting.initial import clicks_from_dict
+    from .fitting.layout import BodyState
+    from .fitting.sequence import fit_sequence
+
+    meta = dataset.load_meta()
+    if not dataset.has_rig(config.rig):
+        raise DatasetError(f"{config.rig} not found: run the calibration stage first")
+    if not dataset.has_arrays(f"results/tracking/{config.trajectories}"):
+        raise DatasetError(f"results/tracking/{config.trajectories}.npz not found: run the "
+                           "tracking stage first (run_tracking)")
+    try:
+        clicks_doc = dataset.load_json(config.clicks)
+    except DatasetError:
+        raise DatasetError(f"{config.clicks} not found: click the key joints in one frame "
+                           "(mocaplab.widgets.JointPlacer) and save them, or write the file "
+                           "(mocaplab.fitting.initial.clicks_to_dict)") from None
+    rig = dataset.load_field_rig(dataset.load_rig(config.rig))
+    clicks = clicks_from_dict(clicks_doc, list(rig.names), source=config.clicks)
+    model_path = None if config.model is None else Path(getattr(dataset, "root", ".")) / config.model
+    model = default_model() if model_path is None else load_model(model_path)
+    try:
+        tracking_key = dataset.load_report("tracking").get("key")
+    except DatasetError:
+        tracking_key = None
+    key = _key({"sequence": asdict(config.sequence), "clicks": clicks_doc,
+                "trajectories": config.trajectories, "tracking": tracking_key,
+                "model": model_path and hashlib.sha256(model_path.read_bytes()).hexdigest(),
+                "rig": rig_to_dict(rig), "exports": [config.bvh, config.glb, config.meshes]})
+    old = saved_report(dataset, "fitting", key, force=config.force, reads_back=lambda: (
+        BodyState.from_arrays(dataset.load_result("fitting", "motion"))))
+    if old is not None:
+        return old
+    traj = Trajectories.from_arrays(dataset.load_result("tracking", config.trajectories))
+    seq = fit_sequence(model, list(rig), traj, clicks, config.sequence, executor=executor,
+                       progress=progress)
+    st = seq.state
+    sk = model.skeleton
+    dataset.save_result("fitting", "motion", {
+        **st.to_arrays(), "frames": seq.frames, "dof_names": np.array(sk.dof_names),
+        "part_names": np.array(sk.part_names), "shape_names": np.array(model.shape_names),
+        "initial_theta": seq.initial.theta})
+    exports = []
+    if config.bvh:
+        from .export import bvh_text
+
+        dataset.save_export("fitting/motion.bvh", bvh_text(sk, st.theta, st.scales,
+                                                          fps=meta.fps).encode())
+        exports.append("fitting/motion.bvh")
+    if config.glb:
+        from .body.skin import layered_skin
+        from .export import glb_bytes
+
+        skin = layered_skin(model, st.theta[0], st.scales, st.shape, radii=st.model_radii(model))
+        dataset.save_export("fitting/body.glb", glb_bytes(skin, sk, st.theta, st.scales,
+                                                          fps=meta.fps))
+        exports.append("fitting/body.glb")
+    if config.meshes:
+        from .body.mesh import isosurface
+        from .export import ply_bytes
+
+        balls = model.metaballs(st.scales, st.shape, st.model_radii(model))
+        groups = [[p] for p in range(len(sk.parts))]
+        for k, f in enumerate(seq.frames):
+            iso = isosurface(balls, model.part_transforms(st.theta[k], st.scales),
+                             model.threshold, groups=groups)
+            name = f"fitting/meshes/frame{int(f):06d}.ply"
+            dataset.save_export(name, ply_bytes(iso.vertices, faces=iso.faces))
+        exports.append(f"fitting/meshes/ ({len(seq.frames)} frames)")
+    body = seq.body
+    report = {"stage": "fitting", "key": key, "frames": [int(seq.frames[0]),
+                                                          int(seq.frames[-1]) + 1],
+              "clicked_frame": clicks.frame, "clicks_note": clicks.note,
+              "seconds": seq.seconds,
+              "lengths_m": {p: round(float(v), 4) for p, v in
+                            zip(sk.part_names, sk.bone_lengths(st.scales), strict=True)},
+              "shape": {n: round(float(v), 4) for n, v in
+                        zip(model.shape_names, st.shape, strict=True)},
+              "body_fit": {"success": body.success, "message": body.message,
+                           "cost": [round(c, 3) for c in body.cost],
+                           "residuals": body.residuals, "outliers": body.outliers,
+                           "seconds": body.seconds},
+              "per_frame": seq.per_frame, "exports": exports,
+              "warnings": fitting_warnings(seq.per_frame, body.residuals,
+                                           int(np.isfinite(traj.xyz[clicks.frame - int(
+                                               traj.frames[0])]).all(1).sum()))}
+    dataset.save_report("fitting", report)
     return report

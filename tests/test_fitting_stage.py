@@ -1,0 +1,81 @@
+"""The fitting stage on the small studio: from the simulated clicks to the motion and its exports."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from data_synth import StudioTruth
+from mocaplab.bench.fit import joint_errors
+from mocaplab.body.model import default_model
+from mocaplab.dataset import MemoryDataset
+from mocaplab.errors import DatasetError
+from mocaplab.fitting import BodyState
+from mocaplab.stages import (
+    FittingStageConfig,
+    SurfaceStageConfig,
+    TrackingStageConfig,
+    run_fitting,
+    run_surface,
+    run_tracking,
+)
+from mocaplab.surface import half_size_config
+
+
+@pytest.fixture(scope="module")
+def fitted(small_dataset):
+    twin = MemoryDataset.from_dataset(small_dataset)
+    truth = StudioTruth.load(small_dataset)
+    twin.save_rig(truth.rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    run_tracking(twin, TrackingStageConfig(new_every=None))
+    rep = run_fitting(twin, FittingStageConfig())
+    return twin, truth, rep
+
+
+def test_fitting_stage_follows_the_true_skeleton(fitted):
+    twin, truth, rep = fitted
+    meta = twin.load_meta()
+    model = default_model()
+    st = BodyState.from_arrays(twin.load_result("fitting", "motion"))
+    assert st.theta.shape == (meta.frame_count, model.skeleton.n_dofs)
+    column = truth.time_index(meta.parity)
+    err = joint_errors(model, st.theta, st.scales, truth.joints[:, column],
+                       model.skeleton.part_names)
+    init = joint_errors(model, twin.load_result("fitting", "motion")["initial_theta"], st.scales,
+                        truth.joints[:1, column], model.skeleton.part_names)
+    # half-size images and 3 cm clicks: centimetres, better than the clicks, never exact
+    assert 0.002 < np.median(err) < 0.04
+    assert np.median(err[0]) < np.median(init)
+    lengths = np.array(list(rep["lengths_m"].values()))
+    true = model.skeleton.bone_lengths(truth.scales)
+    assert np.median(np.abs(lengths - true)) < 0.03
+    assert rep["body_fit"]["cost"][-1] < rep["body_fit"]["cost"][0]
+    assert len(rep["per_frame"]) == meta.frame_count
+
+
+def test_fitting_stage_exports_and_resumes(fitted):
+    twin, _, rep = fitted
+    meta = twin.load_meta()
+    bvh = twin.load_export("fitting/motion.bvh").decode()
+    assert bvh.startswith("HIERARCHY") and f"Frames: {meta.frame_count}" in bvh
+    assert twin.load_export("fitting/body.glb")[:4] == b"glTF"
+    ply = twin.load_export("fitting/meshes/frame000000.ply")
+    assert ply.startswith(b"ply") and b"element face" in ply
+    assert run_fitting(twin, FittingStageConfig()) == rep
+
+
+def test_fitting_stage_names_what_is_missing(small_dataset):
+    twin = MemoryDataset.from_dataset(small_dataset, inputs=())
+    truth = StudioTruth.load(small_dataset)
+    with pytest.raises(DatasetError, match="rig.json"):
+        run_fitting(twin)
+    twin.save_rig(truth.rig)
+    with pytest.raises(DatasetError, match="run the tracking stage"):
+        run_fitting(twin)
+    twin.save_result("tracking", "filtered", {"xyz": np.zeros((1, 1, 3))})
+    with pytest.raises(DatasetError, match="clicks.json not found"):
+        run_fitting(twin)
+    twin.save_json("clicks.json", {"frame": 0, "joints": {"pelvis": {"nowhere": [1, 2]}}})
+    with pytest.raises(DatasetError, match="no camera 'nowhere'"):
+        run_fitting(twin)
