@@ -581,7 +581,7 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
     dataset.save_result("fitting", "motion", {
         **st.to_arrays(), "frames": seq.frames, "dof_names": np.array(sk.dof_names),
         "part_names": np.array(sk.part_names), "shape_names": np.array(model.shape_names),
-        "initial_theta": seq.initial.theta})
+        "initial_theta": seq.initial.theta, "world_from_fit": seq.world_from_fit})
     exports = []
     if config.bvh:
         from .export import bvh_text

@@ -96,7 +96,7 @@ def test_every_observation_type_has_the_jacobian_of_its_residuals(model):
     cfg = FitConfig(limit_sigma=0.02)
     prob = _Problem(model, [obs], ps, cfg, state.scales)
     x = ps.pack()
-    r, J, types = prob.evaluate(x)
+    _, J, types = prob.evaluate(x)
     J = J.toarray()
     num = np.zeros_like(J)
     h = 1e-6

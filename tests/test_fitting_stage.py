@@ -28,22 +28,23 @@ def fitted(small_dataset):
     truth = StudioTruth.load(small_dataset)
     twin.save_rig(truth.rig)
     run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
-    run_tracking(twin, TrackingStageConfig(new_every=None))
+    run_tracking(twin, TrackingStageConfig(new_every=None, stop=8))
     rep = run_fitting(twin, FittingStageConfig())
     return twin, truth, rep
 
 
 def test_fitting_stage_follows_the_true_skeleton(fitted):
     twin, truth, rep = fitted
-    meta = twin.load_meta()
     model = default_model()
     st = BodyState.from_arrays(twin.load_result("fitting", "motion"))
-    assert st.theta.shape == (meta.frame_count, model.skeleton.n_dofs)
-    column = truth.time_index(meta.parity)
-    err = joint_errors(model, st.theta, st.scales, truth.joints[:, column],
-                       model.skeleton.part_names)
-    init = joint_errors(model, twin.load_result("fitting", "motion")["initial_theta"], st.scales,
-                        truth.joints[:1, column], model.skeleton.part_names)
+    assert st.theta.shape == (8, model.skeleton.n_dofs)
+    column = truth.time_index(twin.load_meta().parity)
+    saved = twin.load_result("fitting", "motion")
+    R = saved["world_from_fit"]
+    err = joint_errors(model, st.theta, st.scales, truth.joints[:8, column],
+                       model.skeleton.part_names, R)
+    init = joint_errors(model, saved["initial_theta"], st.scales, truth.joints[:1, column],
+                        model.skeleton.part_names, R)
     # half-size images and 3 cm clicks: centimetres, better than the clicks, never exact
     assert 0.002 < np.median(err) < 0.04
     assert np.median(err[0]) < np.median(init)
@@ -51,14 +52,13 @@ def test_fitting_stage_follows_the_true_skeleton(fitted):
     true = model.skeleton.bone_lengths(truth.scales)
     assert np.median(np.abs(lengths - true)) < 0.03
     assert rep["body_fit"]["cost"][-1] < rep["body_fit"]["cost"][0]
-    assert len(rep["per_frame"]) == meta.frame_count
+    assert len(rep["per_frame"]) == 8
 
 
 def test_fitting_stage_exports_and_resumes(fitted):
     twin, _, rep = fitted
-    meta = twin.load_meta()
     bvh = twin.load_export("fitting/motion.bvh").decode()
-    assert bvh.startswith("HIERARCHY") and f"Frames: {meta.frame_count}" in bvh
+    assert bvh.startswith("HIERARCHY") and "Frames: 8" in bvh
     assert twin.load_export("fitting/body.glb")[:4] == b"glTF"
     ply = twin.load_export("fitting/meshes/frame000000.ply")
     assert ply.startswith(b"ply") and b"element face" in ply

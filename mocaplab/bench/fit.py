@@ -29,9 +29,8 @@ from ..camera import default_template
 from ..dataset import Dataset
 from ..evaluate import distance_summary, point_mesh_distance
 from ..fitting import fit
-from ..fitting.initial import clicks_from_dict, initial_posture, triangulate_clicks
-from ..fitting.observations import Joints2D
-from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations
+from ..fitting.initial import clicks_from_dict, initial_posture
+from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
 from ..images import foreground_mask
 from ..surface import SurfaceConfig, auto_seeds, measure
 from ..tracking import TrackingConfig, filter_trajectories, track
@@ -44,21 +43,28 @@ SAGITTAL = ("hip_l_flex", "hip_r_flex", "knee_l_flex", "knee_r_flex", "elbow_l_f
             "elbow_r_flex")
 
 
-def joint_errors(model, thetas, scales, truth_joints, parts) -> np.ndarray:
-    """Distances (F, K) between the model's and the true joints of ``parts``, metres."""
+def joint_errors(model, thetas, scales, truth_joints, parts, world_from_fit=None) -> np.ndarray:
+    """Distances (F, K) between the model's and the true joints of ``parts``, metres.
+
+    ``world_from_fit`` (3, 3) turns the model's frame into the truth's
+    (``SequenceFit.world_from_fit``).
+    """
     sk = model.skeleton
     nodes = [sk.parts[sk.part_index(p)].node for p in parts]
     J = sk.joint_positions(np.asarray(thetas), scales)[:, nodes]
+    if world_from_fit is not None:
+        J = J @ np.asarray(world_from_fit).T
     return np.linalg.norm(J - truth_joints[:, nodes], axis=-1)
 
 
-def _surface_distance(model, state, truth, k: int, column: int) -> float:
+def _surface_distance(model, state, truth, k: int, column: int, world_from_fit=None) -> float:
     """Mean of studio-to-model and model-to-studio distances of frame k, mm."""
     T = model.part_transforms(state.theta[k], state.scales)
     balls = model.metaballs(state.scales, state.shape, state.model_radii(model))
     iso = isosurface(balls, T, model.threshold, groups=[[p] for p in range(len(T))])
-    to_model = point_mesh_distance(truth.posed_vertices(k, column), iso.vertices, iso.faces)
-    to_studio = truth.distance_to_mesh(iso.vertices, k, column)
+    V = iso.vertices if world_from_fit is None else iso.vertices @ np.asarray(world_from_fit).T
+    to_model = point_mesh_distance(truth.posed_vertices(k, column), V, iso.faces)
+    to_studio = truth.distance_to_mesh(V, k, column)
     return 1000 * 0.5 * (distance_summary(to_model).mean + distance_summary(to_studio).mean)
 
 
@@ -93,7 +99,8 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     true_joints = truth.joints[:, column]                       # (T, D, 3)
     true_theta = truth.states[:, column]
     parts = sk.part_names
-    err = joint_errors(model, seq.state.theta, seq.state.scales, true_joints, parts)
+    R = seq.world_from_fit
+    err = joint_errors(model, seq.state.theta, seq.state.scales, true_joints, parts, R)
     per_part = 1000 * err.mean(axis=0)
     arms = {side: float(1000 * err[:, [parts.index(f"{p}_{side}") for p in
                                        ("upper_arm", "forearm", "hand")]].mean())
@@ -101,32 +108,34 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     worst_arm = max(arms, key=arms.get)
     click_parts = list(clicks.parts)
     err_fit_clicked = joint_errors(model, seq.state.theta, seq.state.scales, true_joints,
-                                   click_parts)
+                                   click_parts, R)
     # baseline: the clicked joints tracked and triangulated, no body model
     nodes = [sk.parts[sk.part_index(p)].node for p in click_parts]
     kerr = np.linalg.norm(keys.xyz - true_joints[:, nodes], axis=-1)
     k_fin = np.isfinite(kerr)
     init_err = joint_errors(model, seq.initial.theta, seq.initial.scales,
-                            true_joints[k0:k0 + 1], parts)
+                            true_joints[k0:k0 + 1], parts, R)
     lengths = sk.bone_lengths(seq.state.scales)
     true_lengths = sk.bone_lengths(truth.scales)
     len_err = 1000 * np.abs(lengths - true_lengths)
     sag = [sk.dof_index(n) for n in SAGITTAL]
     ang = np.rad2deg(np.abs(seq.state.theta[:, sag] - true_theta[:, sag]))
-    shape_after = _surface_distance(model, seq.state, truth, k0, column)
+    shape_after = _surface_distance(model, seq.state, truth, k0, column, R)
     true_state = seq.state.with_theta(true_theta)
     default_body = replace(true_state, scales=truth.scales, shape=model.unit_shape(),
                            radii=np.ones((len(model), 3)))
     shape_before = _surface_distance(model, default_body, truth, k0, column)
     # alternation against joint optimisation, the clicked frame's body fit
-    j2 = Joints2D(tuple(rig), clicks.parts, clicks.xy, SequenceConfig().click_sigma_px)
-    init = initial_posture(model, triangulate_clicks(list(rig), clicks), clicks=j2)
-    obs0 = frame_observations(kept, k0 - int(kept.frames[0]), clicks=j2)
+    _, _, kept_fit, j2, j3 = upright_inputs(list(rig), kept, clicks,
+                                            SequenceConfig().click_sigma_px)
+    init = initial_posture(model, j3, clicks=j2)
+    obs0 = frame_observations(kept_fit, k0 - int(kept.frames[0]), clicks=j2)
     compare = {}
     for name, alternate in (("alternating", True), ("joint", False)):
         t1 = time.perf_counter()
         res = fit(model, [obs0], init, replace(SequenceConfig().body, alternate=alternate))
-        e = joint_errors(model, res.state.theta, res.state.scales, true_joints[k0:k0 + 1], parts)
+        e = joint_errors(model, res.state.theta, res.state.scales, true_joints[k0:k0 + 1], parts,
+                         R)
         compare[name] = (float(1000 * e.mean()), time.perf_counter() - t1, res.cost[-1])
     per_frame_s = float(np.mean([f["seconds"] for f in seq.per_frame]))
     worst = int(np.argmax(per_part))

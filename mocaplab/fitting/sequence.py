@@ -11,14 +11,14 @@ steps of :func:`fit_sequence`:
    primitive parameters (section 4.3);
 3. the tracked points attached to the parts they lie on in that frame: their
    coordinates in their part's frame (segmentation, section 3.3);
-4. every other frame, independently and so in parallel through any
-   ``concurrent.futures``-style executor: a start from the clicked frame's
-   posture moved by the tracked points' displacement, then the motion fitted
-   to the frame's tracked points, both as attractors of their nearest part's
+4. every other frame, outward from the clicked one: a start predicted from
+   the frames before it (constant angular velocity), then the motion fitted to
+   the frame's tracked points, both as attractors of their nearest part's
    surface (eq. 15) and as points carried by their part (section 4.2), with
    the shape held;
-5. optionally a smoothing pass: every frame refitted with the mean of its
-   neighbours' postures as a reference (temporal smoothness prior).
+5. a smoothing pass, every frame independently and so in parallel through
+   any ``concurrent.futures``-style executor: each refitted with the mean of
+   its neighbours' postures as a reference (temporal smoothness prior).
 
 Points tracked in a frame are the frame's stereo data: the tracking measures
 them by least squares matching in space in every frame (section 2.3).
@@ -42,7 +42,8 @@ from .layout import BodyState
 from .observations import Attached, Attractors, FrameObservations, Joints2D, Pose
 from .solve import FitConfig, FitResult, fit, segment
 
-__all__ = ["SequenceConfig", "SequenceFit", "attach", "fit_sequence", "frame_observations"]
+__all__ = ["SequenceConfig", "SequenceFit", "attach", "fit_sequence", "frame_observations",
+           "upright_inputs", "upright_rotation"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,9 @@ class SequenceConfig:
         bone (skin and clothing slide; tracking errors), per coordinate.
     max_attached : int
         At most this many attached points per frame (spread over the body).
+    damping : float
+        Of the previous frames' angular velocity, the share a frame's start
+        continues (0: the previous posture, 1: constant velocity).
     smooth : bool
         The smoothing pass of step 5.
     """
@@ -69,10 +73,11 @@ class SequenceConfig:
     body: FitConfig = field(default_factory=lambda: FitConfig(
         free=("motion", "lengths", "shape"), rounds=4, max_points=2500, max_nfev=40))
     motion: FitConfig = field(default_factory=lambda: FitConfig(
-        free=("motion",), rounds=2, max_points=1200, max_nfev=25, smooth_sigma=(0.3, 0.1)))
+        free=("motion",), rounds=2, max_points=800, max_nfev=20, smooth_sigma=(0.2, 0.05)))
     click_sigma_px: float = 6.0
     attach_sigma: float = 0.015
-    max_attached: int = 600
+    max_attached: int = 400
+    damping: float = 0.5
     smooth: bool = True
 
     def __post_init__(self):
@@ -94,6 +99,12 @@ class SequenceFit:
         The body and the motion of every frame of ``frames``.
     frames : ndarray of int, shape (F,)
         The sequence's frame numbers.
+    world_from_fit : ndarray, shape (3, 3)
+        The rotation from the frame the model was fitted in (z along the
+        clicked torso, so the skeleton's upright rest pose and its root's
+        limits fit) to the rig's world frame (a calibrated rig's world is a
+        camera's, with y down): a model point ``X`` is ``world_from_fit @ X``
+        in the rig's frame.
     initial : BodyState
         The clicked frame's posture from the clicks alone (before any fit).
     body : FitResult
@@ -106,10 +117,48 @@ class SequenceFit:
 
     state: BodyState
     frames: np.ndarray
+    world_from_fit: np.ndarray
     initial: BodyState
     body: FitResult
     per_frame: list
     seconds: float
+
+
+def upright_rotation(joints) -> np.ndarray:
+    """The smallest rotation (3, 3) that turns the clicked torso (pelvis to neck, or to the
+    head) onto +z; the identity when those joints are missing."""
+    def at(name):
+        if name in joints.parts:
+            x = joints.xyz[joints.parts.index(name)]
+            return x if np.isfinite(x).all() else None
+        return None
+
+    low = at("pelvis")
+    high = next((x for x in (at("neck"), at("head")) if x is not None), None)
+    if low is None or high is None or np.linalg.norm(high - low) < 1e-6:
+        return np.eye(3)
+    u = (high - low) / np.linalg.norm(high - low)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(u, z)
+    c = float(u @ z)
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
+def upright_inputs(cameras: Sequence[Camera], traj: Trajectories, clicks: Clicks,
+                   sigma_px: float):
+    """The inputs in the fit's frame (upright along the clicked torso, :func:`upright_rotation`).
+
+    Returns the rotation ``R`` (fit from world), the cameras and the
+    trajectories in that frame, and the clicks as 2-D and 3-D joints there.
+    """
+    R = upright_rotation(triangulate_clicks(cameras, clicks, sigma_px=sigma_px))
+    cams = [cam.with_pose(cam.R @ R.T, cam.t) for cam in cameras]
+    traj = replace(traj, xyz=traj.xyz @ R.T, cov=R @ traj.cov @ R.T)
+    j2 = Joints2D(tuple(cams), clicks.parts, clicks.xy, sigma_px)
+    return R, cams, traj, j2, triangulate_clicks(cams, clicks, sigma_px=sigma_px)
 
 
 def _sigmas(cov: np.ndarray) -> np.ndarray:
@@ -215,8 +264,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         raise ConfigError(f"clicks: frame {clicks.frame} is not one of the tracked frames "
                           f"{int(frames[0])}..{int(frames[-1])}")
     row0 = int(np.nonzero(frames == clicks.frame)[0][0])
-    j2 = Joints2D(tuple(cameras), clicks.parts, clicks.xy, config.click_sigma_px)
-    j3 = triangulate_clicks(cameras, clicks, sigma_px=config.click_sigma_px)
+    R, cameras, traj, j2, j3 = upright_inputs(cameras, traj, clicks, config.click_sigma_px)
     initial = initial_posture(model, j3, clicks=j2)
     # 2. the body in the clicked frame
     obs0 = frame_observations(traj, row0, clicks=j2)
@@ -225,28 +273,43 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     # 3. tracked points attached to their parts
     parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                           outlier=config.body.outlier)
-    # 4. every frame's motion
-    theta0 = shape.theta[0]
-    jobs = []
-    for row in range(len(frames)):
-        start = shape.with_theta(_displaced(model, theta0, parts, local, traj, row0, row))
-        obs = frame_observations(traj, row, parts=parts, local=local,
-                                 attach_sigma=config.attach_sigma,
-                                 max_attached=config.max_attached,
-                                 clicks=j2 if row == row0 else None)
-        jobs.append((model, obs, start, replace(config.motion, smooth_sigma=None)))
-    out = _map(executor, _fit_one, jobs, progress, "fit frames")
-    thetas = np.array([o[0] for o in out])
-    per_frame = [o[1] for o in out]
-    # 5. smoothing: the mean of the neighbours' postures as every frame's reference
+    # 4. every frame's motion, outward from the clicked frame: each starts from its
+    # predecessors' (constant angular velocity), so a limb with few points follows
+    # the motion instead of starting from the clicked frame's posture
+    obs = [frame_observations(traj, row, parts=parts, local=local,
+                              attach_sigma=config.attach_sigma, max_attached=config.max_attached,
+                              clicks=j2 if row == row0 else None) for row in range(len(frames))]
+    motion = replace(config.motion, smooth_sigma=None)  # the clicked frame: no neighbour yet
+    thetas = np.zeros((len(frames), model.skeleton.n_dofs))
+    per_frame: list = [None] * len(frames)
+    thetas[row0], per_frame[row0] = _fit_one(model, obs[row0], shape, motion)
+    bar = progress_bar(total=len(frames), desc="fit frames", disable=not progress)
+    for rows in (range(row0 + 1, len(frames)), range(row0 - 1, -1, -1)):
+        rows = list(rows)
+        for i, row in enumerate(rows):
+            prev = rows[i - 1] if i else row0
+            if i:
+                before = rows[i - 2] if i >= 2 else row0
+                start = thetas[prev] + config.damping * (thetas[prev] - thetas[before])
+            else:
+                start = _displaced(model, thetas[prev], parts, local, traj, prev, row)
+            # the previous posture as the reference: a part the frame does not see
+            # stays where it was rather than flying off on its last velocity
+            thetas[row], per_frame[row] = _fit_one(
+                model, replace(obs[row], reference=thetas[prev]), shape.with_theta(start),
+                config.motion)
+            bar.update(1)
+    bar.close()
+    # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
+    # postures as its reference
     if config.smooth and len(frames) > 2:
         ref = thetas.copy()
         ref[1:-1] = 0.5 * (thetas[:-2] + thetas[2:])
-        jobs = [(model, replace(j[1], reference=ref[k]), shape.with_theta(thetas[k]), config.motion)
-                for k, j in enumerate(jobs)]
+        jobs = [(model, replace(obs[k], reference=ref[k]), shape.with_theta(thetas[k]),
+                 config.motion) for k in range(len(frames))]
         out = _map(executor, _fit_one, jobs, progress, "smooth")
         thetas = np.array([o[0] for o in out])
         per_frame = [o[1] for o in out]
     state = replace(shape, theta=thetas)
-    return SequenceFit(state, frames, initial, body, per_frame,
+    return SequenceFit(state, frames, R.T, initial, body, per_frame,
                        round(time.perf_counter() - t0, 2))
