@@ -22,7 +22,7 @@ from .camera import Rig
 from .errors import ConfigError, check_array
 from .surface import Seeds, SurfaceConfig, refine_seeds
 
-__all__ = ["BodyPoser", "SeedPicker", "SeedPickerWidget"]
+__all__ = ["BodyPoser", "JointPlacer", "JointPlacerWidget", "SeedPicker", "SeedPickerWidget"]
 
 
 class SeedPicker:
@@ -167,6 +167,140 @@ class SeedPickerWidget:
         import ipywidgets
 
         return ipywidgets.VBox([self.fig.canvas, self.output])
+
+
+class JointPlacer:
+    """The approximate positions of a few key joints, clicked in every camera of one frame.
+
+    The fitting's initialisation (the paper, section 4.2: "the user specify an
+    approximate posture and position of the model in the first frame").  One
+    joint is *current*; a click in a camera places it there (a second click in
+    the same camera moves it), and once it is placed in every camera the next
+    joint not yet placed becomes current.  :meth:`clicks` gives them as
+    :class:`mocaplab.fitting.initial.Clicks`, :meth:`save` writes
+    ``clicks.json``.
+
+    Parameters
+    ----------
+    images : sequence of C images (H, W)
+        The processed images of one frame (fields of interlaced video).
+    frame : int
+    joints : sequence of str
+        The joints to place, named by the part whose proximal end each is
+        (default :data:`mocaplab.fitting.initial.CLICK_JOINTS`).
+    """
+
+    def __init__(self, images, *, frame: int = 0, joints=None):
+        from .fitting.initial import CLICK_JOINTS
+
+        self.images = list(check_array("images", images, ("C", "H", "W"), dtype=None))
+        self.frame = int(frame)
+        self.joints = tuple(CLICK_JOINTS if joints is None else joints)
+        if not self.joints or len(set(self.joints)) != len(self.joints):
+            raise ConfigError(f"joints: expected distinct names, got {list(self.joints)}")
+        self.xy = np.full((len(self.images), len(self.joints), 2), np.nan)
+        self.current = 0
+        self.history: list[tuple[int, int, np.ndarray]] = []
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.images)
+
+    @property
+    def current_joint(self) -> str:
+        return self.joints[self.current]
+
+    def select(self, joint: str) -> None:
+        """Make ``joint`` the current one."""
+        if joint not in self.joints:
+            raise ConfigError(f"joint: expected one of {list(self.joints)}, got {joint!r}")
+        self.current = self.joints.index(joint)
+
+    def click(self, camera: int, x: float, y: float) -> str:
+        """Place the current joint in ``camera``; returns the joint placed."""
+        if not 0 <= camera < self.n_cameras:
+            raise ConfigError(f"camera: expected 0..{self.n_cameras - 1}, got {camera}")
+        k = self.current
+        self.history.append((camera, k, self.xy[camera, k].copy()))
+        self.xy[camera, k] = (float(x), float(y))
+        if np.isfinite(self.xy[:, k]).all():
+            todo = [j for j in range(len(self.joints)) if not np.isfinite(self.xy[:, j]).all()]
+            if todo:
+                self.current = next((j for j in todo if j > k), todo[0])
+        return self.joints[k]
+
+    def undo(self) -> None:
+        """Take back the last click (the joint it placed becomes current again)."""
+        if self.history:
+            camera, k, old = self.history.pop()
+            self.xy[camera, k] = old
+            self.current = k
+
+    def clicks(self):
+        """The placed joints as :class:`~mocaplab.fitting.initial.Clicks` (unplaced ones left out)."""
+        from .fitting.initial import Clicks
+
+        seen = np.isfinite(self.xy).all(axis=2).any(axis=0)
+        return Clicks(self.frame, tuple(j for j, s in zip(self.joints, seen, strict=True) if s),
+                      self.xy[:, seen], note="clicked in the joint placer")
+
+    def save(self, dataset, name: str = "clicks.json") -> None:
+        """Write the clicks into the dataset (``clicks.json``, read by the fitting stage)."""
+        from .fitting.initial import clicks_to_dict
+
+        dataset.save_json(name, clicks_to_dict(self.clicks(), list(dataset.load_meta().cameras)))
+
+
+class JointPlacerWidget(SeedPickerWidget):
+    """The images side by side with a choice of the joint being placed; a click places it.
+
+    Orange circles with their names are the placed joints; the current joint's
+    are filled.  Driven from Python by :meth:`click`, like a mouse click.
+    """
+
+    def __init__(self, placer: JointPlacer, *, titles=None, aspect: float = 1.0,
+                 width: float = 14.0):
+        super().__init__(placer, titles=titles, aspect=aspect, width=width)
+        try:
+            import ipywidgets
+
+            self.choice = ipywidgets.Dropdown(options=list(placer.joints),
+                                              value=placer.current_joint, description="joint")
+            self.choice.observe(lambda change: self._choose(change["new"]), names="value")
+        except ImportError:
+            self.choice = None
+
+    def _choose(self, joint: str) -> None:
+        if joint != self.picker.current_joint:
+            self.picker.select(joint)
+            self.redraw()
+
+    def redraw(self) -> None:
+        for a in self._artists:
+            a.remove()
+        self._artists = []
+        p = self.picker
+        for c, ax in enumerate(self.axes):
+            for k, joint in enumerate(p.joints):
+                x, y = p.xy[c, k]
+                if not np.isfinite(x):
+                    continue
+                now = k == p.current
+                self._artists.append(ax.scatter([x], [y], s=60, edgecolors="#ff7f0e",
+                                                facecolors="#ff7f0e" if now else "none",
+                                                linewidths=1.5))
+                self._artists.append(ax.annotate(joint, (x, y), color="#ff7f0e", fontsize=7,
+                                                 xytext=(4, 4), textcoords="offset points"))
+        if self.choice is not None and self.choice.value != p.current_joint:
+            self.choice.value = p.current_joint
+        self.fig.canvas.draw_idle()
+
+    def show(self):
+        """The joint choice, the figure's canvas and the message output (for a notebook cell)."""
+        import ipywidgets
+
+        return ipywidgets.VBox([w for w in (self.choice, self.fig.canvas, self.output)
+                                if w is not None])
 
 
 class BodyPoser:

@@ -41,6 +41,24 @@ print("CLICKS:" + json.dumps({"clicks": picker.clicks,
 ]
 
 
+PLACER_CELLS = [
+    "%matplotlib widget",
+    """import numpy as np
+from mocaplab.testing import warped_pair
+from mocaplab.widgets import JointPlacer, JointPlacerWidget
+rng = np.random.default_rng(0)
+T, S = warped_pair(rng, np.eye(2), np.array([3.0, 0.0]), size=(90, 120))
+placer = JointPlacer([S.clip(0, 255), T.clip(0, 255), S.clip(0, 255)],
+                     joints=("pelvis", "thigh_l"))
+widget = JointPlacerWidget(placer, titles=["left", "center", "right"], width=9)
+display(widget.show())""",
+    """import json
+c = placer.clicks()
+print("PLACED:" + json.dumps({"parts": list(c.parts), "xy": c.xy.tolist(),
+      "current": placer.current_joint}))""",
+]
+
+
 POSER_CELLS = [
     """from mocaplab.body.model import default_model
 from mocaplab.widgets import BodyPoser
@@ -84,6 +102,7 @@ def lab(tmp_path_factory, chromium):
     tmp_path = tmp_path_factory.mktemp("lab")
     _notebook(tmp_path / "picker.ipynb", CELLS)
     _notebook(tmp_path / "poser.ipynb", POSER_CELLS)
+    _notebook(tmp_path / "placer.ipynb", PLACER_CELLS)
     settings = tmp_path / "settings" / "@jupyterlab" / "apputils-extension"
     settings.mkdir(parents=True)
     (settings / "notification.jupyterlab-settings").write_text(
@@ -171,6 +190,42 @@ def test_clicks_reach_the_picker(lab, launch_chromium, tmp_path):
     refined = data["refined"]["0"]
     assert abs(data["clicks"][2][0][0] - (cx + 3.0)) < 2.5
     assert abs(refined[2][0] - (cx + 3.0)) < 0.05 and abs(refined[2][1] - cy) < 0.05
+
+
+def test_clicks_place_joints(lab, launch_chromium, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    url, token = lab
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = _open_and_run(browser, url, token, "placer.ipynb")
+            canvas = page.locator(".jupyter-matplotlib-figure canvas").last
+            canvas.wait_for(timeout=90_000)
+            canvas.scroll_into_view_if_needed()
+            page.wait_for_timeout(1500)
+            box = canvas.bounding_box()
+            for frac in (1 / 6, 1 / 2, 5 / 6):  # the first joint in each image
+                page.mouse.click(box["x"] + frac * box["width"], box["y"] + 0.5 * box["height"])
+                page.wait_for_timeout(700)
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + 0.3 * box["height"])
+            page.wait_for_timeout(700)
+            _run_last_cell(page)
+            out = page.locator(".jp-OutputArea-output pre", has_text="PLACED:")
+            out.wait_for(timeout=60_000)
+            text = out.inner_text()
+            page.screenshot(path=str(tmp_path / "placer.png"))
+        finally:
+            browser.close()
+    data = json.loads(text.split("PLACED:", 1)[1].strip())
+    # the first joint in all three images, then the second (now current) in the middle one
+    assert data["parts"] == ["pelvis", "thigh_l"] and data["current"] == "thigh_l"
+    xy = np.array([[[np.nan if v is None else v for v in p] for p in cam] for cam in data["xy"]],
+                  dtype=float)
+    assert np.isfinite(xy[:, 0]).all()
+    assert 40 < xy[1, 0, 0] < 80 and 25 < xy[1, 0, 1] < 65   # the centre of the 120 x 90 image
+    assert np.isfinite(xy[1, 1]).all() and np.isnan(xy[0, 1]).all()
+    assert xy[1, 1, 1] < xy[1, 0, 1] - 10                     # clicked higher up
 
 
 def test_poser_slider_moves_the_model_and_its_view(lab, launch_chromium, tmp_path):

@@ -28,7 +28,7 @@ def fitted(small_dataset):
     truth = StudioTruth.load(small_dataset)
     twin.save_rig(truth.rig)
     run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
-    run_tracking(twin, TrackingStageConfig(new_every=None, stop=8))
+    run_tracking(twin, TrackingStageConfig(new_every=None))
     rep = run_fitting(twin, FittingStageConfig())
     return twin, truth, rep
 
@@ -37,11 +37,12 @@ def test_fitting_stage_follows_the_true_skeleton(fitted):
     twin, truth, rep = fitted
     model = default_model()
     st = BodyState.from_arrays(twin.load_result("fitting", "motion"))
-    assert st.theta.shape == (8, model.skeleton.n_dofs)
+    n = twin.load_meta().frame_count
+    assert st.theta.shape == (n, model.skeleton.n_dofs)
     column = truth.time_index(twin.load_meta().parity)
     saved = twin.load_result("fitting", "motion")
     R = saved["world_from_fit"]
-    err = joint_errors(model, st.theta, st.scales, truth.joints[:8, column],
+    err = joint_errors(model, st.theta, st.scales, truth.joints[:n, column],
                        model.skeleton.part_names, R)
     init = joint_errors(model, saved["initial_theta"], st.scales, truth.joints[:1, column],
                         model.skeleton.part_names, R)
@@ -52,13 +53,13 @@ def test_fitting_stage_follows_the_true_skeleton(fitted):
     true = model.skeleton.bone_lengths(truth.scales)
     assert np.median(np.abs(lengths - true)) < 0.03
     assert rep["body_fit"]["cost"][-1] < rep["body_fit"]["cost"][0]
-    assert len(rep["per_frame"]) == 8
+    assert len(rep["per_frame"]) == n
 
 
 def test_fitting_stage_exports_and_resumes(fitted):
     twin, _, rep = fitted
     bvh = twin.load_export("fitting/motion.bvh").decode()
-    assert bvh.startswith("HIERARCHY") and "Frames: 8" in bvh
+    assert bvh.startswith("HIERARCHY") and f"Frames: {twin.load_meta().frame_count}" in bvh
     assert twin.load_export("fitting/body.glb")[:4] == b"glTF"
     ply = twin.load_export("fitting/meshes/frame000000.ply")
     assert ply.startswith(b"ply") and b"element face" in ply

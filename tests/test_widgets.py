@@ -75,3 +75,42 @@ def test_widget_forwards_clicks(scene):
     assert [len(c) for c in w.picker.clicks] == [1, 1, 1]
     w.click(0, *truth[0][1])
     assert len(w.picker.clicks[0]) == 2
+
+
+def test_joint_placer_places_joints_in_turn_and_feeds_the_fit(small_dataset):
+    from matplotlib.backend_bases import MouseEvent
+
+    from mocaplab.dataset import MemoryDataset
+    from mocaplab.fitting.initial import clicks_from_dict
+    from mocaplab.widgets import JointPlacer, JointPlacerWidget
+
+    fields = list(small_dataset.load_field()[0])
+    sim = clicks_from_dict(small_dataset.load_json("clicks.json"),
+                           list(small_dataset.load_meta().cameras))
+    placer = JointPlacer(fields, joints=sim.parts[:3])
+    w = JointPlacerWidget(placer, aspect=2.0)
+    assert placer.current_joint == sim.parts[0]
+    for k in range(2):  # the first two joints, by mouse clicks in every camera
+        for cam in range(3):
+            x, y = w.axes[cam].transData.transform(sim.xy[cam, k])
+            w.fig.canvas.callbacks.process("button_press_event",
+                                           MouseEvent("button_press_event", w.fig.canvas, x, y, 1))
+    assert placer.current_joint == sim.parts[2]  # advanced as each was placed everywhere
+    assert np.allclose(placer.xy[:, :2], sim.xy[:, :2], atol=1e-6)
+    assert len(w._artists) == 2 * 2 * 3  # a circle and a name per joint and camera
+    w.click(0, 10.0, 20.0)
+    assert placer.xy[0, 2].tolist() == [10.0, 20.0]
+    placer.undo()
+    assert np.isnan(placer.xy[0, 2]).all() and placer.current_joint == sim.parts[2]
+    got = placer.clicks()
+    assert got.parts == sim.parts[:2] and got.xy.shape == (3, 2, 2)
+    twin = MemoryDataset.from_dataset(small_dataset, inputs=())
+    placer.save(twin)
+    back = clicks_from_dict(twin.load_json("clicks.json"), list(twin.load_meta().cameras))
+    assert back.parts == sim.parts[:2] and np.allclose(back.xy, sim.xy[:, :2], atol=1e-3)
+    w.choice.value = sim.parts[0]  # choosing a joint in the menu makes it current
+    assert placer.current_joint == sim.parts[0]
+    with pytest.raises(ConfigError, match="joint: expected one of"):
+        placer.select("elbow")
+    with pytest.raises(ConfigError, match="camera: expected 0..2"):
+        placer.click(3, 1.0, 1.0)
