@@ -156,6 +156,18 @@ def _run_last_cell(page):
                              return window.jupyterapp.commands.execute('notebook:run-cell'); }""")
 
 
+def _click_figure(page, where) -> None:
+    """Mouse clicks at fractions (x, y) of the last ipympl figure's canvas, one at a time."""
+    canvas = page.locator(".jupyter-matplotlib-figure canvas").last
+    canvas.wait_for(timeout=90_000)
+    canvas.scroll_into_view_if_needed()
+    page.wait_for_timeout(1500)
+    box = canvas.bounding_box()
+    for fx, fy in where:
+        page.mouse.click(box["x"] + fx * box["width"], box["y"] + fy * box["height"])
+        page.wait_for_timeout(700)
+
+
 def test_clicks_reach_the_picker(lab, launch_chromium, tmp_path):
     from playwright.sync_api import sync_playwright
 
@@ -164,14 +176,7 @@ def test_clicks_reach_the_picker(lab, launch_chromium, tmp_path):
         browser = launch_chromium(p)
         try:
             page = _open_and_run(browser, url, token, "picker.ipynb")
-            canvas = page.locator(".jupyter-matplotlib-figure canvas").last
-            canvas.wait_for(timeout=90_000)
-            canvas.scroll_into_view_if_needed()
-            page.wait_for_timeout(1500)
-            box = canvas.bounding_box()
-            for frac in (1 / 6, 1 / 2, 5 / 6):  # the middle of each third: one per image
-                page.mouse.click(box["x"] + frac * box["width"], box["y"] + 0.5 * box["height"])
-                page.wait_for_timeout(700)
+            _click_figure(page, [(1 / 6, 0.5), (1 / 2, 0.5), (5 / 6, 0.5)])  # one per image
             _run_last_cell(page)
             out = page.locator(".jp-OutputArea-output pre", has_text="CLICKS:")
             out.wait_for(timeout=60_000)
@@ -200,16 +205,8 @@ def test_clicks_place_joints(lab, launch_chromium, tmp_path):
         browser = launch_chromium(p)
         try:
             page = _open_and_run(browser, url, token, "placer.ipynb")
-            canvas = page.locator(".jupyter-matplotlib-figure canvas").last
-            canvas.wait_for(timeout=90_000)
-            canvas.scroll_into_view_if_needed()
-            page.wait_for_timeout(1500)
-            box = canvas.bounding_box()
-            for frac in (1 / 6, 1 / 2, 5 / 6):  # the first joint in each image
-                page.mouse.click(box["x"] + frac * box["width"], box["y"] + 0.5 * box["height"])
-                page.wait_for_timeout(700)
-            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + 0.3 * box["height"])
-            page.wait_for_timeout(700)
+            # the first joint in each image, then the second in the middle one, higher up
+            _click_figure(page, [(1 / 6, 0.5), (1 / 2, 0.5), (5 / 6, 0.5), (1 / 2, 0.3)])
             _run_last_cell(page)
             out = page.locator(".jp-OutputArea-output pre", has_text="PLACED:")
             out.wait_for(timeout=60_000)
