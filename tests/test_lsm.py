@@ -318,3 +318,135 @@ def test_results_are_bit_identical_run_to_run_and_batch_to_batch(rng, model):
         assert np.array_equal(field, reversed_[k][rev], equal_nan=field.dtype.kind == "f")
         assert np.array_equal(field, np.concatenate([b[k] for b in small]),
                               equal_nan=field.dtype.kind == "f")
+
+
+def reference_weighted_lsm(T, S, t, s0, w, half=6, iters=60):
+    """Gruen's Gauss-Newton with per-pixel weights ``w`` (P, P), written plainly: the 8
+    parameters of the weighted observation equations, numerical gradients; returns the
+    parameters and ``sigma0 = sqrt(v^T P v / (n - 8))``, n the pixels of positive weight."""
+    d = np.arange(-half, half + 1, dtype=float)
+    py, px = np.meshgrid(d, d, indexing="ij")
+    px, py, wv = px.ravel(), py.ravel(), w.ravel()
+    gT = sample(T, t[0] + px, t[1] + py)
+    p = np.array([s0[0], 1.0, 0.0, s0[1], 0.0, 1.0, 0.0, 1.0])
+    h = 1e-4
+    sw = np.sqrt(wv)
+    for _ in range(iters):
+        X = p[0] + p[1] * px + p[2] * py
+        Y = p[3] + p[4] * px + p[5] * py
+        g = sample(S, X, Y)
+        gx = (sample(S, X + h, Y) - sample(S, X - h, Y)) / (2 * h)
+        gy = (sample(S, X, Y + h) - sample(S, X, Y - h)) / (2 * h)
+        r1 = p[7]
+        A = np.stack([r1 * gx, r1 * gx * px, r1 * gx * py, r1 * gy, r1 * gy * px, r1 * gy * py,
+                      np.ones_like(g), g], 1)
+        v = gT - (p[6] + r1 * g)
+        dp = np.linalg.lstsq(A * sw[:, None], v * sw, rcond=None)[0]
+        p += dp
+        if np.hypot(dp[0], dp[3]) < 1e-8:
+            break
+    X = p[0] + p[1] * px + p[2] * py
+    Y = p[3] + p[4] * px + p[5] * py
+    v = gT - (p[6] + p[7] * sample(S, X, Y))
+    return p, np.sqrt(np.sum(wv * v * v) / (np.count_nonzero(wv) - 8))
+
+
+def _patch_weights(rng, n, P=13):
+    """Per-point weights: a random straight edge through each patch cuts off one side (0),
+    the rest 1 or a taper in (0, 1]."""
+    d = np.arange(P) - P // 2
+    yy, xx = np.meshgrid(d, d, indexing="ij")
+    ang = rng.uniform(0, 2 * np.pi, n)
+    off = rng.uniform(0.0, 3.0, n)
+    side = np.cos(ang)[:, None, None] * xx + np.sin(ang)[:, None, None] * yy
+    w = (side < off[:, None, None]).astype(float)
+    taper = rng.uniform(0.3, 1.0, (n, P, P))
+    return w, np.where(w > 0, taper, 0.0)
+
+
+def test_per_point_weights_agree_with_the_plain_weighted_reference(rng):
+    """The same minimum as the plain weighted Gauss-Newton (noise-free, where the inverse
+    compositional and forward solutions coincide), and the same sigma0 with noise."""
+    t = np.stack([rng.uniform(30, 110, 12), rng.uniform(30, 90, 12)], 1)
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    cfg = LSMConfig(model="affine", tol=1e-7, max_iter=200)
+    binary, tapered = _patch_weights(rng, len(t))
+    for noise in (0.0, 2.0):
+        T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=noise)
+        for w in (binary, tapered):
+            fast = match(T, S, t, start, weights=w, config=cfg)
+            assert fast.success.all()
+            for i in range(len(t)):
+                ref, s0 = reference_weighted_lsm(T, S, t[i], start[i], w[i])
+                if noise == 0.0:
+                    assert np.allclose(fast.params[i, [0, 3]], ref[[0, 3]], atol=2e-4)
+                    assert np.allclose(fast.params[i, [1, 2, 4, 5]], ref[[1, 2, 4, 5]], atol=5e-4)
+                else:
+                    assert np.allclose(fast.params[i, [0, 3]], ref[[0, 3]], atol=0.03)
+                    assert np.isclose(fast.sigma0[i], s0, rtol=0.01)
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=1.0)
+    # all-ones weights are no weights
+    ones = match(T, S, t, start, weights=np.ones((len(t), 13, 13)), config=cfg)
+    plain = match(T, S, t, start, config=cfg)
+    assert np.array_equal(ones.params, plain.params) and np.array_equal(ones.cov_xy, plain.cov_xy)
+
+
+def test_weights_and_template_mask_are_the_same_weighting(rng):
+    """A 0/1 template mask and the same pixels as per-point weights give one result; both
+    multiply where both are given."""
+    T, S = pair(rng, A0, C0, noise=1.0)
+    t = np.stack([rng.integers(30, 110, 30), rng.integers(30, 90, 30)], 1).astype(float)
+    start = t @ A0.T + C0 + rng.uniform(-1, 1, t.shape)
+    mask = np.ones(T.shape, bool)
+    mask[:, 70:] = False
+    d = np.arange(-6, 7)
+    w = mask[t[:, 1, None, None].astype(int) + d[None, :, None],
+             t[:, 0, None, None].astype(int) + d[None, None, :]].astype(float)
+    a = match(T, S, t, start, template_mask=mask)
+    b = match(T, S, t, start, weights=w)
+    c = match(T, S, t, start, template_mask=mask, weights=w)
+    assert a.success.mean() > 0.5
+    for other in (b, c):
+        assert np.array_equal(a.reason, other.reason)
+        ok = a.success
+        assert np.allclose(a.params[ok], other.params[ok], atol=1e-12)
+        assert np.allclose(a.cov_xy[ok], other.cov_xy[ok], rtol=1e-9, atol=0)
+
+
+def test_weighted_precision_counts_only_the_pixels_used(rng):
+    """With half of every patch weighted out the shift sigma grows and stays honest: the
+    covariance and sigma0 count only the observations that took part."""
+    sigma = 2.0
+    T, S = pair(rng, A0, C0, noise=sigma, size=(400, 400))
+    t = np.stack([rng.uniform(20, 380, 1500), rng.uniform(20, 380, 1500)], 1)
+    t = t[np.all((t @ A0.T + C0 > 20) & (t @ A0.T + C0 < 380), axis=1)]
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    w = np.ones((len(t), 13, 13))
+    w[:, :, 7:] = 0.0  # the right 6 columns out: 91 of 169 pixels left
+    full = match(T, S, t, start)
+    half = match(T, S, t, start, weights=w)
+    ok = half.success & full.success
+    assert ok.mean() > 0.95
+    err = half.xy[ok] - truth[ok]
+    emp = np.sqrt(np.mean(err ** 2))
+    pred = np.sqrt(np.mean(half.std_xy[ok] ** 2))
+    assert 0.7 < emp / pred < 1.5
+    # fewer observations, and the centre at the border of those used (the affine shift is
+    # extrapolated there): the predicted sigma grows by more than sqrt(169 / 91)
+    growth = np.median(half.std_xy[ok] / full.std_xy[ok])
+    assert 1.3 < growth < 4.0
+    assert 0.8 * sigma * np.sqrt(2) < np.median(half.sigma0[ok]) < 1.25 * sigma * np.sqrt(2)
+
+
+def test_weights_are_checked():
+    from mocaplab.errors import ShapeError
+
+    img = np.zeros((30, 30))
+    with pytest.raises(ShapeError, match="weights"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], weights=np.ones((1, 11, 11)))
+    with pytest.raises(ShapeError, match="weights"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], weights=np.full((1, 13, 13), 2.0))
+    with pytest.raises(ShapeError, match="weights"):
+        match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], weights=np.full((1, 13, 13), np.nan))

@@ -156,11 +156,13 @@ def _allocate_work(half):
 
 
 @numba.njit(inline="always")
-def _sample_template(fT, WT, mask, half, tx, ty, w):
-    """The template patch at (tx, ty) into ``w.t``, its gradients into ``w.sd[4:6]``, the mask into ``w.wk``.
+def _sample_template(fT, WT, mask, pw, half, tx, ty, w):
+    """The template patch at (tx, ty) into ``w.t``, its gradients into ``w.sd[4:6]``, weights into ``w.wk``.
 
     ``fT`` is the template's coefficient image flattened (width WT); ``mask``
-    its pixel weights, or (1, 1) for all ones.
+    its pixel weights, or (1, 1) for all ones; ``pw`` the point's own patch
+    weights (n,), row by row, multiplying the mask's, or any other length for
+    none.
     """
     t, wk, sd, hs, hd, wts, idx = w.t, w.wk, w.sd, w.hs, w.hd, w.wts, w.idx
     n = t.shape[0]
@@ -199,32 +201,42 @@ def _sample_template(fT, WT, mask, half, tx, ty, w):
             for xx in range(-half, half + 1):
                 wk[k] = mask[int(np.floor(ty + yy + 0.5)), int(np.floor(tx + xx + 0.5))]
                 k += 1
+        if pw.shape[0] == n:
+            for k in range(n):
+                wk[k] *= pw[k]
+    elif pw.shape[0] == n:
+        for k in range(n):
+            wk[k] = pw[k]
 
 
 @numba.njit(inline="always")
 def _template_statistics(w, min_contrast):
-    """``(textured, sw, mean, var)`` of the template patch: weight sum, weighted mean and square sum.
+    """``(textured, sw, nobs, mean, var)`` of the template patch: the weights' sum, the number
+    of pixels of positive weight (the observations), weighted mean and square sum.
 
-    Not textured when too little of the patch may take part in matching or
-    its standard deviation is below ``min_contrast`` (``var`` is then 0 or
-    not used).
+    Not textured when too few pixels may take part in matching or the
+    patch's standard deviation is below ``min_contrast`` (``var`` is then 0
+    or not used).
     """
     t, wk = w.t, w.wk
     n = t.shape[0]
     sw = 0.0
+    nobs = 0.0
     mean = 0.0
     for k in range(n):
         sw += wk[k]
         mean += wk[k] * t[k]
-    if sw < max(24.0, 0.3 * n):  # too little of the patch is where matching is allowed
-        return False, sw, mean, 0.0
+        if wk[k] > 0.0:
+            nobs += 1.0
+    if nobs < max(24.0, 0.3 * n) or sw <= 0.0:  # too little of the patch may take part
+        return False, sw, nobs, mean, 0.0
     mean /= sw
     var = 0.0
     for k in range(n):
         var += wk[k] * (t[k] - mean) ** 2
     if np.sqrt(var / sw) < min_contrast:
-        return False, sw, mean, var
-    return True, sw, mean, var
+        return False, sw, nobs, mean, var
+    return True, sw, nobs, mean, var
 
 
 @numba.njit(inline="always")
@@ -419,12 +431,13 @@ def _iterate(f, W, box, cfg, w, A11, A12, A21, A22, cx, cy, line):
 
 
 @numba.njit(inline="always")
-def _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy):
+def _quality(f, W, w, sw, nobs, mean, var, A11, A12, A21, A22, cx, cy):
     """Radiometry by regression (T = r0 + r1 S) at the solution: ``(r0, r1, ncc, sigma0)``.
 
     Resamples the search patch once more (the caller checks that it is
-    inside); ``sigma0^2 = v^T v / (n - 8)`` of the residuals ``v = T - (r0 +
-    r1 S)``, which are left in ``w.cw[2]``.
+    inside); ``sigma0^2 = v^T P v / (n - 8)`` of the residuals ``v = T - (r0 +
+    r1 S)``, which are left in ``w.cw[2]``, with ``P`` the pixel weights and
+    ``n = nobs`` the pixels of positive weight (those that take part).
     """
     t, wk, gs = w.t, w.wk, w.gs
     n = t.shape[0]
@@ -447,7 +460,7 @@ def _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy):
         v = t[k] - (r0 + r1 * gs[k])
         res[k] = v
         vtv += wk[k] * v * v
-    return r0, r1, ncc, np.sqrt(vtv / (sw - 8))
+    return r0, r1, ncc, np.sqrt(vtv / (nobs - 8))
 
 
 @numba.njit(inline="always")
@@ -497,7 +510,7 @@ def _along_line(vxx, vxy, vyy, la, lb):
 
 
 @numba.njit(inline="always")
-def _second_order(f, W, box, cfg, w, sw, p, x0, y0, line):
+def _second_order(f, W, box, cfg, w, nobs, p, x0, y0, line):
     """Continue a converged affine match ``p`` (``a0, a1, a2, b0, b1, b2, r0, r1``) with the
     second-order model.
 
@@ -511,7 +524,7 @@ def _second_order(f, W, box, cfg, w, sw, p, x0, y0, line):
     q[0], q[1], q[2] = p[0], p[1], p[2]
     q[6], q[7], q[8] = p[3], p[4], p[5]
     q[12], q[13] = p[6], p[7]
-    ok2, s0q, cov = gauss_newton(f, W, box, w.t, w.wk, sw, 4, cfg.tol * 0.1, line, w.second)
+    ok2, s0q, cov = gauss_newton(f, W, box, w.t, w.wk, nobs, 4, cfg.tol * 0.1, line, w.second)
     p2 = (q[0], q[1], q[2], q[6], q[7], q[8], q[12], q[13])
     quad = (q[3], q[4], q[5], q[9], q[10], q[11])
     if not ok2:
@@ -522,7 +535,7 @@ def _second_order(f, W, box, cfg, w, sw, p, x0, y0, line):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
+def _match_point(T, S, fT, f, tbox, sbox, mask, pw, point, cfg, w):
     """Match one point: ``(reason, iterations, params, quadratic, sigma0, cov, ncc)``.
 
     ``point`` holds ``(tx, ty, a1, a2, b1, b2, x, y, la, lb, lc)``: the template
@@ -530,7 +543,8 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
     epipolar line (zeros for none).  ``T``, ``S`` are the coefficient images
     and ``fT``, ``f`` the same flattened, ``tbox``, ``sbox`` where their samples
     may lie (:func:`mocaplab.lsm.spline.sample_box`); ``mask`` the template
-    pixel weights.
+    pixel weights and ``pw`` the point's own patch weights (n,) (any other
+    length for none).
     The results are scalars and tuples of them, as one row of
     :class:`mocaplab.lsm.LSMResult` (``params`` of 8, ``quadratic`` of 6); what
     a failed point did not reach is NaN (zero for ``quadratic``).
@@ -546,8 +560,8 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
     nan3 = (nan, nan, nan)
     if not (inside(tbox, tx - half, ty - half) and inside(tbox, tx + half, ty + half)):
         return OUTSIDE, 0, unmatched, zero6, nan, nan3, nan
-    _sample_template(fT, WT, mask, half, tx, ty, w)
-    textured, sw, mean, var = _template_statistics(w, cfg.min_contrast)
+    _sample_template(fT, WT, mask, pw, half, tx, ty, w)
+    textured, sw, nobs, mean, var = _template_statistics(w, cfg.min_contrast)
     if not textured:
         return FLAT, 0, unmatched, zero6, nan, nan3, nan
     _projected_normal_matrix(w, sw, mean, var)
@@ -560,14 +574,14 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
                                                              cx, cy, line)
     if reason == OUTSIDE or not patch_inside(sbox, A11, A12, A21, A22, cx, cy, half):
         return OUTSIDE, it, (cx, A11, A12, cy, A21, A22, nan, nan), zero6, nan, nan3, nan
-    r0, r1, ncc, s0 = _quality(f, W, w, sw, mean, var, A11, A12, A21, A22, cx, cy)
+    r0, r1, ncc, s0 = _quality(f, W, w, sw, nobs, mean, var, A11, A12, A21, A22, cx, cy)
     p = (cx, A11, A12, cy, A21, A22, r0, r1)
     vxx, vxy, vyy = _shift_covariance(w, half, A11, A12, A21, A22, line)
     s2 = s0 * s0
     cov = (s2 * vxx, s2 * vxy, s2 * vyy)
     if not (cfg.quadratic and reason == OK):
         return reason, it, p, zero6, s0, cov, ncc
-    reason2, p2, quad, s0q, cov2 = _second_order(f, W, sbox, cfg, w, sw, p, x0, y0, line)
+    reason2, p2, quad, s0q, cov2 = _second_order(f, W, sbox, cfg, w, nobs, p, x0, y0, line)
     if reason2 != OK:
         return reason2, it, p, zero6, s0, cov, ncc
     if la * la + lb * lb > 0.5:
@@ -576,7 +590,7 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, point, cfg, w):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def match_batch(template, search, tbox, sbox, mask, points, cfg, out, chunks):
+def match_batch(template, search, tbox, sbox, mask, weights, points, cfg, out, chunks):
     """Match a batch of points in parallel, writing the preallocated ``out`` in place.
 
     Parameters
@@ -588,6 +602,9 @@ def match_batch(template, search, tbox, sbox, mask, points, cfg, out, chunks):
         Where the samples of each may lie (:func:`mocaplab.lsm.spline.sample_box`).
     mask : ndarray, shape (HT, WT) or (1, 1)
         Template pixel weights (0 or 1); (1, 1) for all ones.
+    weights : ndarray, shape (N, n) or (1, 1)
+        Each point's own patch weights in [0, 1] (``n = (2 half + 1)^2``,
+        row by row), multiplying the mask's; (1, 1) for none.
     points : Batch
         N points.
     cfg : Settings
@@ -619,6 +636,7 @@ def match_batch(template, search, tbox, sbox, mask, points, cfg, out, chunks):
             point = (txy[i, 0], txy[i, 1], aff[i, 0], aff[i, 1], aff[i, 2], aff[i, 3], sxy[i, 0],
                      sxy[i, 1], lines[i, 0], lines[i, 1], lines[i, 2])
             reason, it, p, q, s0, cov, ncc = _match_point(template, search, fT, f, tbox, sbox, mask,
+                                                           weights[min(i, weights.shape[0] - 1)],
                                                            point, cfg, w)
             orsn[i] = reason
             oit[i] = it

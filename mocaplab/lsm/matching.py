@@ -242,7 +242,7 @@ def _coefficients(name: str, image, prefiltered: bool, region) -> Prefiltered:
 
 def match(template, search, template_xy, search_xy, *, affine=None, epipolar=None,
           template_mask=None, config: LSMConfig = LSMConfig(),
-          prefiltered: bool = False) -> LSMResult:
+          prefiltered: bool = False, weights=None) -> LSMResult:
     """Match N template points into the search image by least squares.
 
     Parameters
@@ -274,6 +274,20 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     prefiltered : bool
         The image arrays are already the whole images' :func:`prefilter`
         output.
+    weights : array_like, shape (N, P, P), optional
+        Each point's own weights of its template patch's pixels, ``P =
+        config.patch``, in [0, 1]: ``weights[i, r, c]`` is that of the pixel
+        ``(c - P // 2, r - P // 2)`` from the patch centre, multiplied with
+        ``template_mask``'s.  The observation equations are weighted
+        (Gruen 1985, the weight matrix ``P`` of ``A^T P A``): a pixel of
+        weight 0 takes no part in the normal equations, in ``sigma0`` or in
+        the covariance, whose degrees of freedom count the pixels of positive
+        weight less the 8 parameters; e.g. 0 on the pixels of another
+        surface, so that a patch at an occluding contour is matched on its
+        own surface.  A patch left with fewer than ``max(24, 0.3 P^2)`` such
+        pixels is ``FLAT``.  Meant for 0/1 weights (or a taper): the
+        residuals' correlation model takes the weighted pixels' errors to be
+        of one variance.
 
     Returns
     -------
@@ -284,7 +298,8 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     Raises
     ------
     ShapeError
-        An array argument of the wrong shape.
+        An array argument of the wrong shape, or ``weights`` outside [0, 1]
+        or not finite.
     ConfigError
         An even or too small ``config.patch``, or an unknown ``config.model``.
 
@@ -335,6 +350,14 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         mask = check_array("template_mask", template_mask, T.shape)
         (ox, oy), (h, w) = T.origin, T.coef.shape
         mask = np.ascontiguousarray(mask[oy:oy + h, ox:ox + w])
+    pw = np.ones((1, 1))
+    if weights is not None:
+        P = config.patch
+        pw = check_array("weights", weights, (N, P, P), finite=True)
+        if pw.size and not (pw.min() >= 0.0 and pw.max() <= 1.0):
+            raise ShapeError(f"weights: expected pixel weights in [0, 1], got values in "
+                             f"[{pw.min():g}, {pw.max():g}]")
+        pw = np.ascontiguousarray(pw.reshape(N, P * P))
     out = _empty_result(N)
     if not finite.any():
         return out
@@ -348,11 +371,12 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     boxes = (T.coef, S.coef, sample_box(T), sample_box(S), mask)
     threads = numba.get_num_threads()
     if finite.all():
-        match_batch(*boxes, Batch(txy, sxy, aff, lines), settings, out, threads)
+        match_batch(*boxes, pw, Batch(txy, sxy, aff, lines), settings, out, threads)
     else:
         idx = np.nonzero(finite)[0]
         part = LSMResult(*(a[idx] for a in out))
-        match_batch(*boxes, Batch(np.ascontiguousarray(txy[idx]), np.ascontiguousarray(sxy[idx]),
+        pwi = pw if weights is None else np.ascontiguousarray(pw[idx])
+        match_batch(*boxes, pwi, Batch(np.ascontiguousarray(txy[idx]), np.ascontiguousarray(sxy[idx]),
                                   np.ascontiguousarray(aff[idx]), np.ascontiguousarray(lines[idx])),
                     settings, part, threads)
         for full, p in zip(out, part, strict=True):
