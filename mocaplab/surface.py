@@ -104,6 +104,13 @@ class SurfaceConfig:
     #                              the silhouette, with only their own surface's pixels
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in footprints of a grid step (depth * grid / focal)
+    occlusion_window_px: float | None = 6.0  # there, a patch weighs only the pixels whose
+    #                                 measured depth is within this many footprints of a grid
+    #                                 step (depth * grid / focal) of its centre's, besides being
+    #                                 on its surface (per-point weights in the matcher), and
+    #                                 where that fails the whole surface; None: the whole
+    #                                 surface only (default studio: RMS 2.81 -> 2.35 mm,
+    #                                 outliers 1.75 -> 1.14 %, coverage 0.912 -> 0.908)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
     occlusion_patch: int | None = None  # patch side there (None: lsm.patch; 9 on the default
     #                                     studio: RMS 2.4 mm, outliers 1.1 %, coverage 0.899)
@@ -148,6 +155,9 @@ class SurfaceConfig:
         if not 0.0 < self.significance < 1.0:
             raise ConfigError(f"config.significance: expected a probability in (0, 1), got "
                               f"{self.significance!r}")
+        if self.occlusion_window_px is not None and not self.occlusion_window_px > 0:
+            raise ConfigError(f"config.occlusion_window_px: expected a positive number of "
+                              f"footprints or None, got {self.occlusion_window_px!r}")
         if self.max_jump_px is not None and not self.max_jump_px > 0:
             raise ConfigError(f"config.max_jump_px: expected a positive number of pixels or "
                               f"None, got {self.max_jump_px!r}")
@@ -1198,10 +1208,14 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     """Step 6: rematch the points whose template patch reaches another surface or the background.
 
     The first pass's depths split the template grid into surfaces
-    (:func:`depth_segments`); a point whose patch holds grid points of another
-    surface, or none, is matched again from its first-pass position with only
-    its own surface's pixels weighted, so an arm in front of the torso or the
-    background beside a limb no longer pulls the patch (optionally without the
+    (:func:`depth_segments`).  A point whose patch holds pixels of another
+    surface, or of none, or of its own surface at a depth more than
+    ``occlusion_window_px`` footprints from its own, is matched again from its
+    first-pass position with per-pixel weights (:func:`mocaplab.lsm.match`'s
+    ``weights``): 1 on the pixels of its own surface near its own depth, 0
+    elsewhere, so an arm in front of the torso (even where the two touch and
+    are one surface), the background beside a limb, or the far side of a
+    surface curving away no longer pull the patch (optionally without the
     outermost ``occlusion_trim_px`` pixels of the measured surface, where a
     surface curving away from the camera is seen at grazing angles).  Points
     whose new match fails the quality tests (at ``occlusion_min_ncc``) lose
@@ -1211,46 +1225,104 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     z = _depth_grid(rig[tpl], matches, points, grid_shape)
     footprint = z * g / rig[tpl].fx  # metres per grid step across the line of sight
     labels = depth_segments(z, config.occlusion_jump_px * footprint)
-    r = max(config.lsm.patch // 2 // g, 1)
-    size = 2 * r + 1
-    mixed = ndimage.maximum_filter(labels, size) != ndimage.minimum_filter(labels, size)
     own = labels[matches.ki, matches.kj]
-    redo = points.ok & mixed[matches.ki, matches.kj] & (own >= 0)
     pixels, inside = _surface_pixels(labels, images.shape[1:], config)
+    zpix = _pixel_depths(z, images.shape[1:], g)
+    zc = z[matches.ki, matches.kj]
+    limit = (np.inf if config.occlusion_window_px is None
+             else config.occlusion_window_px * footprint[matches.ki, matches.kj])
+    own_surface = _OwnSurface(pixels, inside, zpix, own, zc, limit)
+    windows = [own_surface] if config.occlusion_window_px is None else \
+        [own_surface, own_surface._replace(limit=np.inf)]
     lsm = config.lsm if config.occlusion_patch is None else replace(config.lsm,
                                                                     patch=config.occlusion_patch)
+    # which patches of the first pass reached another surface (or its own far from the centre)
+    first = own_surface.weights(matches.xy[tpl], config.lsm.patch // 2, trimmed=False)
+    redo = points.ok & (own >= 0) & ~first.all(axis=(1, 2))
     lenient = replace(config, min_ncc=config.occlusion_min_ncc, lsm=lsm)
     xy, ncc, cov, s0 = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy(), \
         matches.sigma0.copy()
     T = prefilter(images[tpl])
+    half = lsm.patch // 2
     for j, c in enumerate(cams):
         S = prefilter(images[c])
-        for lab in np.unique(own[redo]):
-            idx = np.nonzero(redo & (own == lab) & np.isfinite(matches.xy[c, :, 0]))[0]
-            if not len(idx):
-                continue
-            txy, start = matches.xy[tpl, idx], matches.xy[c, idx]
-            lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
-            own_pixels = (pixels == lab) & inside
-            res = match(T, S, txy, start, epipolar=lines, template_mask=own_pixels,
-                        config=lsm, prefiltered=True)
-            good = _good(res, lenient)
-            if config.shifted_windows:
-                # where the centred window fails, one shifted onto the surface; then, with a
-                # trimmed border, the same with the border's pixels
-                for window in (own_pixels, pixels == lab)[:1 + (config.occlusion_trim_px > 0)]:
-                    again = np.nonzero(~good)[0]
-                    if not len(again):
-                        break
-                    res = _merge_results(res, again, _shifted_match(
-                        T, S, rig[tpl], rig[c], txy[again], start[again], window, lenient))
-                    good = _good(res, lenient)
-            xy[c, idx[good]] = res.xy[good]
-            cov[c, idx[good]] = res.cov_xy[good]
-            xy[c, idx[~good]] = np.nan
-            ncc[j, idx] = np.where(good, res.ncc, np.nan)
-            s0[j, idx] = np.where(good, res.sigma0, np.nan)
+        idx = np.nonzero(redo & np.isfinite(matches.xy[c, :, 0]))[0]
+        if not len(idx):
+            continue
+        txy, start = matches.xy[tpl, idx], matches.xy[c, idx]
+        lines = epipolar_tangents(rig[tpl], rig[c], txy, start) if config.epipolar else None
+        res, good = None, np.zeros(len(idx), bool)
+        # the depth window first; where it fails, the whole surface (the window may leave too
+        # few pixels); each centred, then from a window shifted onto the surface, then, with a
+        # trimmed border, the same with the border's pixels
+        tries = [(False, True)] + [(True, t) for t in (True, False)[
+            :(1 + (config.occlusion_trim_px > 0)) * config.shifted_windows]]
+        for surface in windows:
+            part = surface.take(idx)
+            for shifted, trimmed in tries:
+                again = np.nonzero(~good)[0]
+                if not len(again):
+                    break
+                if shifted:
+                    part_res = _shifted_match(T, S, rig[tpl], rig[c], txy[again], start[again],
+                                              part.take(again), trimmed, lenient)
+                else:
+                    part_res = match(T, S, txy[again], start[again],
+                                     epipolar=None if lines is None else lines[again],
+                                     weights=part.take(again).weights(txy[again], half),
+                                     config=lsm, prefiltered=True)
+                res = part_res if res is None else _merge_results(res, again, part_res)
+                good = _good(res, lenient)
+        xy[c, idx[good]] = res.xy[good]
+        cov[c, idx[good]] = res.cov_xy[good]
+        xy[c, idx[~good]] = np.nan
+        ncc[j, idx] = np.where(good, res.ncc, np.nan)
+        s0[j, idx] = np.where(good, res.sigma0, np.nan)
     return matches._replace(xy=xy, ncc=ncc, cov=cov, sigma0=s0).with_two_views()
+
+
+class _OwnSurface(NamedTuple):
+    """What the occlusion pass weighs in each point's patch: the template's surface labels
+    and depths per pixel, and per point (M,) its own surface, depth and depth window."""
+
+    pixels: np.ndarray  # (H, W) surface label of every template pixel (-1: none)
+    inside: np.ndarray  # (H, W) bool: pixels the patches may weigh (the trimmed surface)
+    zpix: np.ndarray    # (H, W) measured depth of every template pixel (NaN: none)
+    label: np.ndarray   # (M,) each point's own surface
+    zc: np.ndarray      # (M,) each point's depth
+    limit: np.ndarray | float  # (M,) or a scalar: the depth window about zc
+
+    def take(self, idx) -> _OwnSurface:
+        lim = self.limit if np.isscalar(self.limit) else self.limit[idx]
+        return self._replace(label=self.label[idx], zc=self.zc[idx], limit=lim)
+
+    def weights(self, centres: np.ndarray, half: int, *, trimmed: bool = True) -> np.ndarray:
+        """(M, P, P) 0/1 weights of the patches around ``centres`` (M, 2) (at their nearest
+        pixels): on the point's own surface, within its depth window, inside the trimmed
+        surface when ``trimmed``; pixels beyond the image weigh 0."""
+        H, W = self.pixels.shape
+        d = np.arange(-half, half + 1)
+        ci = np.rint(centres).astype(int)
+        cx = ci[:, 0, None, None] + d[None, None, :]
+        cy = ci[:, 1, None, None] + d[None, :, None]
+        within = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+        cx, cy = np.clip(cx, 0, W - 1), np.clip(cy, 0, H - 1)
+        lim = np.asarray(self.limit, dtype=np.float64)
+        lim = lim[:, None, None] if lim.ndim else lim
+        with np.errstate(invalid="ignore"):
+            w = within & (self.pixels[cy, cx] == self.label[:, None, None]) \
+                & (np.abs(self.zpix[cy, cx] - self.zc[:, None, None]) <= lim)
+        if trimmed:
+            w &= self.inside[cy, cx]
+        return w.astype(np.float64)
+
+
+def _pixel_depths(z: np.ndarray, image_shape, g: int) -> np.ndarray:
+    """The depth (H, W) of every template pixel: that of its nearest grid point of ``z``."""
+    H, W = image_shape
+    yy = np.minimum((np.arange(H) + g // 2) // g, z.shape[0] - 1)
+    xx = np.minimum((np.arange(W) + g // 2) // g, z.shape[1] - 1)
+    return z[yy[:, None], xx[None, :]]
 
 
 def _merge_results(res: LSMResult, idx: np.ndarray, part: LSMResult) -> LSMResult:
@@ -1262,33 +1334,33 @@ def _merge_results(res: LSMResult, idx: np.ndarray, part: LSMResult) -> LSMResul
 
 
 def _shifted_match(T: np.ndarray, S: np.ndarray, cam_t: Camera, cam_s: Camera, txy: np.ndarray,
-                   start: np.ndarray, own: np.ndarray, config: SurfaceConfig) -> LSMResult:
+                   start: np.ndarray, own: _OwnSurface, trimmed: bool,
+                   config: SurfaceConfig) -> LSMResult:
     """Match template points (M, 2) from windows shifted onto their own surface.
 
     A point next to an occluding contour or the silhouette has few of its own
-    surface's pixels (``own``, (H, W) bool) in its patch.  The patch is moved
-    by the offset of those pixels' centroid (at most half a patch), so that
-    more of it lies on the surface, matched there with only its own pixels, and
-    the point is carried back through the patch's geometric model (affine and
-    second-order terms, template pixels relative to the patch centre): its
-    match is the model at ``-shift``, put on the point's own epipolar line
-    when matches are constrained.  The shifted window's covariance is kept
-    (the model's own uncertainty over the shift is not added).
+    surface's pixels (``own``'s weights, trimmed or not) in its patch.  The
+    patch is moved by the offset of those pixels' centroid (at most half a
+    patch), so that more of it lies on the surface, matched there with only
+    its own pixels, and the point is carried back through the patch's
+    geometric model (affine and second-order terms, template pixels relative
+    to the patch centre): its match is the model at ``-shift``, put on the
+    point's own epipolar line when matches are constrained.  The shifted
+    window's covariance is kept (the model's own uncertainty over the shift
+    is not added).
     """
     half = config.lsm.patch // 2
-    H, W = own.shape
     d = np.arange(-half, half + 1)
-    cx = np.clip(np.rint(txy[:, 0]).astype(int)[:, None, None] + d[None, None, :], 0, W - 1)
-    cy = np.clip(np.rint(txy[:, 1]).astype(int)[:, None, None] + d[None, :, None], 0, H - 1)
-    w = own[cy, cx].astype(np.float64)                       # (M, P, P)
+    w = own.weights(txy, half, trimmed=trimmed)                   # (M, P, P)
     n = np.maximum(w.sum((1, 2)), 1.0)
     centroid = np.stack([(w * d[None, None, :]).sum((1, 2)), (w * d[None, :, None]).sum((1, 2))],
                         1) / n[:, None]
     shift = np.clip(np.rint(centroid), -half, half)
     use_epi = config.epipolar
     lines = epipolar_tangents(cam_t, cam_s, txy + shift, start + shift) if use_epi else None
-    r = match(T, S, txy + shift, start + shift, epipolar=lines, template_mask=own,
-              config=config.lsm, prefiltered=True)
+    r = match(T, S, txy + shift, start + shift, epipolar=lines,
+              weights=own.weights(txy + shift, half, trimmed=trimmed), config=config.lsm,
+              prefiltered=True)
     x, y = -shift[:, 0], -shift[:, 1]
     a, q = r.params, r.quadratic
     back = np.stack([a[:, 0] + a[:, 1] * x + a[:, 2] * y + q[:, 0] * x * x + q[:, 1] * x * y
