@@ -18,9 +18,11 @@ method as a list of steps, each a function of this module:
    on large batches;
 4. the matches merged by template position into triplets (pairs are kept and
    counted by ``Cloud.n_views``), optionally checked by matching back;
-5. an occlusion pass: points whose patch reaches another surface or the
-   background are matched again with only their own surface's pixels (from
-   a window shifted onto that surface where the centred one fails);
+5. an occlusion pass: points whose patch reaches another surface, the
+   background or its own surface far from its depth are matched again with
+   per-pixel weights on only their own surface's pixels near their depth
+   (from a window shifted onto that surface where the centred one fails),
+   their covariance widened by a model-error term;
 6. acceptance by statistics (:func:`_statistical_tests`): each match's
    distance from its epipolar line, and the agreement of the cameras in the
    weighted forward intersection (:func:`mocaplab.geometry.intersect`),
@@ -104,13 +106,16 @@ class SurfaceConfig:
     #                              the silhouette, with only their own surface's pixels
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in footprints of a grid step (depth * grid / focal)
-    occlusion_window_px: float | None = 6.0  # there, a patch weighs only the pixels whose
+    occlusion_window_px: float | None = 10.0  # there, a patch weighs only the pixels whose
     #                                 measured depth is within this many footprints of a grid
     #                                 step (depth * grid / focal) of its centre's, besides being
     #                                 on its surface (per-point weights in the matcher), and
     #                                 where that fails the whole surface; None: the whole
-    #                                 surface only (default studio: RMS 2.81 -> 2.35 mm,
-    #                                 outliers 1.75 -> 1.14 %, coverage 0.912 -> 0.908)
+    #                                 surface only (default studio, with model_error: RMS
+    #                                 2.81 -> 2.66 mm, outliers 1.75 -> 1.55 %, coverage 0.912
+    #                                 -> 0.911; 6 with max_model_std_px=1.2: 2.28 mm, 1.03 %,
+    #                                 coverage 0.905, but 4 % fewer points than without the
+    #                                 occlusion pass)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
     occlusion_patch: int | None = None  # patch side there (None: lsm.patch; 9 on the default
     #                                     studio: RMS 2.4 mm, outliers 1.1 %, coverage 0.899)
@@ -121,6 +126,15 @@ class SurfaceConfig:
     #                              is seen at grazing angles (1: on the default studio RMS
     #                              2.8 -> 2.5 mm, outliers 1.8 -> 1.2 %, coverage 0.91 -> 0.905,
     #                              but 3.3 % fewer points: see the surface benchmark)
+    model_error: bool = True     # there, add the model-error term of _model_error to the
+    #                              covariance of each rematch whose patch reached another
+    #                              surface or none: near contours the matcher's covariance
+    #                              explains the noise, not the bias (default studio, 3-D sigma
+    #                              ratio near contours 3.15 -> 1.04, all points 2.60 -> 1.00,
+    #                              interior 1.23 -> 0.75)
+    max_model_std_px: float | None = None  # with model_error: a rematch whose shift sigma,
+    #                                        model error included, is above this loses the
+    #                                        camera (1.2 with occlusion_window_px=6: see there)
     max_jump_px: float | None = 0.5  # reject points whose depth along the template ray is
     #                                   this far from the median of their 5x5 grid neighbours,
     #                                   as a disparity: pixels in the search images (0.5 px is
@@ -155,6 +169,9 @@ class SurfaceConfig:
         if not 0.0 < self.significance < 1.0:
             raise ConfigError(f"config.significance: expected a probability in (0, 1), got "
                               f"{self.significance!r}")
+        if self.max_model_std_px is not None and not self.max_model_std_px > 0:
+            raise ConfigError(f"config.max_model_std_px: expected a positive number of pixels "
+                              f"or None, got {self.max_model_std_px!r}")
         if self.occlusion_window_px is not None and not self.occlusion_window_px > 0:
             raise ConfigError(f"config.occlusion_window_px: expected a positive number of "
                               f"footprints or None, got {self.occlusion_window_px!r}")
@@ -1219,7 +1236,12 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     outermost ``occlusion_trim_px`` pixels of the measured surface, where a
     surface curving away from the camera is seen at grazing angles).  Points
     whose new match fails the quality tests (at ``occlusion_min_ncc``) lose
-    that camera; points left in fewer than two cameras are dropped.
+    that camera (except those whose patch reached only their own surface far
+    from their depth: they keep their first match); points left in fewer than
+    two cameras are dropped.  With
+    ``model_error`` each rematch's covariance gains the model-error term of
+    :func:`_model_error`, and a rematch whose shift sigma is then above
+    ``max_model_std_px`` loses its camera too.
     """
     g = config.grid
     z = _depth_grid(rig[tpl], matches, points, grid_shape)
@@ -1239,11 +1261,14 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     # which patches of the first pass reached another surface (or its own far from the centre)
     first = own_surface.weights(matches.xy[tpl], config.lsm.patch // 2, trimmed=False)
     redo = points.ok & (own >= 0) & ~first.all(axis=(1, 2))
+    # of those, the patches that reached another surface or none (a contour)
+    contour = ~windows[-1].weights(matches.xy[tpl], config.lsm.patch // 2,
+                                   trimmed=False).all(axis=(1, 2))
     lenient = replace(config, min_ncc=config.occlusion_min_ncc, lsm=lsm)
+    stages = [(w, lenient) for w in windows]
     xy, ncc, cov, s0 = matches.xy.copy(), matches.ncc.copy(), matches.cov.copy(), \
         matches.sigma0.copy()
     T = prefilter(images[tpl])
-    half = lsm.patch // 2
     for j, c in enumerate(cams):
         S = prefilter(images[c])
         idx = np.nonzero(redo & np.isfinite(matches.xy[c, :, 0]))[0]
@@ -1257,7 +1282,7 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
         # trimmed border, the same with the border's pixels
         tries = [(False, True)] + [(True, t) for t in (True, False)[
             :(1 + (config.occlusion_trim_px > 0)) * config.shifted_windows]]
-        for surface in windows:
+        for surface, stage in stages:
             part = surface.take(idx)
             for shifted, trimmed in tries:
                 again = np.nonzero(~good)[0]
@@ -1265,20 +1290,90 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
                     break
                 if shifted:
                     part_res = _shifted_match(T, S, rig[tpl], rig[c], txy[again], start[again],
-                                              part.take(again), trimmed, lenient)
+                                              part.take(again), trimmed, stage)
                 else:
                     part_res = match(T, S, txy[again], start[again],
                                      epipolar=None if lines is None else lines[again],
-                                     weights=part.take(again).weights(txy[again], half),
-                                     config=lsm, prefiltered=True)
+                                     weights=part.take(again).weights(txy[again],
+                                                                      stage.lsm.patch // 2),
+                                     config=stage.lsm, prefiltered=True)
                 res = part_res if res is None else _merge_results(res, again, part_res)
                 good = _good(res, lenient)
+        honest = res.cov_xy
+        if config.model_error:
+            honest = honest + _model_error(T, S, txy, res.xy, res.cov_xy, good & contour[idx],
+                                           lines, windows[-1].take(idx), lsm)
+            if config.max_model_std_px is not None:
+                with np.errstate(invalid="ignore"):
+                    good &= np.sqrt(np.maximum(honest[:, 0, 0], honest[:, 1, 1])) \
+                        <= config.max_model_std_px
+        # a patch that reached no contour, only its own surface far from its depth, keeps its
+        # first match where every rematch fails (nothing else pulled it)
+        lost = ~good & ~contour[idx]
+        good &= ~lost
         xy[c, idx[good]] = res.xy[good]
-        cov[c, idx[good]] = res.cov_xy[good]
-        xy[c, idx[~good]] = np.nan
-        ncc[j, idx] = np.where(good, res.ncc, np.nan)
-        s0[j, idx] = np.where(good, res.sigma0, np.nan)
+        cov[c, idx[good]] = honest[good]
+
+        xy[c, idx[~good & ~lost]] = np.nan
+        ncc[j, idx] = np.where(good, res.ncc, np.where(lost, ncc[j, idx], np.nan))
+        s0[j, idx] = np.where(good, res.sigma0, np.where(lost, s0[j, idx], np.nan))
     return matches._replace(xy=xy, ncc=ncc, cov=cov, sigma0=s0).with_two_views()
+
+
+_HAUSMAN_LIMIT = 3.84  # the chi-square quantile of one degree of freedom at 5 %
+
+
+def _model_error(T, S, txy, xy, cov, good, lines, own: _OwnSurface,
+                 lsm: LSMConfig) -> np.ndarray:
+    """(M, 2, 2) model-error covariance of the matches ``xy`` (M, 2) of template points ``txy``.
+
+    Near a contour the matcher's covariance (Gruen 1985, ``sigma0^2 Q``
+    widened for the residuals' correlation, :mod:`mocaplab.lsm.correlation`)
+    explains the noise but not the bias of a geometric model that does not
+    fit the patch: a surface seen at grazing angles, pixels of another
+    surface left in by the segmentation, the second-order warp bent beyond
+    its terms.  Such a bias depends on how far the patch reaches, so it shows
+    as a move of the centre when the same point is matched again with a
+    patch 4 pixels smaller (from the match, with the same weights and
+    constraint).  Of the move ``delta`` (2,), the noise explains ``u^T
+    (Sigma_s - Sigma) u`` along its direction ``u``: the smaller patch's
+    estimate is the less efficient of two nested ones, and the variance of
+    their difference is the difference of their variances (Hausman 1978,
+    "Specification tests in econometrics", Econometrica 46, lemma 2.1), with
+    ``Sigma`` the match's covariance ``cov`` (M, 2, 2) and ``Sigma_s`` the
+    smaller patch's.  Where the move is significant (Hausman's test:
+    ``|delta|^2`` above 3.84 times that variance, the chi-square quantile of
+    one degree of freedom at 5 %), the rest, ``|delta|^2 - u^T (Sigma_s -
+    Sigma) u``, is one sample of the squared difference of the two patches'
+    biases.  The smaller patch is biased too: for a bias that grows with the
+    patch's area, ``b ~ P^2``, the full patch's is that difference over ``1 -
+    (P_s / P)^2`` (Richardson's extrapolation, 1911).  Its square is added as
+    ``b^2 u u^T`` (mean squared error = variance + bias^2): along the
+    epipolar line for constrained matches, zero where the smaller patch does
+    not converge, where the move is not significant, or for the matches not
+    ``good`` (M,).  A bias that does not grow with the area (a share of
+    another surface's pixels) is overstated by up to that factor; the 3-D
+    precision figures of the surface benchmark hold the result to the truth.
+    """
+    out = np.zeros((len(txy), 2, 2))
+    k = np.nonzero(good)[0]
+    if not len(k):
+        return out
+    small = replace(lsm, patch=max(5, lsm.patch - 4))
+    half = small.patch // 2
+    r = match(T, S, txy[k], xy[k], epipolar=None if lines is None else lines[k],
+              weights=own.take(k).weights(txy[k], half), config=small, prefiltered=True)
+    delta = np.where(r.success[:, None], r.xy - xy[k], 0.0)
+    d2 = np.sum(delta * delta, axis=1)
+    u = delta / np.sqrt(np.where(d2 > 0, d2, 1.0))[:, None]
+    with np.errstate(invalid="ignore"):
+        noise = np.einsum("nk,nkl,nl->n", u, np.nan_to_num(r.cov_xy - cov[k]), u)
+    scale = 1.0 / (1.0 - (small.patch / lsm.patch) ** 2) ** 2
+    noise = np.maximum(noise, 0.0)
+    significant = d2 > _HAUSMAN_LIMIT * noise  # Hausman's test of the move, one degree of freedom
+    bias2 = np.where(significant, scale * (d2 - noise), 0.0)
+    out[k] = bias2[:, None, None] * u[:, :, None] * u[:, None, :]
+    return out
 
 
 class _OwnSurface(NamedTuple):

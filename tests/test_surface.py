@@ -489,7 +489,8 @@ def test_a_window_shifted_onto_its_own_surface_carries_the_match_back(rng):
     true = txy @ A.T + [3.0, -2.0]
     start = true + rng.normal(0, 0.3, true.shape)
     cfg = SurfaceConfig(epipolar=False, lsm=replace(SurfaceConfig().lsm, model="affine"))
-    r = _shifted_match(prefilter(T), prefilter(S), None, None, txy, start, own, cfg)
+    r = _shifted_match(prefilter(T), prefilter(S), None, None, txy, start, _whole(own, len(txy)),
+                       True, cfg)
     assert r.success.all()
     err = np.linalg.norm(r.xy - true, axis=1)
     assert np.median(err) < 0.02 and err.max() < 0.05
@@ -497,3 +498,77 @@ def test_a_window_shifted_onto_its_own_surface_carries_the_match_back(rng):
     centred = match(T, S, txy, start, template_mask=own, config=cfg.lsm)
     assert np.median(np.linalg.norm(centred.xy - true, axis=1)) < 0.02
     assert not np.allclose(r.params[:, [0, 3]], centred.xy, atol=0.5)
+
+
+def _whole(own, n):
+    """Weights of ``n`` points on the one surface ``own`` (H, W) bool, at any depth."""
+    from mocaplab.surface import _OwnSurface
+
+    return _OwnSurface(np.where(own, 0, -1), np.ones(own.shape, bool), np.zeros(own.shape),
+                       np.zeros(n, int), np.zeros(n), np.inf)
+
+
+def test_own_surface_weights_keep_the_surface_near_the_centre_depth():
+    from mocaplab.surface import _OwnSurface, _pixel_depths
+
+    H, W = 40, 50
+    x = np.mgrid[0:H, 0:W][1].astype(float)
+    labels = np.where(x < 30, 0, 1)                 # two surfaces, split at x = 30
+    labels[:, :3] = -1                              # and nothing measured at the left border
+    z = 2.0 + 0.01 * x                              # surface 0 slopes away along x
+    zpix = _pixel_depths(z, (H, W), 1)
+    assert np.array_equal(zpix, z)
+    inside = np.ones((H, W), bool)
+    inside[:, 27:30] = False                        # a trimmed border
+    centres = np.array([[20.0, 20.0], [28.0, 10.0], [4.0, 38.0]])
+    own = _OwnSurface(labels, inside, zpix, np.array([0, 0, 0]), z[[20, 10, 38], [20, 28, 4]],
+                      np.array([0.035, np.inf, np.inf]))
+    w = own.weights(centres, 6)
+    assert w.shape == (3, 13, 13) and set(np.unique(w)) <= {0.0, 1.0}
+    # point 0: own surface within 3.5 cm of depth = columns 17..23 (0.01 m per column)
+    assert np.array_equal(w[0].any(0), np.isin(np.arange(14, 27), np.arange(17, 24)))
+    # point 1: the other surface (x >= 30) and the trimmed border weigh 0
+    assert np.array_equal(w[1].any(0), np.arange(22, 35) < 27)
+    assert w[1, :, :5].all()
+    # point 2: unmeasured pixels and rows beyond the image (y > 39) weigh 0
+    assert not w[2][:, :5].any() and not w[2][8:].any() and w[2][:8, 5:].all()  # x < 3, y > 39
+    untrimmed = own.weights(centres, 6, trimmed=False)
+    assert np.array_equal(untrimmed[1].any(0), np.arange(22, 35) < 30)
+
+
+def test_model_error_explains_the_bias_next_to_an_occluding_contour(rng):
+    """Patches that reach across a contour are biased beyond their covariance; the move of
+    the centre with a smaller patch, as a model-error term, accounts for it, and is zero for
+    most points where the patch sees one surface (a few significant moves at 5 % remain)."""
+    from mocaplab.lsm import prefilter
+    from mocaplab.surface import _model_error
+
+    T, S, _ = occlusion_pair(rng)
+    T = T + rng.normal(0, 1.0, T.shape)
+    S = S + rng.normal(0, 1.0, S.shape)
+    PT, PS = prefilter(T), prefilter(S)
+    ys = np.arange(16, 104, 2.0)
+    lsm = SurfaceConfig().lsm
+    whole = np.ones(T.shape, bool)
+    out = {}
+    for name, x in (("contour", (53.0, 55.0, 57.0)), ("interior", (25.0, 30.0, 35.0))):
+        txy = np.concatenate([np.stack([np.full_like(ys, v), ys], 1) for v in x])
+        true = txy + [2.0, 0.0]
+        r = match(PT, PS, txy, true + rng.normal(0, 0.3, txy.shape), config=lsm,
+                  prefiltered=True)
+        ok = r.success
+        me = _model_error(PT, PS, txy, r.xy, r.cov_xy, ok, None, _whole(whole, len(txy)), lsm)
+        e2 = np.sum((r.xy - true) ** 2, axis=1)[ok]
+        v = np.trace(r.cov_xy, axis1=1, axis2=2)[ok]
+        m = np.trace(me, axis1=1, axis2=2)[ok]
+        out[name] = dict(plain=np.sqrt(e2.mean() / v.mean()),
+                         honest=np.sqrt(e2.mean() / (v + m).mean()),
+                         share=np.median(m / v), ok=ok.mean(), err=np.sqrt(e2.mean()))
+    c, i = out["contour"], out["interior"]
+    assert c["ok"] > 0.9 and i["ok"] > 0.9
+    assert c["err"] > 0.3 and c["plain"] > 1.5          # the contour's bias is not in sigma0 Q
+    # the model-error term explains it (within a factor of two: this bias, a share of another
+    # surface's pixels, does not grow with the patch's area as the extrapolation assumes)
+    assert 0.5 < c["honest"] < 1.5
+    assert i["err"] < 0.05 and 0.7 < i["plain"] < 1.5   # one surface: honest already
+    assert i["share"] < 0.1 and i["honest"] > 0.5       # the term is zero for most points there

@@ -135,6 +135,7 @@ def _surface_figures(ds: Dataset) -> list[Figure]:
     # honest 3-D precision: errors across the true surface against the propagated covariances
     ne = normal_errors(cloud.xyz, cloud.cov, truth.posed_vertices(0, mesh_parity), truth.faces)
     inner = ~at_edge & np.isfinite(ne.sigma)
+    edge = at_edge & np.isfinite(ne.sigma)
     robust = float(np.median(ne.distance / ne.sigma) / 0.6745)  # half-normal median
     sgbm = "opencv_sgbm"
     note = (f"frame 0, center field, {len(seeds)} automatic seeds, background-"
@@ -174,6 +175,9 @@ def _surface_figures(ds: Dataset) -> list[Figure]:
         Figure("sigma_3d_interior_empirical_over_predicted",
                empirical_over_predicted(ne.distance[inner], ne.sigma[inner]), "x", "0.7-1.5",
                note=f"points farther than {edge_px} px from contours"),
+        Figure("sigma_3d_near_contours_empirical_over_predicted",
+               empirical_over_predicted(ne.distance[edge], ne.sigma[edge]), "x", "0.7-1.5",
+               note=f"points within {edge_px} px of contours"),
         Figure("sigma_3d_robust_empirical_over_predicted", robust, "x", "0.7-1.5",
                note="median of distance / predicted sigma over the half-normal median 0.6745"),
         Figure("sigma_3d_median_mm", _mm(float(np.median(ne.sigma))), "mm",
