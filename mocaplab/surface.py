@@ -97,7 +97,11 @@ class SurfaceConfig:
     #                                   the weighted intersection: the calibration's precision
     #                                   across epipolar lines, where the constrained matcher
     #                                   estimates none (and the template point's own)
-    mask_patches: bool = False   # match only the masked (person) part of each template patch
+    mask_patches: bool = True    # match only the masked (person) part of each template patch
+    #                              (per-pixel weights from the foreground mask during growth;
+    #                              with the defaults below, photo studio coverage 0.733 ->
+    #                              0.774, RMS 4.27 -> 3.67 mm; default studio RMS 2.66 ->
+    #                              2.42 mm at coverage 0.911)
     patch_mask_erosion: int = 0  # with mask_patches: pixels trimmed off the mask's border for
     #                              the patches (a background-subtraction mask runs wide)
     back_check_px: float | None = None  # match back from each search image: reject points
@@ -106,16 +110,14 @@ class SurfaceConfig:
     #                              the silhouette, with only their own surface's pixels
     occlusion_jump_px: float = 8.0  # depth step between neighbouring grid points that splits two
     #                                 surfaces, in footprints of a grid step (depth * grid / focal)
-    occlusion_window_px: float | None = 10.0  # there, a patch weighs only the pixels whose
+    occlusion_window_px: float | None = 6.0  # there, a patch weighs only the pixels whose
     #                                 measured depth is within this many footprints of a grid
     #                                 step (depth * grid / focal) of its centre's, besides being
     #                                 on its surface (per-point weights in the matcher), and
     #                                 where that fails the whole surface; None: the whole
-    #                                 surface only (default studio, with model_error: RMS
-    #                                 2.81 -> 2.66 mm, outliers 1.75 -> 1.55 %, coverage 0.912
-    #                                 -> 0.911; 6 with max_model_std_px=1.2: 2.28 mm, 1.03 %,
-    #                                 coverage 0.905, but 4 % fewer points than without the
-    #                                 occlusion pass)
+    #                                 surface only (default studio, with model_error and
+    #                                 without mask_patches: RMS 2.81 -> 2.66 mm at 10, 2.28 mm
+    #                                 at 6 with max_model_std_px=1.2)
     occlusion_min_ncc: float = 0.5  # NCC accepted there (over fewer, often plainer pixels)
     occlusion_patch: int | None = None  # patch side there (None: lsm.patch; 9 on the default
     #                                     studio: RMS 2.4 mm, outliers 1.1 %, coverage 0.899)
@@ -132,9 +134,10 @@ class SurfaceConfig:
     #                              explains the noise, not the bias (default studio, 3-D sigma
     #                              ratio near contours 3.15 -> 1.04, all points 2.60 -> 1.00,
     #                              interior 1.23 -> 0.75)
-    max_model_std_px: float | None = None  # with model_error: a rematch whose shift sigma,
-    #                                        model error included, is above this loses the
-    #                                        camera (1.2 with occlusion_window_px=6: see there)
+    max_model_std_px: float | None = 1.2  # with model_error: a rematch whose shift sigma, model
+    #                                       error included, is above this loses the camera
+    #                                       (default studio RMS 2.78 -> 2.42 mm, outliers 1.76
+    #                                       -> 1.20 %, coverage 0.917 -> 0.911); None: no test
     max_jump_px: float | None = 0.5  # reject points whose depth along the template ray is
     #                                   this far from the median of their 5x5 grid neighbours,
     #                                   as a disparity: pixels in the search images (0.5 px is
@@ -190,13 +193,14 @@ def half_size_config(**changes) -> SurfaceConfig:
 
     The body spans half as many pixels there, so 9-pixel second-order
     patches (retried at 15), a depth tolerance of half a pixel of disparity
-    (2 cm at the small studio's 3.5 m), and no occlusion pass:
+    (2 cm at the small studio's 3.5 m), whole patches (no mask weights)
+    and no occlusion pass:
     nearly every patch reaches a silhouette, and the pass, made for
     full-size fields, would leave too few pixels in them.  ``changes``
     override any field.
     """
     base = SurfaceConfig(lsm=LSMConfig(patch=9), retry_patch=15,
-                         max_jump_px=0.5, occlusion_pass=False)
+                         max_jump_px=0.5, occlusion_pass=False, mask_patches=False)
     return replace(base, **changes)
 
 
