@@ -131,9 +131,10 @@ class SurfaceConfig:
     model_error: bool = True     # there, add the model-error term of _model_error to the
     #                              covariance of each rematch whose patch reached another
     #                              surface or none: near contours the matcher's covariance
-    #                              explains the noise, not the bias (default studio, 3-D sigma
-    #                              ratio near contours 3.15 -> 1.04, all points 2.60 -> 1.00,
-    #                              interior 1.23 -> 0.75)
+    #                              explains the noise, not the bias (with these defaults, 3-D
+    #                              sigma ratio near contours / all / interior: default studio
+    #                              1.37 / 1.24 / 0.72, photo studio 1.28 / 1.14 / 0.80; before
+    #                              the term and these changes 3.15 / 2.60 / 1.23)
     max_model_std_px: float | None = 1.2  # with model_error: a rematch whose shift sigma, model
     #                                       error included, is above this loses the camera
     #                                       (default studio RMS 2.78 -> 2.42 mm, outliers 1.76
