@@ -113,7 +113,7 @@ def test_run_bench_gives_the_json_form(monkeypatch):
 
 
 def test_run_bench_names_the_stages_it_knows():
-    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "track", "body", "loading"]
+    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "track", "body", "fit", "loading"]
     with pytest.raises(ConfigError, match="stage: expected one of .*'calib'.*'all'.*got 'nope'"):
         run_bench("nope")
 

@@ -1,8 +1,8 @@
 """Benchmark of the body-model fitting (section 4) against the studio's true skeleton and body.
 
-Frame 0's surface is measured and tracked through the sequence as ``bench
-track`` does (every third point of the 1-pixel-grid cloud: the fit takes at
-most ``SequenceConfig.motion.max_points`` per frame), the clicks are the
+The stages run on an in-memory copy of the dataset with the true rig: the
+surface of the clicked frame, its tracking with new points every tenth frame
+(``run_surface``, ``run_tracking`` with their defaults); the clicks are the
 studio's simulated ones (``clicks.json``: true joints with 3 cm of noise),
 and :func:`~mocaplab.fitting.sequence.fit_sequence` fits the default model.
 Truth: the studio's joints (the parts' proximal ends), limb lengths, joint
@@ -26,14 +26,19 @@ from data_synth import StudioTruth
 from ..body.mesh import isosurface
 from ..body.model import default_model
 from ..camera import default_template
-from ..dataset import Dataset
+from ..dataset import Dataset, MemoryDataset
 from ..evaluate import distance_summary, point_mesh_distance
 from ..fitting import fit
 from ..fitting.initial import clicks_from_dict, initial_posture
 from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
-from ..images import foreground_mask
-from ..surface import SurfaceConfig, auto_seeds, measure
-from ..tracking import TrackingConfig, filter_trajectories, track
+from ..stages import (
+    DatasetFrames,
+    SurfaceStageConfig,
+    TrackingStageConfig,
+    run_surface,
+    run_tracking,
+)
+from ..tracking import TrackingConfig, Trajectories, track
 from .data import default_dataset
 from .figures import Figure
 
@@ -74,24 +79,20 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     truth = StudioTruth.load(ds)
     meta = truth.meta
     column = truth.time_index(meta.parity)
-    images = ds.load_field()
     rig = ds.load_field_rig(truth.rig)
     tpl = default_template(len(rig))
     model = default_model()
     sk = model.skeleton
     clicks = clicks_from_dict(ds.load_json("clicks.json"), list(rig.names))
     k0 = clicks.frame
-    cfg = SurfaceConfig()
-    mask = foreground_mask(images[:, tpl], k0)
-    cloud = measure(images[k0], rig, mask=mask, seeds=auto_seeds(images[k0], rig, mask, config=cfg),
-                    config=cfg)
-    xy0 = cloud.xy[:, ::3]
-    T = len(images)
+    T = meta.frame_count
+    twin = MemoryDataset.from_dataset(ds)
+    twin.save_rig(truth.rig)
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        traj = track(images, rig, xy0, template=tpl, start=k0, fps=meta.fps,
-                     config=TrackingConfig(), executor=pool)
-        kept, _ = filter_trajectories(traj)
-        keys = track(images, rig, clicks.xy, template=tpl, start=k0, fps=meta.fps,
+        run_surface(twin, SurfaceStageConfig(frames=(k0,)))
+        track_report = run_tracking(twin, TrackingStageConfig(start=k0), executor=pool)
+        kept = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
+        keys = track(DatasetFrames(twin), rig, clicks.xy, template=tpl, start=k0, fps=meta.fps,
                      config=TrackingConfig())
         t0 = time.perf_counter()
         seq = fit_sequence(model, list(rig), kept, clicks, SequenceConfig(), executor=pool)
@@ -141,8 +142,11 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     worst = int(np.argmax(per_part))
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
     return [
-        Figure("frames", T, "", note=f"{T} frames, {xy0.shape[1]} tracked points (every third of "
-                                     f"frame {k0}'s cloud), clicks in frame {k0}, the true rig"),
+        Figure("frames", T, "", note=f"{T} frames; the stages' surface of frame {k0} and its "
+                                     f"tracking ({track_report['points']} trajectories with the new "
+                                     f"points, {len(kept)} kept by the filters, "
+                                     f"{int(np.isfinite(kept.xyz[-1, :, 0]).sum())} in the last "
+                                     f"frame); clicks in frame {k0}; the true rig"),
         Figure("mpjpe_mm", float(1000 * err.mean()), "mm", "<= 15",
                peer={"name": "tracked key points, triangulated (no model)",
                      "value": float(1000 * kerr[k_fin].mean()) if k_fin.any() else None},
