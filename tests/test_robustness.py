@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 from data_synth import preset, synthesize
 from data_synth.config import check_config, load_config
+from mocaplab.body.model import default_model
 from mocaplab.camera import Camera, Rig
 from mocaplab.dataset import Dataset, DatasetMeta, MemoryDataset, read_rig
 from mocaplab.errors import (
@@ -34,6 +35,9 @@ from mocaplab.errors import (
     RigFileError,
     ShapeError,
 )
+from mocaplab.fitting import BodyState, FitConfig, FrameObservations, fit
+from mocaplab.fitting.initial import clicks_from_dict
+from mocaplab.fitting.sequence import SequenceConfig
 from mocaplab.images import field, foreground_mask, to_grey
 from mocaplab.lsm import LSMConfig, match
 from mocaplab.rigfile import rig_from_dict, rig_from_toml, rig_to_dict, rig_to_toml
@@ -776,6 +780,53 @@ CASES = [
         ConfigError,
         r"\[cameras\]\.count",
         lambda: studio({"cameras": {"count": 2.5}}),
+    ),
+    # -- fitting ---------------------------------------------------------------------------
+    call(
+        "clicks-no-joints",
+        "clicks.json without its joints",
+        DatasetError,
+        r"clicks\.json: expected \{frame, joints",
+        lambda: clicks_from_dict({"frame": 0}, ["left", "right"]),
+    ),
+    call(
+        "clicks-unknown-camera",
+        "clicks.json naming a camera the rig does not have",
+        DatasetError,
+        r"clicks\.json: joints\.pelvis: no camera 'top'",
+        lambda: clicks_from_dict({"frame": 0, "joints": {"pelvis": {"top": [1, 2]}}},
+                                 ["left", "right"]),
+    ),
+    call(
+        "clicks-bad-point",
+        "a click that is not two numbers",
+        DatasetError,
+        r"clicks\.json: expected",
+        lambda: clicks_from_dict({"frame": 0, "joints": {"pelvis": {"left": ["x"]}}},
+                                 ["left", "right"]),
+    ),
+    call(
+        "fit-rounds",
+        "FitConfig(rounds=0)",
+        ConfigError,
+        r"FitConfig\.rounds",
+        lambda: FitConfig(rounds=0),
+    ),
+    call(
+        "fit-unknown-name",
+        "a fixed parameter name the model does not have",
+        ConfigError,
+        r"unknown parameter 'kne_l_flex'",
+        lambda: fit(default_model(), [FrameObservations()],
+                    BodyState.initial(default_model(), default_model().skeleton.rest_state()),
+                    FitConfig(fixed=("kne_l_flex",))),
+    ),
+    call(
+        "sequence-attach-sigma",
+        "SequenceConfig(attach_sigma=-1)",
+        ConfigError,
+        r"SequenceConfig\.attach_sigma",
+        lambda: SequenceConfig(attach_sigma=-1.0),
     ),
     Case(
         "studio-toml",
