@@ -71,7 +71,7 @@ class SequenceConfig:
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
-        free=("motion", "lengths", "shape"), rounds=4, max_points=2500, max_nfev=40))
+        free=("motion", "lengths", "shape"), rounds=3, max_points=1200, max_nfev=25))
     motion: FitConfig = field(default_factory=lambda: FitConfig(
         free=("motion",), rounds=2, max_points=800, max_nfev=20, smooth_sigma=(0.2, 0.05)))
     click_sigma_px: float = 6.0
