@@ -267,7 +267,9 @@ class TrackingStageConfig:
     new_every: int | None = 10    # every this many frames, new points where no live track is
     #                               (None: only the start frame's points)
     matching: SurfaceConfig = field(default_factory=SurfaceConfig)  # ... measured with this
-    mask_threshold: float = 12.0  # ... inside the person (background subtraction, grey levels)
+    mask_threshold: float | None = 12.0  # the person's masks (background subtraction, grey
+    #                               levels): matches weigh the person's pixels only, and new
+    #                               points are measured inside them (None: no masks)
     keypoints: str = "keypoints.json"  # points of interest to track too, when the file exists
     #                               (written by save_keypoints, e.g. from the point picker)
     rig: str = "rig.json"
@@ -293,6 +295,21 @@ class DatasetFrames:
 
     def __call__(self, k: int) -> list[np.ndarray]:
         return (self.dataset.fields_at if self.field else self.dataset.frames_at)(int(k))
+
+
+class DatasetMasks:
+    """The person's masks in frame ``k`` of every camera (background subtraction of the
+    processed images, :meth:`Dataset.foreground_mask`), read when asked; picklable like
+    :class:`DatasetFrames`."""
+
+    def __init__(self, dataset, *, threshold: float = 12.0):
+        self.dataset = dataset
+        self.threshold = threshold
+        self.cameras = list(dataset.load_meta().cameras)
+
+    def __call__(self, k: int) -> list[np.ndarray]:
+        return [self.dataset.foreground_mask(c, int(k), threshold=self.threshold)
+                for c in self.cameras]
 
 
 def save_keypoints(dataset: Dataset, names, xy, *, frame: int = 0) -> None:
@@ -426,8 +443,10 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
 
     t0 = time.perf_counter()
     tpl = default_template(len(rig))
-    run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, executor=executor,
-               progress=progress)
+    masks = (None if config.mask_threshold is None
+             else DatasetMasks(dataset, threshold=config.mask_threshold))
+    run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, masks=masks,
+               executor=executor, progress=progress)
     traj = track(frames, rig, cloud.xy, start=config.start, **run)
     all_rows = np.arange(config.start, stop)
     parts, new_counts = [traj], []

@@ -16,13 +16,21 @@ from mocaplab.tracking import (
     FilterConfig,
     TrackingConfig,
     Trajectories,
+    born_outliers,
     filter_trajectories,
     finite_differences,
+    jump_outliers,
     ncc_search,
     track,
     uniformity_outliers,
 )
-from mocaplab.tracking.trajectories import FILTER_SPEED, FILTER_UNIFORMITY
+from mocaplab.tracking.trajectories import (
+    FILTER_BORN,
+    FILTER_DRIFT,
+    FILTER_JUMP,
+    FILTER_SPEED,
+    FILTER_UNIFORMITY,
+)
 
 
 # -- the box search ---------------------------------------------------------------------------
@@ -318,3 +326,177 @@ def test_uniformity_outliers_match_a_brute_force_reference():
             want[t, n] = dev > max(cfg.k_sigma * spread * np.sqrt(3), cfg.min_departure)
     assert np.array_equal(got, want)
     assert want.any()
+
+
+# -- the person's masks -------------------------------------------------------------------------
+def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
+    """The plane seen through a static band at the top (a background that looks like the plane
+    in frame 0): points within half a patch of the band follow the plane with the masks and are
+    dragged by the band or lost without them."""
+    images, rig, xy0, truth = plane
+    seq = images.copy()
+    edge = 40
+    seq[:, :, :edge] = images[0, :, :edge][None]          # the band does not move
+    masks = np.zeros(seq.shape, bool)
+    masks[:, :, edge:] = True
+    near = (xy0[1, :, 1] >= edge + 2) & (xy0[1, :, 1] <= edge + 6)
+    assert near.sum() >= 20
+    sel = np.nonzero(near)[0]
+    seen = np.stack([rig[1].project(X) for X in truth[:, sel]])  # (T, M, 2) template camera
+    errs = {}
+    for name, m in (("with", masks), ("without", None)):
+        tr = track(seq, rig, xy0[:, sel], template=1, fps=50.0, masks=m)
+        e = np.linalg.norm(tr.xy[:, 1] - seen, axis=-1)
+        errs[name] = (tr.tracked[-1].mean(), np.nanmedian(np.where(np.isfinite(e), e, 99.0)[-1]))
+    assert errs["with"][0] > 0.9
+    assert errs["with"][1] < 0.1                              # px, on the moving plane
+    # without the masks the band's pixels pull the patches (or lose the points)
+    assert errs["without"][1] > 3 * errs["with"][1] or errs["without"][0] < errs["with"][0] - 0.1
+    with pytest.raises(ShapeError, match="masks"):
+        track(seq, rig, xy0[:, sel], template=1, masks=masks[:, :, :-1, :])
+
+
+def test_agreement_variance_factor_from_the_distances():
+    cfg = TrackingConfig()
+    from mocaplab.tracking.tracker import _Chunk
+
+    rng = np.random.default_rng(21)
+    ch = _Chunk.__new__(_Chunk)
+    ch.cfg = cfg
+    d = np.linalg.norm(rng.normal(0, 1, (4000, 2)), axis=1)       # honest: chi with 2 dof
+    assert 0.97 < max(1.0, np.median(d) / 1.1774) < 1.04
+    assert ch._variance_factor(d) == pytest.approx(1.0, abs=0.04)
+    assert 2.8 < ch._variance_factor(3.0 * d) < 3.2                # sigmas 3x too small
+    assert ch._variance_factor(0.5 * d) == 1.0                     # never tightened
+    assert ch._variance_factor(3.0 * d[:10]) == 1.0                # too few to calibrate
+    ch.cfg = TrackingConfig(agreement_calibrated=False)
+    assert ch._variance_factor(3.0 * d) == 1.0
+
+
+# -- filters against the neighbours ---------------------------------------------------------------
+def _surface_field(rng, T=12, shape=(30, 40), noise=0.0005):
+    """A curved patch of skin sampled on a template-image grid (4 mm across, 8 mm down a
+    pixel, as the studio's fields) moving rigidly: translating at 1.2 m/s and turning at
+    2 rad/s about a vertical axis; positions with ``noise`` metres of scatter and honest
+    covariances."""
+    H, W = shape
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    uv = np.stack([u.ravel() + 200, v.ravel() + 100], 1)
+    X0 = np.stack([u.ravel() * 0.004, v.ravel() * 0.008,
+                   3.0 + 0.05 * np.sin(u.ravel() / 9.0) + 0.03 * np.cos(v.ravel() / 7.0)], 1)
+    X0 -= X0.mean(0)
+    N = len(X0)
+    dt = 1 / 25.0
+    X = np.empty((T, N, 3))
+    for k in range(T):
+        a = 2.0 * k * dt
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        X[k] = X0 @ R.T + [1.2 * k * dt, 0.0, 0.0]
+    X += rng.normal(0, noise, X.shape)
+    cov = np.tile(np.eye(3) * noise**2, (T, N, 1, 1))
+    xy = np.full((T, 2, N, 2), np.nan)
+    xy[:, 0] = uv
+    return Trajectories(X, cov, xy, np.ones((T, N)), np.zeros(N, np.int64), np.arange(T), 25.0,
+                        0)
+
+
+def _planted(tr, idx, rows, offset):
+    X = tr.xyz.copy()
+    for n, k in zip(idx, rows, strict=True):
+        X[k:, n] += offset
+    from dataclasses import replace
+
+    return replace(tr, xyz=X)
+
+
+def test_born_filter_removes_points_measured_off_the_surface():
+    rng = np.random.default_rng(22)
+    tr = _surface_field(rng)
+    bad = rng.choice(len(tr), 15, replace=False)
+    planted = _planted(tr, bad, np.zeros(15, int), [0.0, 0.0, 0.025])  # 25 mm in depth, born so
+    flagged = born_outliers(planted)
+    assert set(np.nonzero(flagged)[0]) == set(bad.tolist())
+    out, rep = filter_trajectories(planted)
+    assert rep.born_removed == 15 and (out.status[bad] == FILTER_BORN).all()
+    assert not out.tracked[:, bad].any()
+    # 6 mm off passes: below the floor, within the noise of a neighbourhood
+    assert not born_outliers(_planted(tr, bad, np.zeros(15, int), [0.0, 0.0, 0.006])).any()
+
+
+def test_jump_filter_truncates_a_step_off_the_neighbours_step():
+    rng = np.random.default_rng(23)
+    tr = _surface_field(rng)
+    bad = rng.choice(len(tr), 20, replace=False)
+    at = rng.integers(3, 10, 20)
+    planted = _planted(tr, bad, at, [0.0, 0.018, 0.0])     # the median slip of the studio
+    got = jump_outliers(planted)
+    rows, cols = np.nonzero(got)
+    assert set(cols.tolist()) == set(bad.tolist())
+    first = {n: r for r, n in sorted(zip(rows.tolist(), cols.tolist(), strict=True), reverse=True)}
+    assert all(first[n] == k for n, k in zip(bad, at, strict=True))
+    out, rep = filter_trajectories(planted, FilterConfig(uniformity=False, drift=False))
+    assert rep.jump_truncated + rep.jump_removed == 20
+    assert np.all(out.last[bad] == at - 1) and (out.status[bad] == FILTER_JUMP).all()
+    good = np.setdiff1d(np.arange(len(tr)), bad)
+    assert np.array_equal(out.xyz[:, good], planted.xyz[:, good])
+    # covariances ten times too small: the frame's variance factor absorbs it
+    from dataclasses import replace
+
+    assert np.array_equal(jump_outliers(replace(planted, cov=planted.cov / 100.0)), got)
+    # without the floor, a tight test flags the noise and the turn's spread of steps (they
+    # were there); the default floor and k flag none of the unplanted points
+    loose = jump_outliers(tr, FilterConfig(jump_min_m=1e-6, jump_k_sigma=2.0))
+    assert 0.05 < loose.mean() < 0.5
+    assert not jump_outliers(tr).any()
+
+
+def _jump_reference(tr, cfg):
+    """Plain loops: every point's step against the median step of its nearest neighbours."""
+    T, N = tr.xyz.shape[:2]
+    out = np.zeros((T, N), bool)
+    for t in range(1, T):
+        idx = [n for n in range(N) if tr.tracked[t, n] and tr.tracked[t - 1, n]]
+        z, d_norm = {}, {}
+        for n in idx:
+            dist = [np.linalg.norm(tr.xyz[t - 1, j] - tr.xyz[t - 1, n]) for j in idx]
+            near = [idx[j] for j in np.argsort(dist, kind="stable")[1:cfg.jump_neighbours + 1]]
+            med = np.median([tr.xyz[t, j] - tr.xyz[t - 1, j] for j in near], axis=0)
+            d = tr.xyz[t, n] - tr.xyz[t - 1, n] - med
+            S = tr.cov[t, n] + tr.cov[t - 1, n]
+            z[n] = np.sqrt(d @ np.linalg.inv(S) @ d)
+            d_norm[n] = np.linalg.norm(d)
+        f = np.median(list(z.values())) / 1.5382
+        for n in idx:
+            out[t, n] = z[n] > cfg.jump_k_sigma * f and d_norm[n] > cfg.jump_min_m
+    return out
+
+
+def test_jump_outliers_match_a_plain_reference():
+    rng = np.random.default_rng(24)
+    tr = _surface_field(rng, T=5, shape=(8, 10))
+    planted = _planted(tr, [3, 17, 40], [2, 3, 4], [0.02, 0.0, 0.01])
+    cfg = FilterConfig(jump_neighbours=6)
+    got = jump_outliers(planted, cfg)
+    assert np.array_equal(got, _jump_reference(planted, cfg))
+    assert got[2, 3] and got[3, 17] and got[4, 40]
+
+
+def test_drift_filter_truncates_a_point_sliding_over_the_surface():
+    rng = np.random.default_rng(25)
+    tr = _surface_field(rng, T=16)
+    bad = rng.choice(len(tr), 12, replace=False)
+    X = tr.xyz.copy()
+    slide = 0.003 * np.maximum(np.arange(16) - 2, 0)            # 3 mm a frame from frame 3 on
+    X[:, bad] += slide[:, None, None] * np.array([0.0, 1.0, 0.0])
+    from dataclasses import replace
+
+    planted = replace(tr, xyz=X)
+    out, rep = filter_trajectories(planted, FilterConfig(uniformity=False, jump=False))
+    assert rep.drift_truncated + rep.drift_removed == 12
+    assert (out.status[bad] == FILTER_DRIFT).all()
+    # cut once the median change of the distances (about 0.7 of the slide) passes the limit
+    reached = slide[out.last[bad] + 1]
+    assert np.all((reached > 0.008) & (reached < 0.022))
+    assert np.median(reached) < 0.016
+    good = np.setdiff1d(np.arange(len(tr)), bad)
+    assert np.array_equal(out.xyz[:, good], planted.xyz[:, good])

@@ -23,7 +23,7 @@ from data_synth import StudioTruth
 from ..camera import Rig, default_template
 from ..dataset import Dataset
 from ..geometry import intersect
-from ..images import foreground_mask
+from ..images import foreground_mask, median_background, subtract_background
 from ..surface import SurfaceConfig, auto_seeds, measure
 from ..tracking import TrackingConfig, Trajectories, filter_trajectories, track
 from .data import default_dataset, processed_view
@@ -96,12 +96,14 @@ def _lk_tracks(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, fps
     return Trajectories(xyz, cov, xy, s0, np.zeros(N, np.int64), np.arange(T), fps, template)
 
 
-def _round_trip(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, depth: int,
-                config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+def _round_trip(frames: np.ndarray, masks: np.ndarray, rig: Rig, xy0: np.ndarray, template: int,
+                depth: int, config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
     """Template-camera round-trip error (N,) of ours and of LK: tracked over frames 0 .. depth,
     then tracked anew (no history) from where they arrived back over depth .. 0."""
-    there = track(frames[: depth + 1], rig, xy0, template=template, config=config)
-    back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config)
+    there = track(frames[: depth + 1], rig, xy0, template=template, config=config,
+                  masks=masks[: depth + 1])
+    back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config,
+                 masks=masks[depth::-1])
     e_ours = np.linalg.norm(back.xy[-1, template] - xy0[template], axis=1)
     p = xy0[template].copy()
     ok = np.all(np.isfinite(p), axis=1)
@@ -140,16 +142,22 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     T = len(images)
     rows = np.arange(T)
     config = TrackingConfig()
-    track(images[:2], rig, xy0[:, :20], template=tpl, config=config)  # compile, warm caches
+    backgrounds = [median_background(images[:, c]) for c in range(len(rig))]
+    masks = np.array([[subtract_background(im, bg) for im, bg in zip(frame, backgrounds,
+                                                                     strict=True)]
+                      for frame in images])
+    track(images[:2], rig, xy0[:, :20], template=tpl, config=config, masks=masks[:2])  # compile
 
     half = xy0[:, ::2]
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         t0 = time.perf_counter()
-        track(images, rig, half, template=tpl, fps=meta.fps, config=config, executor=pool)
+        track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
+              executor=pool)
         t_half = time.perf_counter() - t0
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         t0 = time.perf_counter()
-        traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, executor=pool)
+        traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, masks=masks,
+                     executor=pool)
         t_all = time.perf_counter() - t0
     peak = _peak_rss_mb()
     kept, rep = filter_trajectories(traj)
@@ -183,7 +191,8 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     surv_lk = float(np.mean(np.isfinite(lk.xyz[-1, vis, 0])))
     false_lk = float(np.mean(_false(err_lk)[started]))
     sub = np.arange(0, N, max(1, N // 600))
-    trip_ours, trip_lk = _round_trip(images, rig, xy0[:, sub], tpl, min(5, T - 1), config)
+    trip_ours, trip_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl, min(5, T - 1),
+                                      config)
     both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
     lk_name = "opencv_pyramidal_lk"
     curve = ", ".join(f"{s:.2f}" for s in surv[:: max(1, T // 10)])

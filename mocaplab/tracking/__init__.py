@@ -21,12 +21,20 @@ module:
 
 from __future__ import annotations
 
-from .filters import FilterConfig, FilterReport, filter_trajectories, uniformity_outliers
+from .filters import (
+    FilterConfig,
+    FilterReport,
+    born_outliers,
+    drift_outliers,
+    filter_trajectories,
+    jump_outliers,
+    uniformity_outliers,
+)
 from .newpoints import uncovered_points
 from .search import BoxSearch, ncc_search
 from .tracker import TrackingConfig, track
 from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
 
 __all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
-           "Trajectories", "filter_trajectories", "finite_differences", "ncc_search", "track",
-           "uncovered_points", "uniformity_outliers"]
+           "Trajectories", "born_outliers", "drift_outliers", "filter_trajectories", "finite_differences",
+           "jump_outliers", "ncc_search", "track", "uncovered_points", "uniformity_outliers"]

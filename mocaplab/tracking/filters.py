@@ -16,6 +16,24 @@ checks the field of trajectories for consistency twice:
   departs from it by more than a few robust standard deviations (and more
   than a floor) is truncated at that frame.
 
+Two more tests read the field the same way, point by point against its
+nearest neighbours, where the surface is sampled densely enough that a
+neighbourhood moves as one:
+
+- **born off its neighbours**: a point whose first position lies far from
+  the robust centre (the component-wise median) of its nearest neighbours in
+  the template image, farther than a few robust standard deviations of the
+  neighbours' own distances from it (and than a floor), is an outlier of the
+  surface it was measured on and is removed whole;
+- **a step off its neighbours' step**: in every frame the point's 3-D step
+  from the previous frame is compared with the median step of its nearest
+  neighbours (in 3-D, in the previous frame); the difference, normalised by
+  the covariance of the step (the two positions' covariances) and by the
+  frame's robust variance factor (so that sigmas that are too small or too
+  large by a common factor do not decide), is a chi-square distance with
+  three degrees of freedom; beyond ``jump_k_sigma`` (and a floor in metres)
+  the point slipped and is truncated at that frame.
+
 A filtered trajectory is truncated at the first frame that fails, and
 removed whole when fewer than ``min_length`` frames are left.
 :func:`filter_trajectories` returns the trajectories and a
@@ -24,14 +42,28 @@ removed whole when fewer than ``min_length`` frames are left.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from ..errors import ConfigError
-from .trajectories import FILTER_ACCELERATION, FILTER_SPEED, FILTER_UNIFORMITY, Trajectories
+from .trajectories import (
+    FILTER_ACCELERATION,
+    FILTER_BORN,
+    FILTER_DRIFT,
+    FILTER_JUMP,
+    FILTER_SPEED,
+    FILTER_UNIFORMITY,
+    Trajectories,
+)
 
-__all__ = ["FilterConfig", "FilterReport", "filter_trajectories", "uniformity_outliers"]
+__all__ = ["FilterConfig", "FilterReport", "born_outliers", "drift_outliers", "filter_trajectories",
+           "jump_outliers", "uniformity_outliers"]
+
+#: Median of the chi distribution with three degrees of freedom: the median normalised
+#: departure of a 3-D difference whose covariance is right.
+_CHI3_MEDIAN = 1.5382
 
 
 @dataclass(frozen=True)
@@ -46,14 +78,28 @@ class FilterConfig:
     #                               between frames at 25 fps departs by 0.25 m/s)
     min_length: int = 3           # trajectories shorter than this after truncation are removed
     uniformity: bool = True
+    born: bool = True             # first positions against their neighbours' in the template image
+    born_neighbours: int = 12     # ... this many nearest points
+    born_k_sigma: float = 5.0     # ... robust standard deviations of the neighbours' distances
+    born_min_m: float = 0.008     # ... and departures below this always pass (metres)
+    jump: bool = True             # every step against its neighbours' median step
+    jump_neighbours: int = 12     # ... this many nearest points (3-D, previous frame)
+    jump_k_sigma: float = 5.0     # ... departure in sigmas of the step, after the frame's
+    #                               robust variance factor
+    jump_min_m: float = 0.012     # ... and departures below this always pass (metres)
+    drift: bool = True            # distances to the first frame's neighbours kept
+    drift_neighbours: int = 16    # ... to this many points (every third of the nearest)
+    drift_max_m: float = 0.008    # ... largest median change of those distances (metres)
 
     def __post_init__(self):
-        for name in ("max_speed", "max_acceleration", "voxel", "k_sigma", "min_departure"):
+        for name in ("max_speed", "max_acceleration", "voxel", "k_sigma", "min_departure",
+                     "born_k_sigma", "born_min_m", "jump_k_sigma", "jump_min_m", "drift_max_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
                     or v <= 0:
                 raise ConfigError(f"FilterConfig.{name}: expected a positive number, got {v!r}")
-        for name in ("time_window", "min_neighbours", "min_length"):
+        for name in ("time_window", "min_neighbours", "min_length", "born_neighbours",
+                     "jump_neighbours", "drift_neighbours"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"FilterConfig.{name}: expected an integer >= 0, got {v!r}")
@@ -69,6 +115,12 @@ class FilterReport:
     acceleration_removed: int
     uniformity_truncated: int
     uniformity_removed: int
+    born_truncated: int
+    born_removed: int
+    jump_truncated: int
+    jump_removed: int
+    drift_truncated: int
+    drift_removed: int
     kept: int
     total: int
 
@@ -151,9 +203,177 @@ def uniformity_outliers(xyz: np.ndarray, velocity: np.ndarray, config: FilterCon
     return out
 
 
+def born_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> np.ndarray:
+    """(N,) bool: trajectories whose first position lies off their neighbours' surface.
+
+    Parameters
+    ----------
+    traj : Trajectories
+    config : FilterConfig
+        ``born_neighbours``, ``born_k_sigma``, ``born_min_m``.
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
+
+    Notes
+    -----
+    For the points that start in frame k, their neighbours are the
+    ``born_neighbours`` nearest points tracked in frame k by their positions
+    ``u`` in the template image.  Over the neighbourhood the surface is
+    taken as an affine function of the image position, ``X(u) = a + B (u -
+    u_0)``, fitted by least squares and refitted twice without the
+    neighbours farther than three robust standard deviations from it; the
+    point's departure is ``|X - a|``, the neighbourhood's spread 1.4826 times
+    the median distance of the neighbours from the fit, and a departure
+    beyond ``born_k_sigma`` spreads and ``born_min_m`` is an outlier.
+    """
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(traj), bool)
+    first = traj.first
+    k = config.born_neighbours
+    for t in np.unique(first[first >= 0]):
+        uv = traj.xy[t, traj.template]
+        have = traj.tracked[t] & np.all(np.isfinite(uv), axis=1)
+        want = np.nonzero(have & (first == t))[0]
+        pool = np.nonzero(have)[0]
+        if len(pool) <= k or not len(want):
+            continue
+        _, nb = cKDTree(uv[pool]).query(uv[want], k=k + 1)
+        nb = pool[nb[:, 1:]]                                 # (M, k) without the point itself
+        A = np.concatenate([np.ones(nb.shape + (1,)), uv[nb] - uv[want][:, None]], axis=-1)
+        Y = traj.xyz[t][nb]                                  # (M, k, 3)
+        w = np.ones(nb.shape)
+        for _ in range(3):
+            Aw = A * w[..., None]
+            normal = np.einsum("mki,mkj->mij", Aw, A) + 1e-12 * np.eye(3)
+            coef = np.linalg.solve(normal, np.einsum("mki,mkj->mij", Aw, Y))  # (M, 3, 3)
+            r = np.linalg.norm(Y - np.einsum("mki,mij->mkj", A, coef), axis=-1)
+            spread = 1.4826 * np.median(r, axis=1)
+            w = (r <= 3.0 * np.maximum(spread, 1e-4)[:, None]).astype(np.float64)
+        dev = np.linalg.norm(traj.xyz[t, want] - coef[:, 0], axis=1)
+        out[want] = dev > np.maximum(config.born_k_sigma * spread, config.born_min_m)
+    return out
+
+
+def drift_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> np.ndarray:
+    """(T, N) bool: points whose distances to their first neighbours have changed.
+
+    Parameters
+    ----------
+    traj : Trajectories
+    config : FilterConfig
+        ``drift_neighbours``, ``drift_max_m``.
+
+    Returns
+    -------
+    ndarray of bool, shape (T, N)
+
+    Notes
+    -----
+    A patch of skin moves nearly rigidly with its body part, so the distances
+    between a point and the points around it keep their lengths.  At a
+    point's first frame its neighbours are every third of the ``3 *
+    drift_neighbours`` nearest points in 3-D (a few centimetres around it);
+    in every later frame the change of each distance is taken over the
+    neighbours still tracked (at least four), and the point is an outlier
+    where the median absolute change exceeds ``drift_max_m``.  A point that
+    slides by ``s`` changes the distance to a neighbour in direction ``e``
+    by about ``|e . s|``, whose median over neighbours spread around it in
+    the surface is about 0.7 ``|s|``; a neighbour that slides itself changes
+    one distance only and is outvoted by the median; rotations and
+    translations of the patch change none.
+    """
+    from scipy.spatial import cKDTree
+
+    T, N = traj.xyz.shape[:2]
+    out = np.zeros((T, N), bool)
+    first = traj.first
+    k = 3 * config.drift_neighbours
+    tr = traj.tracked
+    for t0 in np.unique(first[first >= 0]):
+        pool = np.nonzero(tr[t0])[0]
+        want = np.nonzero(first == t0)[0]
+        if len(pool) <= k:
+            continue
+        _, nb = cKDTree(traj.xyz[t0, pool]).query(traj.xyz[t0, want], k=k + 1)
+        nb = pool[nb[:, 1::3]]                               # (M, drift_neighbours)
+        L0 = np.linalg.norm(traj.xyz[t0, want][:, None] - traj.xyz[t0][nb], axis=-1)
+        for t in range(t0 + 1, T):
+            live = tr[t, want]
+            if not live.any():
+                break
+            w, n = want[live], nb[live]
+            change = np.abs(np.linalg.norm(traj.xyz[t, w][:, None] - traj.xyz[t][n], axis=-1)
+                            - L0[live])
+            enough = np.isfinite(change).sum(axis=1) >= 4
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.where(enough[:, None], change, 0.0), axis=1)
+            out[t, w] = enough & (med > config.drift_max_m)
+    return out
+
+
+def jump_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> np.ndarray:
+    """(T, N) bool: 3-D steps that depart from the median step of their neighbours.
+
+    Parameters
+    ----------
+    traj : Trajectories
+    config : FilterConfig
+        ``jump_neighbours``, ``jump_k_sigma``, ``jump_min_m``.
+
+    Returns
+    -------
+    ndarray of bool, shape (T, N)
+        True at the frame a point's step arrives in.
+
+    Notes
+    -----
+    For frame k and every point tracked in frames k-1 and k, the step is
+    ``s = X_k - X_{k-1}`` with covariance ``S = Sigma_k + Sigma_{k-1}``; its
+    neighbours are the ``jump_neighbours`` nearest such points by their
+    positions in frame k-1, ``m`` their component-wise median step.  The
+    normalised departure ``z = sqrt((s - m)^T S^-1 (s - m))`` of a point on
+    a rigidly moving patch with honest covariances follows the chi
+    distribution with three degrees of freedom; the frame's robust variance
+    factor ``f = median(z) / 1.538`` (the chi median) absorbs a common
+    misstatement of the covariances.  A step is an outlier where
+    ``z > jump_k_sigma * f`` and ``|s - m| > jump_min_m``.
+    """
+    from scipy.spatial import cKDTree
+
+    T, N = traj.xyz.shape[:2]
+    out = np.zeros((T, N), bool)
+    k = config.jump_neighbours
+    tr = traj.tracked
+    for t in range(1, T):
+        idx = np.nonzero(tr[t] & tr[t - 1])[0]
+        if len(idx) <= k:
+            continue
+        X0 = traj.xyz[t - 1, idx]
+        step = traj.xyz[t, idx] - X0
+        _, nb = cKDTree(X0).query(X0, k=k + 1)
+        d = step - np.median(step[nb[:, 1:]], axis=1)
+        S = traj.cov[t, idx] + traj.cov[t - 1, idx]
+        with np.errstate(invalid="ignore"):
+            z = np.sqrt(np.maximum(np.einsum("ni,ni->n", d, np.linalg.solve(S, d[..., None])[..., 0]),
+                                   0.0))
+        fin = np.isfinite(z)
+        if not fin.any():
+            continue
+        f = np.median(z[fin]) / _CHI3_MEDIAN
+        with np.errstate(invalid="ignore"):
+            out[t, idx] = (z > config.jump_k_sigma * f) & (np.linalg.norm(d, axis=1)
+                                                           > config.jump_min_m)
+    return out
+
+
 def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig()
                         ) -> tuple[Trajectories, FilterReport]:
-    """Remove false trajectories: speed, acceleration, then local uniformity.
+    """Remove false trajectories: born off their neighbours, speed, acceleration, local
+    uniformity, then steps off their neighbours' steps.
 
     Parameters
     ----------
@@ -182,9 +402,15 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
         counts[f"{name}_truncated"] = int(np.count_nonzero(before & after & (row >= 0)))
         return out
 
-    v, _, a, _ = traj.derivatives()
+    out = traj
+    if config.born:
+        born = born_outliers(traj, config)
+        out = cut(out, born[None, :] & traj.tracked, FILTER_BORN, "born")
+    else:
+        counts["born_removed"] = counts["born_truncated"] = 0
+    v, _, a, _ = out.derivatives()
     with np.errstate(invalid="ignore"):
-        out = cut(traj, np.linalg.norm(v, axis=-1) > config.max_speed, FILTER_SPEED, "speed")
+        out = cut(out, np.linalg.norm(v, axis=-1) > config.max_speed, FILTER_SPEED, "speed")
         v, _, a, _ = out.derivatives()
         out = cut(out, np.linalg.norm(a, axis=-1) > config.max_acceleration, FILTER_ACCELERATION,
                   "acceleration")
@@ -193,5 +419,13 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
         out = cut(out, uniformity_outliers(out.xyz, v, config), FILTER_UNIFORMITY, "uniformity")
     else:
         counts["uniformity_removed"] = counts["uniformity_truncated"] = 0
+    if config.jump:
+        out = cut(out, jump_outliers(out, config), FILTER_JUMP, "jump")
+    else:
+        counts["jump_removed"] = counts["jump_truncated"] = 0
+    if config.drift:
+        out = cut(out, drift_outliers(out, config), FILTER_DRIFT, "drift")
+    else:
+        counts["drift_removed"] = counts["drift_truncated"] = 0
     kept = int(np.count_nonzero(out.tracked.any(0)))
     return out, FilterReport(**counts, kept=kept, total=total)

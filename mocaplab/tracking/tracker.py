@@ -79,6 +79,10 @@ class TrackingConfig:
     min_ncc: float = 0.7          # matches: lowest correlation accepted
     box_ncc: float = 0.5          # box search: lowest correlation of a candidate worth matching
     agreement: float = 4.0        # spatial vs temporal: largest Mahalanobis distance (sigmas)
+    agreement_calibrated: bool = True  # ... in sigmas scaled by the step's robust variance
+    #                               factor (the matcher's sigmas understate the scatter of
+    #                               matches near contours: 3.5x on the studio's body)
+    min_calibration: int = 50     # ... estimated from at least this many points
     min_sigma_px: float = 0.05    # floor under every image sigma in the agreement tests
     min_image_sigma_px: float = 0.02  # ... and in the forward intersection (as the surface's)
     max_sigma0: float = 5.0       # forward intersection: largest a-posteriori sigma0
@@ -90,7 +94,7 @@ class TrackingConfig:
 
     def __post_init__(self):
         for name in ("radius", "retry_radius", "leader_spacing", "leader_radius", "neighbours",
-                     "chunk"):
+                     "chunk", "min_calibration"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"TrackingConfig.{name}: expected an integer >= 1, got {v!r}")
@@ -109,11 +113,19 @@ class TrackingConfig:
 
 
 class _Frame:
-    """One frame of every camera: the grey images, their spline coefficients and pyramids."""
+    """One frame of every camera: the grey images, their spline coefficients and pyramids, and
+    the person's masks (``None`` where there is none)."""
 
-    def __init__(self, images, levels: int):
+    def __init__(self, images, levels: int, masks=None):
         self.images = [np.asarray(im) for im in images]
         self.splines = [prefilter(im) for im in self.images]
+        if masks is None:
+            masks = [None] * len(self.images)
+        if len(masks) != len(self.images):
+            raise ShapeError(f"masks: expected {len(self.images)} masks per frame (one per "
+                             f"camera), got {len(masks)}")
+        self.masks = [None if m is None else check_array("masks", m, im.shape, dtype=bool)
+                      for m, im in zip(masks, self.images, strict=True)]
         self._levels = levels
         self._pyramids: list | None = None
 
@@ -245,8 +257,8 @@ class _Chunk:
                 break
             r = match(frame.splines[self.tpl], frame.splines[s], txy[todo], start[todo],
                       affine=self.spatial_aff[s, todo],
-                      epipolar=lines[todo] if cfg.epipolar else None, config=model,
-                      prefiltered=True)
+                      epipolar=lines[todo] if cfg.epipolar else None,
+                      template_mask=frame.masks[self.tpl], config=model, prefiltered=True)
             g = r.success & (r.ncc >= cfg.min_ncc)
             k = todo[g]
             xy[k], cov[k], good[k] = r.xy[g], r.cov_xy[g], True
@@ -269,6 +281,17 @@ class _Chunk:
         self.xy[row][:, j] = obs[:, j]
         self.status[idx[bad_res]] = RESIDUAL
         self.status[idx[~res.success & ~bad_res]] = SPATIAL
+
+    def _variance_factor(self, dist: np.ndarray) -> float:
+        """How much the sigmas of a comparison understate its spread, from the distances
+        themselves: the median Mahalanobis distance of two honest 2-D positions is the chi
+        median with two degrees of freedom, sqrt(2 ln 2) = 1.1774; no less than one, and
+        one when the comparison is not calibrated (``agreement_calibrated``) or has fewer
+        than ``min_calibration`` points."""
+        dist = dist[np.isfinite(dist)]
+        if not self.cfg.agreement_calibrated or len(dist) < self.cfg.min_calibration:
+            return 1.0
+        return max(1.0, float(np.median(dist)) / 1.1774)
 
     # -- one step ---------------------------------------------------------------------------
     def _predict(self, row: int, c: int, prev_xy: np.ndarray) -> np.ndarray:
@@ -304,8 +327,8 @@ class _Chunk:
         for model in [first_model, *_fallbacks(first_model)]:
             if not len(todo):
                 break
-            r = match(prev.splines[c], cur.splines[c], prev_xy[todo], start[todo], config=model,
-                      prefiltered=True)
+            r = match(prev.splines[c], cur.splines[c], prev_xy[todo], start[todo],
+                      template_mask=prev.masks[c], config=model, prefiltered=True)
             g = r.success & (r.ncc >= cfg.min_ncc)
             k = todo[g]
             xy[k], cov[k], ok[k] = r.xy[g], r.cov_xy[g], True
@@ -313,7 +336,8 @@ class _Chunk:
         j = np.nonzero(ok)[0]
         if cfg.anchor and lead and row > 1 and len(j):
             a = match(self.first.splines[c], cur.splines[c], self.first_xy[c, j], xy[j],
-                      affine=self.anchor_aff[c, j], config=cfg.temporal, prefiltered=True)
+                      affine=self.anchor_aff[c, j], template_mask=self.first.masks[c],
+                      config=cfg.temporal, prefiltered=True)
             d = a.xy - xy[j]
             agree = a.success & (a.ncc >= cfg.min_ncc) & (
                 _mahalanobis(d, self.floor(a.cov_xy) + self.floor(cov[j])) <= cfg.agreement)
@@ -402,9 +426,8 @@ class _Chunk:
                 continue
             sel = t_ok[tpl] & t_ok[s]
             sp_xy, sp_cov, sp_ok = self._spatial(cur, s, t_xy[tpl], t_xy[s], sel)
-            d = t_xy[s] - sp_xy
-            agree = sp_ok & (_mahalanobis(d, self.floor(t_cov[s]) + self.floor(sp_cov))
-                             <= cfg.agreement)
+            dist = _mahalanobis(t_xy[s] - sp_xy, self.floor(t_cov[s]) + self.floor(sp_cov))
+            agree = sp_ok & (dist <= cfg.agreement * self._variance_factor(dist[sp_ok]))
             disagree |= sp_ok & ~agree
             obs[s, agree], cov[s, agree] = sp_xy[agree], sp_cov[agree]
             n_views += agree
@@ -446,17 +469,25 @@ class _Chunk:
                             np.asarray(frames), self.fps, self.tpl, cameras)
 
 
+def _getter(source):
+    """``source(k)`` or ``source[k]``; ``None`` for every frame when there is no source."""
+    if source is None:
+        return lambda k: None
+    return source if callable(source) else source.__getitem__
+
+
 def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndarray,
-                 fps: float, config: TrackingConfig, progress: Any = None) -> Trajectories:
+                 fps: float, config: TrackingConfig, progress: Any = None,
+                 masks=None) -> Trajectories:
     """Track one chunk of points over the frames ``rows`` (a task of :func:`track`)."""
-    get = frames if callable(frames) else frames.__getitem__
+    get, get_mask = _getter(frames), _getter(masks)
     levels = config.leader_levels
     ch = _Chunk(rig, xy0, template, len(rows), fps, config)
-    first = _Frame(get(int(rows[0])), levels)
+    first = _Frame(get(int(rows[0])), levels, get_mask(int(rows[0])))
     ch.start(first, xy0)
     prev = first
     for k in range(1, len(rows)):
-        cur = _Frame(get(int(rows[k])), levels)
+        cur = _Frame(get(int(rows[k])), levels, get_mask(int(rows[k])))
         ch.step(k, prev, cur)
         prev = cur
         if progress is not None:
@@ -469,8 +500,8 @@ def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndar
 
 
 def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | None = None,
-          fps: float = 25.0, config: TrackingConfig = TrackingConfig(), executor=None,
-          progress: bool = False) -> Trajectories:
+          fps: float = 25.0, config: TrackingConfig = TrackingConfig(), masks=None,
+          executor=None, progress: bool = False) -> Trajectories:
     """Track N surface points through the frames ``start .. stop - 1``.
 
     Parameters
@@ -492,6 +523,13 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     fps : float
         Frames per second (the time between the processed images).
     config : TrackingConfig
+    masks : callable or sequence, optional
+        ``masks(k)`` (or ``masks[k]``) gives the person's masks in frame ``k``:
+        C bool images of the images' sizes (``None`` for a camera without
+        one), e.g. :meth:`mocaplab.dataset.Dataset.foreground_mask`.  Every
+        match then weighs its template pixels on the person only, so a patch
+        that straddles the silhouette follows the person and not the
+        background behind it.
     executor : concurrent.futures.Executor, optional
         Runs the chunks (e.g. a ``ProcessPoolExecutor`` or a Dask
         ``Client``); serial without one.  Results do not depend on it.
@@ -537,10 +575,10 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     try:
         if executor is None:
             parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
-                                  config, bar) for idx in chunks]
+                                  config, bar, masks) for idx in chunks]
         else:
             futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
-                                       rows, float(fps), config) for idx in chunks]
+                                       rows, float(fps), config, None, masks) for idx in chunks]
             parts = []
             for f in futures:
                 parts.append(f.result())

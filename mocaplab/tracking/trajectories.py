@@ -34,9 +34,13 @@ STATUS = (
     "filtered: speed",
     "filtered: acceleration",
     "filtered: local uniformity",
+    "filtered: born off its neighbours",
+    "filtered: a step off its neighbours' step",
+    "filtered: drifted from its neighbours",
 )
 (TRACKED, NO_CORRELATION, TEMPORAL, SPATIAL, DISAGREE, OUTSIDE, RESIDUAL,
- FILTER_SPEED, FILTER_ACCELERATION, FILTER_UNIFORMITY) = range(len(STATUS))
+ FILTER_SPEED, FILTER_ACCELERATION, FILTER_UNIFORMITY, FILTER_BORN,
+ FILTER_JUMP, FILTER_DRIFT) = range(len(STATUS))
 
 
 def finite_differences(xyz, cov, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
