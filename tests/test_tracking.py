@@ -494,9 +494,11 @@ def test_drift_filter_truncates_a_point_sliding_over_the_surface():
     out, rep = filter_trajectories(planted, FilterConfig(uniformity=False, jump=False))
     assert rep.drift_truncated + rep.drift_removed == 12
     assert (out.status[bad] == FILTER_DRIFT).all()
-    # cut once the median change of the distances (about 0.7 of the slide) passes the limit
+    # cut once the upper quartile of the distances' changes (about 0.9 of the slide) passes
+    # the limit
     reached = slide[out.last[bad] + 1]
-    assert np.all((reached > 0.008) & (reached < 0.022))
-    assert np.median(reached) < 0.016
+    limit = FilterConfig().drift_max_m
+    assert np.all((reached > limit) & (reached < 2.4 * limit))
+    assert np.median(reached) < 1.8 * limit
     good = np.setdiff1d(np.arange(len(tr)), bad)
     assert np.array_equal(out.xyz[:, good], planted.xyz[:, good])

@@ -14,6 +14,7 @@ import multiprocessing
 import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from itertools import pairwise
 
 import numpy as np
@@ -125,9 +126,29 @@ def _peak_rss_mb() -> float:
     return max(own, kids) / 1024.0
 
 
+def progressive_dataset(progress: bool = False) -> Dataset:
+    """The default walk filmed progressively at 50 frames per second (full frames, 30 of them:
+    0.6 s), synthesized into the cache the first time."""
+    from data_synth import cached_dataset, preset
+
+    cfg = preset("default").with_overrides({"name": "walk-default-progressive-50",
+                                            "render": {"interlaced": False},
+                                            "motion": {"fps": 50.0}})
+    return cached_dataset(cfg, progress=progress)
+
+
 def bench_track(dataset: Dataset | None) -> list[Figure]:
-    """Track frame 0's surface through the sequence against the true surface motion."""
-    ds = dataset if dataset is not None else default_dataset(progress=False)
+    """Track frame 0's surface through the sequence against the true surface motion; on the
+    default dataset also the progressive 50 fps variant (figures named ``p50_...``)."""
+    if dataset is not None:
+        return _bench(dataset)
+    figures = _bench(default_dataset(progress=False))
+    return figures + _bench(progressive_dataset(), prefix="p50_", thin=2, full=False)
+
+
+def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -> list[Figure]:
+    """The figures of one dataset: every ``thin``-th point of frame 0's surface; ``full``: also
+    the cost of half the points and the round trip (names start with ``prefix``)."""
     truth = StudioTruth.load(ds)
     meta = truth.meta
     images = ds.load_field()
@@ -137,7 +158,7 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     mask = foreground_mask(images[:, tpl], 0)
     seeds = auto_seeds(images[0], rig, mask, config=cfg)
     cloud = measure(images[0], rig, mask=mask, seeds=seeds, config=cfg)
-    xy0 = cloud.xy
+    xy0 = cloud.xy[:, ::thin]
     N = xy0.shape[1]
     T = len(images)
     rows = np.arange(T)
@@ -149,11 +170,13 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     track(images[:2], rig, xy0[:, :20], template=tpl, config=config, masks=masks[:2])  # compile
 
     half = xy0[:, ::2]
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        t0 = time.perf_counter()
-        track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
-              executor=pool)
-        t_half = time.perf_counter() - t0
+    t_half = np.nan
+    if full:
+        with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+            t0 = time.perf_counter()
+            track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
+                  executor=pool)
+            t_half = time.perf_counter() - t0
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         t0 = time.perf_counter()
         traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, masks=masks,
@@ -190,15 +213,13 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     rms_lk = float(np.sqrt(np.mean(e_lk**2)))
     surv_lk = float(np.mean(np.isfinite(lk.xyz[-1, vis, 0])))
     false_lk = float(np.mean(_false(err_lk)[started]))
-    sub = np.arange(0, N, max(1, N // 600))
-    trip_ours, trip_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl, min(5, T - 1),
-                                      config)
-    both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
     lk_name = "opencv_pyramidal_lk"
     curve = ", ".join(f"{s:.2f}" for s in surv[:: max(1, T // 10)])
-    return [
-        Figure("points", N, "", note=f"frame 0 surface, 1-pixel grid, {T} frames, center field "
-                                     "template, the true rig"),
+    kind = "field" if meta.interlaced else "frame"
+    grid = "1-pixel grid" if thin == 1 else f"every {thin}th point of the 1-pixel grid"
+    out = [
+        Figure("points", N, "", note=f"frame 0 surface, {grid}, {T} {kind}s at "
+                                     f"{meta.fps:g} fps, center {kind} template, the true rig"),
         Figure("survival_visible", surv[-1], "", ">= 0.85",
                peer={"name": lk_name, "value": surv_lk},
                note=f"of {int(vis.sum())} points whose true surface point stays visible in all "
@@ -224,16 +245,25 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
                note=f"filters: {rep.to_dict()}"),
         Figure("good_removed_by_filters", float(removed_good.sum() / max(good.sum(), 1)), "",
                "<= 0.05", note="share of true trajectories the filters truncated or removed"),
-        Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
-               peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
-               note=f"template camera, frames 0..5 and back to 0 (ours: anew from frame 5), "
-                    f"{int(both.sum())} points both tracked back (goal: no larger than the peer's)"),
-        Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
-                                           np.median(trip_lk[both])), "x", "<= 1"),
-        Figure("wall_time_s", t_all, "s", "<= 60",
+        Figure("wall_time_s", t_all, "s", "<= 60" if full else None,
                note=f"all {N} points over {T} frames, 2 worker processes"),
-        Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
-               note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
         Figure("peak_memory_mb", peak, "MB", note="largest resident set of the bench process or "
                                                   "of a worker"),
     ]
+    if full:
+        sub = np.arange(0, N, max(1, N // 600))
+        trip_ours, trip_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl, min(5, T - 1),
+                                          config)
+        both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
+        out += [
+            Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
+                   peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
+                   note=f"template camera, frames 0..5 and back to 0 (ours: anew from frame 5), "
+                        f"{int(both.sum())} points both tracked back (goal: no larger than the "
+                        f"peer's)"),
+            Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
+                                               np.median(trip_lk[both])), "x", "<= 1"),
+            Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
+                   note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
+        ]
+    return [replace(f, name=prefix + f.name) for f in out]

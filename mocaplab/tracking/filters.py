@@ -73,7 +73,9 @@ class FilterConfig:
     voxel: float = 0.10           # metres: side of the uniformity filter's voxels
     time_window: int = 1          # frames on each side pooled with the frame
     min_neighbours: int = 8       # fewer trajectories in the neighbourhood: not tested
-    k_sigma: float = 4.0          # departure, in robust standard deviations of the neighbourhood
+    k_sigma: float = 6.0          # departure, in robust standard deviations of the neighbourhood
+    #                               (at 4, on the studio walk, it cut 2.5 true trajectories for
+    #                               every false one; the filters below see slips more sharply)
     min_departure: float = 0.2    # m/s: departures below this always pass (a 2 cm slip
     #                               between frames at 25 fps departs by 0.25 m/s)
     min_length: int = 3           # trajectories shorter than this after truncation are removed
@@ -89,7 +91,8 @@ class FilterConfig:
     jump_min_m: float = 0.012     # ... and departures below this always pass (metres)
     drift: bool = True            # distances to the first frame's neighbours kept
     drift_neighbours: int = 16    # ... to this many points (every third of the nearest)
-    drift_max_m: float = 0.008    # ... largest median change of those distances (metres)
+    drift_max_m: float = 0.014    # ... largest change of those distances (their upper
+    #                               quartile, metres)
 
     def __post_init__(self):
         for name in ("max_speed", "max_acceleration", "voxel", "k_sigma", "min_departure",
@@ -278,12 +281,14 @@ def drift_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) ->
     drift_neighbours`` nearest points in 3-D (a few centimetres around it);
     in every later frame the change of each distance is taken over the
     neighbours still tracked (at least four), and the point is an outlier
-    where the median absolute change exceeds ``drift_max_m``.  A point that
-    slides by ``s`` changes the distance to a neighbour in direction ``e``
-    by about ``|e . s|``, whose median over neighbours spread around it in
-    the surface is about 0.7 ``|s|``; a neighbour that slides itself changes
-    one distance only and is outvoted by the median; rotations and
-    translations of the patch change none.
+    where the upper quartile of the absolute changes exceeds
+    ``drift_max_m``.  A point that slides by ``s`` changes the distance to a
+    neighbour in direction ``e`` by about ``|e . s|``, whose upper quartile
+    over neighbours spread around it in the surface is about 0.9 ``|s|``
+    (the median would be 0.7 ``|s|`` and less where the neighbours lie
+    mostly across the slide); a neighbour that slides itself changes one
+    distance only and is outvoted; rotations and translations of the patch
+    change none.
     """
     from scipy.spatial import cKDTree
 
@@ -310,8 +315,8 @@ def drift_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) ->
             enough = np.isfinite(change).sum(axis=1) >= 4
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(np.where(enough[:, None], change, 0.0), axis=1)
-            out[t, w] = enough & (med > config.drift_max_m)
+                upper = np.nanpercentile(np.where(enough[:, None], change, 0.0), 75, axis=1)
+            out[t, w] = enough & (upper > config.drift_max_m)
     return out
 
 
