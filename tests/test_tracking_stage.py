@@ -14,6 +14,7 @@ from mocaplab.dataset import MemoryDataset
 from mocaplab.errors import ConfigError, DatasetError
 from mocaplab.stages import (
     DatasetFrames,
+    DatasetMasks,
     SurfaceStageConfig,
     TrackingStageConfig,
     run_surface,
@@ -193,3 +194,17 @@ def test_tracking_progressive_frames(small_progressive):
     err = np.linalg.norm(traj.xyz[1] - truth.pose_surface_points(tri, bary, 1), axis=1)
     assert np.isfinite(err).mean() > 0.8
     assert 0.2e-3 < np.nanmedian(err) < 2e-3  # full-size frames at 3.5 m: under a millimetre
+
+
+def test_dataset_masks_are_the_person_in_every_camera(tracked):
+    twin, truth, _ = tracked
+    meta = twin.load_meta()
+    masks = pickle.loads(pickle.dumps(DatasetMasks(twin, threshold=12.0)))
+    got = masks(1)
+    assert len(got) == len(meta.cameras)
+    for cam, m in zip(meta.cameras, got, strict=True):
+        assert np.array_equal(m, twin.foreground_mask(cam, 1, threshold=12.0))
+    # the person: the true silhouette's pixels, give or take its edge
+    body = truth.body_mask(ViewKey(meta.cameras[1], 1, meta.parity if meta.interlaced else None))
+    assert (got[1] & body).sum() > 0.9 * body.sum()
+    assert (got[1] & ~body).sum() < 0.25 * body.sum()  # a pixel or so around the edge
