@@ -14,6 +14,7 @@ import multiprocessing
 import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from itertools import pairwise
 
 import numpy as np
@@ -23,7 +24,7 @@ from data_synth import StudioTruth
 from ..camera import Rig, default_template
 from ..dataset import Dataset
 from ..geometry import intersect
-from ..images import foreground_mask
+from ..images import foreground_mask, median_background, subtract_background
 from ..surface import SurfaceConfig, auto_seeds, measure
 from ..tracking import TrackingConfig, Trajectories, filter_trajectories, track
 from .data import default_dataset, processed_view
@@ -96,12 +97,14 @@ def _lk_tracks(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, fps
     return Trajectories(xyz, cov, xy, s0, np.zeros(N, np.int64), np.arange(T), fps, template)
 
 
-def _round_trip(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, depth: int,
-                config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+def _round_trip(frames: np.ndarray, masks: np.ndarray, rig: Rig, xy0: np.ndarray, template: int,
+                depth: int, config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
     """Template-camera round-trip error (N,) of ours and of LK: tracked over frames 0 .. depth,
     then tracked anew (no history) from where they arrived back over depth .. 0."""
-    there = track(frames[: depth + 1], rig, xy0, template=template, config=config)
-    back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config)
+    there = track(frames[: depth + 1], rig, xy0, template=template, config=config,
+                  masks=masks[: depth + 1])
+    back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config,
+                 masks=masks[depth::-1])
     e_ours = np.linalg.norm(back.xy[-1, template] - xy0[template], axis=1)
     p = xy0[template].copy()
     ok = np.all(np.isfinite(p), axis=1)
@@ -123,9 +126,29 @@ def _peak_rss_mb() -> float:
     return max(own, kids) / 1024.0
 
 
+def progressive_dataset(progress: bool = False) -> Dataset:
+    """The default walk filmed progressively at 50 frames per second (full frames, 30 of them:
+    0.6 s), synthesized into the cache the first time."""
+    from data_synth import cached_dataset, preset
+
+    cfg = preset("default").with_overrides({"name": "walk-default-progressive-50",
+                                            "render": {"interlaced": False},
+                                            "motion": {"fps": 50.0}})
+    return cached_dataset(cfg, progress=progress)
+
+
 def bench_track(dataset: Dataset | None) -> list[Figure]:
-    """Track frame 0's surface through the sequence against the true surface motion."""
-    ds = dataset if dataset is not None else default_dataset(progress=False)
+    """Track frame 0's surface through the sequence against the true surface motion; on the
+    default dataset also the progressive 50 fps variant (figures named ``p50_...``)."""
+    if dataset is not None:
+        return _bench(dataset)
+    figures = _bench(default_dataset(progress=False))
+    return figures + _bench(progressive_dataset(), prefix="p50_", thin=2, full=False)
+
+
+def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -> list[Figure]:
+    """The figures of one dataset: every ``thin``-th point of frame 0's surface; ``full``: also
+    the cost of half the points and the round trip (names start with ``prefix``)."""
     truth = StudioTruth.load(ds)
     meta = truth.meta
     images = ds.load_field()
@@ -135,21 +158,29 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     mask = foreground_mask(images[:, tpl], 0)
     seeds = auto_seeds(images[0], rig, mask, config=cfg)
     cloud = measure(images[0], rig, mask=mask, seeds=seeds, config=cfg)
-    xy0 = cloud.xy
+    xy0 = cloud.xy[:, ::thin]
     N = xy0.shape[1]
     T = len(images)
     rows = np.arange(T)
     config = TrackingConfig()
-    track(images[:2], rig, xy0[:, :20], template=tpl, config=config)  # compile, warm caches
+    backgrounds = [median_background(images[:, c]) for c in range(len(rig))]
+    masks = np.array([[subtract_background(im, bg) for im, bg in zip(frame, backgrounds,
+                                                                     strict=True)]
+                      for frame in images])
+    track(images[:2], rig, xy0[:, :20], template=tpl, config=config, masks=masks[:2])  # compile
 
     half = xy0[:, ::2]
+    t_half = np.nan
+    if full:
+        with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+            t0 = time.perf_counter()
+            track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
+                  executor=pool)
+            t_half = time.perf_counter() - t0
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         t0 = time.perf_counter()
-        track(images, rig, half, template=tpl, fps=meta.fps, config=config, executor=pool)
-        t_half = time.perf_counter() - t0
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        t0 = time.perf_counter()
-        traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, executor=pool)
+        traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, masks=masks,
+                     executor=pool)
         t_all = time.perf_counter() - t0
     peak = _peak_rss_mb()
     kept, rep = filter_trajectories(traj)
@@ -182,14 +213,13 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
     rms_lk = float(np.sqrt(np.mean(e_lk**2)))
     surv_lk = float(np.mean(np.isfinite(lk.xyz[-1, vis, 0])))
     false_lk = float(np.mean(_false(err_lk)[started]))
-    sub = np.arange(0, N, max(1, N // 600))
-    trip_ours, trip_lk = _round_trip(images, rig, xy0[:, sub], tpl, min(5, T - 1), config)
-    both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
     lk_name = "opencv_pyramidal_lk"
     curve = ", ".join(f"{s:.2f}" for s in surv[:: max(1, T // 10)])
-    return [
-        Figure("points", N, "", note=f"frame 0 surface, 1-pixel grid, {T} frames, center field "
-                                     "template, the true rig"),
+    kind = "field" if meta.interlaced else "frame"
+    grid = "1-pixel grid" if thin == 1 else f"every {thin}th point of the 1-pixel grid"
+    out = [
+        Figure("points", N, "", note=f"frame 0 surface, {grid}, {T} {kind}s at "
+                                     f"{meta.fps:g} fps, center {kind} template, the true rig"),
         Figure("survival_visible", surv[-1], "", ">= 0.85",
                peer={"name": lk_name, "value": surv_lk},
                note=f"of {int(vis.sum())} points whose true surface point stays visible in all "
@@ -215,16 +245,25 @@ def bench_track(dataset: Dataset | None) -> list[Figure]:
                note=f"filters: {rep.to_dict()}"),
         Figure("good_removed_by_filters", float(removed_good.sum() / max(good.sum(), 1)), "",
                "<= 0.05", note="share of true trajectories the filters truncated or removed"),
-        Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
-               peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
-               note=f"template camera, frames 0..5 and back to 0 (ours: anew from frame 5), "
-                    f"{int(both.sum())} points both tracked back (goal: no larger than the peer's)"),
-        Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
-                                           np.median(trip_lk[both])), "x", "<= 1"),
-        Figure("wall_time_s", t_all, "s", "<= 60",
+        Figure("wall_time_s", t_all, "s", "<= 60" if full else None,
                note=f"all {N} points over {T} frames, 2 worker processes"),
-        Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
-               note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
         Figure("peak_memory_mb", peak, "MB", note="largest resident set of the bench process or "
                                                   "of a worker"),
     ]
+    if full:
+        sub = np.arange(0, N, max(1, N // 600))
+        trip_ours, trip_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl, min(5, T - 1),
+                                          config)
+        both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
+        out += [
+            Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
+                   peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
+                   note=f"template camera, frames 0..5 and back to 0 (ours: anew from frame 5), "
+                        f"{int(both.sum())} points both tracked back (goal: no larger than the "
+                        f"peer's)"),
+            Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
+                                               np.median(trip_lk[both])), "x", "<= 1"),
+            Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
+                   note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
+        ]
+    return [replace(f, name=prefix + f.name) for f in out]
