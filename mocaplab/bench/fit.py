@@ -92,7 +92,8 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         run_surface(twin, SurfaceStageConfig(frames=(k0,)))
         track_report = run_tracking(twin, TrackingStageConfig(start=k0), executor=pool)
         kept = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
-        keys = track(DatasetFrames(twin), rig, clicks.xy, template=tpl, start=k0, fps=meta.fps,
+        keys = track(DatasetFrames(twin), rig, clicks.xy, template=tpl, start=k0, stop=T,
+                     fps=meta.fps,
                      config=TrackingConfig())
         t0 = time.perf_counter()
         seq = fit_sequence(model, list(rig), kept, clicks, SequenceConfig(), executor=pool)
