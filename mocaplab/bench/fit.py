@@ -145,7 +145,7 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     return [
         Figure("frames", T, "", note=f"{T} frames; the stages' surface of frame {k0} and its "
                                      f"tracking ({track_report['points']} trajectories with the new "
-                                     f"points, {len(kept)} kept by the filters, "
+                                     f"points, {int(kept.tracked.any(0).sum())} kept by the filters, "
                                      f"{int(np.isfinite(kept.xyz[-1, :, 0]).sum())} in the last "
                                      f"frame); clicks in frame {k0}; the true rig"),
         Figure("mpjpe_mm", float(1000 * err.mean()), "mm", "<= 15",
