@@ -9,6 +9,10 @@ from pathlib import Path
 
 from .errors import MocaplabError
 
+#: The benchmarks ``mocaplab bench`` runs (the keys of ``mocaplab.bench.BENCHES``, named here
+#: so that ``--help`` lists them without importing every benchmark).
+BENCH_STAGES = ("synth", "calib", "lsm", "surface", "track", "body", "fit", "loading")
+
 __all__ = ["main"]
 
 
@@ -105,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="measure a stage against ground truth and peers")
-    b.add_argument("stage", help="stage name or 'all'")
+    b.add_argument("stage", help=f"one of {', '.join(BENCH_STAGES)}, or all")
     b.add_argument("--dataset", help="studio dataset folder (default: the default preset)")
     b.add_argument("--json", action="store_true", help="print the JSON form")
     b.set_defaults(func=_cmd_bench)

@@ -114,6 +114,9 @@ def test_run_bench_gives_the_json_form(monkeypatch):
 
 def test_run_bench_names_the_stages_it_knows():
     assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "track", "body", "fit", "loading"]
+    from mocaplab.cli import BENCH_STAGES
+
+    assert list(BENCH_STAGES) == list(BENCHES)  # what `mocaplab bench --help` lists
     with pytest.raises(ConfigError, match="stage: expected one of .*'calib'.*'all'.*got 'nope'"):
         run_bench("nope")
 
