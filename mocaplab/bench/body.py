@@ -23,13 +23,15 @@ from .data import default_dataset
 from .figures import Figure
 from .timing import best_time
 
-__all__ = ["bench_body"]
+__all__ = ["bench_body", "both_ways"]
 
 
-def _both_ways(truth: StudioTruth, vertices, faces) -> tuple[float, float, float]:
-    """Mean studio-to-surface and surface-to-studio distances and the p90 of both, mm."""
-    to_surface = point_mesh_distance(truth.posed_vertices(0, 0), vertices, faces)
-    to_studio = truth.distance_to_mesh(vertices, 0, 0)
+def both_ways(truth: StudioTruth, vertices, faces, frame: int = 0, column: int = 0
+              ) -> tuple[float, float, float]:
+    """Mean studio-to-surface and surface-to-studio distances and the p90 of both, mm, for the
+    studio's body at ``frame`` (time ``column`` of its fields)."""
+    to_surface = point_mesh_distance(truth.posed_vertices(frame, column), vertices, faces)
+    to_studio = truth.distance_to_mesh(vertices, frame, column)
     both = distance_summary(np.concatenate([to_surface, to_studio]))
     return (1000 * distance_summary(to_surface).mean, 1000 * distance_summary(to_studio).mean,
             1000 * both.p90)
@@ -53,7 +55,7 @@ def bench_body(dataset: Dataset | None) -> list[Figure]:
     t_iso_part, iso_part = best_time(partial(isosurface, groups=per_part), balls, T,
                                      model.threshold, warm_up=True)
     t_skin, skin = best_time(layered_skin, model, theta, scales, warm_up=True)
-    fid = {name: _both_ways(truth, m.vertices, m.faces) for name, m in
+    fid = {name: both_ways(truth, m.vertices, m.faces) for name, m in
            (("part", iso_part), ("global", iso), ("skin", skin))}
     note_fid = ("frame 0 of the studio walk, the default model at the true states and limb "
                 "lengths, no fitting; mean of studio-to-model and model-to-studio distances")

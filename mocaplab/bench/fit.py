@@ -27,7 +27,6 @@ from ..body.mesh import isosurface
 from ..body.model import default_model
 from ..camera import default_template
 from ..dataset import Dataset, MemoryDataset
-from ..evaluate import distance_summary, point_mesh_distance
 from ..fitting import fit
 from ..fitting.initial import clicks_from_dict, initial_posture
 from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
@@ -39,6 +38,7 @@ from ..stages import (
     run_tracking,
 )
 from ..tracking import TrackingConfig, Trajectories, track
+from .body import both_ways
 from .data import default_dataset
 from .figures import Figure
 
@@ -68,9 +68,7 @@ def _surface_distance(model, state, truth, k: int, column: int, world_from_fit=N
     balls = model.metaballs(state.scales, state.shape, state.model_radii(model))
     iso = isosurface(balls, T, model.threshold, groups=[[p] for p in range(len(T))])
     V = iso.vertices if world_from_fit is None else iso.vertices @ np.asarray(world_from_fit).T
-    to_model = point_mesh_distance(truth.posed_vertices(k, column), V, iso.faces)
-    to_studio = truth.distance_to_mesh(V, k, column)
-    return 1000 * 0.5 * (distance_summary(to_model).mean + distance_summary(to_studio).mean)
+    return float(np.mean(both_ways(truth, V, iso.faces, k, column)[:2]))
 
 
 def bench_fit(dataset: Dataset | None) -> list[Figure]:

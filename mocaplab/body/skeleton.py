@@ -205,7 +205,7 @@ class Skeleton:
             node = self.dofs[node].parent
         return chain[::-1]
 
-    def point_jacobian(self, theta, node: int, points, scales=None):
+    def point_jacobian(self, theta, node: int, points, scales=None, *, transforms=None):
         """World positions of node-local points and their analytic Jacobians.
 
         Parameters
@@ -218,6 +218,9 @@ class Skeleton:
             Coordinates in that node's frame (metres).
         scales : array_like, shape (P,), optional
             ``S_skel``.
+        transforms : ndarray, shape (D, 4, 4), optional
+            ``forward(theta, scales)`` when it is already computed (a fit
+            evaluating many parts at one state).
 
         Returns
         -------
@@ -233,7 +236,7 @@ class Skeleton:
         theta = np.asarray(theta, dtype=np.float64)
         P = check_array("points", points, ("N", 3))
         s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
-        W = self.forward(theta, s)
+        W = self.forward(theta, s) if transforms is None else transforms
         X = P @ W[node, :3, :3].T + W[node, :3, 3]
         Jt = np.zeros((len(P), 3, self.n_dofs))
         Js = np.zeros((len(P), 3, len(self.parts)))

@@ -274,7 +274,8 @@ class Pose:
     def point_columns(self, part: int, local):
         """World positions of part-local points (N, 3) and ``dX/d`` every column (N, 3, n_columns)."""
         sk = self.model.skeleton
-        X, Jt, Js = sk.point_jacobian(self.theta, sk.parts[part].node, local, self.scales)
+        X, Jt, Js = sk.point_jacobian(self.theta, sk.parts[part].node, local, self.scales,
+                                      transforms=self.W)
         J = np.zeros((len(X), 3, self.n_columns))
         J[:, :, :self.D] = Jt
         J[:, :, self.D:self.D + self.P] = Js
