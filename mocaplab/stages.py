@@ -539,7 +539,9 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
     Reads the calibrated rig, the tracking stage's trajectories and the
     clicks file (``clicks.json``: written by the joint placer, or by the
     studio as simulated clicks); saves ``results/fitting/motion.npz`` (the
-    body: lengths, shape, radii; the motion of every frame), and the exports:
+    body: lengths, shape, radii; the motion of every frame),
+    ``results/fitting/reacquired.npz`` (the trajectories with the points the
+    fitted model re-acquired, :mod:`mocaplab.fitting.reacquire`), and the exports:
     the motion as BVH, the skinned layered skin with its animation as glTF,
     the fitted model of every frame as a PLY mesh.  A rerun with unchanged
     inputs returns the saved report.
@@ -594,8 +596,11 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
         return old
     traj = Trajectories.from_arrays(dataset.load_result("tracking", config.trajectories))
     seq = fit_sequence(model, list(rig), traj, clicks, config.sequence, executor=executor,
+                       masks=DatasetMasks(dataset), images=DatasetFrames(dataset),
                        progress=progress)
     st = seq.state
+    if seq.trajectories is not None:
+        dataset.save_result("fitting", "reacquired", seq.trajectories.to_arrays())
     sk = model.skeleton
     dataset.save_result("fitting", "motion", {
         **st.to_arrays(), "frames": seq.frames, "dof_names": np.array(sk.dof_names),
@@ -642,6 +647,7 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
                            "residuals": body.residuals, "outliers": body.outliers,
                            "seconds": body.seconds},
               "per_frame": seq.per_frame, "exports": exports,
+              "reacquired": None if seq.reacquired is None else int(seq.reacquired.sum()),
               "warnings": fitting_warnings(seq.per_frame, body.residuals,
                                            int(np.isfinite(traj.xyz[clicks.frame - int(
                                                traj.frames[0])]).all(1).sum()))}

@@ -200,7 +200,8 @@ class BodyModel:
 
     def field_jacobian(self, points, theta, scales=None, shape=None, *, parts=None,
                        radii=None, radius_derivatives: bool = True,
-                       scale_derivatives: bool = False, point_parts=None) -> FieldJacobian:
+                       scale_derivatives: bool = False, point_parts=None,
+                       transforms=None) -> FieldJacobian:
         """The field and its derivatives with respect to the pose and the radii.
 
         Parameters
@@ -217,6 +218,9 @@ class BodyModel:
             Each point's own body part: its field is that part's primitives
             alone (eq. 15 for observations segmented into parts), in one pass.
             Excludes ``parts``.
+        transforms : ndarray, shape (n_nodes, 4, 4), optional
+            ``Skeleton.forward(theta, scales)`` when the caller has it (many
+            calls at one pose), else computed.
         radius_derivatives : bool
             Also return ``dF/dL``.
         scale_derivatives : bool
@@ -248,7 +252,7 @@ class BodyModel:
         sk = self.skeleton
         theta = np.asarray(theta, dtype=np.float64)
         balls = self.metaballs(scales, shape, radii)
-        W = sk.forward(theta, scales)
+        W = sk.forward(theta, scales) if transforms is None else np.asarray(transforms)
         T = W[[p.node for p in sk.parts]]
         X = np.ascontiguousarray(check_array("points", points, ("N", 3)))
         if point_parts is not None:

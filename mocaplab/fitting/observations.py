@@ -24,6 +24,9 @@ Types
     3-D positions of joints (triangulated clicks, tracked key points).
 :class:`Joints2D`
     Joint positions clicked in the images: reprojection residuals in pixels.
+:class:`~mocaplab.fitting.silhouettes.Silhouettes`
+    Rays through the person's outline in the images, grazing the model's
+    surface (:mod:`mocaplab.fitting.silhouettes`).
 Priors (:func:`prior_residuals`)
     Soft joint limits, a pose to stay near (temporal smoothness, a rest
     pose), and the body's shape and lengths near their initial values.
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +44,9 @@ from ..body.metaballs import field_derivatives
 from ..body.model import BodyModel
 from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
+
+if TYPE_CHECKING:
+    from .silhouettes import Silhouettes
 
 __all__ = ["Attached", "Attractors", "FrameObservations", "Joints2D", "Joints3D", "Pose",
            "prior_residuals"]
@@ -212,6 +219,7 @@ class FrameObservations:
     joints: Joints3D | None = None
     clicks: Joints2D | None = None
     reference: np.ndarray | None = None
+    silhouettes: Silhouettes | None = None
 
 
 #: Smallest ``|grad ln F|`` (per metre) the attractor residual divides by.
@@ -248,16 +256,23 @@ class Pose:
         """Each point's own part's field at X (N, 3): value (N,) and gradient (N, 3)."""
         fj = self.model.field_jacobian(np.ascontiguousarray(X), self.theta, self.scales,
                                        self.shape, point_parts=parts, radii=self.radii,
-                                       radius_derivatives=False)
+                                       radius_derivatives=False, transforms=self.W)
+        return fj.value, fj.gradient
+
+    def body_field(self, X):
+        """The whole body's field at X (N, 3), every part's primitives: value and gradient."""
+        fj = self.model.field_jacobian(np.ascontiguousarray(X), self.theta, self.scales,
+                                       self.shape, radii=self.radii, radius_derivatives=False,
+                                       transforms=self.W)
         return fj.value, fj.gradient
 
     def field_columns(self, X, parts, want_body: bool):
-        """Each point's own part's field at X (N, 3): F (N,), ``dF/dX`` (N, 3) and ``dF/d`` every
-        column (N, n_columns)."""
+        """Each point's own part's field at X (N, 3) (with ``parts`` None, the whole body's):
+        F (N,), ``dF/dX`` (N, 3) and ``dF/d`` every column (N, n_columns)."""
         m = self.model
         fj = m.field_jacobian(X, self.theta, self.scales, self.shape, point_parts=parts,
                               radii=self.radii, radius_derivatives=want_body,
-                              scale_derivatives=want_body)
+                              scale_derivatives=want_body, transforms=self.W)
         J = np.zeros((len(X), self.n_columns))
         D, P, S = self.D, self.P, self.S
         J[:, :D] = fj.theta

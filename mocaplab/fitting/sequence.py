@@ -18,7 +18,13 @@ steps of :func:`fit_sequence`:
    the shape held;
 5. a smoothing pass, every frame independently and so in parallel through
    any ``concurrent.futures``-style executor: each refitted with the mean of
-   its neighbours' postures as a reference (temporal smoothness prior).
+   its neighbours' postures as a reference (temporal smoothness prior);
+6. past the paper: the points the tracking lost, re-acquired by the matcher
+   where the fitted model predicts them and sees them
+   (:mod:`mocaplab.fitting.reacquire`), and their frames refitted.
+
+Silhouettes (:mod:`mocaplab.fitting.silhouettes`), the outlines of the
+person's masks, are observations of every frame when masks are given.
 
 Points tracked in a frame are the frame's stereo data: the tracking measures
 them by least squares matching in space in every frame (section 2.3).
@@ -40,6 +46,8 @@ from ..tracking import Trajectories
 from .initial import Clicks, initial_posture, triangulate_clicks
 from .layout import BodyState
 from .observations import Attached, Attractors, FrameObservations, Joints2D, Pose
+from .reacquire import ReacquireConfig, reacquire
+from .silhouettes import silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
 __all__ = ["SequenceConfig", "SequenceFit", "attach", "fit_sequence", "frame_observations",
@@ -68,6 +76,16 @@ class SequenceConfig:
         continues (0: the previous posture, 1: constant velocity).
     smooth : bool
         The smoothing pass of step 5.
+    silhouette_sigma_px : float or None
+        A-priori standard deviation of the person's outline in the masks,
+        pixels; None leaves the silhouettes out (also when no masks are given).
+    silhouette_spacing_px : float
+        One outline ray every this many pixels of outline.
+    reacquire : ReacquireConfig or None
+        Step 6: points the tracking lost re-acquired where the fitted model
+        sees them, and their frames refitted
+        (:mod:`mocaplab.fitting.reacquire`); None (or no images given) leaves
+        it out.
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
@@ -79,12 +97,19 @@ class SequenceConfig:
     max_attached: int = 400
     damping: float = 0.5
     smooth: bool = True
+    silhouette_sigma_px: float | None = 1.5
+    silhouette_spacing_px: float = 8.0
+    reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
 
     def __post_init__(self):
-        for name in ("click_sigma_px", "attach_sigma"):
+        for name in ("click_sigma_px", "attach_sigma", "silhouette_spacing_px"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"SequenceConfig.{name}: expected a positive number, got {v!r}")
+        v = self.silhouette_sigma_px
+        if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+            raise ConfigError(f"SequenceConfig.silhouette_sigma_px: expected a positive number "
+                              f"or None, got {v!r}")
         if self.max_attached < 1:
             raise ConfigError(f"SequenceConfig.max_attached: expected >= 1, got {self.max_attached}")
 
@@ -110,9 +135,14 @@ class SequenceFit:
     body : FitResult
         The fit of the body in the clicked frame.
     per_frame : list of dict
-        For every frame: success, cost, seconds, attractor and attached counts,
-        outliers, RMS residuals in sigmas.
+        For every frame: success, cost, seconds, attractor, attached and
+        silhouette counts, outliers, RMS residuals in sigmas, points re-acquired.
     seconds : float
+    trajectories : Trajectories or None
+        The tracked points with the re-acquired ones filled in (the rig's
+        world frame); None without re-acquisition.
+    reacquired : ndarray of int, shape (F,)
+        Points re-acquired in every frame.
     """
 
     state: BodyState
@@ -122,6 +152,8 @@ class SequenceFit:
     body: FitResult
     per_frame: list
     seconds: float
+    trajectories: Trajectories | None = None
+    reacquired: np.ndarray | None = None
 
 
 def upright_rotation(joints) -> np.ndarray:
@@ -208,6 +240,7 @@ def _fit_one(model: BodyModel, obs: FrameObservations, start: BodyState, config:
         "seconds": round(time.perf_counter() - t0, 3),
         "attractors": 0 if obs.attractors is None else len(obs.attractors),
         "attached": 0 if obs.attached is None else len(obs.attached),
+        "silhouettes": 0 if obs.silhouettes is None else len(obs.silhouettes),
         "outliers": res.outliers,
         "rms_sigma": {k: (None if v["rms_sigma"] is None else round(v["rms_sigma"], 3))
                       for k, v in res.residuals.items()}}
@@ -235,8 +268,8 @@ def _map(executor, fn, jobs, progress: bool, desc: str):
 
 
 def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories, clicks: Clicks,
-                 config: SequenceConfig = SequenceConfig(), *, executor=None,
-                 progress: bool = False) -> SequenceFit:
+                 config: SequenceConfig = SequenceConfig(), *, masks=None, images=None,
+                 executor=None, progress: bool = False) -> SequenceFit:
     """Fit the body model to a tracked sequence, initialised by clicks (section 4).
 
     Parameters
@@ -250,6 +283,15 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     clicks : Clicks
         The joints clicked in one frame of ``traj``.
     config : SequenceConfig
+    masks : callable, optional
+        ``masks(frame)`` gives the person's mask in every camera for a frame
+        number of ``traj.frames`` (e.g. :class:`mocaplab.stages.DatasetMasks`):
+        their outlines are the silhouette observations
+        (:mod:`mocaplab.fitting.silhouettes`).
+    images : callable, optional
+        ``images(frame)`` gives a frame of every camera (the processed images,
+        e.g. :class:`mocaplab.stages.DatasetFrames`): the matcher re-acquires
+        lost points there (step 6).
     executor : concurrent.futures.Executor, optional
         Fits the frames in parallel (the results do not depend on it).
     progress : bool
@@ -267,7 +309,14 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     R, cameras, traj, j2, j3 = upright_inputs(cameras, traj, clicks, config.click_sigma_px)
     initial = initial_posture(model, j3, clicks=j2)
     # 2. the body in the clicked frame
-    obs0 = frame_observations(traj, row0, clicks=j2)
+    def outline(row):
+        if masks is None or config.silhouette_sigma_px is None:
+            return None
+        return silhouettes_from_masks(cameras, masks(int(frames[row])),
+                                      sigma_px=config.silhouette_sigma_px,
+                                      spacing_px=config.silhouette_spacing_px)
+
+    obs0 = replace(frame_observations(traj, row0, clicks=j2), silhouettes=outline(row0))
     body = fit(model, [obs0], initial, config.body)
     shape = body.state
     # 3. tracked points attached to their parts
@@ -276,9 +325,12 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     # 4. every frame's motion, outward from the clicked frame: each starts from its
     # predecessors' (constant angular velocity), so a limb with few points follows
     # the motion instead of starting from the clicked frame's posture
-    obs = [frame_observations(traj, row, parts=parts, local=local,
-                              attach_sigma=config.attach_sigma, max_attached=config.max_attached,
-                              clicks=j2 if row == row0 else None) for row in range(len(frames))]
+    obs = [replace(frame_observations(traj, row, parts=parts, local=local,
+                                      attach_sigma=config.attach_sigma,
+                                      max_attached=config.max_attached,
+                                      clicks=j2 if row == row0 else None),
+                   silhouettes=outline(row))
+           for row in range(len(frames))]
     motion = replace(config.motion, smooth_sigma=None)  # the clicked frame: no neighbour yet
     thetas = np.zeros((len(frames), model.skeleton.n_dofs))
     per_frame: list = [None] * len(frames)
@@ -302,14 +354,42 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     bar.close()
     # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
     # postures as its reference
-    if config.smooth and len(frames) > 2:
+    def refit(rows, thetas, per_frame, desc):
         ref = thetas.copy()
-        ref[1:-1] = 0.5 * (thetas[:-2] + thetas[2:])
+        if len(frames) > 2:
+            ref[1:-1] = 0.5 * (thetas[:-2] + thetas[2:])
         jobs = [(model, replace(obs[k], reference=ref[k]), shape.with_theta(thetas[k]),
-                 config.motion) for k in range(len(frames))]
-        out = _map(executor, _fit_one, jobs, progress, "smooth")
-        thetas = np.array([o[0] for o in out])
-        per_frame = [o[1] for o in out]
+                 config.motion) for k in rows]
+        out = _map(executor, _fit_one, jobs, progress, desc)
+        thetas = thetas.copy()
+        for k, o in zip(rows, out, strict=True):
+            thetas[k], per_frame[k] = o
+        return thetas
+
+    if config.smooth and len(frames) > 2:
+        thetas = refit(range(len(frames)), thetas, per_frame, "smooth")
+    # 6. the points the tracking lost, re-acquired where the model sees them; their
+    # frames refitted
+    found = np.zeros(len(frames), np.int64)
+    tracks = None
+    if images is not None and config.reacquire is not None:
+        for _ in range(config.reacquire.passes):
+            traj, new = reacquire(model, replace(shape, theta=thetas), cameras, traj, parts,
+                                  local, images, row0=row0, masks=masks,
+                                  config=config.reacquire)
+            found += new
+            rows = [int(k) for k in np.nonzero(new)[0]]
+            if not rows:
+                break
+            for k in rows:
+                obs[k] = replace(frame_observations(
+                    traj, k, parts=parts, local=local, attach_sigma=config.attach_sigma,
+                    max_attached=config.max_attached, clicks=j2 if k == row0 else None),
+                    silhouettes=obs[k].silhouettes)
+            thetas = refit(rows, thetas, per_frame, "refit")
+        tracks = replace(traj, xyz=traj.xyz @ R, cov=R.T @ traj.cov @ R)
+    for k in range(len(frames)):
+        per_frame[k] = {**per_frame[k], "reacquired": int(found[k])}
     state = replace(shape, theta=thetas)
     return SequenceFit(state, frames, R.T, initial, body, per_frame,
-                       round(time.perf_counter() - t0, 2))
+                       round(time.perf_counter() - t0, 2), tracks, found)

@@ -47,6 +47,7 @@ from .observations import (
     log_gradient,
     prior_residuals,
 )
+from .silhouettes import segment_rays, silhouette_residuals
 
 __all__ = ["FitConfig", "FitResult", "fit", "segment"]
 
@@ -259,6 +260,10 @@ class _Problem:
                 parts.append(("joints", *joint_residuals(pose, obs.joints)))
             if obs.clicks is not None:
                 parts.append(("clicks", *click_residuals(pose, obs.clicks)))
+            if obs.silhouettes is not None and len(obs.silhouettes):
+                r, J, _ = silhouette_residuals(pose, obs.silhouettes, cfg.model_sigma,
+                                               self.want_body)
+                parts.append(("silhouettes", r, J))
             parts.append(("priors", *prior_residuals(
                 pose, limits=limits, limit_sigma=cfg.limit_sigma, reference=obs.reference,
                 smooth_sigma=cfg.smooth_sigma, shape_sigma=cfg.shape_sigma if k == 0 else None,
@@ -315,11 +320,15 @@ def _assign(model, state: BodyState, frames, base, config: FitConfig, outlier: f
     """Each frame's attractors with parts from the segmentation at ``state`` (their given parts kept)."""
     out, parts, n_out = [], [], 0
     for k, (obs, att) in enumerate(zip(frames, base, strict=True)):
+        pose = Pose(model, state.theta[k], state.scales, state.shape, state.radii)
+        sil = obs.silhouettes
+        if sil is not None and len(sil):
+            ray_part, _, gn_rays, depth = segment_rays(pose, sil, outlier=config.outlier)
+            obs = replace(obs, silhouettes=sil.with_parts(ray_part, gn_rays, depth))
         if att is None:
             out.append(obs)
             parts.append(np.zeros(0, np.int64))
             continue
-        pose = Pose(model, state.theta[k], state.scales, state.shape, state.radii)
         part, _, gn = segment(model, pose, att.xyz, outlier=outlier)
         given = att.part >= 0
         if given.any():  # their own part's gradient

@@ -1,0 +1,326 @@
+"""Model-guided re-acquisition of tracked points hidden by occlusion.
+
+The paper's own result shows the weak point of fitting to tracked points: a
+limb that the cameras lose (the arm behind the body) loses its trajectories,
+and the fitted limb then lags (section 5).  Here the fitted model closes the
+loop.  A point attached to its body part in the clicked frame (section 4.2)
+is carried by the part's fitted motion, so the model predicts where the point
+is in every frame, whether it was tracked there or not, and which cameras see
+it (facing them and not hidden by another part).  Where the tracking lost it
+and the model says it is visible again, the matcher looks for it:
+
+1. temporal least squares matching in one camera from the last frame the
+   point was observed in (its patch there) to the predicted position, with
+   the patch's affine distortion predicted by the part's motion (the point's
+   tangent plane carried by the part and projected);
+2. spatial least squares matching from that camera into every other camera
+   that sees the point, on the epipolar line (the multiphoto geometric
+   constraint, as in tracking, section 2.3);
+3. forward intersection with the matcher's covariances; the point is
+   accepted if at least two rays meet (a-posteriori sigma0), and the result
+   lies near the prediction.
+
+Frames are processed outward from the clicked one, so a point re-acquired in
+frame k is the template of frame k + 1 (it is tracked again).  The
+re-acquired points become observations of those frames (attractors and
+attached points) and the frames are refitted (:func:`fit_sequence`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..body.model import BodyModel
+from ..camera import Camera
+from ..errors import ConfigError
+from ..geometry import epipolar_tangents, intersect
+from ..lsm.matching import LSMConfig, match
+from .layout import BodyState
+from .observations import Pose
+
+__all__ = ["ReacquireConfig", "predicted_points", "reacquire", "visible_cameras"]
+
+
+@dataclass(frozen=True)
+class ReacquireConfig:
+    """How hidden points are re-acquired.
+
+    Attributes
+    ----------
+    lsm : LSMConfig
+        The temporal and spatial matches.
+    min_ncc : float
+        Lowest correlation of a match accepted.
+    max_image_px : float
+        How far (pixels) a temporal match may land from the model's prediction.
+    max_distance : float
+        Metres: how far the intersected point may be from the prediction.
+    occlusion_margin : float
+        Metres: the body must not be on a camera's ray to the point closer
+        than this to the point (else the point is hidden from that camera).
+    occlusion_reach : float
+        Metres: how far along that ray the body is looked for.
+    max_sigma0 : float
+        The intersection's largest a-posteriori sigma0 (dimensionless).
+    min_image_sigma_px : float
+        Floor under every image sigma in the intersection.
+    passes : int
+        Rounds of re-acquisition and refitting.
+    """
+
+    lsm: LSMConfig = field(default_factory=LSMConfig)
+    min_ncc: float = 0.8
+    max_image_px: float = 4.0
+    max_distance: float = 0.03
+    occlusion_margin: float = 0.025
+    occlusion_reach: float = 0.8
+    max_sigma0: float = 4.0
+    min_image_sigma_px: float = 0.02
+    passes: int = 1
+
+    def __post_init__(self):
+        for name in ("max_image_px", "max_distance", "occlusion_margin", "occlusion_reach",
+                     "max_sigma0", "min_image_sigma_px"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"ReacquireConfig.{name}: expected a positive number, got {v!r}")
+        if not -1.0 <= self.min_ncc <= 1.0:
+            raise ConfigError(f"ReacquireConfig.min_ncc: expected a number in [-1, 1], got "
+                              f"{self.min_ncc!r}")
+        if not isinstance(self.passes, int) or self.passes < 1:
+            raise ConfigError(f"ReacquireConfig.passes: expected an integer >= 1, got "
+                              f"{self.passes!r}")
+
+
+def _pose(model: BodyModel, state: BodyState, row: int) -> Pose:
+    return Pose(model, state.theta[row], state.scales, state.shape, state.radii)
+
+
+def predicted_points(pose: Pose, parts, local) -> tuple[np.ndarray, np.ndarray]:
+    """Attached points posed: positions (N, 3) and their parts' rotations (N, 3, 3); NaN for
+    points of part -1."""
+    parts = np.asarray(parts)
+    X = np.full((len(parts), 3), np.nan)
+    R = np.full((len(parts), 3, 3), np.nan)
+    ok = parts >= 0
+    T = pose.T[parts[ok]]
+    X[ok] = np.einsum("nij,nj->ni", T[:, :3, :3], local[ok]) + T[:, :3, 3]
+    R[ok] = T[:, :3, :3]
+    return X, R
+
+
+def _normals(pose: Pose, X: np.ndarray) -> np.ndarray:
+    """Outward unit normals of the body's surface near X (N, 3): minus the field's gradient."""
+    _, g = pose.body_field(X)
+    n = -g
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def visible_cameras(pose: Pose, cameras: Sequence[Camera], X, normals, *, margin: float,
+                    reach: float, border: float = 10.0, step: float = 0.02) -> np.ndarray:
+    """Which cameras see each surface point (C, N): inside the image by ``border`` pixels,
+    the surface facing the camera, and the body nowhere on the ray from the point towards the
+    camera between ``margin`` and ``reach`` metres (sampled every ``step``)."""
+    X = np.asarray(X, dtype=np.float64)
+    out = np.zeros((len(cameras), len(X)), bool)
+    finite = np.isfinite(X).all(axis=1)
+    s = np.arange(margin, reach + 1e-9, step)
+    T = pose.model.threshold
+    for c, cam in enumerate(cameras):
+        to = cam.centre[None] - X
+        dist = np.linalg.norm(to, axis=1)
+        u = to / np.maximum(dist, 1e-9)[:, None]
+        ok = finite & (np.einsum("ij,ij->i", np.nan_to_num(u), np.nan_to_num(normals)) > 0.1)
+        xy = cam.project(np.where(finite[:, None], X, 0.0))
+        ok &= cam.in_image(xy, margin=border) & (cam.world_to_camera(np.nan_to_num(X))[:, 2] > 0)
+        idx = np.nonzero(ok)[0]
+        if len(idx):
+            P = X[idx, None] + s[None, :, None] * u[idx, None]
+            F, _ = pose.body_field(P.reshape(-1, 3))
+            ok[idx] = (F.reshape(len(idx), len(s)) < T).all(axis=1)
+        out[c] = ok
+    return out
+
+
+def _tangents(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(n, e1)
+
+
+def _local_affine(cam_a: Camera, Xa, Ea, cam_b: Camera, Xb, Eb, eps: float = 0.01):
+    """The 2x2 map (N, 4) as ``(a1, a2, b1, b2)`` taking image offsets around ``Xa`` in
+    ``cam_a`` to those around ``Xb`` in ``cam_b``, from two tangent directions each (Ea, Eb:
+    pairs (N, 3)); NaN where the tangent plane is seen edge-on."""
+    pa = cam_a.project(Xa)
+    pb = cam_b.project(Xb)
+    A = np.stack([cam_a.project(Xa + eps * e) - pa for e in Ea], axis=2)   # (N, 2, 2)
+    B = np.stack([cam_b.project(Xb + eps * e) - pb for e in Eb], axis=2)
+    det = np.linalg.det(A)
+    good = np.abs(det) > 1e-6 * np.maximum(np.abs(A).max(axis=(1, 2)) ** 2, 1e-12)
+    M = np.full((len(Xa), 2, 2), np.nan)
+    if good.any():
+        M[good] = B[good] @ np.linalg.inv(A[good])
+    return M.reshape(-1, 4)
+
+
+def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], traj, parts, local,
+              frames, *, row0: int, masks=None, config: ReacquireConfig = ReacquireConfig()):
+    """Re-acquire the attached points the tracking lost where the fitted model sees them.
+
+    Parameters
+    ----------
+    model : BodyModel
+    state : BodyState
+        The fitted sequence (one posture per row of ``traj``).
+    cameras : sequence of Camera
+        In the frame of ``state`` and ``traj`` and the images' pixels.
+    traj : Trajectories
+        In the same frame.
+    parts, local : ndarray (N,), (N, 3)
+        Each trajectory's part (-1: none) and its coordinates in the part's
+        frame (:func:`~mocaplab.fitting.sequence.attach`, in row ``row0``).
+    frames : callable
+        ``frames(k)`` gives frame number k of every camera (processed images).
+    row0 : int
+        The row the points were attached in (observed there).
+    masks : callable, optional
+        ``masks(k)``: the person's masks; a prediction outside the mask is
+        not looked for.
+    config : ReacquireConfig
+
+    Returns
+    -------
+    traj : Trajectories
+        With the re-acquired positions filled in.
+    found : ndarray of int, shape (F,)
+        Points re-acquired in each row.
+    """
+    from dataclasses import replace
+
+    cfg = config
+    n_rows = len(traj.frames)
+    xyz, cov, xy, s0 = (np.array(a) for a in (traj.xyz, traj.cov, traj.xy, traj.sigma0))
+    parts = np.asarray(parts)
+    found = np.zeros(n_rows, np.int64)
+    cache: dict[int, list] = {}
+
+    def images(row):
+        k = int(traj.frames[row])
+        if k not in cache:
+            if len(cache) > 4:
+                cache.pop(next(iter(cache)))
+            cache[k] = [np.asarray(im, dtype=np.float32) for im in frames(k)]
+        return cache[k]
+
+    C = len(cameras)
+    for rows in (range(row0 + 1, n_rows), range(row0 - 1, -1, -1)):
+        rows = list(rows)
+        last = np.where(np.isfinite(xyz[row0]).all(axis=1) & (parts >= 0), row0, -1)
+        for row in rows:
+            seen = np.isfinite(xyz[row]).all(axis=1)
+            last[seen & (parts >= 0)] = row
+            cand = np.nonzero(~seen & (last >= 0))[0]
+            if not len(cand):
+                continue
+            pose = _pose(model, state, row)
+            Xp, Rk = predicted_points(pose, parts[cand], local[cand])
+            nk = _normals(pose, Xp)
+            vis = visible_cameras(pose, cameras, Xp, nk, margin=cfg.occlusion_margin,
+                                  reach=cfg.occlusion_reach)
+            if masks is not None:
+                mk = masks(int(traj.frames[row]))
+                for c, cam in enumerate(cameras):
+                    if mk[c] is None:
+                        continue
+                    p = np.round(cam.project(np.nan_to_num(Xp))).astype(int)
+                    inside = (p[:, 0] >= 0) & (p[:, 0] < cam.width) & (p[:, 1] >= 0) & \
+                        (p[:, 1] < cam.height)
+                    on = np.zeros(len(p), bool)
+                    on[inside] = mk[c][p[inside, 1], p[inside, 0]]
+                    vis[c] &= on
+            ok = vis.sum(axis=0) >= 2
+            cand, Xp, Rk, nk, vis = cand[ok], Xp[ok], Rk[ok], nk[ok], vis[:, ok]
+            if not len(cand):
+                continue
+            j = last[cand]
+            # the reference camera: observed the point in its last row and sees it now
+            had = np.isfinite(xy[j, :, cand, 0]).T                    # (C, n)
+            facing = np.stack([np.einsum("ij,ij->i", nk, cam.centre[None] - Xp)
+                               / np.linalg.norm(cam.centre[None] - Xp, axis=1)
+                               for cam in cameras])
+            score = np.where(had & vis, facing, -np.inf)
+            ref = np.argmax(score, axis=0)
+            usable = np.isfinite(score[ref, np.arange(len(cand))])
+            E1, E2 = _tangents(nk)
+            obs = np.full((C, len(cand), 2), np.nan)
+            ocov = np.full((C, len(cand), 2, 2), np.nan)
+            # 1. temporal match in the reference camera, grouped by (camera, last row)
+            for r in range(C):
+                for jr in np.unique(j[usable & (ref == r)]):
+                    g = np.nonzero(usable & (ref == r) & (j == jr))[0]
+                    pose_j = _pose(model, state, int(jr))
+                    Xj_model, Rj = predicted_points(pose_j, parts[cand[g]], local[cand[g]])
+                    back = np.einsum("nij,nkj->nik", Rj, Rk[g])     # R_j R_k^T
+                    Ej = [np.einsum("nij,nj->ni", back, e[g]) for e in (E1, E2)]
+                    Xj = xyz[jr, cand[g]]
+                    Xj = np.where(np.isfinite(Xj), Xj, Xj_model)
+                    aff = _local_affine(cameras[r], Xj, Ej, cameras[r], Xp[g], [E1[g], E2[g]])
+                    pred = cameras[r].project(Xp[g])
+                    txy = xy[jr, r, cand[g]]
+                    fine = np.isfinite(aff).all(axis=1) & np.isfinite(txy).all(axis=1)
+                    if not fine.any():
+                        continue
+                    g, aff, pred, txy = g[fine], aff[fine], pred[fine], txy[fine]
+                    res = match(images(int(jr))[r], images(row)[r], txy, pred, affine=aff,
+                                config=cfg.lsm)
+                    good = res.success & (res.ncc >= cfg.min_ncc) & \
+                        (np.linalg.norm(res.xy - pred, axis=1) <= cfg.max_image_px)
+                    obs[r, g[good]] = res.xy[good]
+                    ocov[r, g[good]] = res.cov_xy[good]
+            have = np.isfinite(obs[ref, np.arange(len(cand)), 0])
+            # 2. spatial matches from the reference camera into the others that see it
+            for r in range(C):
+                for s in range(C):
+                    if s == r:
+                        continue
+                    g = np.nonzero(have & (ref == r) & vis[s])[0]
+                    if not len(g):
+                        continue
+                    txy = obs[r, g]
+                    pred = cameras[s].project(Xp[g])
+                    aff = _local_affine(cameras[r], Xp[g], [E1[g], E2[g]], cameras[s], Xp[g],
+                                        [E1[g], E2[g]])
+                    fine = np.isfinite(aff).all(axis=1)
+                    if not fine.any():
+                        continue
+                    g, txy, pred, aff = g[fine], txy[fine], pred[fine], aff[fine]
+                    lines = epipolar_tangents(cameras[r], cameras[s], txy, pred)
+                    res = match(images(row)[r], images(row)[s], txy, pred, affine=aff,
+                                epipolar=lines, config=cfg.lsm)
+                    good = res.success & (res.ncc >= cfg.min_ncc) & \
+                        (np.linalg.norm(res.xy - pred, axis=1) <= 2 * cfg.max_image_px)
+                    obs[s, g[good]] = res.xy[good]
+                    ocov[s, g[good]] = res.cov_xy[good]
+            # 3. forward intersection and the tests
+            n_rays = np.isfinite(obs[..., 0]).sum(axis=0)
+            sel = np.nonzero(have & (n_rays >= 2))[0]
+            if not len(sel):
+                continue
+            floor = cfg.min_image_sigma_px ** 2 * np.eye(2)
+            inter = intersect(cameras, obs[:, sel], cov=np.nan_to_num(ocov[:, sel]) + floor)
+            near = np.linalg.norm(inter.xyz - Xp[sel], axis=1) <= cfg.max_distance
+            keep = inter.success & near & (np.isnan(inter.sigma0) |
+                                           (inter.sigma0 <= cfg.max_sigma0))
+            idx = cand[sel[keep]]
+            xyz[row, idx] = inter.xyz[keep]
+            cov[row, idx] = inter.cov[keep]
+            s0[row, idx] = inter.sigma0[keep]
+            xy[row][:, idx] = obs[:, sel[keep]]
+            last[idx] = row
+            found[row] += len(idx)
+    return replace(traj, xyz=xyz, cov=cov, xy=xy, sigma0=s0), found

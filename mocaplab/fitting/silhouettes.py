@@ -1,0 +1,342 @@
+"""Silhouettes: the model's outline against the person's outline in the images.
+
+The paper's introduction: "silhouette information can easily be integrated
+into our extensible least squares framework" (section 1).  Every point of the
+person's outline in an image (the boundary of the background-subtraction
+mask) is a ray from the camera centre that grazes the body: along it the
+body is nowhere inside and touches the surface once.  For the implicit
+surface ``F = T`` of eq. 5 that reads
+
+    max_t F_p(o + t d) = T
+
+for the part p whose surface the ray grazes, with ``F_p`` that part's field,
+as for the attractors (eq. 15): the body is fitted as the union of its parts'
+surfaces, and the outline of that union is what a ray sees.  As for the
+attractors (:func:`observations.attractor_residuals`) the residual is written
+in the logarithm and divided by ``|grad ln F_p|`` at the maximum, so it is
+the ray's first-order distance from the part's surface in metres: negative
+when the ray misses the part (the model is too thin or misplaced there: it is
+pulled out to the outline), positive when the ray cuts it (too fat: pushed
+in).  Divided by the outline's a-priori precision at the
+point's depth (``sigma_px`` pixels) it is weighted by eq. 12 like every other
+observation.
+
+The Jacobian follows from the envelope theorem: the derivative of a maximum
+over t with respect to the unknowns is the partial derivative at the
+maximiser, ``d/dS max_t F(o + t d; S) = dF/dS (X*)``, since ``dF/dt = 0``
+there.  So each evaluation finds every ray's maximiser X* (in closed form
+along the ray, :func:`ray_maxima`) and differentiates the field at X* as for
+an attractor there.
+
+Each ray is assigned to the part whose surface comes nearest it, redone
+every round like the attractors' segmentation.  Rays farther than the
+outlier distance from every part (a shadow, an object carried, a mask error,
+or a limb the model has not found yet) and rays that pass near two parts at
+different depths are left out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import ConfigError, ShapeError, check_array
+from .observations import FIELD_FLOOR, Pose, _frozen, log_gradient
+
+__all__ = ["Silhouettes", "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
+           "silhouettes_from_masks"]
+
+# Newton steps along a ray (each at most 5 cm), from the peak of each primitive of its part.
+NEWTON = 8
+# Two maxima along a ray this far apart (metres) are two surfaces; a ray that passes
+# within AMBIGUOUS metres as near two such surfaces is ambiguous.
+SEPARATE = 0.06
+AMBIGUOUS = 0.015
+
+
+@dataclass(frozen=True)
+class Silhouettes:
+    """Rays through the person's outline in one frame's images.
+
+    Parameters
+    ----------
+    origin : array_like, shape (N, 3)
+        Each ray's camera centre.
+    direction : array_like, shape (N, 3)
+        Unit directions.
+    scale : array_like, shape (N,)
+        Metres per pixel per metre of depth along the ray (1 / focal length
+        in pixels): the outline's precision at depth t is ``sigma_px * t * scale``.
+    camera : array_like of int, shape (N,)
+        Which camera each ray comes from (for the reports).
+    sigma_px : float
+        A-priori standard deviation of the outline, pixels.
+    part : array_like of int, shape (N,), optional
+        The part each ray grazes (-1: assigned by the fit's segmentation).
+    gradient : array_like, shape (N,), optional
+        ``|grad ln F_part|`` at each ray's maximum, held while a solve runs.
+    depth : array_like, shape (N,), optional
+        The maximum's distance along the ray (metres), held while a solve
+        runs (it sets the ray's sigma in metres).
+    """
+
+    origin: np.ndarray
+    direction: np.ndarray
+    scale: np.ndarray
+    camera: np.ndarray
+    sigma_px: float = 1.0
+    part: np.ndarray | None = None
+    gradient: np.ndarray | None = None
+    depth: np.ndarray | None = None
+
+    def __post_init__(self):
+        o = check_array("Silhouettes.origin", self.origin, ("N", 3), finite=True)
+        n = len(o)
+        d = check_array("Silhouettes.direction", self.direction, (n, 3), finite=True)
+        norm = np.linalg.norm(d, axis=1)
+        if n and not np.allclose(norm, 1.0, atol=1e-6):
+            raise ShapeError("Silhouettes.direction: expected unit vectors")
+        s = check_array("Silhouettes.scale", self.scale, (n,), finite=True)
+        if np.any(s <= 0):
+            raise ShapeError("Silhouettes.scale: expected positive values")
+        cam = np.asarray(self.camera, dtype=np.int64)
+        if cam.shape != (n,):
+            raise ShapeError(f"Silhouettes.camera: expected shape ({n},), got {cam.shape}")
+        if not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ConfigError(f"Silhouettes.sigma_px: expected > 0 pixels, got {self.sigma_px}")
+        part = np.full(n, -1) if self.part is None else np.asarray(self.part)
+        if part.shape != (n,):
+            raise ShapeError(f"Silhouettes.part: expected shape ({n},), got {part.shape}")
+        for name, v in (("origin", o), ("direction", d), ("scale", s)):
+            object.__setattr__(self, name, _frozen(v))
+        object.__setattr__(self, "camera", _frozen(cam, np.int64))
+        object.__setattr__(self, "part", _frozen(part, np.int64))
+        if self.gradient is not None:
+            g = np.asarray(self.gradient, dtype=np.float64)
+            if g.shape != (n,) or not np.all(np.isfinite(g) & (g > 0)):
+                raise ShapeError(f"Silhouettes.gradient: expected ({n},) positive values")
+            object.__setattr__(self, "gradient", _frozen(g))
+        if self.depth is not None:
+            t = np.asarray(self.depth, dtype=np.float64)
+            if t.shape != (n,) or not np.all(np.isfinite(t) & (t > 0)):
+                raise ShapeError(f"Silhouettes.depth: expected ({n},) positive values")
+            object.__setattr__(self, "depth", _frozen(t))
+
+    def __len__(self) -> int:
+        return len(self.origin)
+
+    def with_parts(self, part, gradient=None, depth=None) -> Silhouettes:
+        return Silhouettes(self.origin, self.direction, self.scale, self.camera, self.sigma_px,
+                           part, gradient, depth)
+
+    def subset(self, index) -> Silhouettes:
+        index = np.asarray(index)
+        return Silhouettes(self.origin[index], self.direction[index], self.scale[index],
+                           self.camera[index], self.sigma_px, self.part[index],
+                           None if self.gradient is None else self.gradient[index],
+                           None if self.depth is None else self.depth[index])
+
+
+def outline_points(mask, *, spacing_px: float = 8.0, min_length_px: float = 60.0,
+                   border_px: float = 3.0, smooth_px: float = 0.8) -> np.ndarray:
+    """Points along the outline of a mask, every ``spacing_px`` of arc length, (K, 2) as x, y.
+
+    The outline is the 0.5 level of the mask blurred by ``smooth_px`` (a
+    sub-pixel boundary between the mask's pixels and the background's).
+    Outlines shorter than ``min_length_px`` (specks, holes) and points within
+    ``border_px`` of the image border (where the image cut the person, not the
+    outline) are left out.
+    """
+    from scipy.ndimage import gaussian_filter
+    from skimage.measure import find_contours
+
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ShapeError(f"mask: expected a 2-D array, got shape {m.shape}")
+    H, W = m.shape
+    soft = gaussian_filter(m.astype(np.float64), smooth_px) if smooth_px > 0 else m.astype(float)
+    out = []
+    for c in find_contours(np.pad(soft, 1), 0.5):
+        rc = c - 1.0                                           # undo the pad
+        seg = np.linalg.norm(np.diff(rc, axis=0), axis=1)
+        length = float(seg.sum())
+        if length < min_length_px:
+            continue
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        at = np.arange(0.5 * spacing_px, length, spacing_px)
+        xy = np.stack([np.interp(at, s, rc[:, 1]), np.interp(at, s, rc[:, 0])], axis=1)
+        inside = ((xy[:, 0] >= border_px) & (xy[:, 0] <= W - 1 - border_px)
+                  & (xy[:, 1] >= border_px) & (xy[:, 1] <= H - 1 - border_px))
+        out.append(xy[inside])
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def silhouettes_from_masks(cameras: Sequence[Camera], masks: Sequence, *, sigma_px: float = 1.0,
+                           spacing_px: float = 8.0, min_length_px: float = 60.0) -> Silhouettes:
+    """The outline rays of one frame: every camera's mask outline (:func:`outline_points`)
+    back-projected from its centre.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera, length C
+        In the masks' pixel coordinates and the fit's world frame.
+    masks : sequence of bool arrays (H, W), length C
+        The person in each camera (None: that camera gives no rays).
+    """
+    if len(masks) != len(cameras):
+        raise ShapeError(f"masks: expected one per camera ({len(cameras)}), got {len(masks)}")
+    O, D, S, C = [], [], [], []
+    for i, (cam, mask) in enumerate(zip(cameras, masks, strict=True)):
+        if mask is None:
+            continue
+        if np.shape(mask) != (cam.height, cam.width):
+            raise ShapeError(f"masks[{i}]: expected the camera's image shape "
+                             f"({cam.height}, {cam.width}), got {np.shape(mask)}")
+        xy = outline_points(mask, spacing_px=spacing_px, min_length_px=min_length_px)
+        if not len(xy):
+            continue
+        xn = cam.pixel_to_normalized(xy)
+        d = np.concatenate([xn, np.ones((len(xn), 1))], axis=1) @ cam.R   # R^T (xn, yn, 1)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        fx, fy = cam.K[0, 0], cam.K[1, 1]
+        # metres per pixel per metre of depth, for an outline displaced across its ray:
+        # the geometric mean of the two focal lengths (fields halve fy)
+        O.append(np.repeat(cam.centre[None], len(xy), axis=0))
+        D.append(d)
+        S.append(np.full(len(xy), 1.0 / np.sqrt(fx * fy)))
+        C.append(np.full(len(xy), i))
+    if not O:
+        return Silhouettes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int),
+                           sigma_px)
+    return Silhouettes(np.concatenate(O), np.concatenate(D), np.concatenate(S),
+                       np.concatenate(C), sigma_px)
+
+
+def _ray_quadratics(pose: Pose, rays: Silhouettes, parts: np.ndarray):
+    """The exponents of each ray's part's primitives along the ray, as quadratics in t.
+
+    A primitive's field is ``w exp(-2 |u|^2)`` with ``u = R^T (X - c) / L``
+    (eq. 7-8); along ``X = o + t d`` that is ``u = a + t b``, so
+    ``|u|^2 = A t^2 + B t + C`` with ``A = |b|^2``, ``B = 2 a.b``, ``C = |a|^2``.
+    Returns A, B, C and the log weights, each (N, K) for the K primitives of
+    the part with the most (padded with log weight -inf).
+    """
+    balls = pose.balls
+    Rw, cw = balls.world(pose.T)
+    L = np.asarray(balls.radii, dtype=np.float64)
+    P = len(pose.T)
+    members = [np.nonzero(balls.part == p)[0] for p in range(P)]
+    K = max(len(m) for m in members)
+    idx = np.zeros((P, K), np.int64)
+    logw = np.full((P, K), -np.inf)
+    for p, m in enumerate(members):
+        idx[p, :len(m)] = m
+        logw[p, :len(m)] = np.log(balls.weight[m])
+    prim = idx[parts]                                          # (N, K)
+    R, c, Lm = Rw[prim], cw[prim], L[prim]
+    a = np.einsum("nkji,nkj->nki", R, rays.origin[:, None] - c) / Lm
+    b = np.einsum("nkji,nj->nki", R, rays.direction) / Lm
+    return (np.maximum(np.sum(b * b, -1), 1e-12), 2.0 * np.sum(a * b, -1), np.sum(a * a, -1),
+            logw[parts])
+
+
+def _log_field(t, A, B, C, logw):
+    """``ln F(t)`` and its first two derivatives along the rays, t (N, J) for J starts, of
+    the primitives whose coefficients A, B, C and log weights are (N, K)."""
+    q = A[:, None] * t[..., None] ** 2 + B[:, None] * t[..., None] + C[:, None]   # (N, J, K)
+    dq = 2.0 * A[:, None] * t[..., None] + B[:, None]
+    e = -2.0 * q + logw[:, None]
+    top = e.max(axis=-1, keepdims=True)
+    ew = np.exp(e - top)                                                # scaled terms
+    F = ew.sum(-1)
+    F1 = (ew * (-2.0 * dq)).sum(-1)
+    F2 = (ew * (4.0 * dq * dq - 4.0 * A[:, None])).sum(-1)
+    g1 = F1 / F
+    return np.log(F) + top[..., 0], g1, F2 / F - g1 * g1
+
+
+def ray_maxima(pose: Pose, rays: Silhouettes, parts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where along each ray its part's field is largest: the parameter t (N,), the point
+    X* (N, 3) and ``ln F_part`` there (N,).
+
+    Along a ray every primitive's exponent is a quadratic in t
+    (:func:`_ray_quadratics`), so ``ln F_p(t)`` and its derivatives are in
+    closed form: Newton's method on ``d ln F_p / dt = 0`` from the peak of
+    each of the part's primitives, the best kept.  The maximiser is found to
+    rounding, so the envelope theorem's Jacobian is exact.
+    """
+    parts = np.asarray(parts, dtype=np.int64)
+    n = len(parts)
+    if not n:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
+    A, B, C, logw = _ray_quadratics(pose, rays, parts)
+    t = -B / (2.0 * A)                                         # each primitive's own peak
+    for _ in range(NEWTON):
+        _, g1, g2 = _log_field(t, A, B, C, logw)
+        step = np.where(g2 < 0, -g1 / np.where(g2 < 0, g2, -1.0), 0.0)
+        t = t + np.clip(step, -0.05, 0.05)
+    v, _, _ = _log_field(t, A, B, C, logw)
+    v = np.where(np.isfinite(logw), v, -np.inf)                # padding starts
+    rows = np.arange(n)
+    best = np.argmax(v, axis=1)
+    tb = np.maximum(t[rows, best], 1e-3)
+    return tb, rays.origin + tb[:, None] * rays.direction, v[rows, best]
+
+
+def segment_rays(pose: Pose, rays: Silhouettes, *, outlier: float):
+    """Each ray's part (the part whose surface comes nearest the ray), its distance from
+    that surface, and ``|grad ln F|`` and the depth at its maximum (held for the next
+    solve).
+
+    Part -1 marks the rays left out: beyond ``outlier`` metres from every part's surface,
+    and ambiguous rays, which pass about as near (within ``AMBIGUOUS`` metres) another
+    part's surface at a place at least ``SEPARATE`` apart along the ray (in front of one
+    limb and behind another): an outline says nothing about depth, so such a ray could
+    pull the wrong limb (a hidden arm onto the outline of the arm in front of it).
+    """
+    n = len(rays)
+    if not n:
+        z = np.zeros(0)
+        return np.zeros(0, np.int64), z, z, z
+    P = len(pose.model.skeleton.parts)
+    every = np.tile(np.arange(P), n)
+    rep = Silhouettes(np.repeat(rays.origin, P, 0), np.repeat(rays.direction, P, 0),
+                      np.repeat(rays.scale, P), np.repeat(rays.camera, P), rays.sigma_px)
+    t, X, _ = ray_maxima(pose, rep, every)
+    F, g = pose.part_fields(X, every)
+    norm = log_gradient(F, g)
+    dist = (np.abs(np.log(np.maximum(F, FIELD_FLOOR) / pose.model.threshold)) / norm).reshape(n, P)
+    t = t.reshape(n, P)
+    part = np.argmin(dist, axis=1)
+    rows = np.arange(n)
+    d = dist[rows, part]
+    apart = np.abs(t - t[rows, part][:, None]) > SEPARATE
+    ambiguous = ((dist <= d[:, None] + AMBIGUOUS) & apart).any(axis=1)
+    pick = rows * P + part
+    part[~(d <= outlier) | ambiguous] = -1
+    return part, d, norm[pick], t[rows, np.maximum(part, 0)]
+
+
+def silhouette_residuals(pose: Pose, obs: Silhouettes, model_sigma: float, want_body: bool):
+    """Every assigned ray's distance from its part's surface over its sigma (see the module).
+
+    Returns residuals (n,), the Jacobian (n, n_columns) by the envelope theorem, and the
+    rays' indices; rays of part -1 give no rows.  With the gradient norm and the depth held
+    (:attr:`Silhouettes.gradient`, :attr:`Silhouettes.depth`, set by every segmentation)
+    the Jacobian is exact.
+    """
+    idx = np.nonzero(obs.part >= 0)[0]
+    if not len(idx):
+        return np.zeros(0), np.zeros((0, pose.n_columns)), idx
+    sub = obs.subset(idx)
+    t, X, _ = ray_maxima(pose, sub, sub.part)
+    F, g, J = pose.field_columns(np.ascontiguousarray(X), sub.part, want_body)
+    F = np.maximum(F, FIELD_FLOOR)
+    gn = log_gradient(F, g) if sub.gradient is None else sub.gradient
+    depth = t if sub.depth is None else sub.depth
+    sigma = np.sqrt((obs.sigma_px * depth * sub.scale) ** 2 + model_sigma**2)
+    s = sigma * gn
+    return np.log(F / pose.model.threshold) / s, J / (F * s)[:, None], idx

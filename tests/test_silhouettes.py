@@ -1,0 +1,204 @@
+"""Silhouette observations: outline rays grazing the model's surface (mocaplab.fitting.silhouettes)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from mocaplab.body.mesh import isosurface
+from mocaplab.body.model import default_model
+from mocaplab.camera import Camera
+from mocaplab.errors import ShapeError
+from mocaplab.fitting import BodyState, FitConfig, FrameObservations, body_parameters, fit
+from mocaplab.fitting.observations import Pose
+from mocaplab.fitting.silhouettes import (
+    Silhouettes,
+    outline_points,
+    ray_maxima,
+    segment_rays,
+    silhouettes_from_masks,
+)
+from mocaplab.fitting.solve import _Problem
+
+
+@pytest.fixture(scope="module")
+def model():
+    return default_model()
+
+
+def camera(name, centre, target, f=300.0, size=(320, 240)):
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    w, h = size
+    return Camera.from_matrices(name, size, [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]],
+                                np.zeros(5), R, -R @ np.asarray(centre, float))
+
+
+def rig():
+    target = [0.0, 0.0, 1.0]
+    return [camera(n, np.array(c, float), target) for n, c in
+            (("front", [3.5, 0.0, 1.2]), ("left", [0.3, 3.5, 1.3]), ("back", [-3.4, -0.6, 1.1]),
+             ("right", [0.5, -3.5, 1.0]))]
+
+
+def standing(model):
+    sk = model.skeleton
+    theta = np.zeros(sk.n_dofs)
+    theta[:3] = [0.0, 0.0, 1.0]
+    for name, v in (("shoulder_l_abd", 0.8), ("shoulder_r_abd", 0.7), ("elbow_r_flex", 0.5),
+                    ("hip_l_flex", 0.3), ("knee_l_flex", 0.4)):
+        theta[sk.dof_index(name)] = v
+    return theta
+
+
+def masks_of(model, theta, cams):
+    """The model's silhouette in each camera: the union of its parts' isosurfaces (the
+    surface the fit takes the body for), their triangles filled."""
+    T = model.part_transforms(theta)
+    iso = isosurface(model.metaballs(), T, model.threshold, voxel=0.008,
+                     groups=[[p] for p in range(len(model.skeleton.parts))])
+    out = []
+    for cam in cams:
+        xy = cam.project(iso.vertices)
+        m = np.zeros((cam.height, cam.width), np.uint8)
+        tri = np.round(xy[iso.faces] * 16).astype(np.int32)      # 4 fractional bits
+        cv2.fillPoly(m, list(tri), 1, lineType=cv2.LINE_8, shift=4)
+        out.append(m.astype(bool))
+    return out
+
+
+def test_outline_points_follow_a_discs_edge_and_skip_the_image_border():
+    H, W = 200, 300
+    y, x = np.mgrid[:H, :W]
+    disc = (x - 150.2) ** 2 + (y - 100.7) ** 2 <= 40.3**2
+    xy = outline_points(disc, spacing_px=8.0)
+    r = np.hypot(xy[:, 0] - 150.2, xy[:, 1] - 100.7)
+    assert abs(r.mean() - 40.3) < 0.5 and r.std() < 0.4
+    assert abs(len(xy) - 2 * np.pi * 40.3 / 8) <= 2
+    cut = (x - 10) ** 2 + (y - 100) ** 2 <= 40**2          # a disc cut by the left border
+    xy = outline_points(cut)
+    assert len(xy) and xy[:, 0].min() >= 3.0
+    assert len(outline_points(np.zeros((50, 50), bool))) == 0
+    with pytest.raises(ShapeError, match="mask"):
+        outline_points(np.zeros(5))
+
+
+def test_ray_maxima_find_the_parts_largest_field_against_a_dense_scan(model):
+    """The closed-form Newton maximum against 6000 samples along every ray (the slow
+    reference), for the outline of the true pose and of another one."""
+    theta = standing(model)
+    cams = rig()
+    sil = silhouettes_from_masks(cams, masks_of(model, theta, cams), spacing_px=12.0)
+    other = theta.copy()
+    other[model.skeleton.dof_index("elbow_r_flex")] += 0.4
+    ts = np.linspace(0.5, 6.0, 6000)
+    for th in (theta, other):
+        pose = Pose(model, th, np.ones(len(model.skeleton.parts)), model.unit_shape(),
+                    np.ones((len(model), 3)))
+        part = np.random.default_rng(0).integers(0, len(model.skeleton.parts), len(sil))
+        part[::2], _, _, _ = segment_rays(pose, sil.subset(np.arange(0, len(sil), 2)),
+                                          outlier=1.0)
+        part = np.maximum(part, 0)
+        t, X, lnF = ray_maxima(pose, sil, part)
+        F, g = pose.part_fields(X, part)
+        assert np.allclose(X, sil.origin + t[:, None] * sil.direction)
+        tiny = F < 1e-250                                        # underflows in the kernel
+        assert np.allclose(lnF[~tiny], np.log(F[~tiny])) and (lnF[tiny] < -570).all()
+        live = F > 1e-8                                          # d ln F / dt vanishes
+        along = np.einsum("ij,ij->i", g, sil.direction)[live] / F[live]
+        assert np.abs(along).max() < 1e-6
+        for i in range(0, len(sil), 7):
+            P = sil.origin[i] + ts[:, None] * sil.direction[i]
+            ref = pose.part_fields(P, np.full(len(ts), part[i]))[0].max()
+            assert F[i] >= ref * (1 - 1e-6), (i, F[i], ref)
+    # at the true pose every outline ray grazes the model's surface to within the
+    # rasterised mask's precision (in pixels at the ray's depth)
+    pose = Pose(model, theta, np.ones(len(model.skeleton.parts)), model.unit_shape(),
+                np.ones((len(model), 3)))
+    _, d, _, t = segment_rays(pose, sil, outlier=0.1)
+    px = d / (t * sil.scale)
+    assert np.median(px) < 0.7 and np.quantile(px, 0.9) < 1.2
+
+
+def test_silhouette_jacobian_matches_central_differences(model):
+    sk = model.skeleton
+    g = np.random.default_rng(4)
+    theta = standing(model) + np.r_[np.zeros(6), g.normal(0, 0.05, sk.n_dofs - 6)]
+    state = BodyState(theta[None], g.uniform(0.95, 1.05, len(sk.parts)),
+                      g.uniform(0.95, 1.05, model.n_shape),
+                      g.uniform(0.95, 1.05, (len(model), 3)))
+    cams = rig()
+    sil = silhouettes_from_masks(cams, masks_of(model, standing(model), cams), spacing_px=20.0)
+    pose = Pose(model, theta, state.scales, state.shape, state.radii)
+    part, _, gn, depth = segment_rays(pose, sil, outlier=0.1)
+    sil = sil.with_parts(part, gn, depth)
+    assert (part >= 0).sum() > 50
+    ps = body_parameters(model, state, ["motion", "lengths", "shape", "radii"])
+    prob = _Problem(model, [FrameObservations(silhouettes=sil)], ps,
+                    FitConfig(limit_sigma=None, smooth_sigma=None, shape_sigma=None,
+                              radius_sigma=None, length_sigma=None), state.scales)
+    x = ps.pack()
+    _, J, types = prob.evaluate(x)
+    J = J.toarray()[:types[0][2]]
+    assert types[0][0] == "silhouettes"
+    num = np.zeros_like(J)
+    h = 1e-6
+    cols = np.r_[:sk.n_dofs + len(sk.parts) + model.n_shape,
+                 g.choice(np.arange(sk.n_dofs + len(sk.parts) + model.n_shape, len(x)), 24,
+                          replace=False)]
+    cols = cols[cols < len(x)]
+    J = J[:, cols]
+    num = num[:, cols]
+    for k, i in enumerate(cols):
+        e = np.zeros(len(x))
+        e[i] = h
+        prob._memo = None
+        rp = prob.evaluate(x + e)[0][:len(J)]
+        prob._memo = None
+        rm = prob.evaluate(x - e)[0][:len(J)]
+        num[:, k] = (rp - rm) / (2 * h)
+    assert np.abs(num).max() > 1.0
+    assert np.allclose(J, num, atol=1e-4 * np.abs(num).max())
+
+
+def test_silhouettes_alone_pull_a_misplaced_arm_and_leg_back(model):
+    """From a start 0.25 rad off in four DoFs, the outlines of four views (no 3-D points)
+    bring most joints back.  Outlines are incomplete information (a straight arm's twist
+    does not change them), so the joints' positions are checked, not every angle."""
+    sk = model.skeleton
+    true = standing(model)
+    cams = rig()
+    sil = silhouettes_from_masks(cams, masks_of(model, true, cams), spacing_px=6.0)
+    idx = [sk.dof_index(n) for n in ("shoulder_l_abd", "elbow_r_flex", "hip_l_flex",
+                                     "knee_l_flex")]
+    start = true.copy()
+    start[idx] += np.array([0.25, -0.25, 0.25, -0.25])
+    start[:3] += [0.02, -0.02, 0.01]
+    state = BodyState(start[None], np.ones(len(sk.parts)), model.unit_shape(),
+                      np.ones((len(model), 3)))
+    res = fit(model, [FrameObservations(silhouettes=sil)], state,
+              FitConfig(free=("motion",), rounds=4, max_nfev=40, smooth_sigma=None,
+                        model_sigma=0.002, outlier=0.15))
+
+    def joint_error(theta):
+        return np.linalg.norm(model.part_transforms(theta)[:, :3, 3]
+                              - model.part_transforms(true)[:, :3, 3], axis=1)
+
+    before, after = joint_error(start), joint_error(res.state.theta[0])
+    knee = sk.part_index("shank_l")
+    assert before.mean() > 0.05 and before[knee] > 0.1               # the start was off
+    assert after.mean() < 0.45 * before.mean(), np.round(1000 * after)
+    assert after[knee] < 0.02 and np.median(after) < 0.01, np.round(1000 * after)
+    assert res.residuals["silhouettes"]["count"] > 200
+
+
+def test_bad_silhouettes_are_named(model):
+    cams = rig()
+    with pytest.raises(ShapeError, match="masks"):
+        silhouettes_from_masks(cams, [np.zeros((240, 320), bool)])
+    with pytest.raises(ShapeError, match=r"masks\[1\]"):
+        silhouettes_from_masks(cams[:2], [np.zeros((240, 320), bool), np.zeros((10, 10), bool)])
+    with pytest.raises(ShapeError, match="direction"):
+        Silhouettes(np.zeros((2, 3)), np.ones((2, 3)), np.ones(2), np.zeros(2, int))
