@@ -12,6 +12,7 @@ from mocaplab.fitting import BodyState, FitConfig, FrameObservations, body_param
 from mocaplab.fitting.observations import Pose
 from mocaplab.fitting.silhouettes import (
     Silhouettes,
+    mask_distances,
     outline_points,
     ray_maxima,
     segment_rays,
@@ -130,19 +131,24 @@ def test_silhouette_jacobian_matches_central_differences(model):
                       g.uniform(0.95, 1.05, model.n_shape),
                       g.uniform(0.95, 1.05, (len(model), 3)))
     cams = rig()
-    sil = silhouettes_from_masks(cams, masks_of(model, standing(model), cams), spacing_px=20.0)
+    masks = masks_of(model, standing(model), cams)
+    sil = silhouettes_from_masks(cams, masks, spacing_px=20.0)
+    inside = mask_distances(cams, [np.roll(m, 40, axis=1) if i == 1 else m
+                                   for i, m in enumerate(masks)])   # camera 1: shifted
     pose = Pose(model, theta, state.scales, state.shape, state.radii)
     part, _, gn, depth = segment_rays(pose, sil, outlier=0.1)
     sil = sil.with_parts(part, gn, depth)
     assert (part >= 0).sum() > 50
     ps = body_parameters(model, state, ["motion", "lengths", "shape", "radii"])
-    prob = _Problem(model, [FrameObservations(silhouettes=sil)], ps,
+    prob = _Problem(model, [FrameObservations(silhouettes=sil, inside=inside)], ps,
                     FitConfig(limit_sigma=None, smooth_sigma=None, shape_sigma=None,
                               radius_sigma=None, length_sigma=None), state.scales)
     x = ps.pack()
-    _, J, types = prob.evaluate(x)
-    J = J.toarray()[:types[0][2]]
-    assert types[0][0] == "silhouettes"
+    r, J, types = prob.evaluate(x)
+    assert [t[0] for t in types[:2]] == ["silhouettes", "inside"]
+    n_rows = types[0][2] + types[1][2]
+    J = J.toarray()[:n_rows]
+    assert (r[types[0][2]:n_rows] > 0).sum() > 40          # centres outside the shifted mask
     num = np.zeros_like(J)
     h = 1e-6
     cols = np.r_[:sk.n_dofs + len(sk.parts) + model.n_shape,
@@ -150,6 +156,8 @@ def test_silhouette_jacobian_matches_central_differences(model):
                           replace=False)]
     cols = cols[cols < len(x)]
     J = J[:, cols]
+    # the bilinear distance's gradient jumps at pixel edges: differences of a step
+    # smaller than a pixel's share of the motion (1e-6 rad moves a centre ~1e-4 px)
     num = num[:, cols]
     for k, i in enumerate(cols):
         e = np.zeros(len(x))
@@ -159,8 +167,10 @@ def test_silhouette_jacobian_matches_central_differences(model):
         prob._memo = None
         rm = prob.evaluate(x - e)[0][:len(J)]
         num[:, k] = (rp - rm) / (2 * h)
-    assert np.abs(num).max() > 1.0
-    assert np.allclose(J, num, atol=1e-4 * np.abs(num).max())
+    top = types[0][2]
+    for block in (slice(0, top), slice(top, n_rows)):
+        assert np.abs(num[block]).max() > 1.0
+        assert np.allclose(J[block], num[block], atol=1e-4 * np.abs(num[block]).max())
 
 
 def test_silhouettes_alone_pull_a_misplaced_arm_and_leg_back(model):
@@ -192,6 +202,31 @@ def test_silhouettes_alone_pull_a_misplaced_arm_and_leg_back(model):
     assert after.mean() < 0.45 * before.mean(), np.round(1000 * after)
     assert after[knee] < 0.02 and np.median(after) < 0.01, np.round(1000 * after)
     assert res.residuals["silhouettes"]["count"] > 200
+
+
+def test_a_limb_outside_every_mask_is_pulled_back_inside(model):
+    """The hidden-limb case: no outline ray sees the left arm (it is behind the body in
+    every view), but a start that carries it outside the silhouettes is pulled back."""
+    sk = model.skeleton
+    true = standing(model)
+    true[sk.dof_index("shoulder_l_abd")] = 0.1                 # the arm along the body
+    cams = rig()
+    masks = masks_of(model, true, cams)
+    start = true.copy()
+    start[sk.dof_index("shoulder_l_abd")] = 1.4                # raised out sideways
+    state = BodyState(start[None], np.ones(len(sk.parts)), model.unit_shape(),
+                      np.ones((len(model), 3)))
+    cfg = FitConfig(free=("motion",), rounds=1, max_nfev=30, smooth_sigma=None)
+    hand = sk.part_index("hand_l")
+
+    def hand_error(theta):
+        return np.linalg.norm(model.part_transforms(theta)[hand, :3, 3]
+                              - model.part_transforms(true)[hand, :3, 3])
+
+    res = fit(model, [FrameObservations(inside=mask_distances(cams, masks))], state, cfg)
+    assert hand_error(start) > 0.4
+    assert hand_error(res.state.theta[0]) < 0.15
+    assert res.residuals["inside"]["rms_sigma"] < 0.5
 
 
 def test_bad_silhouettes_are_named(model):

@@ -46,7 +46,7 @@ from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
 
 if TYPE_CHECKING:
-    from .silhouettes import Silhouettes
+    from .silhouettes import MaskDistances, Silhouettes
 
 __all__ = ["Attached", "Attractors", "FrameObservations", "Joints2D", "Joints3D", "Pose",
            "prior_residuals"]
@@ -220,6 +220,7 @@ class FrameObservations:
     clicks: Joints2D | None = None
     reference: np.ndarray | None = None
     silhouettes: Silhouettes | None = None
+    inside: MaskDistances | None = None
 
 
 #: Smallest ``|grad ln F|`` (per metre) the attractor residual divides by.

@@ -47,7 +47,7 @@ from .initial import Clicks, initial_posture, triangulate_clicks
 from .layout import BodyState
 from .observations import Attached, Attractors, FrameObservations, Joints2D, Pose
 from .reacquire import ReacquireConfig, reacquire
-from .silhouettes import silhouettes_from_masks
+from .silhouettes import mask_distances, silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
 __all__ = ["SequenceConfig", "SequenceFit", "attach", "fit_sequence", "frame_observations",
@@ -311,12 +311,14 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     # 2. the body in the clicked frame
     def outline(row):
         if masks is None or config.silhouette_sigma_px is None:
-            return None
-        return silhouettes_from_masks(cameras, masks(int(frames[row])),
-                                      sigma_px=config.silhouette_sigma_px,
-                                      spacing_px=config.silhouette_spacing_px)
+            return {}
+        mk = masks(int(frames[row]))
+        return {"silhouettes": silhouettes_from_masks(cameras, mk,
+                                                      sigma_px=config.silhouette_sigma_px,
+                                                      spacing_px=config.silhouette_spacing_px),
+                "inside": mask_distances(cameras, mk, sigma_px=config.silhouette_sigma_px)}
 
-    obs0 = replace(frame_observations(traj, row0, clicks=j2), silhouettes=outline(row0))
+    obs0 = replace(frame_observations(traj, row0, clicks=j2), **outline(row0))
     body = fit(model, [obs0], initial, config.body)
     shape = body.state
     # 3. tracked points attached to their parts
@@ -329,7 +331,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                                       attach_sigma=config.attach_sigma,
                                       max_attached=config.max_attached,
                                       clicks=j2 if row == row0 else None),
-                   silhouettes=outline(row))
+                   **outline(row))
            for row in range(len(frames))]
     motion = replace(config.motion, smooth_sigma=None)  # the clicked frame: no neighbour yet
     thetas = np.zeros((len(frames), model.skeleton.n_dofs))
@@ -385,7 +387,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                 obs[k] = replace(frame_observations(
                     traj, k, parts=parts, local=local, attach_sigma=config.attach_sigma,
                     max_attached=config.max_attached, clicks=j2 if k == row0 else None),
-                    silhouettes=obs[k].silhouettes)
+                    silhouettes=obs[k].silhouettes, inside=obs[k].inside)
             thetas = refit(rows, thetas, per_frame, "refit")
         tracks = replace(traj, xyz=traj.xyz @ R, cov=R.T @ traj.cov @ R)
     for k in range(len(frames)):

@@ -46,7 +46,8 @@ from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
 from .observations import FIELD_FLOOR, Pose, _frozen, log_gradient
 
-__all__ = ["Silhouettes", "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
+__all__ = ["MaskDistances", "Silhouettes", "centre_columns", "mask_distances", "mask_residuals",
+           "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
            "silhouettes_from_masks"]
 
 # Newton steps along a ray (each at most 5 cm), from the peak of each primitive of its part.
@@ -340,3 +341,116 @@ def silhouette_residuals(pose: Pose, obs: Silhouettes, model_sigma: float, want_
     sigma = np.sqrt((obs.sigma_px * depth * sub.scale) ** 2 + model_sigma**2)
     s = sigma * gn
     return np.log(F / pose.model.threshold) / s, J / (F * s)[:, None], idx
+
+
+@dataclass(frozen=True)
+class MaskDistances:
+    """The other half of the silhouette: the model must lie inside the person's masks.
+
+    The outline rays (:class:`Silhouettes`) hold the model's outline where the
+    person's is, but a part that has wandered wholly outside the person's
+    silhouette in some view (a limb hidden from every camera, carried off by
+    its priors) crosses no outline ray there.  So every primitive's centre,
+    projected into every camera, must fall inside the mask: its residual is
+    the distance (pixels) from the projection to the nearest mask pixel, over
+    ``sigma_px``, zero inside.  Hidden parts are inside the silhouettes too (a
+    silhouette is the union of everything in front of the background), so
+    this holds for parts the cameras do not see.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera, length C
+    distance : sequence of ndarray (H, W), length C
+        Per camera, the distance (pixels) of every pixel from the mask (0 on
+        the mask), e.g. :func:`mask_distances`; None for a camera without a mask.
+    sigma_px : float
+    """
+
+    cameras: tuple
+    distance: tuple
+    sigma_px: float = 1.5
+
+    def __post_init__(self):
+        cams, dist = tuple(self.cameras), tuple(self.distance)
+        if len(cams) != len(dist):
+            raise ShapeError(f"MaskDistances.distance: expected one per camera ({len(cams)}), "
+                             f"got {len(dist)}")
+        for i, (cam, d) in enumerate(zip(cams, dist, strict=True)):
+            if d is not None and np.shape(d) != (cam.height, cam.width):
+                raise ShapeError(f"MaskDistances.distance[{i}]: expected the camera's image "
+                                 f"shape ({cam.height}, {cam.width}), got {np.shape(d)}")
+        if not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ConfigError(f"MaskDistances.sigma_px: expected > 0 pixels, got {self.sigma_px}")
+        object.__setattr__(self, "cameras", cams)
+        object.__setattr__(self, "distance", dist)
+
+
+def mask_distances(cameras: Sequence[Camera], masks: Sequence, *, sigma_px: float = 1.5
+                   ) -> MaskDistances:
+    """:class:`MaskDistances` from the person's masks (one per camera; None: none)."""
+    from scipy.ndimage import distance_transform_edt
+
+    if len(masks) != len(cameras):
+        raise ShapeError(f"masks: expected one per camera ({len(cameras)}), got {len(masks)}")
+    out = []
+    for m in masks:
+        if m is None or not np.any(m):
+            out.append(None)
+            continue
+        out.append(distance_transform_edt(~np.asarray(m, bool)).astype(np.float32))
+    return MaskDistances(tuple(cameras), tuple(out), sigma_px)
+
+
+def _bilinear(img: np.ndarray, xy: np.ndarray):
+    """Bilinear value (N,) and gradient (N, 2) of an image at (x, y) points, clamped to it."""
+    H, W = img.shape
+    x = np.clip(xy[:, 0], 0, W - 1.000001)
+    y = np.clip(xy[:, 1], 0, H - 1.000001)
+    x0 = np.floor(x).astype(int)
+    y0 = np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    a, b = img[y0, x0], img[y0, x0 + 1]
+    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    v = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+    gx = (b - a) * (1 - fy) + (d - c) * fy
+    gy = (c - a) * (1 - fx) + (d - b) * fx
+    return v.astype(np.float64), np.stack([gx, gy], axis=1).astype(np.float64)
+
+
+def centre_columns(pose: Pose):
+    """Every primitive's centre in the world (M, 3) and ``dX/d`` every column (M, 3, n): the
+    centres ride on their parts, and move along their bones with the part's length
+    coefficient (``at * s * bone``, :meth:`BodyModel.metaballs`)."""
+    m = pose.model
+    balls = pose.balls
+    X = np.zeros((len(balls), 3))
+    J = np.zeros((len(balls), 3, pose.n_columns))
+    bones = np.array([p.bone for p in m.skeleton.parts])[balls.part]
+    along = m.at[:, None] * bones                      # d centre / d s, in the part's frame
+    for p in np.unique(balls.part):
+        sel = np.nonzero(balls.part == p)[0]
+        Xp, Jp = pose.point_columns(int(p), balls.centre[sel])
+        X[sel] = Xp
+        J[sel] = Jp
+        J[sel, :, pose.D + p] += along[sel] @ pose.T[p, :3, :3].T
+    return X, J
+
+
+def mask_residuals(pose: Pose, obs: MaskDistances):
+    """Every primitive centre's distance outside each camera's mask over ``sigma_px``
+    (0 inside, where the Jacobian row is 0 too): (C M,), (C M, n)."""
+    X, JX = centre_columns(pose)
+    rs, Js = [], []
+    for cam, dist in zip(obs.cameras, obs.distance, strict=True):
+        if dist is None:
+            continue
+        xy, Jc = cam.project_with_jacobian(X)
+        v, g = _bilinear(dist, np.nan_to_num(xy, nan=-1.0))
+        ok = np.isfinite(xy).all(axis=1) & cam.in_image(np.nan_to_num(xy, nan=-1.0))
+        v = np.where(ok, v, 0.0)
+        g = np.where(ok[:, None] & (v[:, None] > 0), g, 0.0)
+        rs.append(v / obs.sigma_px)
+        Js.append(np.einsum("ni,nij,njk->nk", g, Jc, JX) / obs.sigma_px)
+    if not rs:
+        return np.zeros(0), np.zeros((0, pose.n_columns))
+    return np.concatenate(rs), np.concatenate(Js)

@@ -47,7 +47,7 @@ from .observations import (
     log_gradient,
     prior_residuals,
 )
-from .silhouettes import segment_rays, silhouette_residuals
+from .silhouettes import mask_residuals, segment_rays, silhouette_residuals
 
 __all__ = ["FitConfig", "FitResult", "fit", "segment"]
 
@@ -96,6 +96,12 @@ class FitConfig:
         so a dense cloud costs a bounded time.
     max_nfev : int
         Function evaluations per solve.
+    x_scale : "jac" or float
+        The solver's scaling of the unknowns (``scipy.optimize.least_squares``):
+        1.0 takes radians and metres as they are.  "jac" (columns' inverse
+        norms) stalls when observations switch on and off (the silhouettes'
+        inside test, robust weights): a column near zero at the start gets a
+        huge scale and the trust region collapses.
     """
 
     free: tuple[str, ...] = ("motion", "lengths", "shape")
@@ -115,6 +121,7 @@ class FitConfig:
     symmetric: bool = True
     max_points: int | None = 2500
     max_nfev: int = 40
+    x_scale: str | float = 1.0
 
     def __post_init__(self):
         if not isinstance(self.rounds, int) or self.rounds < 1:
@@ -133,6 +140,10 @@ class FitConfig:
                               f"got {self.smooth_sigma!r}")
         if self.max_points is not None and self.max_points < 1:
             raise ConfigError(f"FitConfig.max_points: expected >= 1 or None, got {self.max_points}")
+        if not (self.x_scale == "jac" or (isinstance(self.x_scale, int | float)
+                                            and np.isfinite(self.x_scale) and self.x_scale > 0)):
+            raise ConfigError(f"FitConfig.x_scale: expected 'jac' or a positive number, got "
+                              f"{self.x_scale!r}")
         if self.max_nfev < 1:
             raise ConfigError(f"FitConfig.max_nfev: expected >= 1, got {self.max_nfev}")
 
@@ -264,6 +275,8 @@ class _Problem:
                 r, J, _ = silhouette_residuals(pose, obs.silhouettes, cfg.model_sigma,
                                                self.want_body)
                 parts.append(("silhouettes", r, J))
+            if obs.inside is not None:
+                parts.append(("inside", *mask_residuals(pose, obs.inside)))
             parts.append(("priors", *prior_residuals(
                 pose, limits=limits, limit_sigma=cfg.limit_sigma, reference=obs.reference,
                 smooth_sigma=cfg.smooth_sigma, shape_sigma=cfg.shape_sigma if k == 0 else None,
@@ -301,7 +314,7 @@ def _solve(problem: _Problem):
     x0 = np.clip(ps.pack(), lo, hi)
     sparse = problem.n_frames > 1
     res = least_squares(problem.fun, x0, jac=problem.jac, bounds=(lo, hi), method="trf",
-                        loss="soft_l1", f_scale=problem.config.robust, x_scale="jac",
+                        loss="soft_l1", f_scale=problem.config.robust, x_scale=problem.config.x_scale,
                         max_nfev=problem.config.max_nfev,
                         tr_solver="lsmr")
     cov = None
