@@ -32,6 +32,7 @@ from ..fitting.initial import clicks_from_dict, initial_posture
 from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
 from ..stages import (
     DatasetFrames,
+    DatasetMasks,
     SurfaceStageConfig,
     TrackingStageConfig,
     run_surface,
@@ -93,9 +94,18 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         keys = track(DatasetFrames(twin), rig, clicks.xy, template=tpl, start=k0, stop=T,
                      fps=meta.fps,
                      config=TrackingConfig())
+        masks, images = DatasetMasks(twin), DatasetFrames(twin)
         t0 = time.perf_counter()
-        seq = fit_sequence(model, list(rig), kept, clicks, SequenceConfig(), executor=pool)
+        seq = fit_sequence(model, list(rig), kept, clicks, SequenceConfig(), masks=masks,
+                           images=images, executor=pool)
         t_seq = time.perf_counter() - t0
+        # the same fit without the silhouettes, and without the re-acquisition
+        variants = {
+            "no_silhouettes": fit_sequence(model, list(rig), kept, clicks, SequenceConfig(),
+                                           images=images, executor=pool),
+            "no_reacquisition": fit_sequence(model, list(rig), kept, clicks,
+                                             replace(SequenceConfig(), reacquire=None),
+                                             masks=masks, executor=pool)}
     true_joints = truth.joints[:, column]                       # (T, D, 3)
     true_theta = truth.states[:, column]
     parts = sk.part_names
@@ -138,6 +148,16 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                          R)
         compare[name] = (float(1000 * e.mean()), time.perf_counter() - t1, res.cost[-1])
     per_frame_s = float(np.mean([f["seconds"] for f in seq.per_frame]))
+
+    def variant(v):
+        e = joint_errors(model, v.state.theta, v.state.scales, true_joints, parts, v.world_from_fit)
+        arm = 1000 * e[:, [parts.index(f"{p}_{worst_arm}") for p in
+                           ("upper_arm", "forearm", "hand")]].mean()
+        return float(1000 * e.mean()), float(arm)
+
+    no_sil, no_req = variant(variants["no_silhouettes"]), variant(variants["no_reacquisition"])
+    n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
+    n_req = int(seq.reacquired.sum()) if seq.reacquired is not None else 0
     worst = int(np.argmax(per_part))
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
     return [
@@ -177,6 +197,16 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         Figure("sequence_seconds", t_seq, "s",
                note="clicks to the whole sequence's fit (initial posture, body, every frame "
                     "twice), 2 worker processes"),
+        Figure("silhouettes_mpjpe_mm", float(1000 * err.mean()), "mm",
+               peer={"name": "without silhouettes", "value": no_sil[0]},
+               note=f"{n_sil} outline rays per frame on average (and every primitive inside the "
+                    f"masks); the {'left' if worst_arm == 'l' else 'right'} arm "
+                    f"{arms[worst_arm]:.1f} mm with them, {no_sil[1]:.1f} mm without"),
+        Figure("reacquisition_mpjpe_mm", float(1000 * err.mean()), "mm",
+               peer={"name": "without re-acquisition", "value": no_req[0]},
+               note=f"{n_req} lost points re-acquired by the matcher where the fitted model "
+                    f"predicted them; the {'left' if worst_arm == 'l' else 'right'} arm "
+                    f"{arms[worst_arm]:.1f} mm with them, {no_req[1]:.1f} mm without"),
         Figure("alternating_mpjpe_mm", compare["alternating"][0], "mm",
                peer={"name": "all groups at once", "value": compare["joint"][0]},
                note=f"frame {k0}'s body fit from the clicks: alternating {compare['alternating'][1]:.1f} s "

@@ -240,6 +240,7 @@ class Skeleton:
         X = P @ W[node, :3, :3].T + W[node, :3, 3]
         Jt = np.zeros((len(P), 3, self.n_dofs))
         Js = np.zeros((len(P), 3, len(self.parts)))
+        rot, axes, pivots = [], [], []
         for i in self.ancestors(node):
             d = self.dofs[i]
             Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
@@ -247,9 +248,17 @@ class Skeleton:
             if d.kind == "translation":
                 Jt[:, :, i] = axis
             else:
-                Jt[:, :, i] = np.cross(axis, X - W[i, :3, 3])
+                rot.append(i)
+                axes.append(axis)
+                pivots.append(W[i, :3, 3])
             if d.scale >= 0:
                 Js[:, :, d.scale] += Rp @ np.array(d.offset)
+        if rot:                     # omega x (X - o) for every rotation of the chain at once
+            a = np.array(axes)
+            v = X[:, None, :] - np.array(pivots)[None]              # (N, K, 3)
+            Jt[:, 0, rot] = a[:, 1] * v[..., 2] - a[:, 2] * v[..., 1]
+            Jt[:, 1, rot] = a[:, 2] * v[..., 0] - a[:, 0] * v[..., 2]
+            Jt[:, 2, rot] = a[:, 0] * v[..., 1] - a[:, 1] * v[..., 0]
         return X, Jt, Js
 
     @property
