@@ -80,3 +80,50 @@ def test_fitting_stage_names_what_is_missing(small_dataset):
     twin.save_json("clicks.json", {"frame": 0, "joints": {"pelvis": {"nowhere": [1, 2]}}})
     with pytest.raises(DatasetError, match="no camera 'nowhere'"):
         run_fitting(twin)
+
+
+def test_reacquisition_finds_points_the_tracking_dropped(fitted):
+    """Points hidden from the tracker in the last two frames (dropped from its result) are
+    found again by the matcher where the fitted model predicts them, at the tracker's
+    positions; points whose prediction is moved 8 cm off are not taken."""
+    from dataclasses import replace
+
+    from mocaplab.fitting.reacquire import ReacquireConfig, reacquire
+    from mocaplab.fitting.sequence import attach
+    from mocaplab.stages import DatasetFrames, DatasetMasks
+
+    twin, _, _ = fitted
+    model = default_model()
+    saved = twin.load_result("fitting", "motion")
+    st = BodyState.from_arrays(saved)
+    W = saved["world_from_fit"]                                  # fit frame -> world
+    rig = twin.load_field_rig(twin.load_rig())
+    cams = [cam.with_pose(cam.R @ W, cam.t) for cam in rig]
+    from mocaplab.tracking import Trajectories
+
+    traj = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
+    traj = replace(traj, xyz=traj.xyz @ W, cov=W.T @ traj.cov @ W)
+    parts, local = attach(model, st.with_theta(st.theta[:1]), np.nan_to_num(traj.xyz[0], nan=1e6),
+                          outlier=0.03)
+    g = np.random.default_rng(0)
+    both = np.isfinite(traj.xyz[2:4, :, 0]).all(axis=0) & (parts >= 0)
+    drop = np.nonzero(both)[0]
+    drop = g.choice(drop, min(300, len(drop)), replace=False)
+    hidden = replace(traj, xyz=traj.xyz.copy(), xy=traj.xy.copy())
+    hidden.xyz[2:, drop] = np.nan
+    hidden.xy[2:, :, drop] = np.nan
+    wrong = local.copy()
+    off = drop[::2]
+    wrong[off] += [0.0, 0.0, 0.08]
+    out, found = reacquire(model, st, cams, hidden, parts, wrong, DatasetFrames(twin), row0=0,
+                           masks=DatasetMasks(twin), config=ReacquireConfig())
+    right = np.setdiff1d(drop, off)
+    back = np.isfinite(out.xyz[3, right, 0])
+    assert found[0] == 0 and found[2:].sum() > 100               # row 0 is the reference
+    assert back.mean() > 0.3, back.mean()
+    err = np.linalg.norm(out.xyz[3, right[back]] - traj.xyz[3, right[back]], axis=1)
+    assert np.median(err) < 0.004, np.median(err)
+    assert np.isfinite(out.xyz[3, off, 0]).mean() < 0.5 * back.mean()
+    # the points never dropped are untouched
+    keep = np.setdiff1d(np.arange(len(parts)), drop)
+    assert np.array_equal(out.xyz[:, keep], hidden.xyz[:, keep], equal_nan=True)
