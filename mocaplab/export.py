@@ -30,11 +30,16 @@ from .body.skin import Skin
 from .dataset import atomic_write_bytes, atomic_write_text
 from .errors import ConfigError, ShapeError, check_array
 
-__all__ = ["YUP_FROM_ZUP", "bvh_text", "cloud_ply_bytes", "euler_zxy_from_matrix", "glb_bytes",
-           "ply_bytes", "trc_text", "write_bvh", "write_cloud_ply", "write_glb", "write_ply"]
+__all__ = ["OPENSIM_FROM_ZUP", "YUP_FROM_ZUP", "bvh_text", "cloud_ply_bytes", "euler_zxy_from_matrix",
+           "glb_bytes", "ply_bytes", "trc_text", "write_bvh", "write_cloud_ply", "write_glb", "write_ply"]
 
 YUP_FROM_ZUP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 YUP_FROM_ZUP.flags.writeable = False
+
+OPENSIM_FROM_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""OpenSim's ground frame (X forward, Y up, Z right) from a Z-up world: ``(x, y, z) -> (x, z, -y)``,
+a rotation of -90 degrees about x (det +1); the world's x stays the forward axis."""
+OPENSIM_FROM_ZUP.flags.writeable = False
 
 _AXES = "XYZ"
 
@@ -663,7 +668,7 @@ def write_cloud_ply(path: str | Path, cloud) -> None:
 
 
 def trc_text(xyz, *, fps: float, names=None, units: str = "mm", start_frame: int = 1,
-             file_name: str = "trajectories.trc") -> str:
+             file_name: str = "trajectories.trc", up: str = "z") -> str:
     """Marker trajectories as an OpenSim/Motion Analysis ``.trc`` text (tab-separated).
 
     Parameters
@@ -676,24 +681,43 @@ def trc_text(xyz, *, fps: float, names=None, units: str = "mm", start_frame: int
     names : sequence of str, optional
         Marker names (default ``P0``, ``P1``, ...).
     units : {"mm", "m"}
+        Written with 3 decimals in millimetres, 6 in metres (a micrometre).
     start_frame : int
         Number of the first frame in the file (1 by convention).
     file_name : str
         The name written on the header's first line.
+    up : {"z", "y"}
+        ``"z"`` keeps the world frame; ``"y"`` writes OpenSim's frame
+        (:data:`OPENSIM_FROM_ZUP`: X forward, Y up, Z right).
 
     Returns
     -------
     str
+
+    Notes
+    -----
+    The layout OpenSim reads (its ``TRCFileAdapter``; Motion Analysis's
+    "PathFileType 4"): a first line ``PathFileType 4 (X/Y/Z) <file>``, a
+    line of header keys and one of their values (``DataRate CameraRate
+    NumFrames NumMarkers Units OrigDataRate OrigDataStartFrame
+    OrigNumFrames``), the marker names each followed by two empty columns
+    after ``Frame#`` and ``Time``, the coordinate names ``X1 Y1 Z1 X2 ...``,
+    an empty line, then one line per frame.  Time is ``k / fps`` from 0 for
+    the ``k``-th line.
     """
     X = check_array("xyz", xyz, ("T", "M", 3))
     fps = _check_positive("fps", fps)
     if units not in ("mm", "m"):
         raise ConfigError(f"units: expected 'mm' or 'm', got {units!r}")
+    if up not in ("z", "y"):
+        raise ConfigError(f"up: expected 'z' (the world, Z up) or 'y' (OpenSim's frame), got {up!r}")
     T, M = X.shape[:2]
     names = [f"P{i}" for i in range(M)] if names is None else [str(n) for n in names]
     if len(names) != M:
         raise ShapeError(f"names: expected {M} marker names, got {len(names)}")
-    scale = 1000.0 if units == "mm" else 1.0
+    if up == "y":
+        X = X @ np.asarray(OPENSIM_FROM_ZUP).T
+    scale, digits = (1000.0, 3) if units == "mm" else (1.0, 6)
     lines = [f"PathFileType\t4\t(X/Y/Z)\t{file_name}",
              "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
              "OrigDataStartFrame\tOrigNumFrames",
@@ -703,6 +727,6 @@ def trc_text(xyz, *, fps: float, names=None, units: str = "mm", start_frame: int
              ""]
     for k in range(T):
         vals = X[k] * scale
-        cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in vals.ravel()]
+        cells = ["" if not np.isfinite(v) else f"{v:.{digits}f}" for v in vals.ravel()]
         lines.append(f"{start_frame + k}\t{k / fps:.5f}\t" + "\t".join(cells))
     return "\n".join(lines) + "\n"

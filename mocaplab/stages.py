@@ -17,11 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .biomech import fitting_exports, tracking_exports
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
 from .errors import ConfigError, DatasetError, MocaplabError
-from .export import cloud_ply_bytes, trc_text
+from .export import cloud_ply_bytes
 from .fitting.sequence import SequenceConfig
 from .rigfile import rig_to_dict
 from .surface import Cloud, SurfaceConfig, auto_seeds, measure
@@ -276,6 +277,7 @@ class TrackingStageConfig:
     #                               (written by save_keypoints, e.g. from the point picker)
     rig: str = "rig.json"
     trc: bool = True              # also write exports/tracking/trajectories.trc (OpenSim markers)
+    c3d: bool = True              # ... and trajectories.c3d (with the biomech extra's ezc3d)
     force: bool = False
 
 
@@ -477,11 +479,7 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", traj.to_arrays())
     dataset.save_result("tracking", "filtered", kept.to_arrays())
-    if config.trc:
-        alive = kept.tracked.any(0)
-        dataset.save_export("tracking/trajectories.trc", trc_text(
-            kept.xyz[:, alive], fps=meta.fps, names=[f"P{i}" for i in np.nonzero(alive)[0]],
-            start_frame=config.start + 1).encode())
+    exports, export_warnings = tracking_exports(dataset, kept, trc=config.trc, c3d=config.c3d)
     ended = np.bincount(traj.status, minlength=len(STATUS))
     report = {"stage": "tracking", "key": key, "points": len(traj), "start_points": len(cloud),
               "frames": [config.start, stop],
@@ -497,7 +495,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                             if keypoints is not None else {}),
               "median_sigma_mm": (float(1e3 * np.nanmedian(np.sqrt(np.trace(
                   kept.cov, axis1=-2, axis2=-1)))) if kept.tracked.any() else None),
-              "warnings": tracking_warnings(traj, len(cloud))}
+              "exports": exports,
+              "warnings": tracking_warnings(traj, len(cloud)) + export_warnings}
     dataset.save_report("tracking", report)
     return report
 
@@ -512,6 +511,7 @@ class FittingStageConfig:
     bvh: bool = True              # exports/fitting/motion.bvh
     glb: bool = True              # exports/fitting/body.glb: the skinned model and its motion
     meshes: bool = True           # exports/fitting/meshes/frameNNNNNN.ply: the model per frame
+    joints: bool = True           # exports/fitting/joints.trc and .c3d (with the biomech extra)
     force: bool = False
 
 
@@ -628,6 +628,9 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
             name = f"fitting/meshes/frame{int(f):06d}.ply"
             dataset.save_export(name, ply_bytes(iso.vertices, faces=iso.faces))
         exports.append(f"fitting/meshes/ ({len(seq.frames)} frames)")
+    done, joint_warnings = (fitting_exports(dataset, sk, st, seq.world_from_fit, seq.frames, meta.fps)
+                            if config.joints else ([], []))
+    exports += done
     body = seq.body
     report = {"stage": "fitting", "key": key, "frames": [int(seq.frames[0]),
                                                           int(seq.frames[-1]) + 1],
@@ -645,5 +648,6 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
               "warnings": fitting_warnings(seq.per_frame, body.residuals,
                                            int(np.isfinite(traj.xyz[clicks.frame - int(
                                                traj.frames[0])]).all(1).sum()))}
+    report["warnings"] += joint_warnings
     dataset.save_report("fitting", report)
     return report
