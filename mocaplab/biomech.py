@@ -24,12 +24,12 @@ point, to be read as a signed 16-bit integer: cameras 1-7 in bits 8-14 (the
 high byte), the residual in units of ``|POINT:SCALE|`` in the low byte, a
 negative word for an invalid point; ``POINT:SCALE`` is also copied to the
 header (words 7-8).  ezc3d 1.7.2 puts the residual in the high byte and the
-camera mask in the low byte, and leaves the header's scale at -1: a
-spec-following reader (the ``c3d`` package here; Vicon and Mokka read the
-word the same way) then reads the camera mask as the residual, any point
-whose residual exceeds 127 steps as invalid, and refuses the file for its
-inconsistent scale.  So ezc3d writes the file and :func:`c3d_bytes` then
-sets those words itself, from the same arrays, as the guide lays them out.
+camera mask in the low byte, and leaves the header's scale at -1: a reader
+that follows the guide (the ``c3d`` package in the tests) refuses such a
+file for its inconsistent scale, and would read the camera mask as the
+residual and any point whose residual exceeds 127 steps as invalid.  So
+ezc3d writes the file and :func:`c3d_bytes` then sets those words and the
+header's scale itself, from the same arrays, as the guide lays them out.
 """
 
 from __future__ import annotations
