@@ -194,8 +194,9 @@ def c3d_bytes(xyz, *, fps: float, names=None, residuals=None, cameras=None, desc
     c.add_parameter("MANUFACTURER", "SOFTWARE", "mocaplab")
     c["header"]["points"]["first_frame"] = int(first_frame)
     pts = np.ones((4, M, T))
-    pts[:3] = np.where(seen[..., None], P, np.nan).transpose(2, 1, 0)
+    pts[:3] = np.where(seen[..., None], P, 0.0).transpose(2, 1, 0)
     c["data"]["points"] = pts
+    c["data"]["meta_points"]["residuals"] = np.where(seen, 0.0, -1.0).T[None]  # (1, M, T)
     with tempfile.TemporaryDirectory() as tmp:
         path = str(Path(tmp) / "points.c3d")
         c.write(path)
@@ -222,6 +223,7 @@ def _set_residual_words(data: bytearray, P: np.ndarray, seen: np.ndarray, word: 
     if block.shape != (T, M, 4) or not np.array_equal(block[..., :3][seen], P[seen]):
         raise RuntimeError("the C3D written by ezc3d does not hold the points where expected; "
                            "please report the ezc3d version")
+    block[..., :3][~seen] = 0.0  # the guide: an invalid point's coordinates are ignored
     block[..., 3] = word
     data[start:start + 16 * T * M] = block.astype("<f4").tobytes()
     data[12:16] = struct.pack("<f", scale)
@@ -236,7 +238,8 @@ def write_trc(path: str | Path, xyz, **kwargs) -> None:
     """Write :func:`mocaplab.export.trc_text` atomically to ``path`` (the keywords are its own)."""
     from .dataset import atomic_write_text
 
-    atomic_write_text(path, trc_text(xyz, file_name=Path(path).name, **kwargs))
+    kwargs.setdefault("file_name", Path(path).name)
+    atomic_write_text(path, trc_text(xyz, **kwargs))
 
 
 def joint_markers(skeleton, theta, scales=None, world_from_fit=None):

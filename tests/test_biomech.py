@@ -22,7 +22,15 @@ import pytest
 
 from data_synth import StudioTruth
 from data_synth.studio import cache_root
-from mocaplab.biomech import C3D_MAX_POINTS, c3d_bytes, fitting_exports, joint_markers, marker_sigma
+from mocaplab.biomech import (
+    C3D_MAX_POINTS,
+    c3d_bytes,
+    fitting_exports,
+    joint_markers,
+    marker_sigma,
+    write_c3d,
+    write_trc,
+)
 from mocaplab.body.model import default_model
 from mocaplab.dataset import MemoryDataset
 from mocaplab.errors import ConfigError, ShapeError
@@ -197,6 +205,17 @@ def test_trc_and_c3d_in_metres_and_in_opensims_frame(kept):
     assert c["parameters"]["POINT"]["Y_SCREEN"]["value"] == ["+Y"]
     pts = c["data"]["points"][:3].transpose(2, 1, 0)
     assert np.abs(pts - opensim)[~lost].max() < 1e-6
+
+
+def test_writers_put_the_files_on_disk(kept, tmp_path):
+    xyz = kept.xyz[:, :20]
+    write_trc(tmp_path / "walk.trc", xyz, fps=kept.fps)
+    write_c3d(tmp_path / "walk.c3d", xyz, fps=kept.fps, residuals=marker_sigma(kept.cov[:, :20]))
+    text = (tmp_path / "walk.trc").read_text()
+    assert text.split("\n")[0] == "PathFileType\t4\t(X/Y/Z)\twalk.trc"
+    assert np.allclose(read_trc(text)[4], 1000 * xyz, atol=6e-4, equal_nan=True)
+    c = ezc3d.c3d(str(tmp_path / "walk.c3d"))
+    assert np.allclose(c["data"]["points"][:3].transpose(2, 1, 0), 1000 * xyz, atol=1e-3, equal_nan=True)
 
 
 # -- fitting ----------------------------------------------------------------------------------------
