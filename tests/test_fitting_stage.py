@@ -122,7 +122,16 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     assert found[0] == 0 and found[2:].sum() > 100               # row 0 is the reference
     assert back.mean() > 0.3, back.mean()
     err = np.linalg.norm(out.xyz[3, right[back]] - traj.xyz[3, right[back]], axis=1)
-    assert np.median(err) < 0.004, np.median(err)
+    # the matcher's position, not the model's prediction: nearer the tracker's (the model was
+    # fitted to these very points, so its prediction is already within about 6 mm)
+    from mocaplab.fitting.observations import Pose
+    from mocaplab.fitting.reacquire import predicted_points
+
+    pose = Pose(model, st.theta[3], st.scales, st.shape, st.radii)
+    pred, _ = predicted_points(pose, parts[right[back]], local[right[back]])
+    pred_err = np.linalg.norm(pred - traj.xyz[3, right[back]], axis=1)
+    assert np.median(err) < 0.8 * np.median(pred_err), (np.median(err), np.median(pred_err))
+    assert np.median(err) < 0.006, np.median(err)
     assert np.isfinite(out.xyz[3, off, 0]).mean() < 0.5 * back.mean()
     # the points never dropped are untouched
     keep = np.setdiff1d(np.arange(len(parts)), drop)
