@@ -138,17 +138,51 @@ def cloud_trace(xyz: np.ndarray, *, color=None, size: float = 1.5, name: str = "
                         marker=dict(size=size, color=c, colorscale=colorscale), hoverinfo="skip")
 
 
-def scene_figure(traces, *, title: str = "", height: int = 600):
-    """A 3-D figure with equal axis scales, Z up."""
+def scene_figure(traces, *, title: str = "", height: int = 600, pad: float = 0.08):
+    """A 3-D figure with equal axis scales, Z up, framed around everything it draws.
+
+    The axis ranges reach ``pad`` times the largest extent beyond the
+    traces' points on every side, so that nothing (a camera's name at the edge
+    of the scene included) is cut off.
+    """
     import plotly.graph_objects as go
 
     fig = go.Figure(traces)
-    fig.update_layout(
-        title=title, height=height, margin=dict(l=0, r=0, t=40 if title else 0, b=0),
-        scene=dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)",
-                   zaxis_title="z (m)", camera=dict(up=dict(x=0, y=0, z=1))),
-    )
+    scene = dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)",
+                 zaxis_title="z (m)", camera=dict(up=dict(x=0, y=0, z=1)))
+    box = _scene_box(fig)
+    if box is not None:
+        lo, hi = box
+        margin = pad * float(np.max(hi - lo)) + 1e-3
+        lo, hi = lo - margin, hi + margin
+        scene.update(aspectmode="manual", aspectratio=dict(zip("xyz", ((hi - lo) / np.max(hi - lo)).tolist(),
+                                                                strict=True)),
+                     **{f"{a}axis": dict(range=[float(lo[i]), float(hi[i])], title=f"{a} (m)")
+                        for i, a in enumerate("xyz")})
+        scene.pop("xaxis_title"), scene.pop("yaxis_title"), scene.pop("zaxis_title")
+    fig.update_layout(title=title, height=height, margin=dict(l=0, r=0, t=40 if title else 0, b=0),
+                      scene=scene)
     return fig
+
+
+def _scene_box(fig):
+    """(low, high) corners (3,) of every 3-D trace's points, or None when there are none."""
+    pts = []
+    for tr in fig.data:
+        xyz = [getattr(tr, a, None) for a in "xyz"]
+        if any(v is None for v in xyz):
+            continue
+        try:
+            arr = np.array([np.asarray(v, dtype=float) for v in xyz])
+        except (TypeError, ValueError):
+            continue
+        if arr.ndim == 2 and arr.shape[1]:
+            pts.append(arr.T[np.isfinite(arr.T).all(1)])
+    pts = [p for p in pts if len(p)]
+    if not pts:
+        return None
+    allp = np.concatenate(pts)
+    return allp.min(0), allp.max(0)
 
 
 def bar_figure(targets: np.ndarray, rig: Rig | None = None, *, title: str = "Bar positions"):
