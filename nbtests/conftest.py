@@ -36,3 +36,13 @@ def launch_chromium(chromium):
         return playwright.chromium.launch(executable_path=chromium, headless=True, args=CHROMIUM_ARGS)
 
     return launch
+
+
+@pytest.fixture(scope="session")
+def demo_report(tmp_path_factory):
+    """``index.html`` of one demo run on the small studio, shared by every test of the session
+    that reads the report (the demo is the slowest thing the tests make)."""
+    from mocaplab.report import run_demo
+
+    out = tmp_path_factory.mktemp("demo")
+    return run_demo(out, preset="small", timeout=600, progress=False)

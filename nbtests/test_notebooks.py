@@ -32,10 +32,7 @@ def test_notebook_is_stripped_and_portable(path):
     assert "ds = notebook_dataset()" in nb.cells[1].source
 
 
-@pytest.fixture(scope="module")
-def demo_report(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    return run_demo(out, preset="small", timeout=600)
+# demo_report: the session's one demo run (conftest.py)
 
 
 @pytest.mark.slow

@@ -158,3 +158,133 @@ def test_new_dataset_copies_when_asked_and_checks_what_it_finds(tmp_path, capsys
           "three.toml: camera 'center' is 64x48 in the rig, 60x48 in")
     (rec / "garbage.mp4").write_bytes(b"not a video")
     fails(["--frames", str(rec / "garbage.mp4"), str(rec / "left.mp4")], "garbage.mp4")
+
+
+def _help(argv, capsys) -> str:
+    import pytest
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_help_is_plain_words_and_lists_the_commands_and_benchmarks(capsys):
+    from mocaplab.cli import BENCH_STAGES, RUN_STAGES
+
+    top = _help(["--help"], capsys)
+    for cmd in ("new", "synth", "run", "demo", "bench"):
+        assert f"  {cmd} " in top
+    pages = {cmd: _help([cmd, "--help"], capsys) for cmd in ("new", "synth", "run", "demo", "bench")}
+    for text in [top, *pages.values()]:
+        for markup in ("``", ":func:", ":class:", ":mod:", ":data:", ".. "):
+            assert markup not in text
+    assert all(s in pages["bench"] for s in BENCH_STAGES)
+    assert all(s in pages["run"] for s in RUN_STAGES)
+    assert "--overwrite" in pages["new"] and "--quiet" in pages["synth"]
+    assert "--timeout" in pages["demo"] and "--scheduler" in pages["run"]
+
+
+def test_every_flag_is_in_the_readme():
+    import argparse
+    from pathlib import Path
+
+    from mocaplab.cli import build_parser
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme[readme.index("## Commands"):readme.index("## Benchmarks")]
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [f"{name} {opt}" for name, p in sub.choices.items() for a in p._actions
+               for opt in a.option_strings if opt.startswith("--") and opt != "--help"
+               and f"`{opt}" not in section]
+    assert missing == []
+
+
+def test_already_there_names_the_flag(tmp_path, capsys):
+    from mocaplab.cli import cli_words
+
+    out = tmp_path / "ds"
+    assert main(["synth", str(out), "--preset", "small", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["synth", str(out), "--preset", "small", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "already there" in err and "--overwrite" in err and "overwrite=True" not in err
+    assert cli_words("x: already there (overwrite=True, or --overwrite, replaces it)") == \
+        "x: already there (--overwrite replaces it)"
+
+
+def test_bench_json_gives_every_figure_every_key():
+    from mocaplab.bench.figures import Figure
+    from mocaplab.cli import FIGURE_KEYS, json_form
+
+    result = {"bench": "x", "figures": [
+        Figure("a", 1.0, "mm", "<= 2").to_dict(),
+        Figure("b", 2.0, "").to_dict(),
+        Figure("c", float("nan"), "px", ">= 1", peer={"name": "p", "value": 3.0}).to_dict()]}
+    figs = json_form(result)["figures"]
+    assert [tuple(f)[:6] for f in figs] == [FIGURE_KEYS] * 3
+    assert figs[0]["met"] is True and figs[0]["note"] is None
+    assert figs[1]["goal"] is None and figs[1]["met"] is None and "peer" not in figs[1]
+    assert figs[2]["value"] is None and figs[2]["met"] is False and figs[2]["note"]
+    assert figs[2]["peer"] == {"name": "p", "value": 3.0}
+
+
+def test_schedulers():
+    import importlib.util
+    from concurrent.futures import Executor
+
+    import pytest
+
+    from mocaplab.cli import open_scheduler
+    from mocaplab.errors import ConfigError
+
+    with open_scheduler("serial") as ex:
+        assert ex is None
+    with open_scheduler("processes") as ex:
+        assert isinstance(ex, Executor) and ex.submit(abs, -3).result() == 3
+    if importlib.util.find_spec("mocaplab.engine") is None:
+        with pytest.raises(ConfigError, match="--scheduler"):
+            open_scheduler("tcp://127.0.0.1:1")
+
+
+def test_run_stops_with_words_when_a_stage_measures_nothing(small_dataset, tmp_path, capsys,
+                                                            monkeypatch):
+    import mocaplab.stages as stages
+
+    def no_points(dataset, config, progress=False):
+        return {"stage": "surface", "frames": [{"frame": 0, "points": 0, "seeds": 0,
+                                                "warnings": ["no seeds matched"]}],
+                "warnings": []}
+
+    def never(*a, **k):
+        raise AssertionError("tracking must not run after an empty surface")
+
+    monkeypatch.setattr(stages, "run_surface", no_points)
+    monkeypatch.setattr(stages, "run_tracking", never)
+    rc = main(["run", str(small_dataset.root), "--stages", "surface", "tracking",
+               "--out", str(tmp_path / "report"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "surface: no points measured in frame 0 (no seeds matched)" in err
+    assert (tmp_path / "report" / "index.html").is_file()
+
+
+def test_run_calibrates_and_measures_a_dataset_and_reports(small_dataset, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "rec"
+    shutil.copytree(small_dataset.root, ds)
+    shutil.rmtree(ds / "truth")                      # as a recording: no truth
+    assert main(["run", str(ds), "--stages", "surface", "calibration", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert out.index("calibration ...") < out.index("surface ...")
+    index = (ds / "report" / "index.html").read_text()
+    for figure in ("sigma0", "reprojection_rms_px_max", "frame0_points", "frame0_mask_coverage"):
+        assert figure in index
+    assert "figures/surface.png" in index and (ds / "report" / "figures" / "surface.png").is_file()
+    assert "surface/frame000000.ply" in index        # the exports are linked
+    sigma0 = json.loads((ds / "results" / "reports" / "calibration.json").read_text())["sigma0"]
+    assert 0.5 < sigma0 < 2.0
+    # a rerun resumes: the saved stages are not computed again
+    assert main(["run", str(ds), "--stages", "calibration", "surface", "--quiet"]) == 0
+    assert "frame 0:" in capsys.readouterr().out
