@@ -77,7 +77,11 @@ def test_every_page_renders_its_plotly_figures_offline(browser, demo_report, tmp
                 "() => [...document.querySelectorAll('div.plotly-graph-div')].every("
                 "d => d.classList.contains('js-plotly-plot') && d.querySelector('.main-svg'))",
                 timeout=180_000, polling=1000)
-        text = page.evaluate("document.body.innerText")
+        # what the page shows as results: the notebooks' output areas (their code may well
+        # name widgets), the whole page for the index
+        text = page.evaluate("(() => { const outs = [...document.querySelectorAll("
+                             "'.jp-OutputArea')]; return outs.length ? outs.map("
+                             "o => o.innerText).join('\\n') : document.body.innerText; })()")
         shown = WIDGET_REPR.search(text)
         assert shown is None, f"{path.name} shows a widget repr: {shown.group(0)}"
         img = page.evaluate("[...document.images].filter(i => !i.complete || "
