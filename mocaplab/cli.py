@@ -27,13 +27,6 @@ __all__ = ["build_parser", "main", "open_scheduler"]
 _DESCRIPTION = """Measure people from synchronized video: calibrate the cameras, measure dense
 surfaces, track them and fit a body model.
 
-commands:
-  new     write dataset.json for your own recording
-  synth   synthesize a studio dataset with full ground truth
-  run     run the stages on a dataset and write an HTML report
-  demo    synthesize the studio, run every stage and notebook, write the report
-  bench   measure a stage against the studio's ground truth and peers
-
 Run "mocaplab COMMAND --help" for a command's flags."""
 
 
@@ -197,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", nargs="+", type=int, default=[0], metavar="K",
                    help="frames whose surface is measured (default 0; tracking starts at the "
                    "first)")
-    r.add_argument("--out", help="report folder (default DATASET/report)")
+    r.add_argument("--out", metavar="DIR", help="report folder (default DATASET/report)")
     r.add_argument("--force", action="store_true",
                    help="compute every chosen stage again, even when its saved result is up to "
                    "date")
@@ -211,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "OUT/report/index.html: the figures measured against the studio's truth "
                        "beside their goals, a picture per stage, the notebooks as HTML and the "
                        "exports. A rerun skips what is up to date.")
-    d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    d.add_argument("--out", default="runs/demo", metavar="DIR",
+                   help="output folder (default runs/demo)")
     d.add_argument("--preset", default="default", choices=["default", "small", "photo"],
                    help="studio preset to synthesize (default: default)")
     d.add_argument("--seed", type=int, default=0, help="random seed of the studio (default 0)")
