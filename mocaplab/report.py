@@ -542,9 +542,30 @@ def truth_figures(dataset, *, peers: bool = True) -> dict[str, list]:
     return out
 
 
+def _seen_by_every_camera(truth, src) -> np.ndarray:
+    """(H, W) the template view's body pixels whose surface point every camera sees: the
+    pixels a surface can be measured at, as the surface benchmark counts them."""
+    from data_synth.truth import ViewKey
+
+    body = truth.body_mask(src)
+    ys, xs = np.nonzero(body)
+    xy = np.stack([xs, ys], 1).astype(np.float64)
+    seen = np.ones(len(xy), bool)
+    for name in truth.meta.cameras:
+        if name != src.camera:
+            seen &= truth.correspond(src, xy, ViewKey(name, src.frame, src.parity)).visible
+    out = np.zeros_like(body, dtype=bool)
+    out[ys[seen], xs[seen]] = True
+    return out
+
+
+FALSE_TRAJECTORY_M = 0.02
+"""A trajectory is false where it is farther than this from its true surface point in some
+frame (the tracking benchmark's rule)."""
+
+
 def _surface_truth(dataset, truth, to_world, peers: bool) -> list:
     from .bench.figures import Figure
-    from .bench.surface import _seen_by_all
     from .camera import default_template
     from .evaluate import coverage, distance_summary
     from .surface import Cloud
@@ -566,7 +587,7 @@ def _surface_truth(dataset, truth, to_world, peers: bool) -> list:
         rig = dataset.load_field_rig()
         fields = [np.asarray(f) for f in dataset.fields_at(0)]
         sg = sgbm_cloud(rig, fields, 0, tpl)
-        body = _seen_by_all(truth, src)
+        body = _seen_by_every_camera(truth, src)
         sg = sg[on_mask(body, rig[tpl].project(sg))]
         ps = distance_summary(truth.distance_to_mesh(to_world(sg), 0, parity))
         peer = {"rms": {"name": "opencv_sgbm", "value": 1e3 * ps.rms},
@@ -574,7 +595,7 @@ def _surface_truth(dataset, truth, to_world, peers: bool) -> list:
                 "outliers": {"name": "opencv_sgbm", "value": ps.outlier_fraction}}
         all3 = body
     else:
-        all3 = _seen_by_all(truth, src)
+        all3 = _seen_by_every_camera(truth, src)
     return [
         Figure("points", len(cloud), "", note="frame 0, the calibrated rig"),
         Figure("coverage", coverage(all3, cloud.xy[tpl]), "", ">= 0.9",
@@ -594,7 +615,6 @@ fifth frame and the last: the truth's visibility lookups are the slow part)."""
 def _tracking_truth(dataset, truth, to_world) -> list:
     from .bench.data import processed_view
     from .bench.figures import Figure
-    from .bench.track import _false
     from .camera import default_template
     from .tracking import Trajectories
 
@@ -619,7 +639,8 @@ def _tracking_truth(dataset, truth, to_world) -> list:
             vis &= truth.correspond(src, xy0[pick], processed_view(meta, c, int(k))).visible
     alive = np.isfinite(kept.xyz[-1, :, 0])
     e = err_kept[np.isfinite(err_kept)]
-    false_after = _false(err_kept) & kept.tracked.any(0) & started
+    worst = np.nanmax(np.where(np.isfinite(err_kept), err_kept, 0.0), axis=0)
+    false_after = (worst > FALSE_TRAJECTORY_M) & kept.tracked.any(0) & started
     checked = (f"{len(pick)} points checked" if step == 1 else
                f"one point in {step} checked, {len(pick)}")
     return [
