@@ -36,7 +36,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -44,9 +43,6 @@ from ..body.metaballs import field_derivatives
 from ..body.model import BodyModel
 from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
-
-if TYPE_CHECKING:
-    from .silhouettes import MaskDistances, Silhouettes
 
 __all__ = ["Attached", "Attractors", "FrameObservations", "Joints2D", "Joints3D", "Pose",
            "prior_residuals"]
@@ -211,7 +207,10 @@ class FrameObservations:
 
     ``reference`` is a pose (D,) the frame should stay near (a prediction
     from its neighbours, or the tracking's), weighted by
-    ``FitConfig.smooth_sigma``.
+    ``FitConfig.smooth_sigma``.  ``silhouettes`` (outline rays) and
+    ``inside`` (the masks' distance maps) are
+    :class:`~mocaplab.fitting.silhouettes.Silhouettes` and
+    :class:`~mocaplab.fitting.silhouettes.MaskDistances`.
     """
 
     attractors: Attractors | None = None
@@ -219,8 +218,8 @@ class FrameObservations:
     joints: Joints3D | None = None
     clicks: Joints2D | None = None
     reference: np.ndarray | None = None
-    silhouettes: Silhouettes | None = None
-    inside: MaskDistances | None = None
+    silhouettes: object | None = None     # silhouettes.Silhouettes
+    inside: object | None = None          # silhouettes.MaskDistances
 
 
 #: Smallest ``|grad ln F|`` (per metre) the attractor residual divides by.

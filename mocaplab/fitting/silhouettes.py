@@ -44,11 +44,17 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
-from .observations import FIELD_FLOOR, Pose, _frozen, log_gradient
+from .observations import FIELD_FLOOR, Pose, log_gradient
 
 __all__ = ["MaskDistances", "Silhouettes", "centre_columns", "mask_distances", "mask_residuals",
            "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
            "silhouettes_from_masks"]
+
+def _frozen(a, dtype=np.float64) -> np.ndarray:
+    a = np.array(a, dtype=dtype)
+    a.setflags(write=False)
+    return a
+
 
 # Newton steps along a ray (each at most 5 cm), from the peak of each primitive of its part.
 NEWTON = 8
