@@ -133,6 +133,6 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     assert np.median(err) < 0.8 * np.median(pred_err), (np.median(err), np.median(pred_err))
     assert np.median(err) < 0.006, np.median(err)
     assert np.isfinite(out.xyz[3, off, 0]).mean() < 0.5 * back.mean()
-    # the points never dropped are untouched
-    keep = np.setdiff1d(np.arange(len(parts)), drop)
-    assert np.array_equal(out.xyz[:, keep], hidden.xyz[:, keep], equal_nan=True)
+    # what the tracking measured is never overwritten (only gaps are filled)
+    had = np.isfinite(hidden.xyz[..., 0])
+    assert np.array_equal(out.xyz[had], hidden.xyz[had])
