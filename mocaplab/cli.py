@@ -11,7 +11,7 @@ from .errors import MocaplabError
 
 #: The benchmarks ``mocaplab bench`` runs (the keys of ``mocaplab.bench.BENCHES``, named here
 #: so that ``--help`` lists them without importing every benchmark).
-BENCH_STAGES = ("synth", "calib", "lsm", "surface", "track", "body", "fit", "loading")
+BENCH_STAGES = ("synth", "calib", "lsm", "surface", "track", "body", "fit", "loading", "engine")
 
 __all__ = ["main"]
 

@@ -977,6 +977,11 @@ class Dataset(_Base):
     def __repr__(self) -> str:
         return f"Dataset({str(self.root)!r})"
 
+    def __reduce__(self):
+        # a dataset travels to another process or machine as its path: open sources and kept
+        # backgrounds are not shipped, the receiver reads what it needs from the folder
+        return (type(self), (self.root,))
+
     def _where(self, kind: str, camera: str | None = None) -> str:
         return str(self.root / kind / camera) if camera else str(self.root / kind)
 
@@ -1073,6 +1078,10 @@ class Dataset(_Base):
 
     def has_arrays(self, relpath: str) -> bool:
         return (self.root / f"{relpath}.npz").is_file()
+
+    def remove_arrays(self, relpath: str) -> None:
+        """Delete ``<root>/<relpath>.npz`` (nothing to do when there is none)."""
+        (self.root / f"{relpath}.npz").unlink(missing_ok=True)
 
     def save_json(self, relpath: str, obj: Any) -> None:
         atomic_write_text(self.root / relpath, json.dumps(obj, indent=2, default=_json_default)
@@ -1254,6 +1263,9 @@ class MemoryDataset(_Base):
 
     def has_arrays(self, relpath: str) -> bool:
         return relpath in self._arrays
+
+    def remove_arrays(self, relpath: str) -> None:
+        self._arrays.pop(relpath, None)
 
     def save_json(self, relpath: str, obj: Any) -> None:
         self._json[relpath] = json.loads(json.dumps(obj, default=_json_default))

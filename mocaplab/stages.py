@@ -20,6 +20,7 @@ import numpy as np
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
+from .engine import results_in
 from .errors import ConfigError, DatasetError, MocaplabError
 from .export import cloud_ply_bytes, trc_text
 from .fitting.sequence import SequenceConfig
@@ -186,8 +187,56 @@ def _frame_row(k: int, cloud: Cloud, n_seeds: int, seconds, warnings: list[str])
             "rejected": dict(cloud.rejected), "seconds": seconds, "warnings": warnings}
 
 
+def _surface_frame(dataset: Dataset, config: SurfaceStageConfig, rig, key: str, tpl: int,
+                   k: int, progress: bool = False) -> dict:
+    """Measure frame ``k`` and save its cloud unless it is saved up to date; its report row.
+
+    A task of :func:`run_surface` (module level: executors pickle it); it reads
+    the frame from the dataset and writes the cloud there, so only the
+    dataset's path and the row travel.
+    """
+    from .images import stack_padded
+
+    meta = dataset.load_meta()
+    name = f"frame{k:06d}"
+    ply = f"surface/{name}.ply"
+    images = stack_padded(dataset.fields_at(k))  # (C, H, W)
+    frame_key = _key(key, k, hashlib.sha256(np.ascontiguousarray(images).data).hexdigest())
+    if not config.force and dataset.has_arrays(f"results/surface/{name}"):
+        try:
+            old = dataset.load_result("surface", name)
+        except DatasetError as e:  # truncated or garbage: measured again
+            warnings.warn(f"surface stage: {e}; measuring frame {k} again", stacklevel=2)
+            old = {}
+        if str(old.get("key", "")) == frame_key:
+            row = json.loads(str(old["report"])) if "report" in old else \
+                _frame_row(k, Cloud.from_arrays(old), len(old["seeds"]), None, [])
+            if config.ply and not dataset.has_export(ply):
+                dataset.save_export(ply, cloud_ply_bytes(Cloud.from_arrays(old)))
+            return {**row, "cached": True}
+    t0 = time.perf_counter()
+    mask = None if config.mask_threshold is None else dataset.foreground_mask(
+        meta.cameras[tpl], k, threshold=config.mask_threshold)
+    if mask is not None and mask.shape != images.shape[1:]:  # a smaller template camera
+        full = np.zeros(images.shape[1:], bool)
+        full[:mask.shape[0], :mask.shape[1]] = mask
+        mask = full
+    seeds = auto_seeds(images, rig, mask, template=tpl, config=config.matching)
+    cloud = measure(images, rig, mask=mask, seeds=seeds, config=config.matching,
+                    progress=progress)
+    row = _frame_row(k, cloud, len(seeds), round(time.perf_counter() - t0, 2),
+                     cloud_warnings(images[tpl], mask, len(seeds), len(cloud),
+                                    config.matching.grid))
+    dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(frame_key),
+                                          "seeds": seeds.template_xy, "mask": mask,
+                                          "report": np.array(json.dumps(row))})
+    if config.ply:
+        dataset.save_export(ply, cloud_ply_bytes(cloud))
+    return row
+
+
 def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfig(),
-                *, progress: bool = False) -> dict:
+                *, executor=None, progress: bool = False) -> dict:
     """Measure the dense surface of the chosen frames; save one cloud per frame.
 
     Uses the processed images (the field of interlaced video) and the rig of
@@ -200,9 +249,19 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
     already measured with the same config are not measured again, so an
     interrupted run resumes where it stopped.
 
+    Parameters
+    ----------
+    dataset : Dataset
+    config : SurfaceStageConfig
+    executor : concurrent.futures.Executor, optional
+        Measures the frames in parallel, one task per frame (e.g. from
+        :func:`mocaplab.engine.open_executor`): each task reads its frame from
+        the dataset and writes its cloud there.  Results do not depend on it.
+    progress : bool
+
     Returns the report (also saved as ``results/reports/surface.json``).
     """
-    from .images import stack_padded
+    from .progress import progress_bar
 
     meta = dataset.load_meta()
     if not dataset.has_rig(config.rig):
@@ -214,46 +273,18 @@ def run_surface(dataset: Dataset, config: SurfaceStageConfig = SurfaceStageConfi
                 "rig": rig_to_dict(rig), "source": meta.source})
     tpl = default_template(len(rig))
     count = len(dataset.source(meta.cameras[0]))
-    frames = []
     for k in config.frames:
         if not 0 <= k < count:
             raise ConfigError(f"frames: frame {k} is not in the dataset (0..{count - 1})")
-        name = f"frame{k:06d}"
-        ply = f"surface/{name}.ply"
-        images = stack_padded(dataset.fields_at(k))  # (C, H, W)
-        frame_key = _key(key, k, hashlib.sha256(np.ascontiguousarray(images).data).hexdigest())
-        if not config.force and dataset.has_arrays(f"results/surface/{name}"):
-            try:
-                old = dataset.load_result("surface", name)
-            except DatasetError as e:  # truncated or garbage: measured again
-                warnings.warn(f"surface stage: {e}; measuring frame {k} again", stacklevel=2)
-                old = {}
-            if str(old.get("key", "")) == frame_key:
-                row = json.loads(str(old["report"])) if "report" in old else \
-                    _frame_row(k, Cloud.from_arrays(old), len(old["seeds"]), None, [])
-                frames.append({**row, "cached": True})
-                if config.ply and not dataset.has_export(ply):
-                    dataset.save_export(ply, cloud_ply_bytes(Cloud.from_arrays(old)))
-                continue
-        t0 = time.perf_counter()
-        mask = None if config.mask_threshold is None else dataset.foreground_mask(
-            meta.cameras[tpl], k, threshold=config.mask_threshold)
-        if mask is not None and mask.shape != images.shape[1:]:  # a smaller template camera
-            full = np.zeros(images.shape[1:], bool)
-            full[:mask.shape[0], :mask.shape[1]] = mask
-            mask = full
-        seeds = auto_seeds(images, rig, mask, template=tpl, config=config.matching)
-        cloud = measure(images, rig, mask=mask, seeds=seeds, config=config.matching,
-                        progress=progress)
-        row = _frame_row(k, cloud, len(seeds), round(time.perf_counter() - t0, 2),
-                         cloud_warnings(images[tpl], mask, len(seeds), len(cloud),
-                                        config.matching.grid))
-        dataset.save_result("surface", name, {**cloud.to_arrays(), "key": np.array(frame_key),
-                                              "seeds": seeds.template_xy, "mask": mask,
-                                              "report": np.array(json.dumps(row))})
-        if config.ply:
-            dataset.save_export(ply, cloud_ply_bytes(cloud))
-        frames.append(row)
+    if config.mask_threshold is not None:  # the background model once, saved for every task
+        dataset.background(meta.cameras[tpl])
+    job = (dataset, config, rig, key, tpl)
+    if executor is None:
+        frames = [_surface_frame(*job, int(k), progress) for k in config.frames]
+    else:
+        futures = [executor.submit(_surface_frame, *job, int(k)) for k in config.frames]
+        frames = [f.result() for f in progress_bar(futures, desc="surface frames",
+                                                   disable=not progress)]
     said = [f"frame {f['frame']}: {w}" for f in frames for w in f.get("warnings", [])]
     report = {"stage": "surface", "key": key, "frames": frames, "warnings": said}
     dataset.save_report("surface", report)
@@ -403,7 +434,9 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     dataset : Dataset
     config : TrackingStageConfig
     executor : concurrent.futures.Executor, optional
-        Runs the chunks of points in parallel (results do not depend on it).
+        Runs the chunks of points in parallel (results do not depend on it):
+        each task reads its frames from the dataset and, for a dataset folder,
+        writes its trajectories there (:func:`mocaplab.engine.results_in`).
     progress : bool
 
     Returns
@@ -447,6 +480,11 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     tpl = default_template(len(rig))
     masks = (None if config.mask_threshold is None
              else DatasetMasks(dataset, threshold=config.mask_threshold))
+    if masks is not None:  # the background models once, saved for every task
+        for c in meta.cameras:
+            dataset.background(c)
+    # the chunks' trajectories come back through the dataset, not the executor's wire
+    executor = results_in(dataset, executor, "results/tracking/tasks", Trajectories)
     run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, masks=masks,
                executor=executor, progress=progress)
     traj = track(frames, rig, cloud.xy, start=config.start, **run)

@@ -113,7 +113,8 @@ def test_run_bench_gives_the_json_form(monkeypatch):
 
 
 def test_run_bench_names_the_stages_it_knows():
-    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "track", "body", "fit", "loading"]
+    assert list(BENCHES) == ["synth", "calib", "lsm", "surface", "track", "body", "fit", "loading",
+                             "engine"]
     from mocaplab.cli import BENCH_STAGES
 
     assert list(BENCH_STAGES) == list(BENCHES)  # what `mocaplab bench --help` lists

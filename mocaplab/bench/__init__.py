@@ -2,7 +2,8 @@
 
 A benchmark is a function ``bench_<stage>(dataset: Dataset | None) -> list[Figure]``,
 one module per stage (``synth``, ``calibration``, ``lsm``, ``surface``,
-``track``, ``body``, ``fit``; ``loading`` for reading recordings), registered in
+``track``, ``body``, ``fit``; ``loading`` for reading recordings, ``engine`` for the
+distributed engine), registered in
 :data:`BENCHES`.  Without a dataset it uses (and, the first time,
 synthesizes) the default studio dataset; ``--dataset DIR`` runs it on any
 studio dataset.  The peers run beside ours are in
@@ -33,6 +34,7 @@ from ..errors import ConfigError
 from .body import bench_body
 from .calibration import bench_calib
 from .data import default_dataset
+from .engine import bench_engine
 from .figures import Figure, Goal, format_table, goal_met, parse_goal
 from .fit import bench_fit
 from .loading import bench_loading
@@ -52,6 +54,7 @@ BENCHES: dict[str, Callable[[Dataset | None], list[Figure]]] = {
     "body": bench_body,
     "fit": bench_fit,
     "loading": bench_loading,
+    "engine": bench_engine,
 }
 
 

@@ -1,0 +1,257 @@
+"""Where the stages' tasks run: serially, in local processes, or on a Dask distributed cluster.
+
+The per-frame work of the pipeline is independent from frame to frame (the
+paper measures each frame's surface on its own, section 2.2, and fits each
+frame's posture from its neighbours' starting values, section 4.3), and the
+tracking of section 2.3 splits into spatially compact chunks of points.
+:func:`mocaplab.stages.run_surface`, :func:`~mocaplab.stages.run_tracking`
+and :func:`~mocaplab.stages.run_fitting` therefore take any
+``concurrent.futures``-style ``executor``; :func:`open_executor` makes one
+from a scheduler's name, so that a command (``mocaplab run --scheduler``)
+or a notebook needs nothing else::
+
+    with open_executor("local") as ex:
+        run_surface(dataset, SurfaceStageConfig(frames=range(8)), executor=ex)
+
+What travels between the stage and its tasks are paths into the dataset, not
+images: a :class:`~mocaplab.dataset.Dataset` pickles as its folder's path, a
+task reads its frames from there, writes what it measured into the dataset
+and returns a short summary or the path of what it wrote
+(:func:`results_in`).  On a cluster of several machines the dataset folder
+must therefore be at the same path on every worker: a shared filesystem, or
+an object store mounted as one.
+
+Dask is an optional dependency (the ``cluster`` extra), imported only when a
+``"local"`` or ``"tcp://..."`` scheduler is opened.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import uuid
+from collections.abc import Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from contextlib import contextmanager
+
+from .dataset import Dataset
+from .errors import ConfigError
+
+__all__ = ["SCHEDULERS", "default_workers", "open_executor", "parse_scheduler", "results_in"]
+
+#: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
+#: running Dask scheduler.
+SCHEDULERS = ("serial", "processes", "local")
+
+_ADDRESS = re.compile(r"^tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})$")
+
+
+def default_workers() -> int:
+    """Worker processes of ``"processes"`` and ``"local"``: one per core of this machine."""
+    return max(1, os.cpu_count() or 1)
+
+
+def parse_scheduler(scheduler: str | None) -> str:
+    """The kind of executor ``scheduler`` names: ``"serial"``, ``"processes"``, ``"local"`` or
+    ``"tcp"``.
+
+    Parameters
+    ----------
+    scheduler : str or None
+        ``None`` or ``"serial"`` (run in this process), ``"processes"``,
+        ``"local"``, or ``"tcp://HOST:PORT"``.
+
+    Raises
+    ------
+    ConfigError
+        Anything else, naming what was expected.
+
+    Examples
+    --------
+    >>> parse_scheduler(None), parse_scheduler("local"), parse_scheduler("tcp://10.0.0.5:8786")
+    ('serial', 'local', 'tcp')
+    """
+    if scheduler is None:
+        return "serial"
+    if isinstance(scheduler, str):
+        if scheduler in SCHEDULERS:
+            return scheduler
+        m = _ADDRESS.match(scheduler)
+        if m and 0 < int(m.group("port")) < 65536:
+            return "tcp"
+    raise ConfigError(f"scheduler: expected one of {', '.join(SCHEDULERS)} or the address "
+                      f"tcp://HOST:PORT of a running Dask scheduler, got {scheduler!r}")
+
+
+def _one_thread_per_worker(threads: int) -> None:
+    """Worker initializer: the compiled kernels' threads of one worker process."""
+    import numba
+
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError("scheduler: 'local' and tcp:// schedulers need Dask distributed, which "
+                          "is not installed (pip install 'mocaplab[cluster]')") from None
+    return distributed
+
+
+@contextmanager
+def open_executor(scheduler: str | None = None, *, workers: int | None = None,
+                  timeout: float = 10.0) -> Iterator[Executor | None]:
+    """The executor a scheduler names, for the stages' ``executor=`` argument; closed on exit.
+
+    This is the one function a command or notebook calls to turn a
+    ``--scheduler`` option into an executor (``mocaplab run`` does).  The
+    stages' results do not depend on which executor runs them.
+
+    Parameters
+    ----------
+    scheduler : str or None
+        ``None`` or ``"serial"``: no executor (the stages run in this
+        process).  ``"processes"``: a ``ProcessPoolExecutor`` of ``workers``
+        spawned processes.  ``"local"``: a Dask ``LocalCluster`` on
+        127.0.0.1 of ``workers`` worker processes with one thread each,
+        started here and closed on exit.  ``"tcp://HOST:PORT"``: a Dask
+        ``Client`` of the running scheduler at that address (started with
+        ``dask scheduler``, its workers with ``dask worker tcp://HOST:PORT``,
+        or any Dask deployment); its workers must see the dataset at the
+        same path as this process.
+    workers : int, optional
+        Worker processes for ``"processes"`` and ``"local"``
+        (default :func:`default_workers`: one per core).  The compiled
+        kernels of each use ``cores // workers`` threads, so the workers do
+        not compete for the cores.
+    timeout : float
+        Seconds to wait for a ``tcp://`` scheduler to answer.
+
+    Yields
+    ------
+    concurrent.futures.Executor or None
+
+    Raises
+    ------
+    ConfigError
+        A scheduler that is none of the above, a bad ``workers``, Dask
+        missing for ``"local"`` or ``tcp://``, or no scheduler answering at
+        the address within ``timeout``.
+
+    Examples
+    --------
+    >>> with open_executor("serial") as ex:
+    ...     print(ex)
+    None
+    """
+    kind = parse_scheduler(scheduler)
+    if workers is None:
+        workers = default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers: expected a whole number of worker processes >= 1, got "
+                          f"{workers!r}")
+    if not (isinstance(timeout, int | float) and timeout > 0):
+        raise ConfigError(f"timeout: expected a positive number of seconds, got {timeout!r}")
+    threads = max(1, default_workers() // workers)
+    if kind == "serial":
+        yield None
+    elif kind == "processes":
+        import multiprocessing
+
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_one_thread_per_worker,
+                                 initargs=(threads,)) as pool:
+            yield pool
+    elif kind == "local":
+        distributed = _distributed()
+        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                      host="127.0.0.1", dashboard_address=":0",
+                                      env={"NUMBA_NUM_THREADS": str(threads)},
+                                      ) as cluster, distributed.Client(cluster) as client:
+            yield client.get_executor()
+    else:
+        distributed = _distributed()
+        try:
+            client = distributed.Client(scheduler, timeout=timeout)
+        except (OSError, TimeoutError) as e:
+            raise ConfigError(f"scheduler: no Dask scheduler answered at {scheduler} within "
+                              f"{timeout:g} s (expected a running `dask scheduler` there: "
+                              f"{type(e).__name__})") from None
+        with client:
+            yield client.get_executor()
+
+
+# -- results as paths into the dataset ------------------------------------------------------
+def _run_and_save(dataset: Dataset, relpath: str, fn, args) -> str:
+    """A task of :func:`results_in`: ``fn(*args)`` written into the dataset; its path."""
+    dataset.save_arrays(relpath, fn(*args).to_arrays())
+    return relpath
+
+
+class _Loaded(Future):
+    """The future of a task whose result is a path: its result is what the path holds."""
+
+    def __init__(self, inner: Future, dataset: Dataset, kind: type):
+        super().__init__()
+        self._inner, self._dataset, self._kind = inner, dataset, kind
+
+    def result(self, timeout=None):
+        relpath = self._inner.result(timeout)
+        try:
+            return self._kind.from_arrays(self._dataset.load_arrays(relpath))
+        finally:
+            self._dataset.remove_arrays(relpath)
+
+    def done(self) -> bool:
+        return self._inner.done()
+
+    def cancel(self) -> bool:
+        return self._inner.cancel()
+
+
+class _ResultsInDataset(Executor):
+    """An executor whose tasks write their results into the dataset (see :func:`results_in`)."""
+
+    def __init__(self, executor: Executor, dataset: Dataset, folder: str, kind: type):
+        self.executor, self.dataset, self.folder, self.kind = executor, dataset, folder, kind
+
+    def submit(self, fn, /, *args, **kwargs):
+        if kwargs:
+            raise TypeError("results_in: tasks take positional arguments only")
+        relpath = f"{self.folder}/task-{uuid.uuid4().hex}"
+        inner = self.executor.submit(_run_and_save, self.dataset, relpath, fn, args)
+        return _Loaded(inner, self.dataset, self.kind)
+
+    def shutdown(self, wait: bool = True, **kwargs) -> None:  # the wrapped executor is not ours
+        pass
+
+
+def results_in(dataset, executor: Executor | None, folder: str, kind: type):
+    """``executor`` with its tasks' results travelling through the dataset instead of the wire.
+
+    Each task ``fn(*args)`` of the returned executor runs where ``executor``
+    runs it, writes ``fn(*args).to_arrays()`` to ``<folder>/task-<id>.npz`` in
+    the dataset and returns that path; ``future.result()`` reads it back as
+    ``kind.from_arrays(...)`` and deletes the file.  The arrays (npz, no
+    pickles) come back bit for bit.
+
+    Parameters
+    ----------
+    dataset : Dataset or MemoryDataset
+    executor : concurrent.futures.Executor or None
+    folder : str
+        Where in the dataset, e.g. ``"results/tracking/tasks"``.
+    kind : type
+        The tasks' result type, with ``to_arrays()`` and ``from_arrays(dict)``
+        (e.g. :class:`~mocaplab.tracking.Trajectories`).
+
+    Returns
+    -------
+    Executor or None
+        ``executor`` itself when there is none, or when the dataset lives in
+        memory (a worker's copy of it would not come back).
+    """
+    if executor is None or not isinstance(dataset, Dataset):
+        return executor
+    return _ResultsInDataset(executor, dataset, folder, kind)
