@@ -37,7 +37,8 @@ from contextlib import contextmanager
 from .dataset import Dataset
 from .errors import ConfigError
 
-__all__ = ["SCHEDULERS", "default_workers", "open_executor", "parse_scheduler", "results_in"]
+__all__ = ["SCHEDULERS", "add_scheduler_option", "default_workers", "open_executor", "parse_scheduler",
+           "results_in"]
 
 #: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
 #: running Dask scheduler.
@@ -83,6 +84,27 @@ def parse_scheduler(scheduler: str | None) -> str:
                       f"tcp://HOST:PORT of a running Dask scheduler, got {scheduler!r}")
 
 
+def add_scheduler_option(parser) -> None:
+    """Add ``--scheduler`` to an ``argparse`` parser (a command's one way to name where its
+    tasks run), checked by :func:`parse_scheduler`; pass ``args.scheduler`` to
+    :func:`open_executor`."""
+    import argparse
+
+    def checked(text: str) -> str:
+        try:
+            parse_scheduler(text)
+        except ConfigError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+
+    parser.add_argument("--scheduler", type=checked, default="serial",
+                        metavar="serial|processes|local|tcp://HOST:PORT",
+                        help="where the per-frame and per-chunk tasks run: this process "
+                             "(default), local processes, a Dask cluster on this machine, or "
+                             "the Dask scheduler at that address (workers see the dataset at "
+                             "the same path)")
+
+
 def _one_thread_per_worker(threads: int) -> None:
     """Worker initializer: the compiled kernels' threads of one worker process."""
     import numba
@@ -105,8 +127,10 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
     """The executor a scheduler names, for the stages' ``executor=`` argument; closed on exit.
 
     This is the one function a command or notebook calls to turn a
-    ``--scheduler`` option into an executor (``mocaplab run`` does).  The
-    stages' results do not depend on which executor runs them.
+    ``--scheduler`` option (:func:`add_scheduler_option`) into an executor:
+    ``mocaplab run --scheduler`` and anything else that runs the stages opens
+    its executor here and passes it to every stage.  The stages' results do
+    not depend on which executor runs them.
 
     Parameters
     ----------

@@ -1129,6 +1129,8 @@ def _statistical_tests(rig: Rig, tpl: int, cams: list[int], matches: _Matches,
                        config: SurfaceConfig) -> _Tested:
     """Accept or reject the matches by tests against their own covariances.
 
+    0. A match whose covariance is not positive definite (a negative variance from an
+       ill-conditioned normal matrix) is removed (counted with the epipolar test).
     1. Epipolar: each search camera's match, at distance ``e`` from the
        template point's epipolar line (the local tangent of the curve,
        :func:`~mocaplab.geometry.epipolar_tangents`), is rejected when
@@ -1163,6 +1165,12 @@ def _statistical_tests(rig: Rig, tpl: int, cams: list[int], matches: _Matches,
     """
     xy = matches.xy.copy()
     cov = _image_covariances(matches, config)
+    # a match whose covariance is not positive definite (a negative variance from an
+    # ill-conditioned normal matrix) carries no honest precision: it failed
+    a, d = cov[..., 0, 0], cov[..., 1, 1]
+    with np.errstate(invalid="ignore"):
+        improper = np.isfinite(xy[..., 0]) & ~((a > 0) & (a * d - cov[..., 0, 1] ** 2 > 0))
+    xy[improper] = np.nan
     limit1 = _chi2_limit(1, config.significance)
     floor2 = config.min_image_sigma_px ** 2
     for c in cams:

@@ -183,3 +183,17 @@ def test_bad_workers_and_an_unreachable_scheduler():
             open_executor(f"tcp://127.0.0.1:{port}", timeout=1):
         pass
     assert parse_scheduler("tcp://10.0.0.5:8786") == parse_scheduler("tcp://[::1]:8786") == "tcp"
+
+
+def test_scheduler_option_checks_its_value(capsys):
+    import argparse
+
+    from mocaplab.engine import add_scheduler_option
+
+    p = argparse.ArgumentParser(prog="x")
+    add_scheduler_option(p)
+    assert p.parse_args([]).scheduler == "serial"
+    assert p.parse_args(["--scheduler", "tcp://node1:8786"]).scheduler == "tcp://node1:8786"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--scheduler", "tcp://node1"])
+    assert "scheduler: expected one of serial, processes, local" in capsys.readouterr().err

@@ -431,6 +431,22 @@ def test_planted_false_matches_are_rejected_by_their_tests(rng):
     assert out.consistent[rest].mean() > 0.98 and kept0[rest].all()
 
 
+def test_a_match_with_an_improper_covariance_is_dropped_not_an_error(rng):
+    """The matcher can return a negative variance (an ill-conditioned normal matrix, seen at a
+    contour of the default studio's frame 1): that camera's match goes, the rest is tested."""
+    from mocaplab.surface import _statistical_tests
+
+    rig, m = _planted_matches(rng, n=50)
+    cov = m.cov.copy()
+    cov[2, 7] = [[-0.05, -0.001], [-0.001, 0.0004]]
+    cov[0, 9] = [[0.01, 0.02], [0.02, 0.01]]  # positive diagonal, negative determinant
+    out = _statistical_tests(rig, 1, [0, 2], m._replace(cov=cov),
+                             SurfaceConfig(min_image_sigma_px=0.002))
+    seen = np.isfinite(out.matches.xy[..., 0])
+    assert not seen[2, 7] and not seen[0, 9]
+    assert seen[0, 7] and seen[2, 9] and seen[:, :7].all()
+
+
 def test_measure_reports_what_each_test_removed(small_cloud):
     cloud = small_cloud[3]
     rej = cloud.rejected
