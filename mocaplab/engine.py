@@ -155,6 +155,8 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
     Yields
     ------
     concurrent.futures.Executor or None
+        For Dask, the client's ``get_executor(pure=False)``: every task is run
+        (tasks write into the dataset, so two equal ones are not merged).
 
     Raises
     ------
@@ -193,7 +195,8 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
                                       host="127.0.0.1", dashboard_address=":0",
                                       env={"NUMBA_NUM_THREADS": str(threads)},
                                       ) as cluster, distributed.Client(cluster) as client:
-            yield client.get_executor()
+            client.wait_for_workers(workers)
+            yield client.get_executor(pure=False)
     else:
         distributed = _distributed()
         try:
@@ -203,7 +206,7 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
                               f"{timeout:g} s (expected a running `dask scheduler` there: "
                               f"{type(e).__name__})") from None
         with client:
-            yield client.get_executor()
+            yield client.get_executor(pure=False)
 
 
 # -- results as paths into the dataset ------------------------------------------------------

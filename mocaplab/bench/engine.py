@@ -73,8 +73,7 @@ def bench_engine(dataset: Dataset | None) -> list[Figure]:
         t0 = time.perf_counter()
         with open_executor("local", workers=WORKERS) as ex:
             t_start = time.perf_counter() - t0
-            futures = [ex.submit(os.getpid) for _ in range(4 * WORKERS)]
-            workers = len({f.result() for f in futures})
+            workers = len({f.result() for f in [ex.submit(os.getpid) for _ in range(8 * WORKERS)]})
             run_surface(ds, SurfaceStageConfig(frames=warm, force=True), executor=ex)  # warm
             t0 = time.perf_counter()
             run_surface(ds, cfg, executor=ex)
