@@ -17,7 +17,7 @@ from .errors import ConfigError, MocaplabError
 
 #: The benchmarks ``mocaplab bench`` runs (the keys of ``mocaplab.bench.BENCHES``, named here
 #: so that ``--help`` lists them without importing every benchmark).
-BENCH_STAGES = ("synth", "calib", "lsm", "surface", "track", "body", "fit", "loading")
+BENCH_STAGES = ("synth", "calib", "lsm", "surface", "track", "body", "fit", "loading", "engine")
 
 #: The stages ``mocaplab run`` knows, in the order they run.
 RUN_STAGES = ("calibration", "surface", "tracking", "fitting")
