@@ -361,7 +361,8 @@ def run_stages(dataset, stages=STAGES, *, explicit: bool = True, executor=None,
             said = f"sigma0 {rep['sigma0']:.3f}, {rep['positions_used']} bar positions"
         elif stage == "surface":
             rep = run_surface(ds, SurfaceStageConfig(frames=tuple(int(k) for k in frames),
-                                                     force=force), progress=progress)
+                                                     force=force), executor=executor,
+                              progress=progress)
             points = [f["points"] for f in rep["frames"]]
             said = ", ".join(f"frame {f['frame']}: {f['points']} points" for f in rep["frames"])
             if not all(points):
