@@ -251,7 +251,7 @@ def test_run_stops_with_words_when_a_stage_measures_nothing(small_dataset, tmp_p
                                                             monkeypatch):
     import mocaplab.stages as stages
 
-    def no_points(dataset, config, progress=False):
+    def no_points(dataset, config, executor=None, progress=False):
         return {"stage": "surface", "frames": [{"frame": 0, "points": 0, "seeds": 0,
                                                 "warnings": ["no seeds matched"]}],
                 "warnings": []}
