@@ -48,7 +48,8 @@ __all__ = ["Attached", "Attractors", "FrameObservations", "Joints2D", "Joints3D"
            "prior_residuals"]
 
 
-def _frozen(a, dtype=np.float64):
+def frozen_array(a, dtype=np.float64) -> np.ndarray:
+    """A read-only copy of ``a`` (the observations' arrays cannot change after checking)."""
     a = np.array(a, dtype=dtype)
     a.setflags(write=False)
     return a
@@ -88,17 +89,17 @@ class Attractors:
 
     def __post_init__(self):
         X = check_array("Attractors.xyz", self.xyz, ("N", 3), finite=True)
-        object.__setattr__(self, "xyz", _frozen(X))
-        object.__setattr__(self, "sigma", _frozen(_sigma("Attractors.sigma", self.sigma, len(X))))
+        object.__setattr__(self, "xyz", frozen_array(X))
+        object.__setattr__(self, "sigma", frozen_array(_sigma("Attractors.sigma", self.sigma, len(X))))
         part = np.full(len(X), -1) if self.part is None else np.asarray(self.part)
         if part.shape != (len(X),):
             raise ShapeError(f"Attractors.part: expected shape ({len(X)},), got {part.shape}")
-        object.__setattr__(self, "part", _frozen(part, np.int64))
+        object.__setattr__(self, "part", frozen_array(part, np.int64))
         if self.gradient is not None:
             g = np.asarray(self.gradient, dtype=np.float64)
             if g.shape != (len(X),) or not np.all(np.isfinite(g) & (g > 0)):
                 raise ShapeError(f"Attractors.gradient: expected ({len(X)},) positive values")
-            object.__setattr__(self, "gradient", _frozen(g))
+            object.__setattr__(self, "gradient", frozen_array(g))
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -138,7 +139,7 @@ class Attached:
             raise ShapeError(f"Attached.part: expected shape ({len(L)},), got {part.shape}")
         for name, v in (("local", L), ("xyz", X), ("part", part),
                         ("sigma", _sigma("Attached.sigma", self.sigma, len(L)))):
-            object.__setattr__(self, name, _frozen(v, v.dtype))
+            object.__setattr__(self, name, frozen_array(v, v.dtype))
 
     def __len__(self) -> int:
         return len(self.local)
@@ -166,8 +167,8 @@ class Joints3D:
         parts = tuple(str(p) for p in self.parts)
         X = check_array("Joints3D.xyz", self.xyz, (len(parts), 3))
         object.__setattr__(self, "parts", parts)
-        object.__setattr__(self, "xyz", _frozen(X))
-        object.__setattr__(self, "sigma", _frozen(_sigma("Joints3D.sigma", self.sigma, len(parts))))
+        object.__setattr__(self, "xyz", frozen_array(X))
+        object.__setattr__(self, "sigma", frozen_array(_sigma("Joints3D.sigma", self.sigma, len(parts))))
 
 
 @dataclass(frozen=True)
@@ -198,7 +199,7 @@ class Joints2D:
             raise ConfigError(f"Joints2D.sigma_px: expected > 0 pixels, got {self.sigma_px}")
         object.__setattr__(self, "cameras", cams)
         object.__setattr__(self, "parts", parts)
-        object.__setattr__(self, "xy", _frozen(xy))
+        object.__setattr__(self, "xy", frozen_array(xy))
 
 
 @dataclass(frozen=True)

@@ -44,17 +44,11 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
-from .observations import FIELD_FLOOR, Pose, log_gradient
+from .observations import FIELD_FLOOR, Pose, frozen_array, log_gradient
 
 __all__ = ["MaskDistances", "Silhouettes", "centre_columns", "mask_distances", "mask_residuals",
            "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
            "silhouettes_from_masks"]
-
-def _frozen(a, dtype=np.float64) -> np.ndarray:
-    a = np.array(a, dtype=dtype)
-    a.setflags(write=False)
-    return a
-
 
 # Newton steps along a ray (each at most 5 cm), from the peak of each primitive of its part.
 NEWTON = 8
@@ -118,19 +112,19 @@ class Silhouettes:
         if part.shape != (n,):
             raise ShapeError(f"Silhouettes.part: expected shape ({n},), got {part.shape}")
         for name, v in (("origin", o), ("direction", d), ("scale", s)):
-            object.__setattr__(self, name, _frozen(v))
-        object.__setattr__(self, "camera", _frozen(cam, np.int64))
-        object.__setattr__(self, "part", _frozen(part, np.int64))
+            object.__setattr__(self, name, frozen_array(v))
+        object.__setattr__(self, "camera", frozen_array(cam, np.int64))
+        object.__setattr__(self, "part", frozen_array(part, np.int64))
         if self.gradient is not None:
             g = np.asarray(self.gradient, dtype=np.float64)
             if g.shape != (n,) or not np.all(np.isfinite(g) & (g > 0)):
                 raise ShapeError(f"Silhouettes.gradient: expected ({n},) positive values")
-            object.__setattr__(self, "gradient", _frozen(g))
+            object.__setattr__(self, "gradient", frozen_array(g))
         if self.depth is not None:
             t = np.asarray(self.depth, dtype=np.float64)
             if t.shape != (n,) or not np.all(np.isfinite(t) & (t > 0)):
                 raise ShapeError(f"Silhouettes.depth: expected ({n},) positive values")
-            object.__setattr__(self, "depth", _frozen(t))
+            object.__setattr__(self, "depth", frozen_array(t))
 
     def __len__(self) -> int:
         return len(self.origin)
