@@ -51,7 +51,7 @@ import numba
 import numpy as np
 
 from .correlation import correlated_products, lag_one
-from .linalg import cholesky, solve, solve_reciprocal
+from .linalg import FASTMATH, cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
 
@@ -63,7 +63,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "a5a77c186dacc4aa"
+INLINED_DIGEST = "a3dc05e3ce739c7b"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
@@ -534,7 +534,7 @@ def _second_order(f, W, box, cfg, w, nobs, p, x0, y0, line):
     return OK, p2, quad, s0q, cov
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FASTMATH)
 def _match_point(T, S, fT, f, tbox, sbox, mask, pw, point, cfg, w):
     """Match one point: ``(reason, iterations, params, quadratic, sigma0, cov, ncc)``.
 
@@ -589,7 +589,7 @@ def _match_point(T, S, fT, f, tbox, sbox, mask, pw, point, cfg, w):
     return OK, it, p2, quad, s0q, cov2, ncc
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def match_batch(template, search, tbox, sbox, mask, weights, points, cfg, out, chunks):
     """Match a batch of points in parallel, writing the preallocated ``out`` in place.
 
