@@ -35,3 +35,46 @@ def test_every_module_that_inlines_is_listed():
         for p in root.rglob("*.py") if "INLINED_FROM = " in p.read_text()
     }
     assert declaring == set(MODULES)
+
+
+def test_no_kernel_reassociates():
+    """Reassociation makes a kernel compiled in the process and the same kernel loaded from
+    the disk cache round differently (numba issue 10617): every kernel takes FASTMATH."""
+    from mocaplab.compiled import FASTMATH
+    assert not {"reassoc", "fast"} & FASTMATH
+    root = Path(importlib.import_module("mocaplab").__file__).parent
+    loose = [str(p.relative_to(root)) for p in root.rglob("*.py") if "fastmath=True" in p.read_text()]
+    assert not loose
+
+
+_BODY_KERNELS = """
+import sys, numpy as np
+from mocaplab.body.model import default_model
+m = default_model(); sk = m.skeleton
+g = np.random.default_rng(1)
+theta = g.uniform(-0.3, 0.3, sk.n_dofs); theta[:3] = [0, 0, 1.0]
+X = g.normal([0, 0, 1.0], 0.4, (3000, 3))
+fj = m.field_jacobian(X, theta, sk.unit_scales(), np.ones(m.n_shape))
+np.savez(sys.argv[1], value=fj.value, gradient=fj.gradient, theta=fj.theta)
+"""
+
+
+def test_a_fresh_compile_and_a_cached_kernel_agree_bit_for_bit(tmp_path):
+    """The body's field kernels compiled into an empty cache, then loaded from it by a second
+    process: the same numbers to the last bit (with ``fastmath=True`` the pose Jacobians
+    differed by 4e-15)."""
+    import os
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    for run in ("fresh", "cached"):
+        subprocess.run([sys.executable, "-c", _BODY_KERNELS, str(tmp_path / f"{run}.npz")],
+                       env=env, check=True, timeout=300)
+    assert list((tmp_path / "cache").rglob("*.nbi"))  # the second run had a cache to load
+    a, b = np.load(tmp_path / "fresh.npz"), np.load(tmp_path / "cached.npz")
+    assert np.abs(a["theta"]).max() > 0
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k

@@ -53,6 +53,42 @@ def test_malformed_skeleton_data():
                             "part": [{"name": "p", "node": "a", "bone": [0, 0, 1]}]})
 
 
+def _chain_jacobian(sk, theta, node, pts, scales):
+    """The slow reference: walk the chain from the root to ``node`` one DoF at a time."""
+    W = sk.forward(theta, scales)
+    X = pts @ W[node, :3, :3].T + W[node, :3, 3]
+    Jt = np.zeros((len(pts), 3, sk.n_dofs))
+    Js = np.zeros((len(pts), 3, len(sk.parts)))
+    for i in sk.ancestors(node):
+        d = sk.dofs[i]
+        Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
+        axis = Rp @ np.array(d.axis)
+        for n in range(len(pts)):
+            Jt[n, :, i] = axis if d.kind == "translation" else np.cross(axis, X[n] - W[i, :3, 3])
+            if d.scale >= 0:
+                Js[n, :, d.scale] += Rp @ np.array(d.offset)
+    return X, Jt, Js
+
+
+def test_points_on_many_nodes_at_once_match_the_chain_walk(rng):
+    sk = default_skeleton()
+    theta = rng.uniform(-0.8, 0.8, sk.n_dofs)
+    theta[:3] = [0.2, 0.4, 1.0]
+    scales = rng.uniform(0.85, 1.15, len(sk.parts))
+    nodes = rng.integers(0, sk.n_dofs, 60)
+    pts = rng.normal(0, 0.1, (60, 3))
+    X, Jt, Js = sk.points_jacobian(theta, nodes, pts, scales)
+    assert np.abs(Jt).max() > 0.1 and np.abs(Js).max() > 0.1
+    for n in range(len(pts)):
+        Xr, Jtr, Jsr = _chain_jacobian(sk, theta, int(nodes[n]), pts[n:n + 1], scales)
+        assert np.allclose(X[n], Xr[0], atol=1e-14)
+        assert np.allclose(Jt[n], Jtr[0], atol=1e-13) and np.allclose(Js[n], Jsr[0], atol=1e-13)
+    with pytest.raises(ShapeError, match="nodes"):
+        sk.points_jacobian(theta, nodes[:5], pts, scales)
+    with pytest.raises(ShapeError, match="nodes"):
+        sk.points_jacobian(theta, np.full(60, sk.n_dofs), pts, scales)
+
+
 def test_point_jacobians_match_finite_differences(rng):
     sk = default_skeleton()
     theta = rng.uniform(-0.6, 0.6, sk.n_dofs)

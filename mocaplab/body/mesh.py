@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ..compiled import FASTMATH
 from ..errors import ConfigError, ShapeError
 from .metaballs import Metaballs, field_derivatives
 
@@ -73,7 +74,7 @@ def support_boxes(balls: Metaballs, part_transforms, threshold: float, cutoff: f
     return np.stack([c - half, c + half], axis=1)
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _splat(vol, origin, h, R, c, L, w, dmax, lo, hi):
     """Add every primitive's field to the voxels where its ``d < dmax``.
 

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from ..compiled import FASTMATH
 from ..errors import ShapeError, check_array
 
 __all__ = ["FieldDerivatives", "Metaballs", "field", "field_derivatives"]
@@ -82,7 +83,7 @@ class Metaballs:
                          self.weight)
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FASTMATH)
 def primitive_field(x0, x1, x2, R, c, L, w, i):
     """Primitive i at one world point: its field ``f`` (eq. 8) and the scaled primitive
     coordinates ``u = R^T (X - c) / L`` of eq. 7."""
@@ -95,7 +96,7 @@ def primitive_field(x0, x1, x2, R, c, L, w, i):
     return w[i] * np.exp(-2.0 * (u0 * u0 + u1 * u1 + u2 * u2)), u0, u1, u2
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FASTMATH)
 def primitive_gradient(R, L, i, f, u0, u1, u2):
     """World gradient ``df/dX = -4 f R (u / L)`` of primitive i (from :func:`primitive_field`)."""
     l0 = -4.0 * f * u0 / L[i, 0]
@@ -106,13 +107,13 @@ def primitive_gradient(R, L, i, f, u0, u1, u2):
             R[i, 2, 0] * l0 + R[i, 2, 1] * l1 + R[i, 2, 2] * l2)
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FASTMATH)
 def primitive_radius_derivatives(L, i, f, u0, u1, u2):
     """``df/dL_k = 4 f u_k^2 / L_k`` of primitive i (from :func:`primitive_field`)."""
     return 4.0 * f * u0 * u0 / L[i, 0], 4.0 * f * u1 * u1 / L[i, 1], 4.0 * f * u2 * u2 / L[i, 2]
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _field(X, Rw, cw, L, w, use, want_g, want_d, F, G, D):
     N = X.shape[0]
     m = Rw.shape[0]

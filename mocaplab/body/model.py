@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from ..compiled import FASTMATH
 from ..errors import ConfigError, ShapeError, check_array
 from .metaballs import (
     FieldDerivatives,
@@ -49,7 +50,7 @@ __all__ = ["BodyModel", "FieldJacobian", "default_model", "load_model", "model_f
 # metaballs.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
 INLINED_FROM = ("metaballs.py",)
-INLINED_DIGEST = "8b70ebbec669e328"
+INLINED_DIGEST = "f5d6de2239e35329"
 
 
 
@@ -329,7 +330,7 @@ def _part_ancestors(sk: Skeleton) -> np.ndarray:
     return out
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _pose_kernel(X, R, c, L, w, ball_part, ball_index, n_parts, anc, axis, pivot, kind, want_d,
                  want_g, point_part, F, J, dL, Gm, Gx):
     N = X.shape[0]

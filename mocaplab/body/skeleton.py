@@ -21,6 +21,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -233,33 +234,62 @@ class Skeleton:
             ``dX / d s``: the world direction of every chain offset scaled by
             that coefficient.
         """
+        P = check_array("points", points, ("N", 3))
+        return self.points_jacobian(theta, np.full(len(P), int(node)), P, scales,
+                                    transforms=transforms)
+
+    def points_jacobian(self, theta, nodes, points, scales=None, *, transforms=None):
+        """:meth:`point_jacobian` for points attached to different nodes, in one pass.
+
+        ``nodes`` (N,) names each point's node; the other arguments and the
+        results are :meth:`point_jacobian`'s.  A fit evaluates every attached
+        point, joint and primitive centre of the body at once this way instead
+        of one part at a time.
+        """
         theta = np.asarray(theta, dtype=np.float64)
         P = check_array("points", points, ("N", 3))
+        nodes = np.asarray(nodes)
+        if nodes.shape != (len(P),) or nodes.dtype.kind not in "iu":
+            raise ShapeError(f"nodes: expected ({len(P)},) integers, got {nodes.shape} "
+                             f"{nodes.dtype}")
+        if len(nodes) and (nodes.min() < 0 or nodes.max() >= self.n_dofs):
+            raise ShapeError(f"nodes: expected node indices in [0, {self.n_dofs}), got "
+                             f"{nodes.min()}..{nodes.max()}")
         s = self.unit_scales() if scales is None else np.asarray(scales, dtype=np.float64)
         W = self.forward(theta, s) if transforms is None else transforms
-        X = P @ W[node, :3, :3].T + W[node, :3, 3]
-        Jt = np.zeros((len(P), 3, self.n_dofs))
-        Js = np.zeros((len(P), 3, len(self.parts)))
-        rot, axes, pivots = [], [], []
-        for i in self.ancestors(node):
-            d = self.dofs[i]
-            Rp = W[d.parent, :3, :3] if d.parent >= 0 else np.eye(3)
-            axis = Rp @ np.array(d.axis)
-            if d.kind == "translation":
-                Jt[:, :, i] = axis
-            else:
-                rot.append(i)
-                axes.append(axis)
-                pivots.append(W[i, :3, 3])
+        chain, parent, axis, offset, rotation, scale_onehot = self._chain_tables
+        Rp = np.where((parent >= 0)[:, None, None], W[np.maximum(parent, 0), :3, :3], np.eye(3))
+        omega = np.einsum("dij,dj->di", Rp, axis)               # every DoF's world axis
+        X = np.einsum("nij,nj->ni", W[nodes, :3, :3], P) + W[nodes, :3, 3]
+        v = X[:, None, :] - W[None, :, :3, 3]                    # (N, D, 3) from every pivot
+        Jt = np.empty((len(P), 3, self.n_dofs))
+        Jt[:, 0] = omega[:, 1] * v[..., 2] - omega[:, 2] * v[..., 1]
+        Jt[:, 1] = omega[:, 2] * v[..., 0] - omega[:, 0] * v[..., 2]
+        Jt[:, 2] = omega[:, 0] * v[..., 1] - omega[:, 1] * v[..., 0]
+        Jt = np.where(rotation[None, None, :], Jt, omega.T[None])  # a translation: its axis
+        Jt *= chain[nodes][:, None, :]                           # zero off the point's chain
+        # d X / d s_p: the world offsets of the chain's DoFs scaled by s_p, per node
+        per_node = np.einsum("nd,dp,dc->ncp", chain, scale_onehot,
+                             np.einsum("dij,dj->di", Rp, offset))
+        return X, Jt, per_node[nodes]
+
+    @cached_property
+    def _chain_tables(self):
+        """Constant arrays of the hierarchy for :meth:`points_jacobian`: the chains (D, D)
+        (``chain[n, i]`` is 1 where DoF i is on the chain from the root to node n), parents
+        (D,), axes and offsets (D, 3), which DoFs rotate (D,), and each DoF's scale (D, P)."""
+        D = self.n_dofs
+        chain = np.zeros((D, D))
+        for n in range(D):
+            chain[n, self.ancestors(n)] = 1.0
+        onehot = np.zeros((D, len(self.parts)))
+        for i, d in enumerate(self.dofs):
             if d.scale >= 0:
-                Js[:, :, d.scale] += Rp @ np.array(d.offset)
-        if rot:                     # omega x (X - o) for every rotation of the chain at once
-            a = np.array(axes)
-            v = X[:, None, :] - np.array(pivots)[None]              # (N, K, 3)
-            Jt[:, 0, rot] = a[:, 1] * v[..., 2] - a[:, 2] * v[..., 1]
-            Jt[:, 1, rot] = a[:, 2] * v[..., 0] - a[:, 0] * v[..., 2]
-            Jt[:, 2, rot] = a[:, 0] * v[..., 1] - a[:, 1] * v[..., 0]
-        return X, Jt, Js
+                onehot[i, d.scale] = 1.0
+        return (chain, np.array([d.parent for d in self.dofs]),
+                np.array([d.axis for d in self.dofs], dtype=np.float64),
+                np.array([d.offset for d in self.dofs], dtype=np.float64),
+                np.array([d.kind != "translation" for d in self.dofs]), onehot)
 
     @property
     def part_parents(self) -> np.ndarray:

@@ -50,8 +50,9 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from ..compiled import FASTMATH
 from .correlation import correlated_products, lag_one
-from .linalg import FASTMATH, cholesky, solve, solve_reciprocal
+from .linalg import cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
 
@@ -63,7 +64,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT"
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "a3dc05e3ce739c7b"
+INLINED_DIGEST = "1f862745a918bbe7"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)

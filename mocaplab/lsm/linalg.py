@@ -13,16 +13,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["FASTMATH", "cholesky", "solve", "solve_reciprocal"]
-
-#: The floating-point relaxations the compiled matching kernels allow: fused multiply-add,
-#: reciprocal and approximate functions, the sign of zero.  Not reassociation: with it, LLVM
-#: vectorises the patch sums differently when a kernel is compiled in the process than when
-#: it is loaded from numba's disk cache (numba issue 10617), and the same points matched on a
-#: fresh install and on a warm one differed by 1e-12 m.  Without it a match is reproducible
-#: bit for bit, whichever process, worker or cache state ran it.  Not ``nnan``/``ninf``
-#: either: the kernels test for NaN and infinity to report failed points.
-FASTMATH = {"contract", "arcp", "nsz", "afn"}
+__all__ = ["cholesky", "solve", "solve_reciprocal"]
 
 
 @numba.njit(inline="always")

@@ -23,8 +23,9 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from ..compiled import FASTMATH
 from .correlation import correlated_products, lag_one
-from .linalg import FASTMATH, cholesky, solve
+from .linalg import cholesky, solve
 from .spline import inside, spline_weights, taps_grad
 
 __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
@@ -33,7 +34,7 @@ __all__ = ["SecondOrderWork", "gauss_newton", "monomials"]
 # correlation.py, linalg.py, spline.py are not part of its key, so this digest of those files (checked by
 # tests/test_compiled_caches.py) changes this file, and so the cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
-INLINED_DIGEST = "1d0fd5b0e901b347"
+INLINED_DIGEST = "06c47f9a85f84aa9"
 
 
 SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
