@@ -41,6 +41,7 @@ Examples
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -244,7 +245,7 @@ class ParameterSet:
             if not isinstance(p, Parameter):
                 raise ConfigError(f"parameters: expected Parameter objects, got {type(p).__name__}")
         names = [p.name for p in params]
-        dup = sorted({n for n in names if names.count(n) > 1})
+        dup = sorted(n for n, k in Counter(names).items() if k > 1)
         if dup:
             raise ConfigError(f"parameters: names must be unique, repeated: {', '.join(dup)}")
         by_name = {p.name: p for p in params}

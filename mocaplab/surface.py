@@ -592,11 +592,17 @@ def farthest_points(xy, k: int, rng) -> np.ndarray:
         return np.arange(n)
     g = np.random.default_rng(rng)
     chosen = [int(g.integers(n))]
-    dist = np.linalg.norm(xy - xy[chosen[0]], axis=1)
+    xy = np.asarray(xy, dtype=np.float64)
+
+    def squared(j):
+        d = xy - xy[j]
+        return np.einsum("ij,ij->i", d, d)
+
+    dist = squared(chosen[0])
     for _ in range(k - 1):
         j = int(np.argmax(dist))
         chosen.append(j)
-        dist = np.minimum(dist, np.linalg.norm(xy - xy[j], axis=1))
+        np.minimum(dist, squared(j), out=dist)
     return np.array(chosen)
 
 

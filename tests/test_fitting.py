@@ -97,7 +97,7 @@ def test_every_observation_type_has_the_jacobian_of_its_residuals(model):
     prob = _Problem(model, [obs], ps, cfg, state.scales)
     x = ps.pack()
     _, J, types = prob.evaluate(x)
-    J = J.toarray()
+    J = J.toarray() if hasattr(J, "toarray") else J  # one frame: dense
     num = np.zeros_like(J)
     h = 1e-6
     for i in range(len(x)):

@@ -119,8 +119,42 @@ def test_ray_maxima_find_the_parts_largest_field_against_a_dense_scan(model):
     pose = Pose(model, theta, np.ones(len(model.skeleton.parts)), model.unit_shape(),
                 np.ones((len(model), 3)))
     _, d, _, t = segment_rays(pose, sil, outlier=0.1)
-    px = d / (t * sil.scale)
+    px = np.abs(d) / (t * sil.scale)
     assert np.median(px) < 0.7 and np.quantile(px, 0.9) < 1.2
+
+
+def test_a_ray_belongs_to_the_part_it_passes_deepest_into(model):
+    """Outline rays of one pose against a model moved off it: each ray's part and signed
+    distance against a dense scan of every part's field along it (the slow reference), and
+    a ray through a part goes to that part even where another grazes it more closely."""
+    theta = standing(model)
+    cams = rig()
+    sil = silhouettes_from_masks(cams, masks_of(model, theta, cams), spacing_px=10.0)
+    moved = theta.copy()
+    moved[model.skeleton.dof_index("shoulder_r_abd")] -= 0.25   # the right arm into the rays
+    moved[model.skeleton.dof_index("root_ty")] += 0.02
+    pose = Pose(model, moved, np.ones(len(model.skeleton.parts)), model.unit_shape(),
+                np.ones((len(model), 3)))
+    part, d, _, _ = segment_rays(pose, sil, outlier=1.0)
+    T = model.threshold
+    ts = np.linspace(0.5, 6.0, 4000)
+    P = len(model.skeleton.parts)
+    through = 0
+    for i in range(0, len(sil), 3):
+        X = sil.origin[i] + ts[:, None] * sil.direction[i]
+        signed = np.empty(P)
+        for p in range(P):
+            F, g = pose.part_fields(X, np.full(len(ts), p))
+            k = int(np.argmax(F))
+            Fk = max(F[k], 1e-300)           # far parts underflow: floored as the fit does
+            signed[p] = np.log(T / Fk) / max(np.linalg.norm(g[k]) / Fk, 5.0)
+        if part[i] < 0:
+            continue
+        assert part[i] == np.argmin(signed), i
+        assert d[i] == pytest.approx(signed.min(), rel=0.01, abs=2e-4)  # the scan: 1.4 mm steps
+        if d[i] < -0.005 and np.sort(np.abs(signed))[0] < -d[i]:
+            through += 1          # another part was nearer in absolute terms: the old rule
+    assert (d < -0.005).sum() > 10 and through >= 1
 
 
 def test_silhouette_jacobian_matches_central_differences(model):
@@ -147,7 +181,7 @@ def test_silhouette_jacobian_matches_central_differences(model):
     r, J, types = prob.evaluate(x)
     assert [t[0] for t in types[:2]] == ["silhouettes", "inside"]
     n_rows = types[0][2] + types[1][2]
-    J = J.toarray()[:n_rows]
+    J = (J.toarray() if hasattr(J, "toarray") else J)[:n_rows]  # one frame: dense
     assert (r[types[0][2]:n_rows] > 0).sum() > 40          # centres outside the shifted mask
     num = np.zeros_like(J)
     h = 1e-6

@@ -243,7 +243,8 @@ class Pose:
         self.radii = self.shaped * self.factors
         self.balls = model.metaballs(self.scales, self.shape, self.radii)
         self.W = sk.forward(self.theta, self.scales)
-        self.T = self.W[[p.node for p in sk.parts]]
+        self._part_nodes = np.array([p.node for p in sk.parts])
+        self.T = self.W[self._part_nodes]
         D, P, S, M = sk.n_dofs, len(sk.parts), model.n_shape, len(model)
         self.n_columns = D + P + S + 3 * M
         self.D, self.P, self.S, self.M = D, P, S, M
@@ -287,11 +288,13 @@ class Pose:
             J[:, D + P + S:] = (dL / self.factors[None]).reshape(len(X), -1)
         return fj.value, fj.gradient, J
 
-    def point_columns(self, part: int, local):
-        """World positions of part-local points (N, 3) and ``dX/d`` every column (N, 3, n_columns)."""
+    def point_columns(self, parts, local):
+        """World positions of part-local points (N, 3), each on its part ``parts`` (N,) (or one
+        part for all), and ``dX/d`` every column (N, 3, n_columns)."""
         sk = self.model.skeleton
-        X, Jt, Js = sk.point_jacobian(self.theta, sk.parts[part].node, local, self.scales,
-                                      transforms=self.W)
+        local = np.asarray(local, dtype=np.float64)
+        nodes = self._part_nodes[np.broadcast_to(np.asarray(parts, dtype=np.int64), len(local))]
+        X, Jt, Js = sk.points_jacobian(self.theta, nodes, local, self.scales, transforms=self.W)
         J = np.zeros((len(X), 3, self.n_columns))
         J[:, :, :self.D] = Jt
         J[:, :, self.D:self.D + self.P] = Js
@@ -339,23 +342,14 @@ def log_gradient(F, g) -> np.ndarray:
 
 def attached_residuals(pose: Pose, obs: Attached):
     """Posed part-local points minus where they were tracked to, over sigma: (3Q,), (3Q, n)."""
-    r = np.zeros((len(obs), 3))
-    J = np.zeros((len(obs), 3, pose.n_columns))
-    for p in np.unique(obs.part):
-        sel = obs.part == p
-        X, Jp = pose.point_columns(int(p), obs.local[sel])
-        r[sel] = (X - obs.xyz[sel]) / obs.sigma[sel, None]
-        J[sel] = Jp / obs.sigma[sel, None, None]
-    return r.ravel(), J.reshape(-1, pose.n_columns)
+    X, J = pose.point_columns(obs.part, obs.local)
+    r = (X - obs.xyz) / obs.sigma[:, None]
+    return r.ravel(), (J / obs.sigma[:, None, None]).reshape(-1, pose.n_columns)
 
 
 def _joint_positions(pose: Pose, parts: Sequence[str]):
     sk = pose.model.skeleton
-    X = np.zeros((len(parts), 3))
-    J = np.zeros((len(parts), 3, pose.n_columns))
-    for i, name in enumerate(parts):
-        X[i:i + 1], J[i:i + 1] = pose.point_columns(sk.part_index(name), np.zeros((1, 3)))
-    return X, J
+    return pose.point_columns([sk.part_index(name) for name in parts], np.zeros((len(parts), 3)))
 
 
 def joint_residuals(pose: Pose, obs: Joints3D):

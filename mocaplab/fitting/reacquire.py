@@ -41,7 +41,8 @@ from ..lsm.matching import LSMConfig, match
 from .layout import BodyState
 from .observations import Pose
 
-__all__ = ["ReacquireConfig", "predicted_points", "reacquire", "visible_cameras"]
+__all__ = ["ReacquireConfig", "predicted_points", "reacquire", "segment_field_bounds",
+           "visible_cameras"]
 
 
 @dataclass(frozen=True)
@@ -119,11 +120,46 @@ def _normals(pose: Pose, X: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def segment_field_bounds(pose: Pose, X, u, t0: float, t1: float, *, chunk: int = 4096):
+    """Bounds on the body's largest field on the segments ``X + t u``, ``t0 <= t <= t1``.
+
+    Along a line every primitive's exponent is a quadratic in t (eq. 7-8), so
+    each primitive's largest term on the segment is in closed form (the
+    parabola's vertex, clamped to the segment).  The body's field there lies
+    between the largest of these terms and their sum.
+
+    Returns ``(lower, upper)``, each (N,).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    balls = pose.balls
+    Rw, cw = balls.world(pose.T)
+    L = np.asarray(balls.radii, dtype=np.float64)
+    logw = np.log(np.asarray(balls.weight, dtype=np.float64))
+    lower, upper = np.zeros(len(X)), np.zeros(len(X))
+    for a0 in range(0, len(X), chunk):
+        sl = slice(a0, a0 + chunk)
+        a = np.einsum("mji,nmj->nmi", Rw, X[sl, None] - cw[None]) / L[None]
+        b = np.einsum("mji,nj->nmi", Rw, u[sl]) / L[None]
+        A = np.maximum(np.einsum("nmi,nmi->nm", b, b), 1e-300)
+        B = 2.0 * np.einsum("nmi,nmi->nm", a, b)
+        C = np.einsum("nmi,nmi->nm", a, a)
+        t = np.clip(-B / (2.0 * A), t0, t1)
+        term = np.exp(logw - 2.0 * ((A * t + B) * t + C))
+        lower[sl], upper[sl] = term.max(axis=1), term.sum(axis=1)
+    return lower, upper
+
+
 def visible_cameras(pose: Pose, cameras: Sequence[Camera], X, normals, *, margin: float,
                     reach: float, border: float = 10.0, step: float = 0.02) -> np.ndarray:
     """Which cameras see each surface point (C, N): inside the image by ``border`` pixels,
     the surface facing the camera, and the body nowhere on the ray from the point towards the
-    camera between ``margin`` and ``reach`` metres (sampled every ``step``)."""
+    camera between ``margin`` and ``reach`` metres.
+
+    Most rays are decided by :func:`segment_field_bounds` (a primitive alone reaches the
+    threshold on the segment, or all of them together do not); the few in between are
+    sampled every ``step`` metres.
+    """
     X = np.asarray(X, dtype=np.float64)
     out = np.zeros((len(cameras), len(X)), bool)
     finite = np.isfinite(X).all(axis=1)
@@ -138,9 +174,13 @@ def visible_cameras(pose: Pose, cameras: Sequence[Camera], X, normals, *, margin
         ok &= cam.in_image(xy, margin=border) & (cam.world_to_camera(np.nan_to_num(X))[:, 2] > 0)
         idx = np.nonzero(ok)[0]
         if len(idx):
-            P = X[idx, None] + s[None, :, None] * u[idx, None]
-            F, _ = pose.body_field(P.reshape(-1, 3))
-            ok[idx] = (F.reshape(len(idx), len(s)) < T).all(axis=1)
+            lower, upper = segment_field_bounds(pose, X[idx], u[idx], margin, reach)
+            ok[idx[lower >= T]] = False
+            unsure = idx[(lower < T) & (upper >= T)]
+            if len(unsure):
+                P = X[unsure, None] + s[None, :, None] * u[unsure, None]
+                F, _ = pose.body_field(P.reshape(-1, 3))
+                ok[unsure] = (F.reshape(len(unsure), len(s)) < T).all(axis=1)
         out[c] = ok
     return out
 

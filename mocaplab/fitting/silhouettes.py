@@ -288,15 +288,21 @@ def ray_maxima(pose: Pose, rays: Silhouettes, parts) -> tuple[np.ndarray, np.nda
 
 
 def segment_rays(pose: Pose, rays: Silhouettes, *, outlier: float):
-    """Each ray's part (the part whose surface comes nearest the ray), its distance from
-    that surface, and ``|grad ln F|`` and the depth at its maximum (held for the next
-    solve).
+    """Each ray's part, its signed distance from that part's surface, and ``|grad ln F|``
+    and the depth at the field's maximum along it (held for the next solve).
 
-    Part -1 marks the rays left out: beyond ``outlier`` metres from every part's surface,
-    and ambiguous rays, which pass about as near (within ``AMBIGUOUS`` metres) another
-    part's surface at a place at least ``SEPARATE`` apart along the ray (in front of one
-    limb and behind another): an outline says nothing about depth, so such a ray could
-    pull the wrong limb (a hidden arm onto the outline of the arm in front of it).
+    An outline ray grazes the person and passes through no part of them: the pixel next to
+    the outline, outward, sees the background.  So the ray's part is the one it passes
+    deepest into (the signed distance ``ln(T / max_t F_p) / |grad ln F_p|`` is negative
+    inside a part), which its residual pushes out; where it passes through none, the
+    nearest, which its residual pulls in until it touches.
+
+    Part -1 marks the rays left out: farther than ``outlier`` metres from (or deeper than
+    it inside) every part's surface, and ambiguous rays that pass through no part but
+    about as near (within ``AMBIGUOUS`` metres) another part's surface at a place at least
+    ``SEPARATE`` apart along the ray (in front of one limb and behind another): an outline
+    says nothing about depth, so such a ray could pull the wrong limb (a hidden arm onto
+    the outline of the arm in front of it).  A ray through a part is never ambiguous.
     """
     n = len(rays)
     if not n:
@@ -309,15 +315,15 @@ def segment_rays(pose: Pose, rays: Silhouettes, *, outlier: float):
     t, X, _ = ray_maxima(pose, rep, every)
     F, g = pose.part_fields(X, every)
     norm = log_gradient(F, g)
-    dist = (np.abs(np.log(np.maximum(F, FIELD_FLOOR) / pose.model.threshold)) / norm).reshape(n, P)
+    signed = (np.log(pose.model.threshold / np.maximum(F, FIELD_FLOOR)) / norm).reshape(n, P)
     t = t.reshape(n, P)
-    part = np.argmin(dist, axis=1)
+    part = np.argmin(signed, axis=1)
     rows = np.arange(n)
-    d = dist[rows, part]
+    d = signed[rows, part]
     apart = np.abs(t - t[rows, part][:, None]) > SEPARATE
-    ambiguous = ((dist <= d[:, None] + AMBIGUOUS) & apart).any(axis=1)
+    ambiguous = (d >= 0) & ((signed <= d[:, None] + AMBIGUOUS) & apart).any(axis=1)
     pick = rows * P + part
-    part[~(d <= outlier) | ambiguous] = -1
+    part[~(np.abs(d) <= outlier) | ambiguous] = -1
     return part, d, norm[pick], t[rows, np.maximum(part, 0)]
 
 
@@ -423,16 +429,11 @@ def centre_columns(pose: Pose):
     coefficient (``at * s * bone``, :meth:`BodyModel.metaballs`)."""
     m = pose.model
     balls = pose.balls
-    X = np.zeros((len(balls), 3))
-    J = np.zeros((len(balls), 3, pose.n_columns))
     bones = np.array([p.bone for p in m.skeleton.parts])[balls.part]
     along = m.at[:, None] * bones                      # d centre / d s, in the part's frame
-    for p in np.unique(balls.part):
-        sel = np.nonzero(balls.part == p)[0]
-        Xp, Jp = pose.point_columns(int(p), balls.centre[sel])
-        X[sel] = Xp
-        J[sel] = Jp
-        J[sel, :, pose.D + p] += along[sel] @ pose.T[p, :3, :3].T
+    X, J = pose.point_columns(balls.part, balls.centre)
+    J[np.arange(len(balls)), :, pose.D + balls.part] += np.einsum(
+        "mij,mj->mi", pose.T[balls.part, :3, :3], along)
     return X, J
 
 

@@ -243,6 +243,10 @@ class _Problem:
         self.n_frames = len(frames)
         self.cols = [frame_columns(model, k) for k in range(self.n_frames)]
         self.maps = [ps.jacobian(c.names).tocsr() for c in self.cols]
+        if self.n_frames == 1:  # one frame: a dense problem (a sparse copy of it costs more)
+            m = self.maps[0].toarray()
+            self._used = np.flatnonzero(np.any(m != 0, axis=1))  # the columns the unknowns move
+            self._dense_map = m[self._used]
         free = set(ps.free)
         self.want_body = any(n.startswith(("length:", "shape:", "radius:")) for n in free)
         self._memo = None
@@ -284,10 +288,11 @@ class _Problem:
                 radius_sigma=cfg.radius_sigma if k == 0 else None)))
             for name, r, J in parts:
                 rs.append(r)
-                Js.append(sp.csr_matrix(J) @ self.maps[k])
+                Js.append(J[:, self._used] @ self._dense_map if self.n_frames == 1
+                          else sp.csr_matrix(J) @ self.maps[k])
                 types.append((name, k, len(r)))
         r = np.concatenate(rs)
-        J = sp.vstack(Js, format="csr")
+        J = np.vstack(Js) if self.n_frames == 1 else sp.vstack(Js, format="csr")
         self._memo = (key, (r, J, types))
         return r, J, types
 
@@ -297,8 +302,7 @@ class _Problem:
         return r
 
     def jac(self, x):
-        J = self.evaluate(x)[1]
-        return J if self.n_frames > 1 else J.toarray()
+        return self.evaluate(x)[1]
 
 
 def _cost(r, f_scale):

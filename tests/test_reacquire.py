@@ -1,0 +1,84 @@
+"""Which cameras see a point of the fitted body (mocaplab.fitting.reacquire): the closed-form
+bounds on the field along a ray and the visibility test against dense sampling."""
+
+import numpy as np
+import pytest
+
+from mocaplab.body.model import default_model
+from mocaplab.camera import Camera
+from mocaplab.fitting.observations import Pose
+from mocaplab.fitting.reacquire import segment_field_bounds, visible_cameras
+
+
+def camera(name, centre, target, f=400.0, size=(384, 288)):
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    w, h = size
+    return Camera.from_matrices(name, size, [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]],
+                                np.zeros(5), R, -R @ np.asarray(centre, float))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    model = default_model()
+    sk = model.skeleton
+    theta = np.zeros(sk.n_dofs)
+    theta[:3] = [0.0, 0.0, 1.0]
+    for name, v in (("shoulder_l_flex", 0.9), ("elbow_l_flex", 1.2), ("hip_r_flex", 0.4)):
+        theta[sk.dof_index(name)] = v
+    pose = Pose(model, theta, np.ones(len(sk.parts)), model.unit_shape(), np.ones((len(model), 3)))
+    cams = [camera(n, np.array(c, float), [0.0, 0.0, 1.0]) for n, c in
+            (("front", [3.5, 0.3, 1.3]), ("side", [0.4, 3.5, 1.2]), ("back", [-3.4, -0.5, 1.1]))]
+    # points on the body's surface: the field's threshold crossing along random rays from
+    # inside each part
+    g = np.random.default_rng(2)
+    T = pose.W[[p.node for p in sk.parts]]
+    starts = T[g.integers(0, len(sk.parts), 1200), :3, 3]
+    d = g.normal(size=(1200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ts = np.linspace(0, 0.4, 801)
+    F, _ = pose.body_field((starts[:, None] + ts[None, :, None] * d[:, None]).reshape(-1, 3))
+    out = F.reshape(1200, -1) < model.threshold
+    first = np.argmax(out, axis=1)
+    keep = out.any(axis=1) & (first > 0)
+    X = starts[keep] + ts[first[keep], None] * d[keep]
+    _, grad = pose.body_field(X)
+    normals = -grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    return pose, cams, X, normals
+
+
+def test_the_bounds_hold_the_field_sampled_densely_along_the_segment(scene):
+    pose, cams, X, _ = scene
+    u = cams[0].centre[None] - X
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    lower, upper = segment_field_bounds(pose, X, u, 0.01, 1.0, chunk=500)
+    ts = np.linspace(0.01, 1.0, 991)                           # 1 mm steps
+    F, _ = pose.body_field((X[:, None] + ts[None, :, None] * u[:, None]).reshape(-1, 3))
+    dense = F.reshape(len(X), -1).max(axis=1)
+    assert np.all(dense <= upper * (1 + 1e-9))
+    assert np.all(dense >= lower * (1 - 1e-3))
+    T = pose.model.threshold
+    assert (lower >= T).sum() > 40 and (upper < T).sum() > 40   # both kinds of ray occur
+
+
+def test_visibility_agrees_with_sampling_every_ray(scene):
+    """The old rule, every ray sampled every 2 mm, as the slow reference."""
+    pose, cams, X, normals = scene
+    vis = visible_cameras(pose, cams, X, normals, margin=0.01, reach=1.0)
+    T = pose.model.threshold
+    s = np.arange(0.01, 1.0 + 1e-9, 0.002)
+    agree = []
+    for c, cam in enumerate(cams):
+        u = cam.centre[None] - X
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        facing = np.einsum("ij,ij->i", u, normals) > 0.1
+        inside = cam.in_image(cam.project(X), margin=10.0)
+        F, _ = pose.body_field((X[:, None] + s[None, :, None] * u[:, None]).reshape(-1, 3))
+        ref = facing & inside & (F.reshape(len(X), -1) < T).all(axis=1)
+        agree.append(np.mean(vis[c] == ref))
+        assert (facing & inside & ~ref).sum() > 10        # points hidden by the body
+        assert ref.sum() > 80
+    assert min(agree) > 0.995, agree
