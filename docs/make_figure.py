@@ -12,8 +12,9 @@ Run from the repository's root::
 It works on the notebooks' working copy of the small studio
 (``data_synth.notebook_dataset(quick=True)``, under ``$MOCAPLAB_CACHE``, default
 ``~/.cache/mocaplab``): the stages' saved results there are reused when they are up to date
-(as after ``pytest`` has run the notebooks), and otherwise computed once, serially, which
-takes a few minutes on two cores. The same inputs give the same PNG byte for byte.
+(as after ``pytest`` has run the notebooks; the picture then takes a few seconds), and
+otherwise computed once, serially (the small studio's fit alone takes about three minutes
+on two cores). The same inputs give the same PNG byte for byte.
 """
 
 from pathlib import Path
