@@ -16,6 +16,11 @@ steps of :func:`fit_sequence`:
    the frame's tracked points, both as attractors of their nearest part's
    surface (eq. 15) and as points carried by their part (section 4.2), with
    the shape held;
+4b. past the paper: the limbs' lengths refined over key frames spread over the
+   sequence, jointly with their postures: one frame fixes a joint's position
+   along a limb only through the clicks, a joint that bends over the
+   sequence fixes it through the motion of the points on both sides of it;
+   the points are then attached again with the new lengths;
 5. a smoothing pass, every frame independently and so in parallel through
    any ``concurrent.futures``-style executor: each refitted with the mean of
    its neighbours' postures as a reference (temporal smoothness prior);
@@ -63,7 +68,7 @@ class SequenceConfig:
     body : FitConfig
         The clicked frame's fit of the body and its posture (step 2).
     motion : FitConfig
-        Every frame's motion (steps 4-5): the shape held.
+        Every frame's motion (steps 4-6): the shape held.
     click_sigma_px : float
         A-priori standard deviation of a click, pixels.
     attach_sigma : float
@@ -81,6 +86,11 @@ class SequenceConfig:
         pixels; None leaves the silhouettes out (also when no masks are given).
     silhouette_spacing_px : float
         One outline ray every this many pixels of outline.
+    keyframes : int
+        Step 4b: the number of frames (spread over the sequence, the clicked
+        one among them) the lengths are refined over; 0 or 1 leaves it out.
+    lengths : FitConfig
+        Step 4b's fit (the lengths and the key frames' motion free).
     reacquire : ReacquireConfig or None
         Step 6: points the tracking lost re-acquired where the fitted model
         sees them, and their frames refitted
@@ -99,9 +109,15 @@ class SequenceConfig:
     smooth: bool = True
     silhouette_sigma_px: float | None = 1.5
     silhouette_spacing_px: float = 8.0
+    keyframes: int = 6
+    lengths: FitConfig = field(default_factory=lambda: FitConfig(
+        free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
 
     def __post_init__(self):
+        if not isinstance(self.keyframes, int) or self.keyframes < 0:
+            raise ConfigError(f"SequenceConfig.keyframes: expected an integer >= 0, got "
+                              f"{self.keyframes!r}")
         for name in ("click_sigma_px", "attach_sigma", "silhouette_spacing_px"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
@@ -354,6 +370,19 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                 config.motion)
             bar.update(1)
     bar.close()
+    # 4b. the lengths over key frames, then the points attached again with them
+    if config.keyframes > 1 and len(frames) > 2:
+        keys = np.unique(np.r_[row0, np.round(np.linspace(0, len(frames) - 1,
+                                                          config.keyframes)).astype(int)])
+        res = fit(model, [obs[k] for k in keys], shape.with_theta(thetas[keys]), config.lengths)
+        shape = replace(shape, scales=res.state.scales)
+        thetas[keys] = res.state.theta
+        parts, local = attach(model, shape.with_theta(thetas[row0]),
+                              np.nan_to_num(traj.xyz[row0], nan=1e6), outlier=config.body.outlier)
+        obs = [replace(o, attached=frame_observations(
+                   traj, row, parts=parts, local=local, attach_sigma=config.attach_sigma,
+                   max_attached=config.max_attached).attached)
+               for row, o in enumerate(obs)]
     # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
     # postures as its reference
     def refit(rows, thetas, per_frame, desc):
