@@ -4,6 +4,7 @@ bounds on the field along a ray and the visibility test against dense sampling."
 import numpy as np
 import pytest
 
+from data_synth.cameras import look_at
 from mocaplab.body.model import default_model
 from mocaplab.camera import Camera
 from mocaplab.fitting.observations import Pose
@@ -11,14 +12,9 @@ from mocaplab.fitting.reacquire import segment_field_bounds, visible_cameras
 
 
 def camera(name, centre, target, f=400.0, size=(384, 288)):
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
     w, h = size
     return Camera.from_matrices(name, size, [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]],
-                                np.zeros(5), R, -R @ np.asarray(centre, float))
+                                np.zeros(5), *look_at(centre, target))
 
 
 @pytest.fixture(scope="module")

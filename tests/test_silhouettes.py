@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
+from data_synth.cameras import look_at
 from mocaplab.body.mesh import isosurface
 from mocaplab.body.model import default_model
 from mocaplab.camera import Camera
@@ -27,14 +28,9 @@ def model():
 
 
 def camera(name, centre, target, f=300.0, size=(320, 240)):
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
     w, h = size
     return Camera.from_matrices(name, size, [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]],
-                                np.zeros(5), R, -R @ np.asarray(centre, float))
+                                np.zeros(5), *look_at(centre, target))
 
 
 def rig():

@@ -40,6 +40,7 @@ from ..geometry import epipolar_tangents, intersect
 from ..lsm.matching import LSMConfig, match
 from .layout import BodyState
 from .observations import Pose
+from .silhouettes import line_exponents
 
 __all__ = ["ReacquireConfig", "predicted_points", "reacquire", "segment_field_bounds",
            "visible_cameras"]
@@ -123,27 +124,20 @@ def _normals(pose: Pose, X: np.ndarray) -> np.ndarray:
 def segment_field_bounds(pose: Pose, X, u, t0: float, t1: float, *, chunk: int = 4096):
     """Bounds on the body's largest field on the segments ``X + t u``, ``t0 <= t <= t1``.
 
-    Along a line every primitive's exponent is a quadratic in t (eq. 7-8), so
-    each primitive's largest term on the segment is in closed form (the
-    parabola's vertex, clamped to the segment).  The body's field there lies
+    Along a line every primitive's exponent is a quadratic in t
+    (:func:`~mocaplab.fitting.silhouettes.line_exponents`), so each
+    primitive's largest term on the segment is in closed form (the parabola's
+    vertex, clamped to the segment).  The body's field there lies
     between the largest of these terms and their sum.
 
     Returns ``(lower, upper)``, each (N,).
     """
     X = np.asarray(X, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
-    balls = pose.balls
-    Rw, cw = balls.world(pose.T)
-    L = np.asarray(balls.radii, dtype=np.float64)
-    logw = np.log(np.asarray(balls.weight, dtype=np.float64))
     lower, upper = np.zeros(len(X)), np.zeros(len(X))
     for a0 in range(0, len(X), chunk):
         sl = slice(a0, a0 + chunk)
-        a = np.einsum("mji,nmj->nmi", Rw, X[sl, None] - cw[None]) / L[None]
-        b = np.einsum("mji,nj->nmi", Rw, u[sl]) / L[None]
-        A = np.maximum(np.einsum("nmi,nmi->nm", b, b), 1e-300)
-        B = 2.0 * np.einsum("nmi,nmi->nm", a, b)
-        C = np.einsum("nmi,nmi->nm", a, a)
+        A, B, C, logw = line_exponents(pose, X[sl], u[sl])
         t = np.clip(-B / (2.0 * A), t0, t1)
         term = np.exp(logw - 2.0 * ((A * t + B) * t + C))
         lower[sl], upper[sl] = term.max(axis=1), term.sum(axis=1)

@@ -46,8 +46,8 @@ from ..camera import Camera
 from ..errors import ConfigError, ShapeError, check_array
 from .observations import FIELD_FLOOR, Pose, frozen_array, log_gradient
 
-__all__ = ["MaskDistances", "Silhouettes", "centre_columns", "mask_distances", "mask_residuals",
-           "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
+__all__ = ["MaskDistances", "Silhouettes", "centre_columns", "line_exponents", "mask_distances",
+           "mask_residuals", "outline_points", "ray_maxima", "segment_rays", "silhouette_residuals",
            "silhouettes_from_masks"]
 
 # Newton steps along a ray (each at most 5 cm), from the peak of each primitive of its part.
@@ -216,32 +216,46 @@ def silhouettes_from_masks(cameras: Sequence[Camera], masks: Sequence, *, sigma_
                        np.concatenate(C), sigma_px)
 
 
-def _ray_quadratics(pose: Pose, rays: Silhouettes, parts: np.ndarray):
-    """The exponents of each ray's part's primitives along the ray, as quadratics in t.
+def line_exponents(pose: Pose, origin, direction, prim=None):
+    """The primitives' exponents along lines ``X = o + t d``, as quadratics in t.
 
     A primitive's field is ``w exp(-2 |u|^2)`` with ``u = R^T (X - c) / L``
-    (eq. 7-8); along ``X = o + t d`` that is ``u = a + t b``, so
-    ``|u|^2 = A t^2 + B t + C`` with ``A = |b|^2``, ``B = 2 a.b``, ``C = |a|^2``.
-    Returns A, B, C and the log weights, each (N, K) for the K primitives of
-    the part with the most (padded with log weight -inf).
+    (eq. 7-8); along the line ``u = a + t b``, so ``|u|^2 = A t^2 + B t + C``
+    with ``A = |b|^2``, ``B = 2 a.b``, ``C = |a|^2``.
+
+    ``origin`` and ``direction`` are (N, 3); ``prim`` (N, K) names the
+    primitives of each line (None: all M of the body for every line).
+    Returns A, B, C, each (N, K) (or (N, M)), and the log weights (N, K) (or (M,)).
     """
     balls = pose.balls
     Rw, cw = balls.world(pose.T)
     L = np.asarray(balls.radii, dtype=np.float64)
+    logw = np.log(np.asarray(balls.weight, dtype=np.float64))
+    if prim is not None:
+        Rw, cw, L, logw = Rw[prim], cw[prim], L[prim], logw[prim]
+    o = np.asarray(origin, dtype=np.float64)[:, None]
+    d = np.asarray(direction, dtype=np.float64)[:, None]
+    a = np.einsum("...ji,...j->...i", Rw, o - cw) / L
+    b = np.einsum("...ji,...j->...i", Rw, d) / L
+    return (np.maximum(np.sum(b * b, -1), 1e-12), 2.0 * np.sum(a * b, -1), np.sum(a * a, -1),
+            logw)
+
+
+def _ray_quadratics(pose: Pose, rays: Silhouettes, parts: np.ndarray):
+    """:func:`line_exponents` of each ray's part's primitives: A, B, C and the log weights,
+    each (N, K) for the K primitives of the part with the most (padded with log weight
+    -inf)."""
+    balls = pose.balls
     P = len(pose.T)
     members = [np.nonzero(balls.part == p)[0] for p in range(P)]
     K = max(len(m) for m in members)
     idx = np.zeros((P, K), np.int64)
-    logw = np.full((P, K), -np.inf)
+    pad = np.zeros((P, K), bool)
     for p, m in enumerate(members):
         idx[p, :len(m)] = m
-        logw[p, :len(m)] = np.log(balls.weight[m])
-    prim = idx[parts]                                          # (N, K)
-    R, c, Lm = Rw[prim], cw[prim], L[prim]
-    a = np.einsum("nkji,nkj->nki", R, rays.origin[:, None] - c) / Lm
-    b = np.einsum("nkji,nj->nki", R, rays.direction) / Lm
-    return (np.maximum(np.sum(b * b, -1), 1e-12), 2.0 * np.sum(a * b, -1), np.sum(a * a, -1),
-            logw[parts])
+        pad[p, len(m):] = True
+    A, B, C, logw = line_exponents(pose, rays.origin, rays.direction, idx[parts])
+    return A, B, C, np.where(pad[parts], -np.inf, logw)
 
 
 def _log_field(t, A, B, C, logw):
