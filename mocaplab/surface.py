@@ -80,8 +80,12 @@ __all__ = [
 class SurfaceConfig:
     grid: int = 1                # spacing of the matching grid in the template image, pixels
     # the matcher's own defaults (second-order patches: on a curved body an affine patch is
-    # biased, see mocaplab.lsm)
-    lsm: LSMConfig = field(default_factory=LSMConfig)
+    # biased, see mocaplab.lsm) but one way: the surface's own tests (the cameras' consistency,
+    # the model-error rematch near contours below) keep its 3-D sigmas honest, and the round
+    # trip's failures stop the growth (default studio coverage 0.911 -> 0.877, RMS 2.42 ->
+    # 2.44 mm, outliers 1.20 -> 1.24 %; photo studio coverage 0.774 -> 0.672, RMS 3.67 ->
+    # 2.62 mm, outliers 2.96 -> 0.90 %)
+    lsm: LSMConfig = field(default_factory=lambda: LSMConfig(round_trip=False))
     retry_patch: int = 19        # adaptive step: a failed point is tried with this patch
     min_ncc: float = 0.85        # a match is good when its NCC and precision pass
     max_std_px: float = 0.3      # largest accepted shift standard deviation (the matcher's
@@ -200,7 +204,7 @@ def half_size_config(**changes) -> SurfaceConfig:
     full-size fields, would leave too few pixels in them.  ``changes``
     override any field.
     """
-    base = SurfaceConfig(lsm=LSMConfig(patch=9), retry_patch=15,
+    base = SurfaceConfig(lsm=LSMConfig(patch=9, round_trip=False), retry_patch=15,
                          max_jump_px=0.5, occlusion_pass=False, mask_patches=False)
     return replace(base, **changes)
 

@@ -450,3 +450,122 @@ def test_weights_are_checked():
         match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], weights=np.full((1, 13, 13), 2.0))
     with pytest.raises(ShapeError, match="weights"):
         match(img, img, [[15.0, 15.0]], [[15.0, 15.0]], weights=np.full((1, 13, 13), np.nan))
+
+
+# -- the round trip: the match back and its model-error term -------------------------------------
+def _back_weights_by_hand(t, a, mask, pw, half):
+    """The weights of a match back, pixel by pixel: each search-patch pixel (u, v) maps to the
+    template offset A^-1 (u, v); its weight is the mask's at the template pixel nearest it,
+    times the point's own weight at the patch pixel nearest the offset (clamped to the patch)."""
+    A = np.array([[a[0], a[1]], [a[2], a[3]]])
+    Ai = np.linalg.inv(A)
+    P = 2 * half + 1
+    out = np.ones((P, P))
+    for r, v in enumerate(range(-half, half + 1)):
+        for c, u in enumerate(range(-half, half + 1)):
+            ox, oy = Ai @ [u, v]
+            if mask is not None:
+                col, row = int(np.floor(t[0] + ox + 0.5)), int(np.floor(t[1] + oy + 0.5))
+                inside = 0 <= row < mask.shape[0] and 0 <= col < mask.shape[1]
+                out[r, c] = float(mask[row, col]) if inside else 0.0
+            if pw is not None:
+                pr = min(max(int(np.floor(oy + 0.5)) + half, 0), P - 1)
+                pc = min(max(int(np.floor(ox + 0.5)) + half, 0), P - 1)
+                out[r, c] *= pw[pr, pc]
+    return out
+
+
+@pytest.mark.parametrize("model", ["affine", "quadratic"])
+def test_round_trip_agrees_with_matching_back_by_hand(rng, model):
+    """``round_trip`` is a one-way match, the match back from the search patch to the template
+    point (inverse linear part, the template's weights carried over), and the miss mapped into
+    the search image added to the covariance as ``d d^T``; a failed match back is ROUND_TRIP."""
+    from mocaplab.lsm import OK, ROUND_TRIP, prefilter_region
+
+    T, S = pair(rng, A0, C0, gain=0.9, offset=12.0, noise=2.0, size=(160, 160))
+    t = np.stack([rng.uniform(30, 130, 30), rng.uniform(30, 130, 30)], 1)
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    start[::7] += 3.0  # some go astray
+    mask = np.ones(T.shape, bool)
+    mask[:, 110:] = False  # patches across the mask's edge carry weights over
+    _, taper = _patch_weights(rng, len(t))
+    T, S = prefilter_region(T), prefilter_region(S)  # the same coefficients both ways
+    one_way = LSMConfig(model=model, round_trip=False)
+    fwd = lsm_match(T, S, t, start, template_mask=mask, weights=taper, config=one_way)
+    both = lsm_match(T, S, t, start, template_mask=mask, weights=taper,
+                     config=LSMConfig(model=model))
+    assert np.array_equal(both.xy, fwd.xy, equal_nan=True)
+    assert np.array_equal(both.params, fwd.params, equal_nan=True)
+    n_back = 0
+    for i in np.nonzero(fwd.success)[0]:
+        p = fwd.params[i]
+        a = np.array([p[1], p[2], p[4], p[5]])
+        A = a.reshape(2, 2)
+        inv = np.linalg.inv(A).ravel()
+        bw = _back_weights_by_hand(t[i], a, mask, taper[i], 6)
+        back = lsm_match(S, T, fwd.xy[i:i + 1], t[i:i + 1], affine=inv[None],
+                         weights=bw[None], config=one_way)
+        if not back.success[0]:
+            assert both.reason[i] == ROUND_TRIP
+            continue
+        n_back += 1
+        d = A @ (t[i] - back.xy[0])
+        assert both.reason[i] == OK
+        assert np.allclose(both.cov_xy[i], fwd.cov_xy[i] + np.outer(d, d), rtol=1e-9, atol=1e-14)
+        assert np.allclose(both.std_xy[i], np.sqrt(np.diag(both.cov_xy[i])), rtol=1e-12)
+    assert n_back >= 15
+    assert np.array_equal(both.reason[~fwd.success], fwd.reason[~fwd.success])
+
+
+def test_round_trip_makes_matches_at_a_depth_edge_honest(rng):
+    """Patches across a depth edge (a strip in front of a background) match off the truth,
+    and their residuals do not show it: one way the reported sigma claims far too much
+    (empirical over predicted > 3); with the round trip it is honest (0.7-1.5) and the
+    accepted matches are the more accurate."""
+    from mocaplab.evaluate import empirical_over_predicted
+    from mocaplab.testing import occlusion_pair
+
+    T, S, labels = occlusion_pair(rng, size=(300, 160))  # strip 60-100, disparities 2 and 6
+    t = np.stack([np.concatenate([rng.uniform(52, 68, 300), rng.uniform(92, 108, 300)]),
+                  rng.uniform(15, 285, 600)], 1)
+    front = labels[np.round(t[:, 1]).astype(int), np.round(t[:, 0]).astype(int)] == 1
+    gt = t + np.stack([np.where(front, 6.0, 2.0), np.zeros(len(t))], 1)
+    seen = front | (gt[:, 0] < 66) | (gt[:, 0] >= 106)  # background the strip hides has no truth
+    t, gt = t[seen], gt[seen]
+    start = gt + rng.uniform(-1, 1, gt.shape)
+    out = {}
+    for rt in (False, True):
+        r = match(T, S, t, start, config=LSMConfig(model="affine", round_trip=rt))
+        ok = r.success
+        assert ok.mean() > 0.75
+        err = (r.xy - gt)[ok]
+        out[rt] = (empirical_over_predicted(err, r.std_xy[ok]), np.sqrt(np.mean(err ** 2)))
+    assert out[False][0] > 3.0
+    assert 0.7 < out[True][0] < 1.5
+    assert out[True][1] < out[False][1]
+
+
+def test_round_trip_changes_little_where_the_model_holds(rng):
+    """White noise on an affine pair: the matches back miss by about what the noise explains,
+    the widened sigma stays honest and no match is lost."""
+    T, S = pair(rng, A0, C0, noise=2.0, size=(300, 300))
+    t = np.stack([rng.uniform(20, 280, 800), rng.uniform(20, 280, 800)], 1)
+    t = t[np.all((t @ A0.T + C0 > 20) & (t @ A0.T + C0 < 280), axis=1)]
+    truth = t @ A0.T + C0
+    start = truth + rng.uniform(-1, 1, truth.shape)
+    one = match(T, S, t, start, config=LSMConfig(model="affine", round_trip=False))
+    both = match(T, S, t, start)
+    assert both.success.sum() >= one.success.sum() - 2
+    ok = both.success
+    grow = np.sqrt(np.mean(both.std_xy[ok] ** 2)) / np.sqrt(np.mean(one.std_xy[ok] ** 2))
+    assert 1.0 < grow < 1.5
+    emp = np.sqrt(np.mean((both.xy - truth)[ok] ** 2))
+    assert 0.7 < emp / np.sqrt(np.mean(both.std_xy[ok] ** 2)) < 1.5
+
+
+def test_round_trip_config_is_checked():
+    from mocaplab.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="round_trip"):
+        LSMConfig(round_trip="yes")

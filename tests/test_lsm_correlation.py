@@ -100,10 +100,12 @@ def _points(rng, n, size=400):
 
 def test_covariance_agrees_with_the_plain_reference(rng):
     """The kernel's covariance (inverse compositional, template gradients) is Gruen's
-    forward one with the correlation, up to the gradients being taken in the other image."""
+    forward one with the correlation, up to the gradients being taken in the other image
+    (without the round trip's model-error term, which tests/test_lsm.py checks)."""
     T, S = correlated_pair(rng, A0, C0, gain=0.9, offset=12.0, noise=2.0, blur=1.0, size=(160, 160))
     t, gt = _points(rng, 40, 160)
-    r = match(T, S, t, gt + rng.uniform(-1, 1, gt.shape), config=LSMConfig(model="affine", tol=1e-5))
+    r = match(T, S, t, gt + rng.uniform(-1, 1, gt.shape),
+              config=LSMConfig(model="affine", tol=1e-5, round_trip=False))
     assert r.success.all()
     ratios = []
     for i in range(len(t)):

@@ -10,6 +10,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from mocaplab.errors import ConfigError, DatasetError, ShapeError
+from mocaplab.lsm import LSMConfig
 from mocaplab.testing import moving_plane
 from mocaplab.tracking import (
     STATUS,
@@ -331,8 +332,9 @@ def test_uniformity_outliers_match_a_brute_force_reference():
 # -- the person's masks -------------------------------------------------------------------------
 def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     """The plane seen through a static band at the top (a background that looks like the plane
-    in frame 0): points within half a patch of the band follow the plane with the masks and are
-    dragged by the band or lost without them."""
+    in frame 0): points within half a patch of the band follow the plane with the masks; without
+    them, matched one way, they are dragged by the band or lost, and the matcher's round trip
+    catches some of the dragged ones (lost rather than followed wrongly)."""
     images, rig, xy0, truth = plane
     seq = images.copy()
     edge = 40
@@ -343,15 +345,21 @@ def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     assert near.sum() >= 20
     sel = np.nonzero(near)[0]
     seen = np.stack([rig[1].project(X) for X in truth[:, sel]])  # (T, M, 2) template camera
+    one_way = TrackingConfig(temporal=LSMConfig(round_trip=False),
+                             check=LSMConfig(model="affine", round_trip=False),
+                             spatial=LSMConfig(round_trip=False))
     errs = {}
-    for name, m in (("with", masks), ("without", None)):
-        tr = track(seq, rig, xy0[:, sel], template=1, fps=50.0, masks=m)
+    for name, m, cfg in (("with", masks, TrackingConfig()), ("without", None, one_way),
+                         ("without, round trip", None, TrackingConfig())):
+        tr = track(seq, rig, xy0[:, sel], template=1, fps=50.0, masks=m, config=cfg)
         e = np.linalg.norm(tr.xy[:, 1] - seen, axis=-1)
         errs[name] = (tr.tracked[-1].mean(), np.nanmedian(np.where(np.isfinite(e), e, 99.0)[-1]))
     assert errs["with"][0] > 0.9
     assert errs["with"][1] < 0.1                              # px, on the moving plane
     # without the masks the band's pixels pull the patches (or lose the points)
     assert errs["without"][1] > 3 * errs["with"][1] or errs["without"][0] < errs["with"][0] - 0.1
+    # the round trip drops points the band pulls: fewer survive than with the masks
+    assert errs["without, round trip"][0] < errs["with"][0]
     with pytest.raises(ShapeError, match="masks"):
         track(seq, rig, xy0[:, sel], template=1, masks=masks[:, :, :-1, :])
 

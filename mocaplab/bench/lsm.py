@@ -58,9 +58,9 @@ def _large_image_figures(rng: np.random.Generator) -> list[Figure]:
     whole = best_time(prefilter, S8, repeat=5)[0]
     return [
         Figure("time_1080p_100_points_ms", 1e3 * seconds, "ms",
-               note="1920x1080 uint8 pair, 100 points in a 400x880 box, affine model, from the "
-                    f"images (prefilter of the region they need included); {r.success.mean():.2f} "
-                    "converged; best of 5"),
+               note="1920x1080 uint8 pair, 100 points in a 400x880 box, affine model with the "
+                    "round trip, from the images (prefilter of the region they need included); "
+                    f"{r.success.mean():.2f} accepted; best of 5"),
         Figure("prefilter_1080p_ms", 1e3 * whole, "ms",
                note="the spline prefilter of one whole 1920x1080 image, for scale"),
     ]
@@ -83,7 +83,8 @@ def _model_figures(model: str, acc: dict, note: str) -> list[Figure]:
         Figure(f"{pre}_median_px", np.median(e[ok]), "px", "<= 0.03" if goals else None,
                note=note + _MODELS[model]),
         Figure(f"{pre}_p90_px", np.percentile(e[ok], 90), "px", "<= 0.10" if goals else None),
-        Figure(f"{pre}_converged_fraction", ok.mean(), ""),
+        Figure(f"{pre}_converged_fraction", ok.mean(), "",
+               note="converged, and matched back when round_trip is on (the default)"),
         Figure(f"{pre}_empirical_over_predicted", empirical_over_predicted(emp, pred), "x",
                "0.7-1.5", note="RMS position error over RMS of the reported shift sigmas"),
     ]
@@ -181,7 +182,8 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
     T8 = fields[centre]
     match(T8, T8, txy[:4], txy[:4], config=cfg)  # compile outside the timing
     match(T8, T8, txy[:4], txy[:4], config=LSMConfig(model="quadratic"))
-    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0} for m in _MODELS}
+    runs = {m: {"err": [], "ok": [], "emp": [], "pred": [], "inner": [], "t": 0.0, "t_one_way": 0.0}
+            for m in _MODELS}
     interior = ~near_contour(truth.contour_distance(src), txy, LSMConfig().patch // 2)
     frig = ds.load_field_rig(truth.rig)
     t_lk0 = t_lk3 = 0.0
@@ -205,6 +207,9 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
             acc["emp"].append((r.xy - gt)[r.success])
             acc["pred"].append(r.std_xy[r.success])
             acc["inner"].append(interior[v])
+            if model == "affine":  # the matcher's own speed: one way, as LK measures
+                acc["t_one_way"] += best_time(_image_match, T8, S8, t, start,
+                                              replace(cfg_m, round_trip=False), None)[0]
         seconds, (p_lk, ok_lk) = best_time(lucas_kanade, T8, S8, t, start, 0, settle=True)
         t_lk0 += seconds
         t_lk3 += best_time(lucas_kanade, T8, S8, t, start, 3, settle=True)[0]
@@ -219,7 +224,7 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
     figs += _synthetic_figures(rng, cfg)
     figs += _correlated_figures(rng)
     figs += _large_image_figures(rng)
-    us = 1e6 * runs["affine"]["t"] / n_pts
+    us = 1e6 * runs["affine"]["t_one_way"] / n_pts
     lk0 = 1e6 * t_lk0 / n_pts
     lk3 = 1e6 * t_lk3 / n_pts
     return figs + [
@@ -228,12 +233,16 @@ def _lsm_figures(ds: Dataset) -> list[Figure]:
                note="goal: at most 4x OpenCV's time; best of 3 each, OpenCV timed after our "
                     "threads went idle; ours includes the spline prefilter of the region the "
                     "points need in both images, 8-parameter affine+radiometric LSM with "
-                    "precision; 2 threads"),
+                    "precision, one way (round_trip=False); 2 threads"),
+        Figure("round_trip_time_per_point_us", 1e6 * runs["affine"]["t"] / n_pts, "us",
+               note="the same with the default round trip (the match back that makes the "
+                    "covariance honest)"),
         Figure("points_per_second", 1e6 / us, "1/s", note="affine, from the images, as above"),
         Figure("time_ratio_to_lk_level0", us / lk0, "x", "<= 4"),
         Figure("time_ratio_to_lk_default_pyramid", us / lk3, "x",
                peer={"name": "cv2.calcOpticalFlowPyrLK maxLevel=3", "value": lk3}),
-        Figure("quadratic_time_per_point_us", 1e6 * runs["quadratic"]["t"] / n_pts, "us"),
+        Figure("quadratic_time_per_point_us", 1e6 * runs["quadratic"]["t"] / n_pts, "us",
+               note="the default matcher: second order, round trip"),
         Figure("lk_true_median_px", np.median(lk_err), "px",
                note="OpenCV LK on the same points and starts (its precision)"),
         Figure("lk_true_p90_px", np.percentile(lk_err, 90), "px"),

@@ -32,10 +32,10 @@ Examples
 
 from __future__ import annotations
 
-from .kernel import FLAT, NOT_CONVERGED, OK, OUTSIDE, REASONS, SCALE, SHIFT, SINGULAR
+from .kernel import FLAT, NOT_CONVERGED, OK, OUTSIDE, REASONS, ROUND_TRIP, SCALE, SHIFT, SINGULAR
 from .matching import LSMConfig, LSMResult, match, search_region, template_region
 from .spline import MARGIN, Prefiltered, prefilter, prefilter_region
 
-__all__ = ["FLAT", "MARGIN", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT",
-           "SINGULAR", "LSMConfig", "LSMResult", "Prefiltered", "match", "prefilter",
+__all__ = ["FLAT", "MARGIN", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "ROUND_TRIP", "SCALE",
+           "SHIFT", "SINGULAR", "LSMConfig", "LSMResult", "Prefiltered", "match", "prefilter",
            "prefilter_region", "search_region", "template_region"]

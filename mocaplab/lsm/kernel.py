@@ -25,8 +25,9 @@ continues from the affine solution.
 The reported covariance is widened by the residuals' spatial correlation to
 ``sigma0^2 C R C^T`` (:mod:`mocaplab.lsm.correlation`: the error
 propagation of the linearised estimate ``d = C e`` under correlated errors,
-``R`` estimated from the residuals' lag-one correlation).  No model-error
-term is added yet.
+``R`` estimated from the residuals' lag-one correlation).  The model
+error the residuals cannot show is added by :func:`mocaplab.lsm.match`'s
+round trip, which runs this kernel a second time, the other way.
 
 One point is matched by :func:`_match_point`, a sequence of inlined steps:
 :func:`_sample_template`, :func:`_template_statistics`,
@@ -56,7 +57,8 @@ from .linalg import cholesky, solve, solve_reciprocal
 from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
 
-__all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "SCALE", "SHIFT", "SINGULAR",
+__all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "ROUND_TRIP", "SCALE", "SHIFT",
+           "SINGULAR",
            "Batch", "Settings", "Work", "match_batch"]
 
 # Numba's disk cache knows only this file: the compiled helpers inlined here from
@@ -67,9 +69,12 @@ INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
 INLINED_DIGEST = "1f862745a918bbe7"
 
 
-OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT = range(7)
+OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT, ROUND_TRIP = range(8)
+# ROUND_TRIP is set by mocaplab.lsm.match, not by the kernel: the match back from the search
+# image into the template image failed
 REASONS = ("converged", "iteration limit", "scale out of range", "shift beyond the search radius",
-           "patch left the image", "singular normal equations", "template without texture")
+           "patch left the image", "singular normal equations", "template without texture",
+           "no round trip")
 
 Settings = namedtuple("Settings", "half max_iter tol max_shift min_scale max_scale min_contrast quadratic")
 Settings.__doc__ = """The tunables of :func:`match_batch` (see :class:`mocaplab.lsm.LSMConfig`).

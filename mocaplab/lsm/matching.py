@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from ..errors import ConfigError, ShapeError, check_array
-from .kernel import OK, OUTSIDE, Batch, Settings, match_batch
+from .kernel import OK, OUTSIDE, ROUND_TRIP, Batch, Settings, match_batch
 from .spline import Prefiltered, as_prefiltered, prefilter_region, sample_box
 
 __all__ = ["LSMConfig", "LSMResult", "match", "search_region", "template_region"]
@@ -48,6 +48,13 @@ class LSMConfig:
     # (empirical over predicted sigma 3.5 vs 6.0 on all body points, 1.6 vs 4.0 in the
     # interior), at about 3 times the affine time per point
     model: str = "quadratic"
+    # match every converged point back, from the search image into the template image, and
+    # add the round trip's miss to its covariance as a model error (see match); a point whose
+    # match back fails is ROUND_TRIP.  Empirical over predicted sigma on the studio body's true
+    # correspondences (second order; all / interior / near contours): 3.55 / 1.61 / 3.96
+    # without, 1.30 / 0.89 / 1.35 with; photo-textured studio 2.04 / 0.79 / 3.58 and
+    # 1.23 / 0.87 / 1.34.  It doubles the time per point
+    round_trip: bool = True
 
     def __post_init__(self):
         for name in ("tol", "max_shift", "min_scale", "max_scale", "min_contrast"):
@@ -61,6 +68,8 @@ class LSMConfig:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) \
                 or self.max_iter < 1:
             raise ConfigError(f"config.max_iter: expected an integer >= 1, got {self.max_iter!r}")
+        if not isinstance(self.round_trip, bool):
+            raise ConfigError(f"config.round_trip: expected True or False, got {self.round_trip!r}")
 
 
 class LSMResult(NamedTuple):
@@ -293,7 +302,8 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
     -------
     LSMResult
         N rows; a row with NaN in its inputs (or a zero line) is not matched
-        (reason ``OUTSIDE``).
+        (reason ``OUTSIDE``).  With ``config.round_trip`` a converged match
+        whose match back fails is ``ROUND_TRIP``.
 
     Raises
     ------
@@ -305,6 +315,29 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
 
     Notes
     -----
+    **The round trip** (``config.round_trip``, the default).  The residuals
+    of a match show the image noise and their correlation, but not a model
+    error that the least squares fit absorbs: a patch across a depth edge or
+    bent more than its model allows converges off the truth with small
+    residuals.  Such an error is seldom the same both ways, so every
+    converged match is matched back: the search patch at the match becomes
+    the template, the template point (with the inverse of the linear part
+    ``A``) the start, and the template's pixel weights are carried over to
+    the pixels that map onto them.  The miss ``m`` of the match back, mapped
+    into the search image, ``d = A m`` (its component along the line for a
+    constrained match), is one sample of the model error, and the covariance
+    becomes ``cov_xy + d d^T``.  This is the left-right consistency check of
+    stereo matching (Fua 1993) and the forward-backward error of tracking
+    (Kalal, Mikolajczyk & Matas 2010) turned into a variance.  Were the
+    errors both ways independent and alike, ``E[d d^T]`` would be twice the
+    model error's covariance; where they are shared (both ways follow the
+    nearer surface at an edge) ``d`` misses them.  The factor 1 is the
+    studio's calibration: on its body's true correspondences the empirical
+    over predicted sigma of the second-order matches, all / interior / near
+    contours, goes from 3.55 / 1.61 / 3.96 to 1.30 / 0.89 / 1.35 (photo
+    textures: 2.04 / 0.79 / 3.58 to 1.23 / 0.87 / 1.34; ``mocaplab bench
+    lsm``).  It costs a second match per point.
+
     Tracking matches a frame many times, a few points at a time: prefilter
     each image once with :func:`prefilter_region` (over the region all its
     points need, or the whole image) and pass the :class:`Prefiltered`
@@ -339,8 +372,10 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
         norm = np.hypot(lines[:, 0], lines[:, 1])
         finite &= _finite_rows(lines) & (norm > 0)
         lines = lines / np.where(norm > 0, norm, 1.0)[:, None]
+    # the match back searches the template image around the template points
     T = _coefficients("template", template, prefiltered,
-                      lambda: template_region(txy[finite], config=config))
+                      lambda: (_search_region(txy[finite], None, None, settings) if config.round_trip
+                               else template_region(txy[finite], config=config)))
     S = _coefficients("search", search, prefiltered,
                       lambda: _search_region(sxy[finite], aff[finite],
                                              None if epipolar is None else lines[finite], settings))
@@ -381,8 +416,71 @@ def match(template, search, template_xy, search_xy, *, affine=None, epipolar=Non
                     settings, part, threads)
         for full, p in zip(out, part, strict=True):
             full[idx] = p
+    if config.round_trip:
+        _round_trip(out, T, S, txy, mask, pw, None if epipolar is None else lines, settings, threads)
     if sx0 or sy0:
         out.xy[:] += [sx0, sy0]
         out.params[:, 0] += sx0
         out.params[:, 3] += sy0
     return out
+
+
+def _round_trip(out: LSMResult, T: Prefiltered, S: Prefiltered, txy, mask, pw, lines,
+                settings: Settings, threads: int) -> None:
+    """Match the converged points of ``out`` back into the template image and widen their
+    covariance by the miss, in place (:func:`match`'s ``config.round_trip``).
+
+    The match back takes the search patch at the match as its template and the template
+    point, with the inverse of the match's linear part, as its start.  Its pixels weigh
+    what the pixels of the template patch they map to weighed (``mask``, ``pw``).  All
+    coordinates are those of the coefficient arrays.  ``lines`` None, or the (N, 3)
+    normalised epipolar lines.
+    """
+    sel = np.nonzero(out.reason == OK)[0]
+    if len(sel) == 0:
+        return
+    p = out.params[sel]
+    a1, a2, b1, b2 = p[:, 1], p[:, 2], p[:, 4], p[:, 5]
+    det = a1 * b2 - a2 * b1  # away from 0: the kernel bounds the singular values (SCALE)
+    inv = np.ascontiguousarray(np.stack([b2 / det, -a2 / det, -b1 / det, a1 / det], 1))
+    t = np.ascontiguousarray(txy[sel])
+    weights = _back_weights(t, inv, mask, pw if pw.shape[0] == 1 else pw[sel], settings.half)
+    back = _empty_result(len(sel))
+    match_batch(S.coef, T.coef, sample_box(S), sample_box(T), np.ones((1, 1)), weights,
+                Batch(np.ascontiguousarray(out.xy[sel]), t, inv, np.zeros((len(sel), 3))),
+                settings, back, threads)
+    ok = back.reason == OK
+    miss = t - back.xy  # in the template image, mapped into the search image by the linear part
+    d = np.stack([a1 * miss[:, 0] + a2 * miss[:, 1], b1 * miss[:, 0] + b2 * miss[:, 1]], 1)
+    if lines is not None:  # a constrained match: the component along its line
+        u = np.stack([-lines[sel, 1], lines[sel, 0]], 1)
+        d = u * np.sum(d * u, axis=1, keepdims=True)
+    cov = out.cov_xy[sel] + d[:, :, None] * d[:, None, :]
+    keep = sel[ok]
+    out.cov_xy[keep] = cov[ok]
+    out.std_xy[keep] = np.sqrt(np.stack([cov[ok, 0, 0], cov[ok, 1, 1]], 1))
+    out.reason[sel[~ok]] = ROUND_TRIP
+
+
+def _back_weights(t, inv, mask, pw, half: int) -> np.ndarray:
+    """Pixel weights (N, n) of the matches back, or (1, 1) for none: at each pixel of a search
+    patch, the template weight of the pixel it maps to through ``inv`` (the mask's there, times
+    the nearest pixel's of the point's own patch weights ``pw`` (N, n))."""
+    if mask.shape[0] == 1 and pw.shape[0] == 1:
+        return np.ones((1, 1))
+    P = 2 * half + 1
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    u, v = xx.ravel().astype(float), yy.ravel().astype(float)
+    ox = inv[:, 0:1] * u + inv[:, 1:2] * v  # (N, n) template offsets
+    oy = inv[:, 2:3] * u + inv[:, 3:4] * v
+    w = np.ones(ox.shape)
+    if mask.shape[0] > 1:
+        c = np.floor(t[:, 0:1] + ox + 0.5).astype(np.intp)
+        r = np.floor(t[:, 1:2] + oy + 0.5).astype(np.intp)
+        inside = (c >= 0) & (c < mask.shape[1]) & (r >= 0) & (r < mask.shape[0])
+        w = np.where(inside, mask[np.clip(r, 0, mask.shape[0] - 1), np.clip(c, 0, mask.shape[1] - 1)], 0.0)
+    if pw.shape[0] > 1:
+        c = np.clip(np.floor(ox + 0.5).astype(np.intp) + half, 0, P - 1)
+        r = np.clip(np.floor(oy + 0.5).astype(np.intp) + half, 0, P - 1)
+        w = w * np.take_along_axis(pw, r * P + c, axis=1)
+    return np.ascontiguousarray(w, dtype=np.float64)
