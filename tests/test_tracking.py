@@ -345,12 +345,11 @@ def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     assert near.sum() >= 20
     sel = np.nonzero(near)[0]
     seen = np.stack([rig[1].project(X) for X in truth[:, sel]])  # (T, M, 2) template camera
-    one_way = TrackingConfig(temporal=LSMConfig(round_trip=False),
-                             check=LSMConfig(model="affine", round_trip=False),
-                             spatial=LSMConfig(round_trip=False))
+    both_ways = TrackingConfig(temporal=LSMConfig(), check=LSMConfig(model="affine"),
+                               spatial=LSMConfig())
     errs = {}
-    for name, m, cfg in (("with", masks, TrackingConfig()), ("without", None, one_way),
-                         ("without, round trip", None, TrackingConfig())):
+    for name, m, cfg in (("with", masks, TrackingConfig()), ("without", None, TrackingConfig()),
+                         ("without, round trip", None, both_ways)):
         tr = track(seq, rig, xy0[:, sel], template=1, fps=50.0, masks=m, config=cfg)
         e = np.linalg.norm(tr.xy[:, 1] - seen, axis=-1)
         errs[name] = (tr.tracked[-1].mean(), np.nanmedian(np.where(np.isfinite(e), e, 99.0)[-1]))

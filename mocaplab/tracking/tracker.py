@@ -62,14 +62,21 @@ __all__ = ["TrackingConfig", "track"]
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    temporal: LSMConfig = field(default_factory=LSMConfig)  # frame to frame (and anchored)
-    #                               matching in one camera (second order: half the drift of
-    #                               the affine model on the studio walk)
-    check: LSMConfig = field(default_factory=lambda: LSMConfig(model="affine"))  # temporal
-    #                               matching in the other cameras: a start for the spatial
-    #                               match and a check of it (their positions are the spatial
-    #                               matches', so their drift does not add up)
-    spatial: LSMConfig = field(default_factory=LSMConfig)  # template camera to the others
+    # The three matchers work one way (round_trip=False).  With the round trip the tracks are
+    # better (default walk: 3-D error over predicted sigma 3.73 -> 1.76, RMS 6.65 -> 5.56 mm,
+    # false after the filters 4.27 -> 3.32 %, survival 0.548 -> 0.556) but the body fitting,
+    # whose weights were set with the one-way sigmas, gets worse (MPJPE 19.3 -> 20.7 mm, the
+    # occluded arm 20.3 -> 26.8 mm): turn it on where the trajectories themselves are the
+    # result.
+    temporal: LSMConfig = field(default_factory=lambda: LSMConfig(round_trip=False))  # frame
+    #                               to frame (and anchored) matching in one camera (second
+    #                               order: half the drift of the affine model on the walk)
+    check: LSMConfig = field(default_factory=lambda: LSMConfig(model="affine", round_trip=False))
+    #                               temporal matching in the other cameras: a start for the
+    #                               spatial match and a check of it (their positions are the
+    #                               spatial matches', so their drift does not add up)
+    spatial: LSMConfig = field(default_factory=lambda: LSMConfig(round_trip=False))  # template
+    #                               camera to the others
     radius: int = 4               # search box half side around the prediction, pixels
     retry_radius: int = 12        # the one retry, around the neighbours' motion
     leader_spacing: int = 8       # points with no history: leaders this far apart (pixels)
