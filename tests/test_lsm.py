@@ -516,6 +516,11 @@ def test_round_trip_agrees_with_matching_back_by_hand(rng, model):
         assert np.allclose(both.std_xy[i], np.sqrt(np.diag(both.cov_xy[i])), rtol=1e-12)
     assert n_back >= 15
     assert np.array_equal(both.reason[~fwd.success], fwd.reason[~fwd.success])
+    # one point alone carries its weights over as in a batch
+    i = int(np.nonzero(both.success)[0][0])
+    alone = lsm_match(T, S, t[i:i + 1], start[i:i + 1], template_mask=mask,
+                      weights=taper[i:i + 1], config=LSMConfig(model=model))
+    assert np.array_equal(alone.cov_xy[0], both.cov_xy[i])
 
 
 def test_round_trip_makes_matches_at_a_depth_edge_honest(rng):

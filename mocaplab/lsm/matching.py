@@ -444,7 +444,7 @@ def _round_trip(out: LSMResult, T: Prefiltered, S: Prefiltered, txy, mask, pw, l
     det = a1 * b2 - a2 * b1  # away from 0: the kernel bounds the singular values (SCALE)
     inv = np.ascontiguousarray(np.stack([b2 / det, -a2 / det, -b1 / det, a1 / det], 1))
     t = np.ascontiguousarray(txy[sel])
-    weights = _back_weights(t, inv, mask, pw if pw.shape[0] == 1 else pw[sel], settings.half)
+    weights = _back_weights(t, inv, mask, pw if pw.shape[1] == 1 else pw[sel], settings.half)
     back = _empty_result(len(sel))
     match_batch(S.coef, T.coef, sample_box(S), sample_box(T), np.ones((1, 1)), weights,
                 Batch(np.ascontiguousarray(out.xy[sel]), t, inv, np.zeros((len(sel), 3))),
@@ -465,8 +465,9 @@ def _round_trip(out: LSMResult, T: Prefiltered, S: Prefiltered, txy, mask, pw, l
 def _back_weights(t, inv, mask, pw, half: int) -> np.ndarray:
     """Pixel weights (N, n) of the matches back, or (1, 1) for none: at each pixel of a search
     patch, the template weight of the pixel it maps to through ``inv`` (the mask's there, times
-    the nearest pixel's of the point's own patch weights ``pw`` (N, n))."""
-    if mask.shape[0] == 1 and pw.shape[0] == 1:
+    the nearest pixel's of the point's own patch weights ``pw`` (N, n); (1, 1) masks and
+    weights are none)."""
+    if mask.shape[0] == 1 and pw.shape[1] == 1:
         return np.ones((1, 1))
     P = 2 * half + 1
     yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
@@ -479,7 +480,7 @@ def _back_weights(t, inv, mask, pw, half: int) -> np.ndarray:
         r = np.floor(t[:, 1:2] + oy + 0.5).astype(np.intp)
         inside = (c >= 0) & (c < mask.shape[1]) & (r >= 0) & (r < mask.shape[0])
         w = np.where(inside, mask[np.clip(r, 0, mask.shape[0] - 1), np.clip(c, 0, mask.shape[1] - 1)], 0.0)
-    if pw.shape[0] > 1:
+    if pw.shape[1] > 1:
         c = np.clip(np.floor(ox + 0.5).astype(np.intp) + half, 0, P - 1)
         r = np.clip(np.floor(oy + 0.5).astype(np.intp) + half, 0, P - 1)
         w = w * np.take_along_axis(pw, r * P + c, axis=1)
