@@ -58,8 +58,7 @@ from .quadratic import SecondOrderWork, gauss_newton, monomials
 from .spline import inside, patch_inside, resample, resample_axes, spline_weights, taps_grad
 
 __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "ROUND_TRIP", "SCALE", "SHIFT",
-           "SINGULAR",
-           "Batch", "Settings", "Work", "match_batch"]
+           "SINGULAR", "Batch", "Settings", "Work", "match_batch"]
 
 # Numba's disk cache knows only this file: the compiled helpers inlined here from
 # correlation.py, linalg.py, quadratic.py, spline.py are not part of its key, so this digest

@@ -478,8 +478,9 @@ def _back_weights(t, inv, mask, pw, half: int) -> np.ndarray:
     if mask.shape[0] > 1:
         c = np.floor(t[:, 0:1] + ox + 0.5).astype(np.intp)
         r = np.floor(t[:, 1:2] + oy + 0.5).astype(np.intp)
-        inside = (c >= 0) & (c < mask.shape[1]) & (r >= 0) & (r < mask.shape[0])
-        w = np.where(inside, mask[np.clip(r, 0, mask.shape[0] - 1), np.clip(c, 0, mask.shape[1] - 1)], 0.0)
+        H, W = mask.shape
+        inside = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+        w = np.where(inside, mask[np.clip(r, 0, H - 1), np.clip(c, 0, W - 1)], 0.0)
     if pw.shape[1] > 1:
         c = np.clip(np.floor(ox + 0.5).astype(np.intp) + half, 0, P - 1)
         r = np.clip(np.floor(oy + 0.5).astype(np.intp) + half, 0, P - 1)
