@@ -688,6 +688,7 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
                            "residuals": body.residuals, "outliers": body.outliers,
                            "seconds": body.seconds},
               "per_frame": seq.per_frame, "exports": exports,
+              "functional_joints": seq.functional,
               "reacquired": None if seq.reacquired is None else int(seq.reacquired.sum()),
               "warnings": fitting_warnings(seq.per_frame, body.residuals,
                                            int(np.isfinite(traj.xyz[clicks.frame - int(

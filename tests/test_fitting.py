@@ -89,7 +89,8 @@ def test_every_observation_type_has_the_jacobian_of_its_residuals(model):
         attractors=Attractors(X, 0.003, part, np.full(200, 7.0)),
         attached=Attached(g.normal(0, 0.05, (30, 3)), g.integers(0, 17, 30),
                           g.normal(0, 0.5, (30, 3)), 0.01),
-        joints=Joints3D(["thigh_l", "hand_r"], g.normal(0, 0.5, (2, 3)), 0.02),
+        joints=Joints3D(["thigh_l", "hand_r"], g.normal(0, 0.5, (2, 3)),  # one direction free
+                        weight=np.array([[[50, 0, 0], [0, 0, 0], [0, 10, 40]], np.eye(3) * 50])),
         clicks=Joints2D(cams, ["shank_l", "forearm_r"], g.uniform(200, 500, (2, 2, 2)), 4.0),
         reference=theta + 0.1)
     ps = body_parameters(model, state, ["motion", "lengths", "shape", "radii"])

@@ -28,6 +28,7 @@ from ..body.model import default_model
 from ..camera import default_template
 from ..dataset import Dataset, MemoryDataset
 from ..fitting import fit
+from ..fitting.functional import FunctionalConfig
 from ..fitting.initial import clicks_from_dict, initial_posture
 from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
 from ..stages import (
@@ -105,7 +106,10 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                                            images=images, executor=pool),
             "no_reacquisition": fit_sequence(model, list(rig), kept, clicks,
                                              replace(SequenceConfig(), reacquire=None),
-                                             masks=masks, executor=pool)}
+                                             masks=masks, executor=pool),
+            "functional": fit_sequence(model, list(rig), kept, clicks,
+                                       replace(SequenceConfig(), functional=FunctionalConfig()),
+                                       masks=masks, images=images, executor=pool)}
     true_joints = truth.joints[:, column]                       # (T, D, 3)
     true_theta = truth.states[:, column]
     parts = sk.part_names
@@ -159,6 +163,15 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
     n_req = int(seq.reacquired.sum()) if seq.reacquired is not None else 0
     worst = int(np.argmax(per_part))
+    fun = variants["functional"]
+    functional = ", ".join(
+        f"{name} ({v['frames']} frames, sigmas {'/'.join(f'{x:.0f}' for x in v['sigma_mm'])} mm, "
+        f"moved {v['moved_mm']:.0f} mm)" for name, v in fun.functional.items()) or "none"
+    fun_err = joint_errors(model, fun.state.theta, fun.state.scales, true_joints, parts,
+                           fun.world_from_fit)
+    fun_len = 1000 * np.abs(sk.bone_lengths(fun.state.scales) - true_lengths)
+    knees = [parts.index(f"shank_{s}") for s in "lr"]
+    arm_cols = [parts.index(f"{p}_{worst_arm}") for p in ("upper_arm", "forearm", "hand")]
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
     return [
         Figure("frames", T, "", note=f"{T} frames; the stages' surface of frame {k0} and its "
@@ -207,6 +220,13 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                note=f"{n_req} lost points re-acquired by the matcher where the fitted model "
                     f"predicted them; the {'left' if worst_arm == 'l' else 'right'} arm "
                     f"{arms[worst_arm]:.1f} mm with them, {no_req[1]:.1f} mm without"),
+        Figure("functional_joints_mpjpe_mm", float(1000 * fun_err.mean()), "mm",
+               peer={"name": "without them (the default)", "value": float(1000 * err.mean())},
+               note=f"joint centres from the tracked parts' motion ({functional}); knees "
+                    f"{1000 * fun_err[:, knees].mean():.1f} mm with them, "
+                    f"{1000 * err[:, knees].mean():.1f} without; limb lengths "
+                    f"{fun_len.mean():.1f} mm off with them; the worse arm "
+                    f"{1000 * fun_err[:, arm_cols].mean():.1f} mm"),
         Figure("alternating_mpjpe_mm", compare["alternating"][0], "mm",
                peer={"name": "all groups at once", "value": compare["joint"][0]},
                note=f"frame {k0}'s body fit from the clicks: alternating {compare['alternating'][1]:.1f} s "

@@ -10,6 +10,8 @@ of every frame) so that it conforms to the stereo and tracking data:
   residual, analytic Jacobian and a-priori sigma (eq. 9-12, 14-15);
 - :mod:`~mocaplab.fitting.solve`: segmentation, the alternation of skeleton
   and primitive parameters, and the joint minimum of eq. 13;
+- :mod:`~mocaplab.fitting.functional`: joint centres from the tracked
+  points' motion (the articulations the tracking reveals, section 4.2);
 - :mod:`~mocaplab.fitting.initial`: the initial posture from a few clicked
   joints, by forward intersection and inverse kinematics;
 - :mod:`~mocaplab.fitting.sequence`: the whole sequence, from the tracking.

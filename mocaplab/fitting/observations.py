@@ -155,20 +155,40 @@ class Joints3D:
         Part names; the joint is the part's origin (a thigh's is the hip).
     xyz : array_like, shape (K, 3)
         NaN rows are ignored.
-    sigma : float or array_like, shape (K,)
-        Metres.
+    sigma : float or array_like, shape (K,), optional
+        Metres, the same in every direction (give this or ``weight``).
+    weight : array_like, shape (K, 3, 3), optional
+        Instead of ``sigma``: the square root of each joint's information
+        matrix (per metre), ``W^T W = C^-1``.  The residual is
+        ``W (model - observed)``, so a direction that ``W`` leaves out (a
+        zero row: the axis of a hinge, along which a functional joint centre
+        is not measured) is not pulled at all.
     """
 
     parts: tuple[str, ...]
     xyz: np.ndarray
-    sigma: np.ndarray
+    sigma: np.ndarray | None = None
+    weight: np.ndarray | None = None
 
     def __post_init__(self):
         parts = tuple(str(p) for p in self.parts)
         X = check_array("Joints3D.xyz", self.xyz, (len(parts), 3))
         object.__setattr__(self, "parts", parts)
         object.__setattr__(self, "xyz", frozen_array(X))
-        object.__setattr__(self, "sigma", frozen_array(_sigma("Joints3D.sigma", self.sigma, len(parts))))
+        if (self.sigma is None) == (self.weight is None):
+            raise ConfigError("Joints3D: expected either sigma or weight")
+        if self.weight is not None:
+            W = check_array("Joints3D.weight", self.weight, (len(parts), 3, 3), finite=True)
+            object.__setattr__(self, "weight", frozen_array(W))
+        else:
+            object.__setattr__(self, "sigma",
+                               frozen_array(_sigma("Joints3D.sigma", self.sigma, len(parts))))
+
+    def whitening(self) -> np.ndarray:
+        """(K, 3, 3): ``weight``, or ``I / sigma``."""
+        if self.weight is not None:
+            return self.weight
+        return np.eye(3)[None] / self.sigma[:, None, None]
 
 
 @dataclass(frozen=True)
@@ -353,11 +373,12 @@ def _joint_positions(pose: Pose, parts: Sequence[str]):
 
 
 def joint_residuals(pose: Pose, obs: Joints3D):
-    """Model joints minus observed joints over sigma, for the rows that are finite."""
+    """Model joints minus observed joints, whitened (``Joints3D.whitening``), finite rows."""
     X, J = _joint_positions(pose, obs.parts)
     ok = np.isfinite(obs.xyz).all(axis=1)
-    r = (X - obs.xyz)[ok] / obs.sigma[ok, None]
-    return r.ravel(), (J[ok] / obs.sigma[ok, None, None]).reshape(-1, pose.n_columns)
+    W = obs.whitening()[ok]
+    r = np.einsum("kij,kj->ki", W, (X - obs.xyz)[ok])
+    return r.ravel(), np.einsum("kij,kjn->kin", W, J[ok]).reshape(-1, pose.n_columns)
 
 
 def click_residuals(pose: Pose, obs: Joints2D):

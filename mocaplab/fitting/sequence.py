@@ -11,6 +11,11 @@ steps of :func:`fit_sequence`:
    primitive parameters (section 4.3);
 3. the tracked points attached to the parts they lie on in that frame: their
    coordinates in their part's frame (segmentation, section 3.3);
+3b. optionally (``SequenceConfig.functional``), the articulations the
+   tracking reveals (section 4.2): every joint centre that the motions of the
+   points on both sides of it measure (:mod:`mocaplab.fitting.functional`),
+   and the body of step 2 fitted again with them (they fix where along a
+   limb its joints lie, which the surface cannot), the points attached again;
 4. every other frame, outward from the clicked one: a start predicted from
    the frames before it (constant angular velocity), then the motion fitted to
    the frame's tracked points, both as attractors of their nearest part's
@@ -48,6 +53,7 @@ from ..camera import Camera
 from ..errors import ConfigError
 from ..progress import progress_bar
 from ..tracking import Trajectories
+from .functional import FunctionalConfig, functional_joints
 from .initial import Clicks, initial_posture, triangulate_clicks
 from .layout import BodyState
 from .observations import Attached, Attractors, FrameObservations, Joints2D, Pose
@@ -96,6 +102,12 @@ class SequenceConfig:
         sees them, and their frames refitted
         (:mod:`mocaplab.fitting.reacquire`); None (or no images given) leaves
         it out.
+    functional : FunctionalConfig or None
+        Step 3b: joint centres from the parts' tracked motions; None (the
+        default) leaves it out.  On the studio walk it puts the knees where
+        they are (the right knee 23 -> 6 mm) but the sequence as a whole
+        comes out worse, through the hidden arm, which diverges in a third of
+        the frames under any change of the body (`mocaplab bench fit`).
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
@@ -113,6 +125,7 @@ class SequenceConfig:
     lengths: FitConfig = field(default_factory=lambda: FitConfig(
         free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
+    functional: FunctionalConfig | None = None
 
     def __post_init__(self):
         if not isinstance(self.keyframes, int) or self.keyframes < 0:
@@ -159,6 +172,10 @@ class SequenceFit:
         world frame); None without re-acquisition.
     reacquired : ndarray of int, shape (F,)
         Points re-acquired in every frame.
+    functional : dict
+        Step 3b: per joint centre measured (its child part's name), the
+        frames used, the variance factor, the sigmas of its measured
+        directions and how far it moved the model's joint (mm).
     """
 
     state: BodyState
@@ -170,6 +187,7 @@ class SequenceFit:
     seconds: float
     trajectories: Trajectories | None = None
     reacquired: np.ndarray | None = None
+    functional: dict = field(default_factory=dict)
 
 
 def upright_rotation(joints) -> np.ndarray:
@@ -340,6 +358,21 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     # 3. tracked points attached to their parts
     parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                           outlier=config.body.outlier)
+    # 3b. the joint centres their motions measure, and the body again with them
+    centres, functional = None, {}
+    if config.functional is not None:
+        sk = model.skeleton
+        prior = sk.joint_positions(shape.theta[0], shape.scales)[[p.node for p in sk.parts]]
+        centres, functional = functional_joints(sk, traj.xyz, parts, row0, prior,
+                                                config.functional)
+    if centres is not None:
+        # from the clicks' posture again, not on from the first fit: a second pass of the
+        # same fit drifts (the arms' lengths by a centimetre, the sequence worse)
+        obs0 = replace(obs0, joints=centres)
+        body = fit(model, [obs0], initial, config.body)
+        shape = body.state
+        parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
+                              outlier=config.body.outlier)
     # 4. every frame's motion, outward from the clicked frame: each starts from its
     # predecessors' (constant angular velocity), so a limb with few points follows
     # the motion instead of starting from the clicked frame's posture
@@ -347,7 +380,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                                       attach_sigma=config.attach_sigma,
                                       max_attached=config.max_attached,
                                       clicks=j2 if row == row0 else None),
-                   **outline(row))
+                   joints=centres if row == row0 else None, **outline(row))
            for row in range(len(frames))]
     motion = replace(config.motion, smooth_sigma=None)  # the clicked frame: no neighbour yet
     thetas = np.zeros((len(frames), model.skeleton.n_dofs))
@@ -416,11 +449,11 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                 obs[k] = replace(frame_observations(
                     traj, k, parts=parts, local=local, attach_sigma=config.attach_sigma,
                     max_attached=config.max_attached, clicks=j2 if k == row0 else None),
-                    silhouettes=obs[k].silhouettes, inside=obs[k].inside)
+                    silhouettes=obs[k].silhouettes, inside=obs[k].inside, joints=obs[k].joints)
             thetas = refit(rows, thetas, per_frame, "refit")
         tracks = replace(traj, xyz=traj.xyz @ R, cov=R.T @ traj.cov @ R)
     for k in range(len(frames)):
         per_frame[k] = {**per_frame[k], "reacquired": int(found[k])}
     state = replace(shape, theta=thetas)
     return SequenceFit(state, frames, R.T, initial, body, per_frame,
-                       round(time.perf_counter() - t0, 2), tracks, found)
+                       round(time.perf_counter() - t0, 2), tracks, found, functional)
