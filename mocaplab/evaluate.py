@@ -58,12 +58,14 @@ __all__ = [
 ]
 
 
-def similarity_transform(src, dst):
+def similarity_transform(src, dst, *, with_scale: bool = True):
     """Least squares similarity ``dst ~ s R src + t`` (Umeyama 1991).
 
     Parameters
     ----------
     src, dst : array_like, shape (N, 3)
+    with_scale : bool
+        False: a rigid motion, ``s = 1`` (Kabsch's rotation).
 
     Returns
     -------
@@ -79,7 +81,7 @@ def similarity_transform(src, dst):
     D = np.eye(3)
     D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
     R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (A**2).sum(1).mean())
+    s = float(np.trace(np.diag(S) @ D) / (A**2).sum(1).mean()) if with_scale else 1.0
     return s, R, mb - s * R @ ma
 
 

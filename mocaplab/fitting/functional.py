@@ -43,6 +43,8 @@ import numpy as np
 
 from ..body.skeleton import Skeleton
 from ..errors import ConfigError, ShapeError
+from ..evaluate import similarity_transform
+from ..rotations import rotvec_from_matrix, skew
 from .observations import Joints3D
 
 __all__ = ["FunctionalConfig", "functional_joints", "part_motions", "rigid_motion"]
@@ -109,11 +111,6 @@ class FunctionalConfig:
                               f"{self.conditioning!r}")
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 @dataclass(frozen=True)
 class RigidMotion:
     """``x -> R x + t`` with a first-order covariance for the image of any point.
@@ -135,16 +132,8 @@ class RigidMotion:
 
     def covariance(self, x: np.ndarray) -> np.ndarray:
         """Covariance (3, 3) of the image of the point ``x``."""
-        K = _skew(self.apply(x) - self.centroid)
+        K = skew(self.apply(x) - self.centroid)
         return self.sigma2 / self.n * np.eye(3) + K @ self.rotation_cov @ K.T
-
-
-def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ca, cb = A.mean(axis=0), B.mean(axis=0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
 
 
 def rigid_motion(A, B, *, trim: float = 3.0, floor: float = 0.004, min_points: int = 4
@@ -163,7 +152,7 @@ def rigid_motion(A, B, *, trim: float = 3.0, floor: float = 0.004, min_points: i
     for _ in range(3):
         if keep.sum() < min_points:
             return None
-        R, t = _kabsch(A[keep], B[keep])
+        _, R, t = similarity_transform(A[keep], B[keep], with_scale=False)
         res = np.linalg.norm(A @ R.T + t - B, axis=1)
         new = res <= max(trim * np.median(res[keep]), floor)
         if np.array_equal(new, keep):
@@ -171,7 +160,7 @@ def rigid_motion(A, B, *, trim: float = 3.0, floor: float = 0.004, min_points: i
         keep = new
     if keep.sum() < min_points:
         return None
-    R, t = _kabsch(A[keep], B[keep])
+    _, R, t = similarity_transform(A[keep], B[keep], with_scale=False)
     Q = A[keep] @ R.T + t
     n = int(keep.sum())
     sigma2 = float(np.sum((Q - B[keep]) ** 2) / max(3 * n - 6, 1))
@@ -214,7 +203,7 @@ def part_motions(xyz, parts, row0: int, n_parts: int, config: FunctionalConfig =
 def _centre(motions_p, motions_c, prior: np.ndarray, config: FunctionalConfig):
     """SCoRE for one joint: (centre, weight (3, 3), frames, variance factor) or None."""
     def turn(a, b):       # the child's rotation relative to its parent since row0, radians
-        return np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1.0) / 2.0, -1.0, 1.0))
+        return np.linalg.norm(rotvec_from_matrix(a.R.T @ b.R))
 
     pairs = [(a, b) for a, b in zip(motions_p, motions_c, strict=True)
              if a is not None and b is not None and turn(a, b) >= config.min_rotation]
