@@ -7,13 +7,12 @@ Every subcommand's --help says what it does and lists its flags; the README
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import re
 import sys
 from pathlib import Path
 
-from .errors import ConfigError, MocaplabError
+from .errors import MocaplabError
 
 #: The benchmarks ``mocaplab bench`` runs (the keys of ``mocaplab.bench.BENCHES``, named here
 #: so that ``--help`` lists them without importing every benchmark).
@@ -85,25 +84,13 @@ def open_scheduler(scheduler: str):
     """The executor the stages run on, as a context manager.
 
     ``"serial"`` gives ``None`` (everything in this process), ``"processes"``
-    a pool of one worker process per core; any other string (a Dask scheduler
-    address ``tcp://HOST:PORT``) goes to the distributed engine.
+    a pool of one worker process per core, each running the compiled kernels
+    on its share of the cores; any other string (a Dask scheduler address
+    ``tcp://HOST:PORT``, ``"local"``) goes to the distributed engine
+    (:func:`mocaplab.engine.open_executor`, which opens all of them).
     """
-    if scheduler == "serial":
-        return contextlib.nullcontext(None)
-    if scheduler == "processes":
-        import multiprocessing
-        import os
-        from concurrent.futures import ProcessPoolExecutor
+    from .engine import open_executor
 
-        return ProcessPoolExecutor(max(1, os.cpu_count() or 1),
-                                   mp_context=multiprocessing.get_context("spawn"))
-    try:
-        from .engine import open_executor
-    except ImportError:
-        raise ConfigError(f"--scheduler: expected serial, processes or a Dask scheduler address "
-                          f"(tcp://HOST:PORT), got {scheduler!r}; a scheduler address needs the "
-                          "distributed engine (mocaplab.engine), which this installation "
-                          "lacks") from None
     return open_executor(scheduler)
 
 

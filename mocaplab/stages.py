@@ -689,6 +689,9 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
                            "seconds": body.seconds},
               "per_frame": seq.per_frame, "exports": exports,
               "functional_joints": seq.functional,
+              "hidden_frames": {} if seq.hidden is None else {
+                  name: [int(f) for f in seq.frames[seq.hidden[:, d]]]
+                  for d, name in enumerate(sk.dof_names) if seq.hidden[:, d].any()},
               "reacquired": None if seq.reacquired is None else int(seq.reacquired.sum()),
               "warnings": fitting_warnings(seq.per_frame, body.residuals,
                                            int(np.isfinite(traj.xyz[clicks.frame - int(

@@ -116,6 +116,13 @@ def test_a_joint_that_hardly_turned_or_lacks_points_is_not_measured(skeleton):
                              FunctionalConfig(exclude=("shank_l",)))[0] is None
     with pytest.raises(ConfigError, match="shin_l"):
         functional_joints(skeleton, X, parts, 0, prior, FunctionalConfig(exclude=("shin_l",)))
+    # a centre far from the prior is a false measurement: reported, not used
+    far = prior_with(skeleton, "shank_l", c + [0.0, 0.0, 0.07])
+    got, report = functional_joints(skeleton, X, parts, 0, far)
+    assert got is None and report["shank_l"]["used"] is False
+    assert 65 < report["shank_l"]["moved_mm"] < 75
+    near = prior_with(skeleton, "shank_l", c + [0.0, 0.0, 0.04])
+    assert functional_joints(skeleton, X, parts, 0, near)[1]["shank_l"]["used"] is True
     X, parts, c, _ = two_parts("ball", np.deg2rad(np.full(20, 30.0)), n=8)
     assert functional_joints(skeleton, X, parts, 0, prior)[0] is None
     with pytest.raises(ShapeError, match="prior"):

@@ -356,3 +356,19 @@ def test_command_line_offers_every_preset():
     for name in PRESETS:
         assert build_parser().parse_args(["synth", "out", "--preset", name]).preset == name
     assert set(PRESETS) == {"default", "small", "photo"}
+
+
+def test_the_proportions_variant_config_loads_and_changes_the_subject():
+    """The bench's other subject (``data_synth/configs/proportions.toml``, quoted in the
+    README) is a valid config whose bones differ from the default adult's."""
+    from pathlib import Path
+
+    from data_synth.config import StudioConfig, load_config
+
+    path = Path(__file__).parents[1] / "data_synth" / "configs" / "proportions.toml"
+    cfg = load_config(path)
+    base = StudioConfig()
+    assert cfg.name == "walk-proportions"
+    assert cfg.subject.height < base.subject.height
+    assert cfg.subject.leg_length > 1.0 > cfg.subject.arm_length
+    assert cfg.motion == base.motion and cfg.cameras == base.cameras   # the same walk and rig

@@ -14,9 +14,7 @@ against all at once.
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -27,6 +25,7 @@ from ..body.mesh import isosurface
 from ..body.model import default_model
 from ..camera import default_template
 from ..dataset import Dataset, MemoryDataset
+from ..engine import open_executor
 from ..fitting import fit
 from ..fitting.functional import FunctionalConfig
 from ..fitting.initial import clicks_from_dict, initial_posture
@@ -88,7 +87,7 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     T = meta.frame_count
     twin = MemoryDataset.from_dataset(ds)
     twin.save_rig(truth.rig)
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with open_executor("processes", workers=2) as pool:
         run_surface(twin, SurfaceStageConfig(frames=(k0,)))
         track_report = run_tracking(twin, TrackingStageConfig(start=k0), executor=pool)
         kept = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
@@ -109,7 +108,10 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                                              masks=masks, executor=pool),
             "functional": fit_sequence(model, list(rig), kept, clicks,
                                        replace(SequenceConfig(), functional=FunctionalConfig()),
-                                       masks=masks, images=images, executor=pool)}
+                                       masks=masks, images=images, executor=pool),
+            "no_hidden": fit_sequence(model, list(rig), kept, clicks,
+                                      replace(SequenceConfig(), hidden_sigma=None),
+                                      masks=masks, images=images, executor=pool)}
     true_joints = truth.joints[:, column]                       # (T, D, 3)
     true_theta = truth.states[:, column]
     parts = sk.part_names
@@ -163,15 +165,17 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
     n_req = int(seq.reacquired.sum()) if seq.reacquired is not None else 0
     worst = int(np.argmax(per_part))
-    fun = variants["functional"]
     functional = ", ".join(
         f"{name} ({v['frames']} frames, sigmas {'/'.join(f'{x:.0f}' for x in v['sigma_mm'])} mm, "
-        f"moved {v['moved_mm']:.0f} mm)" for name, v in fun.functional.items()) or "none"
+        f"moved {v['moved_mm']:.0f} mm{'' if v['used'] else ', not used'})"
+        for name, v in variants["functional"].functional.items()) or "none"
+    fun = variants["functional"]
     fun_err = joint_errors(model, fun.state.theta, fun.state.scales, true_joints, parts,
                            fun.world_from_fit)
     fun_len = 1000 * np.abs(sk.bone_lengths(fun.state.scales) - true_lengths)
     knees = [parts.index(f"shank_{s}") for s in "lr"]
     arm_cols = [parts.index(f"{p}_{worst_arm}") for p in ("upper_arm", "forearm", "hand")]
+    no_hid = variant(variants["no_hidden"])
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
     return [
         Figure("frames", T, "", note=f"{T} frames; the stages' surface of frame {k0} and its "
@@ -225,8 +229,15 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                note=f"joint centres from the tracked parts' motion ({functional}); knees "
                     f"{1000 * fun_err[:, knees].mean():.1f} mm with them, "
                     f"{1000 * err[:, knees].mean():.1f} without; limb lengths "
-                    f"{fun_len.mean():.1f} mm off with them; the worse arm "
-                    f"{1000 * fun_err[:, arm_cols].mean():.1f} mm"),
+                    f"{fun_len.mean():.1f} / {len_err.mean():.1f} mm off; the worse arm "
+                    f"{1000 * fun_err[:, arm_cols].mean():.1f} / {arms[worst_arm]:.1f} mm"),
+        Figure("hidden_limbs_mpjpe_mm", float(1000 * err.mean()), "mm",
+               peer={"name": "without the hidden limbs' gap filling", "value": no_hid[0]},
+               note=f"DoFs whose parts drew fewer than {SequenceConfig().hidden_points} "
+                    f"observations held and interpolated across the gap "
+                    f"({int(seq.hidden.sum())} DoF-frames); the "
+                    f"{'left' if worst_arm == 'l' else 'right'} arm {arms[worst_arm]:.1f} mm with "
+                    f"it, {no_hid[1]:.1f} mm without"),
         Figure("alternating_mpjpe_mm", compare["alternating"][0], "mm",
                peer={"name": "all groups at once", "value": compare["joint"][0]},
                note=f"frame {k0}'s body fit from the clicks: alternating {compare['alternating'][1]:.1f} s "

@@ -10,10 +10,8 @@ tracks go through the same forward intersection.
 
 from __future__ import annotations
 
-import multiprocessing
 import resource
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from itertools import pairwise
 
@@ -23,6 +21,7 @@ from data_synth import StudioTruth
 
 from ..camera import Rig, default_template
 from ..dataset import Dataset
+from ..engine import open_executor
 from ..geometry import intersect
 from ..images import foreground_mask, median_background, subtract_background
 from ..surface import SurfaceConfig, auto_seeds, measure
@@ -172,12 +171,12 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
     half = xy0[:, ::2]
     t_half = np.nan
     if full:
-        with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with open_executor("processes", workers=2) as pool:
             t0 = time.perf_counter()
             track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
                   executor=pool)
             t_half = time.perf_counter() - t0
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with open_executor("processes", workers=2) as pool:
         t0 = time.perf_counter()
         traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, masks=masks,
                      executor=pool)

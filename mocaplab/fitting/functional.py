@@ -79,6 +79,12 @@ class FunctionalConfig:
     exclude : tuple of str
         Joints never measured, by their child part's name (``"upper_arm_l"``:
         the left shoulder).
+    max_shift : float
+        Metres: a centre farther than this from the prior (the body fit's
+        joint) is a false measurement and is not used: the clicks and the
+        surface do not misplace a joint by more (on the studio the largest
+        true shift is 3 cm; a neck that barely turned in five frames once
+        came out 12 cm off).
     inflation : float
         Factor on the sigmas.  The frames share their points, so their errors
         are correlated and the least squares covariance, which takes them as
@@ -93,6 +99,7 @@ class FunctionalConfig:
     floor: float = 0.004
     conditioning: float = 0.25
     max_sigma: float = 0.02
+    max_shift: float = 0.06
     inflation: float = 4.0
     exclude: tuple[str, ...] = ()
 
@@ -102,7 +109,7 @@ class FunctionalConfig:
             if not isinstance(v, int) or v < (4 if name == "min_points" else 1):
                 raise ConfigError(f"FunctionalConfig.{name}: expected an integer >= "
                                   f"{4 if name == 'min_points' else 1}, got {v!r}")
-        for name in ("min_rotation", "trim", "floor", "max_sigma", "inflation"):
+        for name in ("min_rotation", "trim", "floor", "max_sigma", "max_shift", "inflation"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"FunctionalConfig.{name}: expected a positive number, got {v!r}")
@@ -268,8 +275,8 @@ def functional_joints(skeleton: Skeleton, xyz, parts, row0: int, prior,
         knee), with their square-root information as ``weight``; None if none.
     report : dict
         Per joint (child part): frames used, variance factor, sigmas of the
-        measured directions (mm), and how far the centre moved from the prior
-        (mm).
+        measured directions (mm), how far the centre moved from the prior
+        (mm), and whether it is used (not beyond ``max_shift``).
 
     Notes
     -----
@@ -304,9 +311,12 @@ def functional_joints(skeleton: Skeleton, xyz, parts, row0: int, prior,
             continue
         c, W, frames, vf = got
         sv = np.linalg.svd(W, compute_uv=False)[:int(np.count_nonzero(np.any(W != 0, axis=1)))]
+        moved = float(np.linalg.norm(c - prior[child]))
         report[name] = {"frames": frames, "variance_factor": round(vf, 2),
                         "sigma_mm": [round(1000 / float(s), 1) for s in sv],
-                        "moved_mm": round(1000 * float(np.linalg.norm(c - prior[child])), 1)}
+                        "moved_mm": round(1000 * moved, 1), "used": moved <= config.max_shift}
+        if moved > config.max_shift:
+            continue
         names.append(name)
         xs.append(c)
         ws.append(W)

@@ -228,7 +228,11 @@ class FrameObservations:
 
     ``reference`` is a pose (D,) the frame should stay near (a prediction
     from its neighbours, or the tracking's), weighted by
-    ``FitConfig.smooth_sigma``.  ``silhouettes`` (outline rays) and
+    ``FitConfig.smooth_sigma``, or by ``reference_sigma`` (D,) where given: a
+    sigma per DoF (radians or metres; inf leaves a DoF free), e.g. tighter
+    for the DoFs of a limb the frame does not see
+    (:mod:`mocaplab.fitting.sequence`).
+    ``silhouettes`` (outline rays) and
     ``inside`` (the masks' distance maps) are
     :class:`~mocaplab.fitting.silhouettes.Silhouettes` and
     :class:`~mocaplab.fitting.silhouettes.MaskDistances`.
@@ -241,6 +245,18 @@ class FrameObservations:
     reference: np.ndarray | None = None
     silhouettes: object | None = None     # silhouettes.Silhouettes
     inside: object | None = None          # silhouettes.MaskDistances
+    reference_sigma: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.reference_sigma is not None:
+            if self.reference is None:
+                raise ConfigError("FrameObservations.reference_sigma: given without a reference")
+            s = np.asarray(self.reference_sigma, dtype=np.float64)
+            if s.shape != np.shape(self.reference) or not np.all(s > 0):
+                raise ConfigError(f"FrameObservations.reference_sigma: expected "
+                                  f"{np.shape(self.reference)} positive sigmas (inf: no prior "
+                                  f"on that DoF), got shape {s.shape}")
+            object.__setattr__(self, "reference_sigma", frozen_array(s))
 
 
 #: Smallest ``|grad ln F|`` (per metre) the attractor residual divides by.
@@ -400,7 +416,8 @@ def click_residuals(pose: Pose, obs: Joints2D):
 
 
 def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=None,
-                    smooth_sigma: tuple[float, float] | None = None, shape_sigma: float | None,
+                    smooth_sigma: tuple[float, float] | None = None, reference_sigma=None,
+                    shape_sigma: float | None,
                     lengths=None, length_sigma: float | None, radius_sigma: float | None):
     """The priors of a frame, each over its own sigma; a sigma of None switches one off.
 
@@ -408,7 +425,8 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
       over ``limit_sigma`` (radians), so the pose may touch its limits but
       pays for passing them;
     - ``reference`` (D,): ``theta - reference`` over ``smooth_sigma`` =
-      (radians for rotations, metres for translations);
+      (radians for rotations, metres for translations), or over
+      ``reference_sigma`` (D,) where given (also when ``smooth_sigma`` is None);
     - the shape parameters near 1 and the radius factors near 1 (a part
       seen by few points keeps the default adult's proportions), the
       length coefficients near ``lengths``.
@@ -430,7 +448,11 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
         over = np.maximum(th - hi, 0.0) + np.minimum(th - lo, 0.0)
         add(over, np.arange(D), limit_sigma)
         Js[-1][np.arange(D), np.arange(D)] *= over != 0
-    if reference is not None and smooth_sigma is not None:
+    if reference is not None and reference_sigma is not None:
+        sig = np.asarray(reference_sigma, dtype=np.float64)
+        add((th - reference) / sig, np.arange(D), 1.0)
+        Js[-1] /= sig[:, None]
+    elif reference is not None and smooth_sigma is not None:
         trans = np.array([d.kind == "translation" for d in sk.dofs])
         sig = np.where(trans, smooth_sigma[1], smooth_sigma[0])
         add((th - reference) / sig, np.arange(D), 1.0)

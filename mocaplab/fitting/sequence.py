@@ -26,9 +26,11 @@ steps of :func:`fit_sequence`:
    along a limb only through the clicks, a joint that bends over the
    sequence fixes it through the motion of the points on both sides of it;
    the points are then attached again with the new lengths;
-5. a smoothing pass, every frame independently and so in parallel through
-   any ``concurrent.futures``-style executor: each refitted with the mean of
-   its neighbours' postures as a reference (temporal smoothness prior);
+5. the DoFs of limbs a frame does not see filled in across the gap
+   (:func:`fill_hidden`), then a smoothing pass, every frame independently
+   and so in parallel through any ``concurrent.futures``-style executor: each
+   refitted with the mean of its neighbours' postures as a reference
+   (temporal smoothness prior);
 6. past the paper: the points the tracking lost, re-acquired by the matcher
    where the fitted model predicts them and sees them
    (:mod:`mocaplab.fitting.reacquire`), and their frames refitted.
@@ -36,8 +38,18 @@ steps of :func:`fit_sequence`:
 Silhouettes (:mod:`mocaplab.fitting.silhouettes`), the outlines of the
 person's masks, are observations of every frame when masks are given.
 
-Points tracked in a frame are the frame's stereo data: the tracking measures
-them by least squares matching in space in every frame (section 2.3).
+Hidden limbs.  The paper's fitted arm lags when it is occluded (section 5).
+A limb that no camera sees carries no tracked point and no outline ray: in
+this studio's walk the arm on the far side then keeps the posture it had
+relative to the chest while the true one swings on, 5-9 cm away after a few
+frames.  So a rotation DoF is *hidden* in a frame (other than the clicked
+one) when the parts it moves (its own and all below) drew fewer than
+``SequenceConfig.hidden_points`` attractors and outline rays in the frame's
+fit (:attr:`~mocaplab.fitting.solve.FitResult.seen`; in step 4, the
+previous frame's).  Its reference prior then tightens to ``hidden_sigma``,
+and before the smoothing pass its angle is interpolated across the gap from
+the frames on either side that see it (held at the nearest one at the
+sequence's ends), as a motion-capture system fills a marker's gap.
 """
 
 from __future__ import annotations
@@ -50,7 +62,7 @@ import numpy as np
 
 from ..body.model import BodyModel
 from ..camera import Camera
-from ..errors import ConfigError
+from ..errors import ConfigError, ShapeError
 from ..progress import progress_bar
 from ..tracking import Trajectories
 from .functional import FunctionalConfig, functional_joints
@@ -61,8 +73,9 @@ from .reacquire import ReacquireConfig, reacquire
 from .silhouettes import mask_distances, silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
-__all__ = ["SequenceConfig", "SequenceFit", "attach", "fit_sequence", "frame_observations",
-           "upright_inputs", "upright_rotation"]
+__all__ = ["SequenceConfig", "SequenceFit", "attach", "dof_parts", "fill_hidden",
+           "fit_sequence", "frame_observations", "hidden_dofs", "upright_inputs",
+           "upright_rotation"]
 
 
 @dataclass(frozen=True)
@@ -102,12 +115,21 @@ class SequenceConfig:
         sees them, and their frames refitted
         (:mod:`mocaplab.fitting.reacquire`); None (or no images given) leaves
         it out.
+    hidden_points : int
+        A rotation DoF is hidden in a frame when the parts it moves drew
+        fewer attractors and outline rays than this in the frame's fit.
+    hidden_sigma : float or None
+        Radians: the reference prior of a hidden DoF (the previous posture in
+        step 4, the gap's interpolation in step 5); None treats every DoF as
+        seen.
     functional : FunctionalConfig or None
         Step 3b: joint centres from the parts' tracked motions; None (the
-        default) leaves it out.  On the studio walk it puts the knees where
-        they are (the right knee 23 -> 6 mm) but the sequence as a whole
-        comes out worse, through the hidden arm, which diverges in a third of
-        the frames under any change of the body (`mocaplab bench fit`).
+        default) leaves it out.  On the studio walk, with the hidden limbs
+        held, it puts the knees where they are (over the sequence 25 -> 10
+        mm, all joints 18.7 -> 16.0 mm), but on a subject of other
+        proportions the body fitted again with them let a hidden leg diverge
+        (`mocaplab bench fit`): the fit of limbs the cameras barely see still
+        moves by centimetres under small changes of the body.
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
@@ -125,6 +147,8 @@ class SequenceConfig:
     lengths: FitConfig = field(default_factory=lambda: FitConfig(
         free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
+    hidden_points: int = 10
+    hidden_sigma: float | None = 0.03
     functional: FunctionalConfig | None = None
 
     def __post_init__(self):
@@ -138,6 +162,13 @@ class SequenceConfig:
         v = self.silhouette_sigma_px
         if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
             raise ConfigError(f"SequenceConfig.silhouette_sigma_px: expected a positive number "
+                              f"or None, got {v!r}")
+        if not isinstance(self.hidden_points, int) or self.hidden_points < 0:
+            raise ConfigError(f"SequenceConfig.hidden_points: expected an integer >= 0, got "
+                              f"{self.hidden_points!r}")
+        v = self.hidden_sigma
+        if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+            raise ConfigError(f"SequenceConfig.hidden_sigma: expected a positive number (radians) "
                               f"or None, got {v!r}")
         if self.max_attached < 1:
             raise ConfigError(f"SequenceConfig.max_attached: expected >= 1, got {self.max_attached}")
@@ -176,6 +207,9 @@ class SequenceFit:
         Step 3b: per joint centre measured (its child part's name), the
         frames used, the variance factor, the sigmas of its measured
         directions and how far it moved the model's joint (mm).
+    hidden : ndarray of bool, shape (F, D)
+        The DoFs held as hidden in every frame (the smoothing pass's, with
+        the re-acquired points' frames updated).
     """
 
     state: BodyState
@@ -188,6 +222,7 @@ class SequenceFit:
     trajectories: Trajectories | None = None
     reacquired: np.ndarray | None = None
     functional: dict = field(default_factory=dict)
+    hidden: np.ndarray | None = None
 
 
 def upright_rotation(joints) -> np.ndarray:
@@ -231,6 +266,49 @@ def _sigmas(cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(np.trace(cov, axis1=-2, axis2=-1) / 3.0, 1e-10, None))
 
 
+def dof_parts(skeleton) -> np.ndarray:
+    """Which parts every DoF moves: bool (D, P), the part on its node and all below it."""
+    out = np.zeros((skeleton.n_dofs, len(skeleton.parts)), bool)
+    for p, part in enumerate(skeleton.parts):
+        out[skeleton.ancestors(part.node), p] = True
+    return out
+
+
+def hidden_dofs(skeleton, seen, min_points: int) -> np.ndarray:
+    """The rotation DoFs that frames do not see: bool (F, D).
+
+    ``seen`` (F, P) counts the observations that fell on each part in each
+    frame (:attr:`~mocaplab.fitting.solve.FitResult.seen`).  A DoF is hidden
+    in a frame when the parts it moves (:func:`dof_parts`) have fewer than
+    ``min_points`` of them together.  Translations (the root's) are never
+    hidden.
+    """
+    seen = np.asarray(seen)
+    P = len(skeleton.parts)
+    if seen.ndim != 2 or seen.shape[1] != P:
+        raise ShapeError(f"hidden_dofs: expected seen of shape (F, {P}), got {seen.shape}")
+    on_dof = seen @ dof_parts(skeleton).T.astype(np.int64)             # (F, D)
+    rotation = np.array([d.kind != "translation" for d in skeleton.dofs])
+    return (on_dof < min_points) & rotation
+
+
+def fill_hidden(thetas, hidden) -> np.ndarray:
+    """Every hidden DoF's values (F, D) interpolated across its gap.
+
+    Linearly between the frames that see it on either side of a gap, held at
+    the nearest such frame where the gap reaches the sequence's start or end;
+    a DoF hidden in every frame is left as it is.
+    """
+    out = np.array(thetas, dtype=np.float64)
+    frames = np.arange(len(out))
+    for d in range(out.shape[1]):
+        seen = ~hidden[:, d]
+        if seen.all() or not seen.any():
+            continue
+        out[~seen, d] = np.interp(frames[~seen], frames[seen], out[seen, d])
+    return out
+
+
 def attach(model: BodyModel, state: BodyState, xyz, *, outlier: float) -> tuple[np.ndarray, np.ndarray]:
     """Points of one frame attached to their nearest part: part (N,) (-1: none) and their
     coordinates in the part's frame (N, 3)."""
@@ -269,7 +347,7 @@ def _fit_one(model: BodyModel, obs: FrameObservations, start: BodyState, config:
     """One frame's motion fit (a module-level function: process executors pickle it)."""
     t0 = time.perf_counter()
     res = fit(model, [obs], start, config)
-    return res.state.theta[0], {
+    return res.state.theta[0], res.seen[0], {
         "success": res.success, "cost": round(res.cost[-1], 3),
         "seconds": round(time.perf_counter() - t0, 3),
         "attractors": 0 if obs.attractors is None else len(obs.attractors),
@@ -382,10 +460,31 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                                       clicks=j2 if row == row0 else None),
                    joints=centres if row == row0 else None, **outline(row))
            for row in range(len(frames))]
+    # the DoFs each frame does not see, and their reference sigmas
+    sk = model.skeleton
+    translation = np.array([d.kind == "translation" for d in sk.dofs])
+    hidden = np.zeros((len(frames), sk.n_dofs), bool)
+
+    seen = np.zeros((len(frames), len(sk.parts)), np.int64)   # each frame's fit's data per part
+
+    def hidden_in(row, counts):
+        """The DoFs of row ``row`` hidden by ``counts`` (P,) of observations per part."""
+        if config.hidden_sigma is None or row == row0:      # the clicks see every joint
+            return np.zeros(sk.n_dofs, bool)
+        return hidden_dofs(sk, counts[None], config.hidden_points)[0]
+
+    def reference_sigma(row, smooth_sigma):
+        """Per DoF: hidden_sigma where hidden, else smooth_sigma (inf without one)."""
+        if not hidden[row].any():
+            return None
+        rot, trans = (np.inf, np.inf) if smooth_sigma is None else smooth_sigma
+        base = np.where(translation, trans, rot)
+        return np.where(hidden[row], config.hidden_sigma, base)
+
     motion = replace(config.motion, smooth_sigma=None)  # the clicked frame: no neighbour yet
     thetas = np.zeros((len(frames), model.skeleton.n_dofs))
     per_frame: list = [None] * len(frames)
-    thetas[row0], per_frame[row0] = _fit_one(model, obs[row0], shape, motion)
+    thetas[row0], seen[row0], per_frame[row0] = _fit_one(model, obs[row0], shape, motion)
     bar = progress_bar(total=len(frames), desc="fit frames", disable=not progress)
     for rows in (range(row0 + 1, len(frames)), range(row0 - 1, -1, -1)):
         rows = list(rows)
@@ -397,17 +496,25 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             else:
                 start = _displaced(model, thetas[prev], parts, local, traj, prev, row)
             # the previous posture as the reference: a part the frame does not see
-            # stays where it was rather than flying off on its last velocity
-            thetas[row], per_frame[row] = _fit_one(
-                model, replace(obs[row], reference=thetas[prev]), shape.with_theta(start),
-                config.motion)
+            # stays where it was rather than flying off on its last velocity (held
+            # tighter where the previous frame saw nothing of it)
+            hidden[row] = hidden_in(row, seen[prev])
+            thetas[row], seen[row], per_frame[row] = _fit_one(
+                model, replace(obs[row], reference=thetas[prev],
+                               reference_sigma=reference_sigma(row, config.motion.smooth_sigma)),
+                shape.with_theta(start), config.motion)
             bar.update(1)
     bar.close()
+
+    hidden = np.stack([hidden_in(row, seen[row]) for row in range(len(frames))])
     # 4b. the lengths over key frames, then the points attached again with them
     if config.keyframes > 1 and len(frames) > 2:
         keys = np.unique(np.r_[row0, np.round(np.linspace(0, len(frames) - 1,
                                                           config.keyframes)).astype(int)])
-        res = fit(model, [obs[k] for k in keys], shape.with_theta(thetas[keys]), config.lengths)
+        # a hidden limb held where step 4 left it: the key frames have no neighbours
+        held = [replace(obs[k], reference=thetas[k], reference_sigma=reference_sigma(k, None))
+                if hidden[k].any() else obs[k] for k in keys]
+        res = fit(model, held, shape.with_theta(thetas[keys]), config.lengths)
         shape = replace(shape, scales=res.state.scales)
         thetas[keys] = res.state.theta
         parts, local = attach(model, shape.with_theta(thetas[row0]),
@@ -417,17 +524,20 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                    max_attached=config.max_attached).attached)
                for row, o in enumerate(obs)]
     # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
-    # postures as its reference
+    # postures as its reference; a hidden DoF's reference is its gap's interpolation
     def refit(rows, thetas, per_frame, desc):
-        ref = thetas.copy()
+        filled = fill_hidden(thetas, hidden)
+        ref = filled.copy()
         if len(frames) > 2:
-            ref[1:-1] = 0.5 * (thetas[:-2] + thetas[2:])
-        jobs = [(model, replace(obs[k], reference=ref[k]), shape.with_theta(thetas[k]),
-                 config.motion) for k in rows]
+            ref[1:-1] = 0.5 * (filled[:-2] + filled[2:])
+        ref[hidden] = filled[hidden]
+        jobs = [(model, replace(obs[k], reference=ref[k],
+                                reference_sigma=reference_sigma(k, config.motion.smooth_sigma)),
+                 shape.with_theta(filled[k]), config.motion) for k in rows]
         out = _map(executor, _fit_one, jobs, progress, desc)
         thetas = thetas.copy()
         for k, o in zip(rows, out, strict=True):
-            thetas[k], per_frame[k] = o
+            thetas[k], seen[k], per_frame[k] = o
         return thetas
 
     if config.smooth and len(frames) > 2:
@@ -438,6 +548,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     tracks = None
     if images is not None and config.reacquire is not None:
         for _ in range(config.reacquire.passes):
+            before = traj.xyz
             traj, new = reacquire(model, replace(shape, theta=thetas), cameras, traj, parts,
                                   local, images, row0=row0, masks=masks,
                                   config=config.reacquire)
@@ -445,6 +556,10 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             rows = [int(k) for k in np.nonzero(new)[0]]
             if not rows:
                 break
+            for k in rows:  # the re-acquired points see their parts
+                got = np.isfinite(traj.xyz[k]).all(axis=1) & ~np.isfinite(before[k]).all(axis=1)
+                counts = seen[k] + np.bincount(parts[got & (parts >= 0)], minlength=len(sk.parts))
+                hidden[k] = hidden_in(k, counts)
             for k in rows:
                 obs[k] = replace(frame_observations(
                     traj, k, parts=parts, local=local, attach_sigma=config.attach_sigma,
@@ -456,4 +571,4 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         per_frame[k] = {**per_frame[k], "reacquired": int(found[k])}
     state = replace(shape, theta=thetas)
     return SequenceFit(state, frames, R.T, initial, body, per_frame,
-                       round(time.perf_counter() - t0, 2), tracks, found, functional)
+                       round(time.perf_counter() - t0, 2), tracks, found, functional, hidden)

@@ -171,6 +171,9 @@ class FitResult:
         Each frame's attractors' final parts (-1: outlier or unassigned).
     outliers : int
         Attractors no part explains (over every frame).
+    seen : ndarray of int, shape (F, P)
+        Per frame and body part, the attractors and outline rays the final
+        segmentation gave it: how much of the frame's data bears on the part.
     covariance : Covariance or None
         Of the last solve's free parameters, by name, scaled by the a-posteriori
         variance factor.
@@ -187,6 +190,7 @@ class FitResult:
     outliers: int
     covariance: Covariance | None
     seconds: float = 0.0
+    seen: np.ndarray | None = None
 
 
 def segment(model: BodyModel, pose: Pose, xyz, *, outlier: float) -> tuple[np.ndarray, np.ndarray]:
@@ -283,7 +287,8 @@ class _Problem:
                 parts.append(("inside", *mask_residuals(pose, obs.inside)))
             parts.append(("priors", *prior_residuals(
                 pose, limits=limits, limit_sigma=cfg.limit_sigma, reference=obs.reference,
-                smooth_sigma=cfg.smooth_sigma, shape_sigma=cfg.shape_sigma if k == 0 else None,
+                smooth_sigma=cfg.smooth_sigma, reference_sigma=obs.reference_sigma,
+                shape_sigma=cfg.shape_sigma if k == 0 else None,
                 lengths=self.lengths0, length_sigma=cfg.length_sigma if k == 0 else None,
                 radius_sigma=cfg.radius_sigma if k == 0 else None)))
             for name, r, J in parts:
@@ -433,10 +438,17 @@ def fit(model: BodyModel, frames: Sequence[FrameObservations], initial: BodyStat
             r, _, types = prob.evaluate(ps.pack())
             costs.append(_cost(r, config.robust))
     current, parts, n_out = _assign(model, state, frames, base, config, config.outlier)
+    P = len(model.skeleton.parts)
+    seen = np.zeros((len(frames), P), np.int64)
+    for k, (obs, part) in enumerate(zip(current, parts, strict=True)):
+        seen[k] += np.bincount(part[part >= 0], minlength=P)
+        sil = obs.silhouettes
+        if sil is not None and len(sil) and sil.part is not None:
+            seen[k] += np.bincount(sil.part[sil.part >= 0], minlength=P)
     ps = body_parameters(model, state, [], symmetric=config.symmetric)
     final = _Problem(model, current, ps, config, lengths0)
     r, _, types = final.evaluate(np.zeros(0))
     return FitResult(state, ok, "; ".join(dict.fromkeys(messages)), costs, history,
                      _summary(types, r, config.robust), parts, n_out, cov,
-                     round(time.perf_counter() - t0, 3))
+                     round(time.perf_counter() - t0, 3), seen)
 
