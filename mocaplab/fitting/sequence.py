@@ -464,7 +464,6 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     sk = model.skeleton
     translation = np.array([d.kind == "translation" for d in sk.dofs])
     hidden = np.zeros((len(frames), sk.n_dofs), bool)
-
     seen = np.zeros((len(frames), len(sk.parts)), np.int64)   # each frame's fit's data per part
 
     def hidden_in(row, counts):
@@ -505,7 +504,6 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                 shape.with_theta(start), config.motion)
             bar.update(1)
     bar.close()
-
     hidden = np.stack([hidden_in(row, seen[row]) for row in range(len(frames))])
     # 4b. the lengths over key frames, then the points attached again with them
     if config.keyframes > 1 and len(frames) > 2:
