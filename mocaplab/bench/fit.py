@@ -165,11 +165,11 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
     n_req = int(seq.reacquired.sum()) if seq.reacquired is not None else 0
     worst = int(np.argmax(per_part))
+    fun = variants["functional"]
     functional = ", ".join(
         f"{name} ({v['frames']} frames, sigmas {'/'.join(f'{x:.0f}' for x in v['sigma_mm'])} mm, "
         f"moved {v['moved_mm']:.0f} mm{'' if v['used'] else ', not used'})"
-        for name, v in variants["functional"].functional.items()) or "none"
-    fun = variants["functional"]
+        for name, v in fun.functional.items()) or "none"
     fun_err = joint_errors(model, fun.state.theta, fun.state.scales, true_joints, parts,
                            fun.world_from_fit)
     fun_len = 1000 * np.abs(sk.bone_lengths(fun.state.scales) - true_lengths)

@@ -448,13 +448,12 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
         over = np.maximum(th - hi, 0.0) + np.minimum(th - lo, 0.0)
         add(over, np.arange(D), limit_sigma)
         Js[-1][np.arange(D), np.arange(D)] *= over != 0
-    if reference is not None and reference_sigma is not None:
-        sig = np.asarray(reference_sigma, dtype=np.float64)
-        add((th - reference) / sig, np.arange(D), 1.0)
-        Js[-1] /= sig[:, None]
-    elif reference is not None and smooth_sigma is not None:
-        trans = np.array([d.kind == "translation" for d in sk.dofs])
-        sig = np.where(trans, smooth_sigma[1], smooth_sigma[0])
+    if reference is not None and (reference_sigma is not None or smooth_sigma is not None):
+        if reference_sigma is not None:
+            sig = np.asarray(reference_sigma, dtype=np.float64)
+        else:
+            trans = np.array([d.kind == "translation" for d in sk.dofs])
+            sig = np.where(trans, smooth_sigma[1], smooth_sigma[0])
         add((th - reference) / sig, np.arange(D), 1.0)
         Js[-1] /= sig[:, None]
     if shape_sigma is not None and S:

@@ -38,6 +38,9 @@ steps of :func:`fit_sequence`:
 Silhouettes (:mod:`mocaplab.fitting.silhouettes`), the outlines of the
 person's masks, are observations of every frame when masks are given.
 
+Points tracked in a frame are the frame's stereo data: the tracking measures
+them by least squares matching in space in every frame (section 2.3).
+
 Hidden limbs.  The paper's fitted arm lags when it is occluded (section 5).
 A limb that no camera sees carries no tracked point and no outline ray: in
 this studio's walk the arm on the far side then keeps the posture it had
@@ -554,11 +557,11 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             rows = [int(k) for k in np.nonzero(new)[0]]
             if not rows:
                 break
-            for k in rows:  # the re-acquired points see their parts
+            for k in rows:
+                # the re-acquired points see their parts
                 got = np.isfinite(traj.xyz[k]).all(axis=1) & ~np.isfinite(before[k]).all(axis=1)
                 counts = seen[k] + np.bincount(parts[got & (parts >= 0)], minlength=len(sk.parts))
                 hidden[k] = hidden_in(k, counts)
-            for k in rows:
                 obs[k] = replace(frame_observations(
                     traj, k, parts=parts, local=local, attach_sigma=config.attach_sigma,
                     max_attached=config.max_attached, clicks=j2 if k == row0 else None),
