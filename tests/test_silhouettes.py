@@ -140,14 +140,20 @@ def test_a_ray_belongs_to_the_part_it_passes_deepest_into(model):
         X = sil.origin[i] + ts[:, None] * sil.direction[i]
         signed = np.empty(P)
         for p in range(P):
-            F, g = pose.part_fields(X, np.full(len(ts), p))
+            F, _ = pose.part_fields(X, np.full(len(ts), p))
+            t0 = ts[int(np.argmax(F))]
+            # then 1 um steps around the coarse peak: 5 cm from a part, the first-order
+            # distance's denominator changes by a millimetre within one coarse step
+            fine = np.linspace(t0 - 0.003, t0 + 0.003, 6001)
+            F, g = pose.part_fields(sil.origin[i] + fine[:, None] * sil.direction[i],
+                                    np.full(len(fine), p))
             k = int(np.argmax(F))
             Fk = max(F[k], 1e-300)           # far parts underflow: floored as the fit does
             signed[p] = np.log(T / Fk) / max(np.linalg.norm(g[k]) / Fk, 5.0)
         if part[i] < 0:
             continue
         assert part[i] == np.argmin(signed), i
-        assert d[i] == pytest.approx(signed.min(), rel=0.01, abs=2e-4)  # the scan: 1.4 mm steps
+        assert d[i] == pytest.approx(signed.min(), rel=1e-3, abs=2e-5)
         if d[i] < -0.005 and np.sort(np.abs(signed))[0] < -d[i]:
             through += 1          # another part was nearer in absolute terms: the old rule
     assert (d < -0.005).sum() > 10 and through >= 1
