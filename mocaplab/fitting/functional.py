@@ -5,10 +5,11 @@ approximate positions of the visible articulations".  A surface alone does
 not: a limb's surface fixes where the limb is, not where along it the joint
 lies, and a model smoother than the person (ellipsoids, not muscle) slides
 its knee to fit the shape better.  On the studio, fitted to the true
-surface at the true posture, the model shortens its thighs by 1.6-4.1 cm
-and lengthens its shanks by 4-7 cm.  Motion fixes it: the joint between two parts is the one
-point that both parts' rigid motions carry to the same place, in every
-frame.
+surface at the true posture of the walk's first frame, the model shortens its
+thighs by 2.7 cm and lengthens its shanks by 1.3 cm (by 4-7 cm before each
+limb's own surface ended at its joints).  Motion fixes it: the joint between
+two parts is the one point that both parts' rigid motions carry to the same
+place, in every frame.
 
 1. Every part's rigid motion from the clicked frame to each other frame, from
    the trajectories attached to it (Kabsch's least squares rotation, with

@@ -120,7 +120,12 @@ class SequenceConfig:
         it out.
     hidden_points : int
         A rotation DoF is hidden in a frame when the parts it moves drew
-        fewer attractors and outline rays than this in the frame's fit.
+        fewer attractors and outline rays than this in the frame's fit.  At
+        10, on the subject of other proportions, a left leg crossing behind
+        the right drew 10-30 (the right leg's points among them) and was
+        carried off by them, its ankle half a metre away by the last frame
+        (`mocaplab bench fit`: 33.4 mm over the sequence against 27.5 at 20,
+        the default walk 16.4 against 16.6).
     hidden_sigma : float or None
         Radians: the reference prior of a hidden DoF (the previous posture in
         step 4, the gap's interpolation in step 5); None treats every DoF as
@@ -150,7 +155,7 @@ class SequenceConfig:
     lengths: FitConfig = field(default_factory=lambda: FitConfig(
         free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
-    hidden_points: int = 10
+    hidden_points: int = 20
     hidden_sigma: float | None = 0.03
     functional: FunctionalConfig | None = None
 
