@@ -53,6 +53,38 @@ def test_default_model_has_three_metaballs_per_part(model):
     assert np.allclose(np.einsum("mji,mjk->mik", model.axes, model.axes), np.eye(3))
 
 
+def test_each_limbs_own_surface_ends_near_its_joints_and_the_feet_have_soles(model):
+    """What the fit matches is every part's own surface (eq. 15): a limb's must end about
+    its half thickness past each joint, or the fit reads the overlap as length (before, a
+    shank's ran on 12 cm below the ankle).  Scanned along each bone at 0.5 mm steps and
+    across the foot below the ankle."""
+    sk = model.skeleton
+    theta = sk.rest_state()
+    T = model.part_transforms(theta)
+    balls = model.metaballs()
+
+    def inside(p, local):
+        X = local @ T[p][:3, :3].T + T[p][:3, 3]
+        return field_derivatives(balls, X, T, parts=[p]).value >= model.threshold
+
+    for name in ("upper_arm_l", "forearm_l", "thigh_l", "shank_r", "upper_arm_r", "forearm_r"):
+        p = sk.part_index(name)
+        bone = np.array(sk.parts[p].bone)
+        L = np.linalg.norm(bone)
+        s = np.arange(-0.3, L + 0.3, 0.0005)
+        on = s[inside(p, s[:, None] * bone / L)]
+        assert on.min() < 0.02 and on.max() > L - 0.02, name       # covers its bone
+        assert -on.min() < 0.08 and on.max() - L < 0.06, name      # and stops at the joints
+    foot = sk.part_index("foot_l")
+    z = np.arange(0.05, -0.2, -0.0005)                              # straight down the ankle
+    for x in (-0.03, 0.0, 0.05):                                    # heel to instep
+        col = np.c_[np.full_like(z, x), np.zeros_like(z), z]
+        sole = z[inside(foot, col)].min()
+        assert -0.11 < sole < -0.08, x                              # a shod foot's sole
+    behind = np.c_[np.arange(0.0, -0.15, -0.0005), np.zeros(300), np.full(300, -0.06)]
+    assert behind[inside(foot, behind), 0].min() < -0.05           # and a heel
+
+
 def test_shape_parameters_and_length_coefficients_act_on_their_radii(model):
     sk = model.skeleton
     g = model.shape_from_dict({"upper_arm_width": 1.2, "thigh_depth": 0.9})
