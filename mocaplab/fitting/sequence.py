@@ -132,12 +132,12 @@ class SequenceConfig:
         seen.
     functional : FunctionalConfig or None
         Step 3b: joint centres from the parts' tracked motions; None (the
-        default) leaves it out.  On the studio walk, with the hidden limbs
-        held, it puts the knees where they are (over the sequence 25 -> 10
-        mm, all joints 18.7 -> 16.0 mm), but on a subject of other
-        proportions the body fitted again with them let a hidden leg diverge
-        (`mocaplab bench fit`): the fit of limbs the cameras barely see still
-        moves by centimetres under small changes of the body.
+        default) leaves it out.  On the studio walk it puts the knees nearer
+        (over the sequence 15.8 -> 12.1 mm), but with the body fitted again
+        with them the left leg, behind the right in its last swing, runs off
+        (all joints 16.6 -> 20.5 mm, `mocaplab bench fit`); on the subject of
+        other proportions too (27.5 -> 28.3 mm): the fit of limbs the cameras
+        barely see still moves by centimetres under small changes of the body.
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
