@@ -155,11 +155,15 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         compare[name] = (float(1000 * e.mean()), time.perf_counter() - t1, res.cost[-1])
     per_frame_s = float(np.mean([f["seconds"] for f in seq.per_frame]))
 
+    arm_cols = [parts.index(f"{p}_{worst_arm}") for p in ("upper_arm", "forearm", "hand")]
+    arm_name = "left" if worst_arm == "l" else "right"
+
     def variant(v):
         e = joint_errors(model, v.state.theta, v.state.scales, true_joints, parts, v.world_from_fit)
-        arm = 1000 * e[:, [parts.index(f"{p}_{worst_arm}") for p in
-                           ("upper_arm", "forearm", "hand")]].mean()
-        return float(1000 * e.mean()), float(arm)
+        return float(1000 * e.mean()), float(1000 * e[:, arm_cols].mean())
+
+    def arm_note(without: float, it: str) -> str:
+        return f"the {arm_name} arm {arms[worst_arm]:.1f} mm with {it}, {without:.1f} mm without"
 
     no_sil, no_req = variant(variants["no_silhouettes"]), variant(variants["no_reacquisition"])
     n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
@@ -174,7 +178,6 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                            fun.world_from_fit)
     fun_len = 1000 * np.abs(sk.bone_lengths(fun.state.scales) - true_lengths)
     knees = [parts.index(f"shank_{s}") for s in "lr"]
-    arm_cols = [parts.index(f"{p}_{worst_arm}") for p in ("upper_arm", "forearm", "hand")]
     no_hid = variant(variants["no_hidden"])
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
     return [
@@ -193,7 +196,7 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         Figure("worst_part_mpjpe_mm", float(per_part[worst]), "mm",
                note=f"{parts[worst]}"),
         Figure("occluded_arm_mpjpe_mm", arms[worst_arm], "mm", "<= 25",
-               note=f"the worse arm ({'left' if worst_arm == 'l' else 'right'}; shoulder, elbow, "
+               note=f"the worse arm ({arm_name}; shoulder, elbow, "
                     f"wrist); the other {arms['r' if worst_arm == 'l' else 'l']:.1f} mm"),
         Figure("initial_mpjpe_mm", float(1000 * init_err.mean()), "mm",
                note=f"frame {k0}: the posture from the clicks alone (inverse kinematics), "
@@ -217,13 +220,11 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
         Figure("silhouettes_mpjpe_mm", float(1000 * err.mean()), "mm",
                peer={"name": "without silhouettes", "value": no_sil[0]},
                note=f"{n_sil} outline rays per frame on average (and every primitive inside the "
-                    f"masks); the {'left' if worst_arm == 'l' else 'right'} arm "
-                    f"{arms[worst_arm]:.1f} mm with them, {no_sil[1]:.1f} mm without"),
+                    f"masks); {arm_note(no_sil[1], 'them')}"),
         Figure("reacquisition_mpjpe_mm", float(1000 * err.mean()), "mm",
                peer={"name": "without re-acquisition", "value": no_req[0]},
                note=f"{n_req} lost points re-acquired by the matcher where the fitted model "
-                    f"predicted them; the {'left' if worst_arm == 'l' else 'right'} arm "
-                    f"{arms[worst_arm]:.1f} mm with them, {no_req[1]:.1f} mm without"),
+                    f"predicted them; {arm_note(no_req[1], 'them')}"),
         Figure("functional_joints_mpjpe_mm", float(1000 * fun_err.mean()), "mm",
                peer={"name": "without them (the default)", "value": float(1000 * err.mean())},
                note=f"joint centres from the tracked parts' motion ({functional}); knees "
@@ -235,9 +236,7 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                peer={"name": "without the hidden limbs' gap filling", "value": no_hid[0]},
                note=f"DoFs whose parts drew fewer than {SequenceConfig().hidden_points} "
                     f"observations held and interpolated across the gap "
-                    f"({int(seq.hidden.sum())} DoF-frames); the "
-                    f"{'left' if worst_arm == 'l' else 'right'} arm {arms[worst_arm]:.1f} mm with "
-                    f"it, {no_hid[1]:.1f} mm without"),
+                    f"({int(seq.hidden.sum())} DoF-frames); {arm_note(no_hid[1], 'it')}"),
         Figure("alternating_mpjpe_mm", compare["alternating"][0], "mm",
                peer={"name": "all groups at once", "value": compare["joint"][0]},
                note=f"frame {k0}'s body fit from the clicks: alternating {compare['alternating'][1]:.1f} s "
