@@ -445,7 +445,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     -------
     dict
         The report (also ``results/reports/tracking.json``): survival per
-        frame, why trajectories ended, what each filter removed, warnings.
+        frame, why trajectories ended, how many were lost for a few frames and
+        found again, what each filter removed, warnings.
     """
     meta = dataset.load_meta()
     if not dataset.has_rig(config.rig):
@@ -525,6 +526,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
               "survival": [round(float(x), 4) for x in traj.survival()],
               "survival_filtered": [round(float(x), 4) for x in kept.survival()],
               "ended": {STATUS[i]: int(n) for i, n in enumerate(ended) if n},
+              # lost for a few frames and found again (TrackingConfig.pause)
+              "found_again": int(np.count_nonzero(kept.gaps())),
               "filters": filt.to_dict(),
               "new_points": new_counts,
               "keypoints": ({n: [None if not np.isfinite(p).all() else [round(float(v), 5)

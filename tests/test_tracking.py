@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,8 +19,10 @@ from mocaplab.tracking import (
     TrackingConfig,
     Trajectories,
     born_outliers,
+    drift_outliers,
     filter_trajectories,
     finite_differences,
+    found_again_outliers,
     jump_outliers,
     ncc_search,
     track,
@@ -152,6 +155,13 @@ def test_trajectories_round_trip_and_reshape():
     assert cut.last[:10].tolist() == [4] * 10 and (cut.last[10:] == 7).all()
     assert (cut.status[:10] == FILTER_SPEED).all() and (cut.status[10:] == 0).all()
     assert cut.survival()[-1] == pytest.approx(0.8)
+    assert not cut.gaps().any()
+    # a point lost in rows 2-3 and found again counts from row 4 on, and has a gap of 2
+    gap = replace(tr, xyz=tr.xyz.copy())
+    gap.xyz[2:4, :5] = np.nan
+    assert gap.survival()[[1, 2, 4]] == pytest.approx([1.0, 0.9, 1.0])
+    assert gap.gaps()[:5].tolist() == [2] * 5 and not gap.gaps()[5:].any()
+    assert gap.tracked[-1, :5].all() and (gap.last[:5] == 7).all()
     both = Trajectories.concatenate([tr.take(slice(0, 20)), tr.take(slice(20, None))])
     assert np.array_equal(both.xyz, tr.xyz, equal_nan=True)
     d = tr.to_arrays()
@@ -230,6 +240,31 @@ def test_track_stops_points_that_leave_with_a_reason(plane):
     assert np.all(tr.last[right & (tr.status > 0)] == 2) or np.all(tr.last[right] <= 3)
 
 
+def test_track_finds_lost_points_again_after_a_gap(plane):
+    images, rig, xy0, truth = plane
+    seq = images.copy()
+    y0, y1, x0, x1 = 50, 95, 70, 120
+    seq[2, 1, y0:y1, x0:x1] = 128.0  # a patch of the template camera is blank in frame 2 only
+    at2 = rig[1].project(truth[2])
+    hit = (at2[:, 0] > x0 + 7) & (at2[:, 0] < x1 - 7) & (at2[:, 1] > y0 + 7) & (at2[:, 1] < y1 - 7)
+    assert hit.sum() >= 20
+    tr = track(seq, rig, xy0, template=1, fps=50.0)
+    ended = track(seq, rig, xy0, template=1, fps=50.0, config=TrackingConfig(pause=0))
+    assert not tr.tracked[2, hit].any() and not ended.tracked[2, hit].any()  # lost in frame 2
+    assert not ended.tracked[3:, hit].any()  # without the pause they end there
+    assert np.all(ended.status[hit] > 0)
+    back = hit & tr.tracked[-1]
+    assert back.sum() >= 0.9 * hit.sum()  # found again and tracked to the end,
+    assert tr.tracked[3, hit].mean() > 0.8  # most of them in frame 3, the first they are seen
+    assert np.all(tr.status[back] == 0) and np.all(tr.gaps()[back] >= 1)
+    # found again where they are: as accurate as the points that were never lost
+    err = np.linalg.norm(tr.xyz - truth, axis=-1)
+    rest = ~hit & tr.tracked.all(0)
+    e_back, e_rest = err[3:, back], err[3:, rest]
+    e_back = e_back[np.isfinite(e_back)]
+    assert np.sqrt(np.mean(e_back**2)) < 2.0 * np.sqrt(np.mean(e_rest**2))
+
+
 def test_track_reads_frames_through_a_callable(plane):
     images, rig, xy0, _ = plane
     asked = []
@@ -256,6 +291,10 @@ def test_track_bad_arguments(plane):
         TrackingConfig(radius=0)
     with pytest.raises(ConfigError, match="agreement"):
         TrackingConfig(agreement=float("nan"))
+    with pytest.raises(ConfigError, match="pause"):
+        TrackingConfig(pause=-1)
+    with pytest.raises(ConfigError, match="resume_neighbours"):
+        TrackingConfig(resume_neighbours=9)
     assert pickle.loads(pickle.dumps(TrackingConfig())) == TrackingConfig()
 
 
@@ -334,7 +373,8 @@ def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     """The plane seen through a static band at the top (a background that looks like the plane
     in frame 0): points within half a patch of the band follow the plane with the masks; without
     them, matched one way, they are dragged by the band or lost, and the matcher's round trip
-    catches some of the dragged ones (lost rather than followed wrongly)."""
+    catches some of the dragged ones (lost rather than followed wrongly); a lost point found
+    again from its first frame (``TrackingConfig.pause``) is followed again."""
     images, rig, xy0, truth = plane
     seq = images.copy()
     edge = 40
@@ -346,10 +386,11 @@ def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     sel = np.nonzero(near)[0]
     seen = np.stack([rig[1].project(X) for X in truth[:, sel]])  # (T, M, 2) template camera
     both_ways = TrackingConfig(temporal=LSMConfig(), check=LSMConfig(model="affine"),
-                               spatial=LSMConfig())
+                               spatial=LSMConfig(), pause=0)
     errs = {}
-    for name, m, cfg in (("with", masks, TrackingConfig()), ("without", None, TrackingConfig()),
-                         ("without, round trip", None, both_ways)):
+    for name, m, cfg in (("with", masks, TrackingConfig()), ("without", None, TrackingConfig(pause=0)),
+                         ("without, round trip", None, both_ways),
+                         ("without, found again", None, TrackingConfig())):
         tr = track(seq, rig, xy0[:, sel], template=1, fps=50.0, masks=m, config=cfg)
         e = np.linalg.norm(tr.xy[:, 1] - seen, axis=-1)
         errs[name] = (tr.tracked[-1].mean(), np.nanmedian(np.where(np.isfinite(e), e, 99.0)[-1]))
@@ -359,6 +400,9 @@ def test_masks_keep_patches_that_straddle_the_silhouette_on_the_person(plane):
     assert errs["without"][1] > 3 * errs["with"][1] or errs["without"][0] < errs["with"][0] - 0.1
     # the round trip drops points the band pulls: fewer survive than with the masks
     assert errs["without, round trip"][0] < errs["with"][0]
+    # lost and found again from the first frame, where the band did not differ yet
+    again = errs["without, found again"]
+    assert again[0] >= errs["without"][0] and again[1] < 0.1
     with pytest.raises(ShapeError, match="masks"):
         track(seq, rig, xy0[:, sel], template=1, masks=masks[:, :, :-1, :])
 
@@ -411,8 +455,6 @@ def _planted(tr, idx, rows, offset):
     X = tr.xyz.copy()
     for n, k in zip(idx, rows, strict=True):
         X[k:, n] += offset
-    from dataclasses import replace
-
     return replace(tr, xyz=X)
 
 
@@ -428,6 +470,36 @@ def test_born_filter_removes_points_measured_off_the_surface():
     assert not out.tracked[:, bad].any()
     # 6 mm off passes: below the floor, within the noise of a neighbourhood
     assert not born_outliers(_planted(tr, bad, np.zeros(15, int), [0.0, 0.0, 0.006])).any()
+
+
+def test_points_found_again_off_the_surface_are_cut_where_they_are_found():
+    rng = np.random.default_rng(23)
+    tr = _surface_field(rng)
+    # points on a coarse lattice of the 30 x 40 grid, so that no two share a neighbourhood
+    v, u = np.mgrid[3:30:5, 3:40:5]
+    lost = rng.permutation((v * 40 + u).ravel())
+    wrong, right = lost[:15], lost[15:]
+    X = tr.xyz.copy()
+    X[4:6, lost] = np.nan                        # lost in rows 4-5, found again in row 6
+    X[6:, wrong] += [0.0, 0.0, 0.04]             # ... 40 mm off in depth, or where they are
+    gapped = replace(tr, xyz=X)
+    flagged = found_again_outliers(gapped)
+    assert set(np.nonzero(flagged.any(0))[0]) == set(wrong.tolist())
+    assert np.all(np.nonzero(flagged)[0] == 6)
+    assert not born_outliers(gapped).any()       # their first positions are fine
+    out, rep = filter_trajectories(gapped)
+    assert (out.status[wrong] == FILTER_BORN).all() and rep.born_truncated >= 15
+    assert out.tracked[:4, wrong].all() and not out.tracked[6:, wrong].any()
+    assert out.tracked[6:, right].all()
+    near = X.copy()
+    near[6:, wrong] += [0.0, 0.0, 0.006 - 0.04]  # 6 mm off passes, below the floor
+    assert not found_again_outliers(replace(tr, xyz=near)).any()
+    # the drift filter looks past a gap: a point that slides after it is found again is cut
+    slide = replace(tr, xyz=tr.xyz.copy())
+    slide.xyz[4:6, lost] = np.nan
+    slide.xyz[6:, lost] += np.arange(1, tr.n_frames - 5)[:, None, None] * [0.008, 0.0, 0.0]
+    cut = drift_outliers(slide)
+    assert cut[6:, lost].any(0).mean() > 0.9
 
 
 def test_jump_filter_truncates_a_step_off_the_neighbours_step():

@@ -51,6 +51,7 @@ def test_tracking_stage_follows_the_true_surface(tracked):
     # half-size images (8 mm pixels at 3.5 m): millimetres, not zero
     assert 0.5e-3 < np.median(last) < 8e-3
     assert sum(rep["ended"].values()) == len(traj)
+    assert 0 <= rep["found_again"] == np.count_nonzero(traj.gaps()) < len(traj)
     f = rep["filters"]
     assert f["total"] >= f["kept"] > 0.5 * f["total"]
     trc = twin.load_export("tracking/trajectories.trc").decode()

@@ -27,6 +27,7 @@ from .filters import (
     born_outliers,
     drift_outliers,
     filter_trajectories,
+    found_again_outliers,
     jump_outliers,
     uniformity_outliers,
 )
@@ -37,4 +38,5 @@ from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
 
 __all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
            "Trajectories", "born_outliers", "drift_outliers", "filter_trajectories", "finite_differences",
+           "found_again_outliers",
            "jump_outliers", "ncc_search", "track", "uncovered_points", "uniformity_outliers"]

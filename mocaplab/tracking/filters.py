@@ -24,7 +24,9 @@ neighbourhood moves as one:
   the robust centre (the component-wise median) of its nearest neighbours in
   the template image, farther than a few robust standard deviations of the
   neighbours' own distances from it (and than a floor), is an outlier of the
-  surface it was measured on and is removed whole;
+  surface it was measured on and is removed whole; a point lost and found
+  again (``TrackingConfig.pause``) is tested the same way where it is found,
+  and cut from there on;
 - **a step off its neighbours' step**: in every frame the point's 3-D step
   from the previous frame is compared with the median step of its nearest
   neighbours (in 3-D, in the previous frame); the difference, normalised by
@@ -59,7 +61,7 @@ from .trajectories import (
 )
 
 __all__ = ["FilterConfig", "FilterReport", "born_outliers", "drift_outliers", "filter_trajectories",
-           "jump_outliers", "uniformity_outliers"]
+           "found_again_outliers", "jump_outliers", "uniformity_outliers"]
 
 #: Median of the chi distribution with three degrees of freedom: the median normalised
 #: departure of a 3-D difference whose covariance is right.
@@ -80,7 +82,8 @@ class FilterConfig:
     #                               between frames at 25 fps departs by 0.25 m/s)
     min_length: int = 3           # trajectories shorter than this after truncation are removed
     uniformity: bool = True
-    born: bool = True             # first positions against their neighbours' in the template image
+    born: bool = True             # first positions (and those of points found again after a
+    #                               gap) against their neighbours' in the template image
     born_neighbours: int = 12     # ... this many nearest points
     born_k_sigma: float = 5.0     # ... robust standard deviations of the neighbours' distances
     born_min_m: float = 0.008     # ... and departures below this always pass (metres)
@@ -231,32 +234,58 @@ def born_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> 
     the median distance of the neighbours from the fit, and a departure
     beyond ``born_k_sigma`` spreads and ``born_min_m`` is an outlier.
     """
-    from scipy.spatial import cKDTree
-
     out = np.zeros(len(traj), bool)
     first = traj.first
-    k = config.born_neighbours
     for t in np.unique(first[first >= 0]):
-        uv = traj.xy[t, traj.template]
-        have = traj.tracked[t] & np.all(np.isfinite(uv), axis=1)
-        want = np.nonzero(have & (first == t))[0]
-        pool = np.nonzero(have)[0]
-        if len(pool) <= k or not len(want):
-            continue
-        _, nb = cKDTree(uv[pool]).query(uv[want], k=k + 1)
-        nb = pool[nb[:, 1:]]                                 # (M, k) without the point itself
-        A = np.concatenate([np.ones(nb.shape + (1,)), uv[nb] - uv[want][:, None]], axis=-1)
-        Y = traj.xyz[t][nb]                                  # (M, k, 3)
-        w = np.ones(nb.shape)
-        for _ in range(3):
-            Aw = A * w[..., None]
-            normal = np.einsum("mki,mkj->mij", Aw, A) + 1e-12 * np.eye(3)
-            coef = np.linalg.solve(normal, np.einsum("mki,mkj->mij", Aw, Y))  # (M, 3, 3)
-            r = np.linalg.norm(Y - np.einsum("mki,mij->mkj", A, coef), axis=-1)
-            spread = 1.4826 * np.median(r, axis=1)
-            w = (r <= 3.0 * np.maximum(spread, 1e-4)[:, None]).astype(np.float64)
-        dev = np.linalg.norm(traj.xyz[t, want] - coef[:, 0], axis=1)
-        out[want] = dev > np.maximum(config.born_k_sigma * spread, config.born_min_m)
+        want = np.nonzero(first == t)[0]
+        out[want] = _off_surface(traj, t, want, config)
+    return out
+
+
+def found_again_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> np.ndarray:
+    """(T, N) bool: positions where a trajectory lost and found again (after a gap) lies off
+    its neighbours' surface, tested as :func:`born_outliers` tests a first position; True at
+    the row it is found in."""
+    tr = traj.tracked
+    T, N = tr.shape
+    out = np.zeros((T, N), bool)
+    seen = np.logical_or.accumulate(tr, axis=0)
+    again = np.zeros((T, N), bool)
+    again[1:] = tr[1:] & ~tr[:-1] & seen[:-1]
+    for t in np.nonzero(again.any(1))[0]:
+        want = np.nonzero(again[t])[0]
+        out[t, want] = _off_surface(traj, t, want, config)
+    return out
+
+
+def _off_surface(traj: Trajectories, t: int, want: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """(M,) bool: the points ``want`` lie off the surface of their neighbours in row ``t`` (the
+    test of :func:`born_outliers`)."""
+    from scipy.spatial import cKDTree
+
+    k = config.born_neighbours
+    out = np.zeros(len(want), bool)
+    uv = traj.xy[t, traj.template]
+    have = traj.tracked[t] & np.all(np.isfinite(uv), axis=1)
+    ok = have[want]
+    pool = np.nonzero(have)[0]
+    w_idx = want[ok]
+    if len(pool) <= k or not len(w_idx):
+        return out
+    _, nb = cKDTree(uv[pool]).query(uv[w_idx], k=k + 1)
+    nb = pool[nb[:, 1:]]                                 # (M, k) without the point itself
+    A = np.concatenate([np.ones(nb.shape + (1,)), uv[nb] - uv[w_idx][:, None]], axis=-1)
+    Y = traj.xyz[t][nb]                                  # (M, k, 3)
+    w = np.ones(nb.shape)
+    for _ in range(3):
+        Aw = A * w[..., None]
+        normal = np.einsum("mki,mkj->mij", Aw, A) + 1e-12 * np.eye(3)
+        coef = np.linalg.solve(normal, np.einsum("mki,mkj->mij", Aw, Y))  # (M, 3, 3)
+        r = np.linalg.norm(Y - np.einsum("mki,mij->mkj", A, coef), axis=-1)
+        spread = 1.4826 * np.median(r, axis=1)
+        w = (r <= 3.0 * np.maximum(spread, 1e-4)[:, None]).astype(np.float64)
+    dev = np.linalg.norm(traj.xyz[t, w_idx] - coef[:, 0], axis=1)
+    out[ok] = dev > np.maximum(config.born_k_sigma * spread, config.born_min_m)
     return out
 
 
@@ -308,7 +337,9 @@ def drift_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) ->
         for t in range(t0 + 1, T):
             live = tr[t, want]
             if not live.any():
-                break
+                if not tr[t:, want].any():
+                    break
+                continue  # all of them lost for a while: some may be found again
             w, n = want[live], nb[live]
             change = np.abs(np.linalg.norm(traj.xyz[t, w][:, None] - traj.xyz[t][n], axis=-1)
                             - L0[live])
@@ -410,7 +441,8 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
     out = traj
     if config.born:
         born = born_outliers(traj, config)
-        out = cut(out, born[None, :] & traj.tracked, FILTER_BORN, "born")
+        out = cut(out, (born[None, :] & traj.tracked) | found_again_outliers(traj, config),
+                  FILTER_BORN, "born")
     else:
         counts["born_removed"] = counts["born_truncated"] = 0
     v, _, a, _ = out.derivatives()

@@ -25,7 +25,19 @@ frame i+1 in each camera independently, then checked across the cameras:
    results agree within their honest sigmas (a Mahalanobis distance); the
    point goes on while the template camera and at least one other keep it;
 6. **forward intersection** with the matcher's covariances
-   (:func:`mocaplab.geometry.intersect`), its sigma0 tested.
+   (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
+7. **lost and found again**: a point lost in a frame is carried on by the
+   median 3-D step of its nearest tracked neighbours for up to ``pause``
+   frames and looked for there each frame, its first frame's patch matched
+   in the template camera (as the anchored match), then spatially into the
+   other cameras and checked against their own matches from the first
+   frame; found within ``resume_k`` standard deviations of the carried
+   position (the carriers' robust scatter, summed over the frames, and its
+   own covariance), it goes on.  On the studio walk a point's last position
+   before it is lost is already 3.6 mm off (median; p90 15 mm), while its
+   neighbours' step alone carries the true position within 0.8 mm: the
+   points lost are mostly those that drifted first, and the gate keeps the
+   ones found again near where their neighbours put them.
 
 :func:`track` runs it for all points, in spatially compact chunks that can go
 through any ``concurrent.futures``-style executor; each chunk reads frames as
@@ -97,19 +109,35 @@ class TrackingConfig:
     epipolar: bool = True         # spatial matches on the epipolar lines
     anchor: bool = True           # template camera: also match from the point's first frame
     #                               (limits drift; the other cameras follow it spatially)
+    pause: int = 5                # a lost point waits this many frames (the frame it was lost
+    #                               in included) to be found again from its first frame where
+    #                               its neighbours' motion puts it; 0: it ends where it is lost.
+    #                               Studio walk (mocaplab bench track, 0 -> 5): survival of the
+    #                               visible points 0.54 -> 0.66, false trajectories after the
+    #                               filters 3.4 -> 3.9 %, RMS 5.75 -> 5.89 mm
+    resume_neighbours: int = 3    # ... while at least this many of its 3-D neighbours are
+    #                               tracked to carry its predicted position
+    resume_k: float = 1.0         # ... and found no farther from that prediction than this
+    #                               many of its standard deviations
     chunk: int = 3000             # points per task
 
     def __post_init__(self):
         for name in ("radius", "retry_radius", "leader_spacing", "leader_radius", "neighbours",
-                     "chunk", "min_calibration"):
+                     "chunk", "min_calibration", "resume_neighbours"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"TrackingConfig.{name}: expected an integer >= 1, got {v!r}")
+        if isinstance(self.pause, bool) or not isinstance(self.pause, int) or self.pause < 0:
+            raise ConfigError(f"TrackingConfig.pause: expected an integer >= 0, got {self.pause!r}")
+        if self.resume_neighbours > self.neighbours:
+            raise ConfigError(f"TrackingConfig.resume_neighbours: expected at most neighbours "
+                              f"({self.neighbours}), got {self.resume_neighbours!r}")
         if isinstance(self.leader_levels, bool) or not isinstance(self.leader_levels, int) \
                 or not 0 <= self.leader_levels <= 5:
             raise ConfigError(f"TrackingConfig.leader_levels: expected an integer in 0..5, got "
                               f"{self.leader_levels!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("box_ncc", -1.0, 1.0), ("agreement", 0.0, np.inf),
+                             ("resume_k", 0.0, np.inf),
                              ("min_sigma_px", 0.0, np.inf),
                              ("min_image_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
             v = getattr(self, name)
@@ -221,6 +249,15 @@ class _Chunk:
         self.first: _Frame | None = None
         self.spatial_aff = np.tile([1.0, 0.0, 0.0, 1.0], (C, N, 1))
         self.fps = fps
+        # lost points waiting to be found again (see _pause and _resume)
+        self.paused = np.zeros(N, bool)
+        self.pause_row = np.zeros(N, np.int64)
+        self.pending = np.full(N, TRACKED, np.int64)   # why it ends if it is not found again
+        self.pred_xyz = np.full((N, 3), np.nan)          # where its neighbours' motion puts it
+        self.pred_var = np.zeros(N)                      # ... and that prediction's variance
+        self.carriers = np.full((N, config.neighbours), -1, np.int64)  # those neighbours
+        self.resumed = np.zeros(N, bool)                 # found again after a pause
+        self.factor = np.ones(C)  # the last step's variance factor of each camera's agreement
 
     def floor(self, cov: np.ndarray, sigma: float | None = None) -> np.ndarray:
         s = self.cfg.min_sigma_px if sigma is None else sigma
@@ -388,8 +425,9 @@ class _Chunk:
 
     def step(self, row: int, prev: _Frame, cur: _Frame) -> None:
         cfg, C, N = self.cfg, self.C, self.N
-        live = self.alive.copy()
+        live = self.alive & ~self.paused
         if not live.any():
+            self._resume(row, cur)
             return
         t_xy = np.full((C, N, 2), np.nan)
         t_cov = np.full((C, N, 2, 2), np.nan)
@@ -434,7 +472,11 @@ class _Chunk:
             sel = t_ok[tpl] & t_ok[s]
             sp_xy, sp_cov, sp_ok = self._spatial(cur, s, t_xy[tpl], t_xy[s], sel)
             dist = _mahalanobis(t_xy[s] - sp_xy, self.floor(t_cov[s]) + self.floor(sp_cov))
-            agree = sp_ok & (dist <= cfg.agreement * self._variance_factor(dist[sp_ok]))
+            # the factor of the points never lost: those found again are the harder ones
+            # (near contours), and would loosen the test for all
+            vf = self._variance_factor(dist[sp_ok & ~self.resumed])
+            self.factor[s] = vf
+            agree = sp_ok & (dist <= cfg.agreement * vf)
             disagree |= sp_ok & ~agree
             obs[s, agree], cov[s, agree] = sp_xy[agree], sp_cov[agree]
             n_views += agree
@@ -446,7 +488,146 @@ class _Chunk:
                                    np.where(disagree, DISAGREE, SPATIAL)))
         fresh = ended & (self.status == TRACKED)
         self.status[fresh] = reason[fresh]
-        self.alive &= ~ended
+        if cfg.pause > 0:
+            self._pause(row, ended)
+            self._resume(row, cur)
+        else:
+            self.alive &= ~ended
+
+    # -- lost points: paused, carried by their neighbours, found again from the first frame --
+    def _pause(self, row: int, lost: np.ndarray) -> None:
+        """Points ``lost`` at ``row`` wait to be found again: their position is carried on by
+        the median 3-D step of their nearest neighbours that were tracked into ``row``."""
+        from scipy.spatial import cKDTree
+
+        idx = np.nonzero(lost)[0]
+        if not len(idx):
+            return
+        carry = np.nonzero(np.isfinite(self.xyz[row - 1, :, 0])
+                           & np.isfinite(self.xyz[row, :, 0]))[0]
+        k = min(self.cfg.neighbours, len(carry))
+        if k < self.cfg.resume_neighbours:
+            self.alive[idx] = False
+            return
+        _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
+        self.carriers[idx] = -1
+        self.carriers[idx, :k] = carry[nb.reshape(len(idx), k)]
+        self.pred_xyz[idx] = self.xyz[row - 1, idx]
+        self.pred_var[idx] = np.trace(self.cov[row - 1, idx], axis1=-2, axis2=-1)
+        self.pending[idx] = self.status[idx]
+        self.status[idx] = TRACKED
+        self.paused[idx] = True
+        self.pause_row[idx] = row
+
+    def _resume(self, row: int, cur: _Frame) -> None:
+        """Look for the paused points in ``row`` where their carriers' step puts them.
+
+        In the template camera the point's first-frame patch is matched (with the warp
+        last found for it, as the anchored match) from the prediction's projection; into
+        the other cameras spatially from there.  A point is found again when both
+        converge within ``radius`` pixels of the prediction's projections, at least one
+        other camera agrees, and the intersection passes its sigma0 test; the track then
+        goes on from ``row`` (the frames it waited are NaN).  A point waits ``pause``
+        frames at most, and only while ``resume_neighbours`` of its carriers are tracked.
+        """
+        cfg, tpl = self.cfg, self.tpl
+        idx = np.nonzero(self.paused)[0]
+        if not len(idx):
+            return
+        nb = self.carriers[idx]
+        have = nb >= 0
+        nbc = np.where(have, nb, 0)
+        step = np.where(have[..., None], self.xyz[row, nbc] - self.xyz[row - 1, nbc], np.nan)
+        carried = np.sum(np.isfinite(step[..., 0]), axis=1) >= cfg.resume_neighbours
+        med = np.full((len(idx), 3), np.nan)
+        spread2 = np.zeros(len(idx))
+        if carried.any():
+            sc = step[carried]
+            med[carried] = np.nanmedian(sc, axis=1)
+            # the carriers' steps scatter about their median as the patch bends and turns:
+            # their robust spread, summed over the frames carried, is the prediction's variance
+            mad = np.nanmedian(np.abs(sc - med[carried][:, None]), axis=1)
+            spread2[carried] = np.sum((1.4826 * mad) ** 2, axis=1)
+        self.pred_xyz[idx] += med
+        self.pred_var[idx] += spread2
+        pred = self.pred_xyz[idx]
+        ok = carried.copy()
+        obs = np.full((self.C, self.N, 2), np.nan)
+        cov = np.zeros((self.C, self.N, 2, 2))
+        guess = np.full((self.C, len(idx), 2), np.nan)
+        for c in range(self.C):
+            H, W = cur.images[c].shape
+            g = np.full((len(idx), 2), np.nan)
+            g[ok] = self.rig[c].project(pred[ok])
+            inside = np.all(np.isfinite(g), axis=1) & (g[:, 0] >= 0) & (g[:, 1] >= 0) & \
+                (g[:, 0] <= W - 1) & (g[:, 1] <= H - 1)
+            guess[c] = np.where(inside[:, None], g, np.nan)
+        ok &= np.all(np.isfinite(guess[tpl]), axis=1)
+        j = np.nonzero(ok)[0]
+        if len(j):
+            a = match(self.first.splines[tpl], cur.splines[tpl], self.first_xy[tpl, idx[j]],
+                      guess[tpl, j], affine=self.anchor_aff[tpl, idx[j]],
+                      template_mask=self.first.masks[tpl], config=cfg.temporal, prefiltered=True)
+            near = np.linalg.norm(a.xy - guess[tpl, j], axis=1) <= cfg.radius
+            g = a.success & (a.ncc >= cfg.min_ncc) & near
+            ok[j[~g]] = False
+            obs[tpl, idx[j[g]]] = a.xy[g]
+            cov[tpl, idx[j[g]]] = a.cov_xy[g]
+            aff_new = a.params[g][:, [1, 2, 4, 5]]
+            found_tpl = idx[j[g]]
+        # every other camera: the spatial match from the template camera's position, checked
+        # as a tracked point's is, against the camera's own match from its first frame
+        n_views = ok.astype(int)
+        for s in range(self.C):
+            if s == tpl or not ok.any():
+                continue
+            sel = np.zeros(self.N, bool)
+            sel[idx[ok]] = True
+            start = np.full((self.N, 2), np.nan)
+            start[idx] = guess[s]
+            sel &= np.all(np.isfinite(start), axis=1)
+            sp_xy, sp_cov, sp_ok = self._spatial(cur, s, obs[tpl], start, sel)
+            k = np.nonzero(sp_ok)[0]
+            if not len(k):
+                continue
+            t = match(self.first.splines[s], cur.splines[s], self.first_xy[s, k], sp_xy[k],
+                      template_mask=self.first.masks[s], config=cfg.check, prefiltered=True)
+            dist = _mahalanobis(t.xy - sp_xy[k], self.floor(t.cov_xy) + self.floor(sp_cov[k]))
+            with np.errstate(invalid="ignore"):
+                good = t.success & (t.ncc >= cfg.min_ncc) & (dist <= cfg.agreement * self.factor[s]) \
+                    & (np.linalg.norm(sp_xy[k] - start[k], axis=1) <= cfg.radius)
+            k = k[good]
+            obs[s, k], cov[s, k] = sp_xy[k], sp_cov[k]
+            in_idx = np.zeros(self.N, bool)
+            in_idx[k] = True
+            n_views += in_idx[idx]
+        go = np.zeros(self.N, bool)
+        go[idx[ok & (n_views >= 2)]] = True
+        if go.any():
+            status = self.status.copy()  # a failed attempt does not end the point
+            self._intersect(row, obs, cov, go)
+            self.status[:] = status
+            # found where the carriers put it, within the prediction's spread and its own sigma
+            g = np.nonzero(go & np.isfinite(self.xyz[row, :, 0]))[0]
+            dev = np.linalg.norm(self.xyz[row, g] - self.pred_xyz[g], axis=1)
+            sig = np.sqrt(self.pred_var[g] + np.trace(self.cov[row, g], axis1=-2, axis2=-1))
+            off = g[dev > cfg.resume_k * sig]
+            self.xyz[row, off] = np.nan
+            self.cov[row, off] = np.nan
+            self.sigma0[row, off] = np.nan
+            self.xy[row][:, off] = np.nan
+        back = go & np.isfinite(self.xyz[row, :, 0])
+        if len(j) and back.any():
+            keep = np.isin(found_tpl, np.nonzero(back)[0])
+            self.anchor_aff[tpl, found_tpl[keep]] = aff_new[keep]
+        self.paused[back] = False
+        self.resumed |= back
+        # those whose wait is over, or whose carriers are gone, end where they were lost
+        waited = row - self.pause_row[idx] + 1 >= cfg.pause
+        over = idx[self.paused[idx] & (~carried | waited)]
+        self.status[over] = self.pending[over]
+        self.paused[over] = False
+        self.alive[over] = False
 
     def _from_neighbours(self, prev: _Frame, cur: _Frame, c: int, prev_xy, pred, inside,
                          want) -> np.ndarray:
@@ -472,6 +653,8 @@ class _Chunk:
         return out
 
     def result(self, frames: np.ndarray, cameras: tuple) -> Trajectories:
+        waiting = self.paused  # still waiting at the last frame: they ended where they were lost
+        self.status[waiting] = self.pending[waiting]
         return Trajectories(self.xyz, self.cov, self.xy, self.sigma0, self.status,
                             np.asarray(frames), self.fps, self.tpl, cameras)
 

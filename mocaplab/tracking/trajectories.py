@@ -193,13 +193,21 @@ class Trajectories:
         return float(steps[0]) / self.fps
 
     def survival(self) -> np.ndarray:
-        """(T,) the share of the first row's points still tracked in each row."""
+        """(T,) the share of the first row's points tracked in each row (a point lost and
+        found again, see :class:`mocaplab.tracking.TrackingConfig`'s ``pause``, counts again
+        from the row it is found in)."""
         tr = self.tracked
         start = tr[0]
         if not start.any():
             return np.zeros(self.n_frames)
-        alive = np.logical_and.accumulate(tr[:, start], axis=0)
-        return alive.mean(axis=1)
+        return tr[:, start].mean(axis=1)
+
+    def gaps(self) -> np.ndarray:
+        """(N,) the rows each trajectory was lost for between its first and its last row."""
+        tr = self.tracked
+        inside = (np.arange(self.n_frames)[:, None] >= self.first[None]) & \
+            (np.arange(self.n_frames)[:, None] <= self.last[None])
+        return np.count_nonzero(inside & ~tr, axis=0)
 
     def derivatives(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Velocity (m/s) and acceleration (m/s^2) with covariances: see :func:`finite_differences`."""
