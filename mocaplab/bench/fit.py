@@ -27,7 +27,6 @@ from ..camera import default_template
 from ..dataset import Dataset, MemoryDataset
 from ..engine import open_executor
 from ..fitting import fit
-from ..fitting.functional import FunctionalConfig
 from ..fitting.initial import clicks_from_dict, initial_posture
 from ..fitting.sequence import SequenceConfig, fit_sequence, frame_observations, upright_inputs
 from ..stages import (
@@ -106,9 +105,9 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
             "no_reacquisition": fit_sequence(model, list(rig), kept, clicks,
                                              replace(SequenceConfig(), reacquire=None),
                                              masks=masks, executor=pool),
-            "functional": fit_sequence(model, list(rig), kept, clicks,
-                                       replace(SequenceConfig(), functional=FunctionalConfig()),
-                                       masks=masks, images=images, executor=pool),
+            "no_functional": fit_sequence(model, list(rig), kept, clicks,
+                                          replace(SequenceConfig(), functional=None),
+                                          masks=masks, images=images, executor=pool),
             "no_hidden": fit_sequence(model, list(rig), kept, clicks,
                                       replace(SequenceConfig(), hidden_sigma=None),
                                       masks=masks, images=images, executor=pool)}
@@ -169,14 +168,14 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
     n_sil = int(np.mean([f.get("silhouettes", 0) for f in seq.per_frame]))
     n_req = int(seq.reacquired.sum()) if seq.reacquired is not None else 0
     worst = int(np.argmax(per_part))
-    fun = variants["functional"]
+    nof = variants["no_functional"]
     functional = ", ".join(
         f"{name} ({v['frames']} frames, sigmas {'/'.join(f'{x:.0f}' for x in v['sigma_mm'])} mm, "
         f"moved {v['moved_mm']:.0f} mm{'' if v['used'] else ', not used'})"
-        for name, v in fun.functional.items()) or "none"
-    fun_err = joint_errors(model, fun.state.theta, fun.state.scales, true_joints, parts,
-                           fun.world_from_fit)
-    fun_len = 1000 * np.abs(sk.bone_lengths(fun.state.scales) - true_lengths)
+        for name, v in seq.functional.items()) or "none"
+    nof_err = joint_errors(model, nof.state.theta, nof.state.scales, true_joints, parts,
+                           nof.world_from_fit)
+    nof_len = 1000 * np.abs(sk.bone_lengths(nof.state.scales) - true_lengths)
     knees = [parts.index(f"shank_{s}") for s in "lr"]
     no_hid = variant(variants["no_hidden"])
     part_note = ", ".join(f"{p} {v:.0f}" for p, v in zip(parts, per_part, strict=True))
@@ -225,13 +224,13 @@ def bench_fit(dataset: Dataset | None) -> list[Figure]:
                peer={"name": "without re-acquisition", "value": no_req[0]},
                note=f"{n_req} lost points re-acquired by the matcher where the fitted model "
                     f"predicted them; {arm_note(no_req[1], 'them')}"),
-        Figure("functional_joints_mpjpe_mm", float(1000 * fun_err.mean()), "mm",
-               peer={"name": "without them (the default)", "value": float(1000 * err.mean())},
-               note=f"joint centres from the tracked parts' motion ({functional}); knees "
-                    f"{1000 * fun_err[:, knees].mean():.1f} mm with them, "
-                    f"{1000 * err[:, knees].mean():.1f} without; limb lengths "
-                    f"{fun_len.mean():.1f} / {len_err.mean():.1f} mm off; the worse arm "
-                    f"{1000 * fun_err[:, arm_cols].mean():.1f} / {arms[worst_arm]:.1f} mm"),
+        Figure("functional_joints_mpjpe_mm", float(1000 * err.mean()), "mm",
+               peer={"name": "without them", "value": float(1000 * nof_err.mean())},
+               note=f"joint centres from the tracked parts' motion (the default; {functional}); "
+                    f"knees {1000 * err[:, knees].mean():.1f} mm with them, "
+                    f"{1000 * nof_err[:, knees].mean():.1f} without; limb lengths "
+                    f"{len_err.mean():.1f} / {nof_len.mean():.1f} mm off; the worse arm "
+                    f"{arms[worst_arm]:.1f} / {1000 * nof_err[:, arm_cols].mean():.1f} mm"),
         Figure("hidden_limbs_mpjpe_mm", float(1000 * err.mean()), "mm",
                peer={"name": "without the hidden limbs' gap filling", "value": no_hid[0]},
                note=f"DoFs whose parts drew fewer than {SequenceConfig().hidden_points} "

@@ -11,7 +11,7 @@ steps of :func:`fit_sequence`:
    primitive parameters (section 4.3);
 3. the tracked points attached to the parts they lie on in that frame: their
    coordinates in their part's frame (segmentation, section 3.3);
-3b. optionally (``SequenceConfig.functional``), the articulations the
+3b. (``SequenceConfig.functional``, on by default) the articulations the
    tracking reveals (section 4.2): every joint centre that the motions of the
    points on both sides of it measure (:mod:`mocaplab.fitting.functional`),
    and the body of step 2 fitted again with them (they fix where along a
@@ -131,12 +131,14 @@ class SequenceConfig:
         step 4, the gap's interpolation in step 5); None treats every DoF as
         seen.
     functional : FunctionalConfig or None
-        Step 3b: joint centres from the parts' tracked motions; None (the
-        default) leaves it out.  On the studio walk it puts the knees nearer
-        (over the sequence 15.8 -> 12.1 mm), but with the body fitted again
-        with them the left leg, behind the right in its last swing, runs off
-        (all joints 16.6 -> 20.5 mm, `mocaplab bench fit`); on the subject of
-        other proportions too (27.5 -> 28.3 mm): the fit of limbs the cameras
+        Step 3b: joint centres from the parts' tracked motions; None leaves
+        it out.  With the tracking's lost points found again
+        (``TrackingConfig.pause``), whose trajectories run longer, it is on
+        by default: `mocaplab bench fit`, with / without it, the studio walk
+        14.5 / 17.2 mm over all joints (knees 6.3 / 16.1 mm), the subject of
+        other proportions 22.5 / 23.5 mm.  Before the pause it was off: on
+        the walk the left leg, behind the right in its last swing, ran off
+        with it (20.5 against 16.6 mm), and the fit of limbs the cameras
         barely see still moves by centimetres under small changes of the body.
     """
 
@@ -157,7 +159,7 @@ class SequenceConfig:
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
     hidden_points: int = 20
     hidden_sigma: float | None = 0.03
-    functional: FunctionalConfig | None = None
+    functional: FunctionalConfig | None = field(default_factory=FunctionalConfig)
 
     def __post_init__(self):
         if not isinstance(self.keyframes, int) or self.keyframes < 0:
