@@ -33,7 +33,7 @@ place, in every frame.
 
 The result is a :class:`~mocaplab.fitting.observations.Joints3D` of the
 clicked frame; :func:`~mocaplab.fitting.sequence.fit_sequence` fits the body
-to it with the surface when ``SequenceConfig.functional`` is set.
+to it with the surface when ``SequenceConfig.functional`` is set (the default).
 """
 
 from __future__ import annotations
