@@ -47,6 +47,7 @@ from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import cv2
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -589,25 +590,47 @@ def _patches(img, xy, half):
 
 
 def farthest_points(xy, k: int, rng) -> np.ndarray:
-    """Indices of ``k`` of the points ``xy`` (N, 2) spread by farthest-point sampling (all of
-    them when N <= k), starting from a random one drawn from ``rng``."""
+    """Indices of ``k`` of the points ``xy`` (N, D) spread by farthest-point sampling (all of
+    them when N <= k), starting from a random one drawn from ``rng``: each next point is the
+    one farthest from those chosen (the first of equals)."""
     n = len(xy)
     if n <= k:
         return np.arange(n)
-    g = np.random.default_rng(rng)
-    chosen = [int(g.integers(n))]
-    xy = np.asarray(xy, dtype=np.float64)
+    first = int(np.random.default_rng(rng).integers(n))
+    return _farthest_kernel(np.ascontiguousarray(xy, dtype=np.float64), int(k), first)
 
-    def squared(j):
-        d = xy - xy[j]
-        return np.einsum("ij,ij->i", d, d)
 
-    dist = squared(chosen[0])
-    for _ in range(k - 1):
-        j = int(np.argmax(dist))
-        chosen.append(j)
-        np.minimum(dist, squared(j), out=dist)
-    return np.array(chosen)
+@numba.njit(cache=True)
+def _farthest_kernel(xy, k, first):
+    """:func:`farthest_points`' loop: the squared distance of every point to the nearest
+    chosen one, updated in place after each choice (O(N k), no temporaries)."""
+    n, dim = xy.shape
+    chosen = np.empty(k, np.int64)
+    dist = np.empty(n)
+    j = first
+    for i in range(n):
+        d2 = 0.0
+        for a in range(dim):
+            d = xy[i, a] - xy[j, a]
+            d2 += d * d
+        dist[i] = d2
+    chosen[0] = j
+    for m in range(1, k):
+        j = 0
+        best = dist[0]
+        for i in range(1, n):
+            if dist[i] > best:
+                best = dist[i]
+                j = i
+        chosen[m] = j
+        for i in range(n):
+            d2 = 0.0
+            for a in range(dim):
+                d = xy[i, a] - xy[j, a]
+                d2 += d * d
+            if d2 < dist[i]:
+                dist[i] = d2
+    return chosen
 
 
 # -- step 2: Voronoi regions --------------------------------------------------------------------

@@ -12,7 +12,9 @@ from mocaplab.errors import ShapeError
 from mocaplab.fitting import BodyState, FitConfig, FrameObservations, body_parameters, fit
 from mocaplab.fitting.observations import Pose
 from mocaplab.fitting.silhouettes import (
+    NEWTON,
     Silhouettes,
+    _newton_maxima,
     mask_distances,
     outline_points,
     ray_maxima,
@@ -117,6 +119,47 @@ def test_ray_maxima_find_the_parts_largest_field_against_a_dense_scan(model):
     _, d, _, t = segment_rays(pose, sil, outlier=0.1)
     px = np.abs(d) / (t * sil.scale)
     assert np.median(px) < 0.7 and np.quantile(px, 0.9) < 1.2
+
+
+def _newton_reference(A, B, C, logw, iters):
+    """The array form of the Newton search (N, K, K temporaries): the slow reference."""
+    def log_field(t):
+        q = A[:, None] * t[..., None] ** 2 + B[:, None] * t[..., None] + C[:, None]
+        dq = 2.0 * A[:, None] * t[..., None] + B[:, None]
+        e = -2.0 * q + logw[:, None]
+        top = e.max(axis=-1, keepdims=True)
+        w = np.exp(e - top)
+        F = w.sum(-1)
+        g1 = (w * (-2.0 * dq)).sum(-1) / F
+        return np.log(F) + top[..., 0], g1, (w * (4.0 * dq * dq - 4.0 * A[:, None])).sum(-1) / F - g1**2
+
+    t = -B / (2.0 * A)
+    for _ in range(iters):
+        _, g1, g2 = log_field(t)
+        step = np.where(g2 < 0, -g1 / np.where(g2 < 0, g2, -1.0), 0.0)
+        t = t + np.clip(step, -0.05, 0.05)
+    return t, log_field(t)[0]
+
+
+def test_the_newton_kernel_matches_its_array_form():
+    """Random rays of 1-6 overlapping primitives (padding: log weight -inf), so the maxima
+    are away from every start and the clipped steps and saddles are exercised."""
+    rng = np.random.default_rng(3)
+    N, K = 400, 6
+    A = rng.uniform(2.0, 60.0, (N, K))
+    peak = rng.uniform(1.0, 1.8, (N, K))
+    B = -2.0 * A * peak
+    C = A * peak**2 + rng.uniform(0.0, 2.0, (N, K))
+    logw = rng.normal(0.0, 1.0, (N, K))
+    logw[np.arange(K)[None] >= rng.integers(1, K + 1, N)[:, None]] = -np.inf
+    with np.errstate(invalid="ignore"):
+        t_ref, v_ref = _newton_reference(A, B, C, logw, NEWTON)
+    t, v = _newton_maxima(A, B, C, logw, NEWTON)
+    live = np.isfinite(logw)
+    assert np.abs(t - t_ref)[live].max() < 1e-9
+    assert np.abs(v - v_ref)[live].max() < 1e-9
+    moved = np.abs(t - (-B / (2 * A)))[live]
+    assert (moved > 0.01).mean() > 0.2          # the starts were not already the maxima
 
 
 def test_a_ray_belongs_to_the_part_it_passes_deepest_into(model):

@@ -38,6 +38,32 @@ def test_single_dof_joints_rotate_about_their_axis():
     assert np.allclose(J[i("knee_l_flex")] - J[i("hip_l_flex")], [0.42, 0, 0], atol=1e-12)
 
 
+def test_local_transforms_match_a_dof_by_dof_construction(rng):
+    """Batched transforms against each DoF's own: scipy's rotation about its axis (or a move
+    along it), its offset times its part's length coefficient."""
+    from scipy.spatial.transform import Rotation
+
+    sk = default_skeleton()
+    theta = rng.uniform(-1.5, 1.5, (4, 3, sk.n_dofs))
+    scales = rng.uniform(0.8, 1.2, (3, len(sk.parts)))
+    L = sk.local_transforms(theta, scales)
+    assert L.shape == (4, 3, sk.n_dofs, 4, 4)
+    assert any(d.kind == "translation" for d in sk.dofs)
+    for a in range(4):
+        for b in range(3):
+            for i, d in enumerate(sk.dofs):
+                off = np.array(d.offset) * (scales[b, d.scale] if d.scale >= 0 else 1.0)
+                want = np.eye(4)
+                if d.kind == "translation":
+                    want[:3, 3] = off + theta[a, b, i] * np.array(d.axis)
+                else:
+                    want[:3, :3] = Rotation.from_rotvec(theta[a, b, i] * np.array(d.axis)).as_matrix()
+                    want[:3, 3] = off
+                assert np.allclose(L[a, b, i], want, atol=1e-12), d.name
+    assert np.allclose(sk.local_transforms(theta[0, 0]), sk.local_transforms(theta[0, 0],
+                                                                          sk.unit_scales()))
+
+
 def test_shape_checks():
     sk = default_skeleton()
     with pytest.raises(ShapeError, match=r"theta: expected shape \(\.\.\., 36\)"):

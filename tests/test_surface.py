@@ -13,11 +13,40 @@ from mocaplab.surface import (
     SurfaceConfig,
     auto_seeds,
     depth_segments,
+    farthest_points,
     half_size_config,
     measure,
     voronoi_regions,
 )
 from mocaplab.testing import occlusion_pair
+
+
+def _farthest_reference(xy, k, rng):
+    """Farthest-point sampling with a full distance array per choice: the slow reference."""
+    g = np.random.default_rng(rng)
+    chosen = [int(g.integers(len(xy)))]
+    dist = np.sum((xy - xy[chosen[0]]) ** 2, axis=1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.sum((xy - xy[chosen[-1]]) ** 2, axis=1))
+    return np.array(chosen)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_farthest_points_match_the_reference_and_spread_out(dim):
+    rng = np.random.default_rng(dim)
+    xy = rng.normal(size=(3000, dim))
+    pick = farthest_points(xy, 200, 7)
+    assert np.array_equal(pick, _farthest_reference(xy, 200, 7))
+    assert len(np.unique(pick)) == 200
+    # spread: the chosen points are farther apart than 200 random ones
+    def closest(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        return np.min(d + np.eye(len(p)) * 1e9, axis=1).mean()
+    assert closest(xy[pick]) > 1.5 * closest(xy[rng.choice(3000, 200, replace=False)])
+    grid = np.round(rng.uniform(0, 20, (2000, dim)))            # ties: the first of equals
+    assert np.array_equal(farthest_points(grid, 150, 1), _farthest_reference(grid, 150, 1))
+    assert np.array_equal(farthest_points(xy[:50], 80, 0), np.arange(50))
 
 
 def test_point_mesh_distance_passes_nan_through():

@@ -139,22 +139,33 @@ class Skeleton:
         if s.shape[-1:] != (len(self.parts),):
             raise ShapeError(f"scales: expected shape (..., {len(self.parts)}), got {s.shape}")
         batch = np.broadcast_shapes(theta.shape[:-1], s.shape[:-1])
+        axes, offsets, scale, rotates, K, KK = self._local_tables
+        # a DoF's offset times its part's length coefficient (1 where it has none)
+        factor = np.where(scale >= 0, s[..., np.maximum(scale, 0)], 1.0)
+        off = np.broadcast_to(offsets * factor[..., None], batch + (self.n_dofs, 3))
+        th = np.broadcast_to(theta, batch + (self.n_dofs,))
+        c, sn = np.cos(th)[..., None, None], np.sin(th)[..., None, None]
         T = np.zeros(batch + (self.n_dofs, 4, 4))
         T[..., 3, 3] = 1.0
-        for i, d in enumerate(self.dofs):
-            a = np.array(d.axis)
-            th = theta[..., i]
-            off = np.array(d.offset) * (s[..., d.scale, None] if d.scale >= 0 else 1.0)
-            off = np.broadcast_to(off, batch + (3,))
-            if d.kind == "translation":
-                T[..., i, :3, :3] = np.eye(3)
-                T[..., i, :3, 3] = off + th[..., None] * a
-            else:
-                c, sn = np.cos(th)[..., None, None], np.sin(th)[..., None, None]
-                K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-                T[..., i, :3, :3] = np.eye(3) + sn * K + (1 - c) * (K @ K)
-                T[..., i, :3, 3] = off
+        # Rodrigues about the rotations' axes; the identity and a move along the axis for the
+        # translations
+        T[..., :3, :3] = np.where(rotates[:, None, None], np.eye(3) + sn * K + (1 - c) * KK,
+                                  np.eye(3))
+        T[..., :3, 3] = off + np.where(rotates[:, None], 0.0, th[..., None] * axes)
         return T
+
+    @cached_property
+    def _local_tables(self):
+        """Constant arrays of :meth:`local_transforms`: axes and offsets (D, 3), each DoF's
+        scale index (D,), which DoFs rotate (D,), the axes' cross-product matrices K and
+        their squares (D, 3, 3)."""
+        axes = np.array([d.axis for d in self.dofs], dtype=np.float64)
+        K = np.zeros((self.n_dofs, 3, 3))
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axes[:, 2], axes[:, 1], -axes[:, 0]
+        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = axes[:, 2], -axes[:, 1], axes[:, 0]
+        return (axes, np.array([d.offset for d in self.dofs], dtype=np.float64),
+                np.array([d.scale for d in self.dofs]),
+                np.array([d.kind != "translation" for d in self.dofs]), K, K @ K)
 
     def forward(self, theta, scales=None, root=None) -> np.ndarray:
         """World-from-node transforms of every node (eq. 2).

@@ -40,9 +40,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..camera import Camera
+from ..compiled import FASTMATH
 from ..errors import ConfigError, ShapeError, check_array
 from .observations import FIELD_FLOOR, Pose, frozen_array, log_gradient
 
@@ -258,19 +260,51 @@ def _ray_quadratics(pose: Pose, rays: Silhouettes, parts: np.ndarray):
     return A, B, C, np.where(pad[parts], -np.inf, logw)
 
 
-def _log_field(t, A, B, C, logw):
-    """``ln F(t)`` and its first two derivatives along the rays, t (N, J) for J starts, of
-    the primitives whose coefficients A, B, C and log weights are (N, K)."""
-    q = A[:, None] * t[..., None] ** 2 + B[:, None] * t[..., None] + C[:, None]   # (N, J, K)
-    dq = 2.0 * A[:, None] * t[..., None] + B[:, None]
-    e = -2.0 * q + logw[:, None]
-    top = e.max(axis=-1, keepdims=True)
-    ew = np.exp(e - top)                                                # scaled terms
-    F = ew.sum(-1)
-    F1 = (ew * (-2.0 * dq)).sum(-1)
-    F2 = (ew * (4.0 * dq * dq - 4.0 * A[:, None])).sum(-1)
-    g1 = F1 / F
-    return np.log(F) + top[..., 0], g1, F2 / F - g1 * g1
+@numba.njit(cache=True, fastmath=FASTMATH)
+def _newton_maxima(A, B, C, logw, iters):
+    """Newton's method on ``d ln F / dt = 0`` along every ray from each of its K starts.
+
+    ``ln F(t) = ln sum_k exp(-2 (A_k t^2 + B_k t + C_k) + logw_k)`` (the primitives'
+    exponents along the ray, :func:`line_exponents`), summed with the largest term
+    factored out; each step ``-g1 / g2`` is taken where the second derivative is negative
+    (a maximum ahead), clipped to 5 cm.  A, B, C, logw (N, K); the starts are each
+    primitive's own peak ``-B / 2A``.  Returns t (N, K) and ``ln F`` there (N, K).
+    One pass over the K terms per step and ray, with no temporaries (the tests hold the
+    array form it replaces).
+    """
+    N, K = A.shape
+    t_out = np.empty((N, K))
+    v_out = np.empty((N, K))
+    for n in range(N):
+        for j in range(K):
+            t = -B[n, j] / (2.0 * A[n, j])
+            v = 0.0
+            for it in range(iters + 1):
+                top = -np.inf
+                for k in range(K):
+                    e = -2.0 * ((A[n, k] * t + B[n, k]) * t + C[n, k]) + logw[n, k]
+                    if e > top:
+                        top = e
+                F = 0.0
+                F1 = 0.0
+                F2 = 0.0
+                for k in range(K):
+                    e = -2.0 * ((A[n, k] * t + B[n, k]) * t + C[n, k]) + logw[n, k]
+                    w = np.exp(e - top)
+                    dq = 2.0 * A[n, k] * t + B[n, k]
+                    F += w
+                    F1 += w * (-2.0 * dq)
+                    F2 += w * (4.0 * dq * dq - 4.0 * A[n, k])
+                if it == iters:
+                    v = np.log(F) + top
+                    break
+                g1 = F1 / F
+                g2 = F2 / F - g1 * g1
+                step = -g1 / g2 if g2 < 0 else 0.0
+                t += min(max(step, -0.05), 0.05)
+            t_out[n, j] = t
+            v_out[n, j] = v
+    return t_out, v_out
 
 
 def ray_maxima(pose: Pose, rays: Silhouettes, parts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -288,12 +322,8 @@ def ray_maxima(pose: Pose, rays: Silhouettes, parts) -> tuple[np.ndarray, np.nda
     if not n:
         return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
     A, B, C, logw = _ray_quadratics(pose, rays, parts)
-    t = -B / (2.0 * A)                                         # each primitive's own peak
-    for _ in range(NEWTON):
-        _, g1, g2 = _log_field(t, A, B, C, logw)
-        step = np.where(g2 < 0, -g1 / np.where(g2 < 0, g2, -1.0), 0.0)
-        t = t + np.clip(step, -0.05, 0.05)
-    v, _, _ = _log_field(t, A, B, C, logw)
+    t, v = _newton_maxima(*(np.ascontiguousarray(a, dtype=np.float64) for a in (A, B, C, logw)),
+                          NEWTON)
     v = np.where(np.isfinite(logw), v, -np.inf)                # padding starts
     rows = np.arange(n)
     best = np.argmax(v, axis=1)
