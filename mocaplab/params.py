@@ -345,6 +345,18 @@ class ParameterSet:
         """
         return self.updated(x).values
 
+    def values_at(self, x) -> dict[str, float]:
+        """``updated(x).values`` without building the new set (a solver's inner loop): every
+        value by name, the free ones from ``x`` (n_free,), the shared ones following them."""
+        x = self._vector(x)
+        v = {p.name: p.value for p in self.parameters}
+        for name, i in self._free_index.items():
+            v[name] = float(x[i])
+        for p in self.parameters:
+            if p.shared:
+                v[p.name] = p.factor * v[p.follows]
+        return v
+
     def updated(self, x) -> ParameterSet:
         """A new set whose free parameters take the values of ``x`` (n_free,).
 

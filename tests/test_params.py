@@ -37,6 +37,11 @@ def test_round_trips(limbs, rng):
     assert limbs.updated(limbs.pack()) == limbs
     y = rng.uniform([0.3, -0.1, 0.0], [0.6, 2.6, 1.0])
     np.testing.assert_array_equal(limbs.updated(y).pack(), y)
+    # the fast path of a solver's loop gives exactly the new set's values
+    assert limbs.values_at(y) == limbs.updated(y).values
+    assert limbs.values_at(x)["half_shin"] == 0.5 * 0.37 and limbs.values_at(x)["thigh.radius"] == 0.07
+    with pytest.raises(ShapeError):
+        limbs.values_at([0.5, np.nan, 0.3])
 
 
 def test_fixed_parameters_stay_fixed(limbs):

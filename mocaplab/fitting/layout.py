@@ -198,9 +198,11 @@ def body_parameters(model: BodyModel, state: BodyState, free: Sequence[str], *,
     return ParameterSet(params)
 
 
-def state_from_parameters(model: BodyModel, ps: ParameterSet, n_frames: int) -> BodyState:
-    """The :class:`BodyState` of a parameter set made by :func:`body_parameters`."""
-    v = ps.values
+def state_from_parameters(model: BodyModel, ps: ParameterSet, n_frames: int,
+                          x=None) -> BodyState:
+    """The :class:`BodyState` of a parameter set made by :func:`body_parameters` (at the
+    flat vector ``x`` of its free parameters, if given: ``ps.updated(x)``'s state)."""
+    v = ps.values if x is None else ps.values_at(x)
     motion, lengths, shape, radii = _names(model, n_frames)
     return BodyState(np.array([[v[n] for n in row] for row in motion]),
                      np.array([v[n] for n in lengths]), np.array([v[n] for n in shape]),

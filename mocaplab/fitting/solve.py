@@ -257,7 +257,7 @@ class _Problem:
         self.history = []
 
     def poses(self, x) -> list[Pose]:
-        st = state_from_parameters(self.model, self.ps.updated(x), self.n_frames)
+        st = state_from_parameters(self.model, self.ps, self.n_frames, x)
         return [Pose(self.model, st.theta[k], st.scales, st.shape, st.radii)
                 for k in range(self.n_frames)]
 
