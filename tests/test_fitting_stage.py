@@ -115,8 +115,21 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     wrong = local.copy()
     off = drop[::2]
     wrong[off] += [0.0, 0.0, 0.08]
-    out, found = reacquire(model, st, cams, hidden, parts, wrong, DatasetFrames(twin), row0=0,
+    from collections import Counter
+
+    from mocaplab.fitting.reacquire import CACHED_FRAMES
+
+    reads = Counter()
+    frames = DatasetFrames(twin)
+
+    def counted(k):
+        reads[k] += 1
+        return frames(k)
+
+    out, found = reacquire(model, st, cams, hidden, parts, wrong, counted, row0=0,
                            masks=DatasetMasks(twin), config=ReacquireConfig())
+    # a sequence this short stays in the frame cache: every frame is decoded once
+    assert len(traj.frames) <= CACHED_FRAMES and max(reads.values()) == 1, reads
     right = np.setdiff1d(drop, off)
     back = np.isfinite(out.xyz[3, right, 0])
     assert found[0] == 0 and found[2:].sum() > 100               # row 0 is the reference

@@ -45,6 +45,10 @@ from .silhouettes import line_exponents
 __all__ = ["ReacquireConfig", "predicted_points", "reacquire", "segment_field_bounds",
            "visible_cameras"]
 
+# Frames of every camera kept in memory while re-acquiring: the frame being searched and
+# the last rows its points were seen in (a frame of four 1920x1080 cameras is 33 MB).
+CACHED_FRAMES = 8
+
 
 @dataclass(frozen=True)
 class ReacquireConfig:
@@ -244,9 +248,12 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
     cache: dict[int, list] = {}
 
     def images(row):
+        """Frame ``row`` of every camera, the last few read kept (least recently used out)."""
         k = int(traj.frames[row])
-        if k not in cache:
-            if len(cache) > 4:
+        if k in cache:
+            cache[k] = cache.pop(k)
+        else:
+            if len(cache) >= CACHED_FRAMES:
                 cache.pop(next(iter(cache)))
             cache[k] = [np.asarray(im, dtype=np.float32) for im in frames(k)]
         return cache[k]
@@ -293,10 +300,13 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
             E1, E2 = _tangents(nk)
             obs = np.full((C, len(cand), 2), np.nan)
             ocov = np.full((C, len(cand), 2, 2), np.nan)
-            # 1. temporal match in the reference camera, grouped by (camera, last row)
-            for r in range(C):
-                for jr in np.unique(j[usable & (ref == r)]):
+            # 1. temporal match in the reference camera, grouped by (last row, camera): each
+            # last row's images are read once for all cameras
+            for jr in np.unique(j[usable]):
+                for r in range(C):
                     g = np.nonzero(usable & (ref == r) & (j == jr))[0]
+                    if not len(g):
+                        continue
                     pose_j = _pose(model, state, int(jr))
                     Xj_model, Rj = predicted_points(pose_j, parts[cand[g]], local[cand[g]])
                     back = np.einsum("nij,nkj->nik", Rj, Rk[g])     # R_j R_k^T
