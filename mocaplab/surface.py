@@ -602,27 +602,15 @@ def farthest_points(xy, k: int, rng) -> np.ndarray:
 
 @numba.njit(cache=True)
 def _farthest_kernel(xy, k, first):
-    """:func:`farthest_points`' loop: the squared distance of every point to the nearest
-    chosen one, updated in place after each choice (O(N k), no temporaries)."""
+    """:func:`farthest_points`' loop: one pass per choice updates every point's squared
+    distance to the nearest chosen one and finds the farthest (O(N k), no temporaries)."""
     n, dim = xy.shape
     chosen = np.empty(k, np.int64)
-    dist = np.empty(n)
+    dist = np.full(n, np.inf)
     j = first
-    for i in range(n):
-        d2 = 0.0
-        for a in range(dim):
-            d = xy[i, a] - xy[j, a]
-            d2 += d * d
-        dist[i] = d2
-    chosen[0] = j
-    for m in range(1, k):
-        j = 0
-        best = dist[0]
-        for i in range(1, n):
-            if dist[i] > best:
-                best = dist[i]
-                j = i
+    for m in range(k):
         chosen[m] = j
+        best, nxt = -1.0, 0
         for i in range(n):
             d2 = 0.0
             for a in range(dim):
@@ -630,6 +618,9 @@ def _farthest_kernel(xy, k, first):
                 d2 += d * d
             if d2 < dist[i]:
                 dist[i] = d2
+            if dist[i] > best:
+                best, nxt = dist[i], i
+        j = nxt
     return chosen
 
 

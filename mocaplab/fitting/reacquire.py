@@ -303,11 +303,11 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
             # 1. temporal match in the reference camera, grouped by (last row, camera): each
             # last row's images are read once for all cameras
             for jr in np.unique(j[usable]):
+                pose_j = _pose(model, state, int(jr))
                 for r in range(C):
                     g = np.nonzero(usable & (ref == r) & (j == jr))[0]
                     if not len(g):
                         continue
-                    pose_j = _pose(model, state, int(jr))
                     Xj_model, Rj = predicted_points(pose_j, parts[cand[g]], local[cand[g]])
                     back = np.einsum("nij,nkj->nik", Rj, Rk[g])     # R_j R_k^T
                     Ej = [np.einsum("nij,nj->ni", back, e[g]) for e in (E1, E2)]

@@ -269,12 +269,13 @@ def _newton_maxima(A, B, C, logw, iters):
     factored out; each step ``-g1 / g2`` is taken where the second derivative is negative
     (a maximum ahead), clipped to 5 cm.  A, B, C, logw (N, K); the starts are each
     primitive's own peak ``-B / 2A``.  Returns t (N, K) and ``ln F`` there (N, K).
-    One pass over the K terms per step and ray, with no temporaries (the tests hold the
-    array form it replaces).
+    Per step and ray the K exponents are computed once, then their largest and the sums
+    (the tests hold the array form it replaces).
     """
     N, K = A.shape
     t_out = np.empty((N, K))
     v_out = np.empty((N, K))
+    e = np.empty(K)
     for n in range(N):
         for j in range(K):
             t = -B[n, j] / (2.0 * A[n, j])
@@ -282,15 +283,14 @@ def _newton_maxima(A, B, C, logw, iters):
             for it in range(iters + 1):
                 top = -np.inf
                 for k in range(K):
-                    e = -2.0 * ((A[n, k] * t + B[n, k]) * t + C[n, k]) + logw[n, k]
-                    if e > top:
-                        top = e
+                    e[k] = -2.0 * ((A[n, k] * t + B[n, k]) * t + C[n, k]) + logw[n, k]
+                    if e[k] > top:
+                        top = e[k]
                 F = 0.0
                 F1 = 0.0
                 F2 = 0.0
                 for k in range(K):
-                    e = -2.0 * ((A[n, k] * t + B[n, k]) * t + C[n, k]) + logw[n, k]
-                    w = np.exp(e - top)
+                    w = np.exp(e[k] - top)
                     dq = 2.0 * A[n, k] * t + B[n, k]
                     F += w
                     F1 += w * (-2.0 * dq)
