@@ -176,6 +176,56 @@ def test_fit_down_weights_and_reports_points_far_from_every_part(model, scene):
     assert err.mean() < 0.006
 
 
+def test_robust_types_choose_the_rows_the_soft_l1_loss_weighs(model, scene):
+    """The loss is soft-L1 (scipy's formula) on the robust types' rows and linear on the others."""
+    theta, s, X = scene
+    obs = FrameObservations(attractors=Attractors(X[::40], 0.002),
+                            joints=Joints3D(["thigh_r"], [[0.3, 0.1, 0.9]], 0.01))
+    state = BodyState.initial(model, theta, s)
+    ps = body_parameters(model, state, ["motion"])
+    for robust_types, joints_robust in ((FitConfig().robust_types, False),
+                                        (("attractors", "joints", "priors"), True)):
+        prob = _Problem(model, [obs], ps, FitConfig(robust_types=robust_types),
+                        np.array(state.scales))
+        _, _, types = prob.evaluate(ps.pack())
+        names = np.concatenate([[name] * n for name, _, n in types])
+        z = np.linspace(0.0, 30.0, len(names))
+        rho, d1, d2 = prob.loss(z)
+        soft = 2 * (np.sqrt(1 + z) - 1)
+        eps = 1e-6  # the derivatives against central differences of the formula
+        d_soft = (2 * (np.sqrt(1 + z + eps) - 1) - 2 * (np.sqrt(1 + z - eps) - 1)) / (2 * eps)
+        joint = names == "joints"
+        assert joint.sum() == 3
+        for rows, robust in ((joint, joints_robust), (names == "attractors", True)):
+            np.testing.assert_allclose(rho[rows], soft[rows] if robust else z[rows], rtol=1e-12)
+            np.testing.assert_allclose(d1[rows], d_soft[rows] if robust else 1.0, rtol=1e-6)
+            assert np.all(d2[rows] < 0) if robust else np.all(d2[rows] == 0)
+
+
+def test_a_plain_joint_centre_outweighs_attractors_a_robust_one_does_not(model, scene):
+    """A hip centre 4 cm (20 sigma) from the surface's: held by the loss of its type."""
+    sk = model.skeleton
+    theta, s, X = scene
+    hip = sk.parts[sk.part_index("thigh_r")].node
+    true_hip = sk.joint_positions(theta, s)[hip]
+    shifted = true_hip + [0.0, 0.0, 0.04]
+    obs = FrameObservations(attractors=Attractors(X[::30], 0.002),
+                            joints=Joints3D(["thigh_r"], [shifted], 0.002))
+    moved = {}
+    for name, robust_types in (("plain", FitConfig().robust_types),
+                               ("robust", FitConfig().robust_types + ("joints",))):
+        res = fit(model, [obs], BodyState.initial(model, theta, s),
+                  FitConfig(free=("motion",), rounds=1, max_points=None,
+                            robust_types=robust_types))
+        moved[name] = sk.joint_positions(res.state.theta[0], s)[hip][2] - true_hip[2]
+    # the robust joint pulls with a bounded force (2 sigmas' worth): the 870 attractors hold
+    # the hip near the surface's (1.8 mm up); the plain one moves it a good part of the
+    # way (15.7 mm), and not all of it
+    assert 0.0 <= moved["robust"] < 0.004
+    assert moved["plain"] > moved["robust"] + 0.008
+    assert moved["plain"] < 0.03
+
+
 def test_initial_posture_from_noisy_joints(model):
     sk = model.skeleton
     theta = pose_of(model)
@@ -231,6 +281,8 @@ def test_clicks_round_trip_and_bad_files_are_named():
     ({"rounds": 0}, "rounds"), ({"model_sigma": -1.0}, "model_sigma"),
     ({"limit_sigma": 0.0}, "limit_sigma"), ({"smooth_sigma": (1.0,)}, "smooth_sigma"),
     ({"max_points": 0}, "max_points"), ({"outlier": float("nan")}, "outlier"),
+    ({"robust_types": ("attractors", "points")}, "robust_types"),
+    ({"robust_types": "attractors"}, "robust_types"),
 ])
 def test_bad_fit_settings_are_named(kw, match):
     with pytest.raises(ConfigError, match=match):

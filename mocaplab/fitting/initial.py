@@ -166,7 +166,10 @@ def initial_posture(model: BodyModel, joints: Joints3D, *, clicks: Joints2D | No
         spread = np.linalg.norm(X - X.mean(0), axis=1).mean()
         spread0 = np.linalg.norm(model_j - model_j.mean(0), axis=1).mean()
         scales = np.full(len(sk.parts), float(np.clip(spread / spread0, 0.7, 1.4)))
-    cfg = config or FitConfig(free=("motion",), rounds=1, max_nfev=60, smooth_sigma=(1.0, 1.0))
+    # the triangulated clicks robust too: a joint clicked in the wrong place must not drag
+    # the posture (FitConfig.robust_types leaves the joints plain for the measured centres)
+    cfg = config or FitConfig(free=("motion",), rounds=1, max_nfev=60, smooth_sigma=(1.0, 1.0),
+                              robust_types=FitConfig().robust_types + ("joints",))
     heading = _heading_guess(model, joints)
     best = None
     for turn in (0.0, np.pi, 0.5 * np.pi, -0.5 * np.pi):
