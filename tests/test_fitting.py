@@ -27,7 +27,7 @@ from mocaplab.fitting.initial import (
     initial_posture,
 )
 from mocaplab.fitting.layout import mirror_name
-from mocaplab.fitting.observations import Pose
+from mocaplab.fitting.observations import Pose, prior_residuals
 from mocaplab.fitting.solve import _Problem
 
 
@@ -94,7 +94,7 @@ def test_every_observation_type_has_the_jacobian_of_its_residuals(model):
         clicks=Joints2D(cams, ["shank_l", "forearm_r"], g.uniform(200, 500, (2, 2, 2)), 4.0),
         reference=theta + 0.1)
     ps = body_parameters(model, state, ["motion", "lengths", "shape", "radii"])
-    cfg = FitConfig(limit_sigma=0.02)
+    cfg = FitConfig(limit_sigma=0.02, stiffness=(("lumbar_flex", 0.1), ("thorax_flex", 0.05)))
     prob = _Problem(model, [obs], ps, cfg, state.scales)
     x = ps.pack()
     _, J, types = prob.evaluate(x)
@@ -226,6 +226,31 @@ def test_a_plain_joint_centre_outweighs_attractors_a_robust_one_does_not(model, 
     assert moved["plain"] < 0.03
 
 
+def test_stiffness_holds_the_named_dofs_near_rest(model, scene):
+    """The stiffness prior: (theta - rest) / sigma of its DoFs, one row each, beside the others."""
+    sk = model.skeleton
+    theta, s, _ = scene
+    state = BodyState.initial(model, theta, s)
+    ps = body_parameters(model, state, ["motion"])
+    stiff = (("lumbar_flex", 0.1), ("thorax_flex", 0.05))
+    plain = _Problem(model, [FrameObservations()], ps, FitConfig(), state.scales)
+    prob = _Problem(model, [FrameObservations()], ps, FitConfig(stiffness=stiff), state.scales)
+    r0, r1 = plain.evaluate(ps.pack())[0], prob.evaluate(ps.pack())[0]
+    assert len(r1) == len(r0) + 2
+    pose = Pose(model, theta, s, model.unit_shape(), np.ones((len(model), 3)))
+    only, J = prior_residuals(pose, limits=sk.limits, limit_sigma=None, shape_sigma=None,
+                              length_sigma=None, radius_sigma=None, stiffness=prob.stiffness)
+    expect = [theta[sk.dof_index("lumbar_flex")] / 0.1, theta[sk.dof_index("thorax_flex")] / 0.05]
+    np.testing.assert_allclose(only, expect, rtol=1e-12)
+    assert np.abs(only).min() > 0.01  # the scene's spine is bent
+    assert np.isin(only, r1).all() and not np.isin(only, r0).any()
+    assert J[0, sk.dof_index("lumbar_flex")] == 10.0 and J[1, sk.dof_index("thorax_flex")] == 20.0
+    assert np.count_nonzero(J) == 2
+    with pytest.raises(ConfigError, match="no DoF 'spine_flex'"):
+        _Problem(model, [FrameObservations()], ps, FitConfig(stiffness=(("spine_flex", 0.1),)),
+                 state.scales)
+
+
 def test_initial_posture_from_noisy_joints(model):
     sk = model.skeleton
     theta = pose_of(model)
@@ -283,6 +308,7 @@ def test_clicks_round_trip_and_bad_files_are_named():
     ({"max_points": 0}, "max_points"), ({"outlier": float("nan")}, "outlier"),
     ({"robust_types": ("attractors", "points")}, "robust_types"),
     ({"robust_types": "attractors"}, "robust_types"),
+    ({"stiffness": (("lumbar_flex", 0.0),)}, "stiffness"), ({"stiffness": ("lumbar_flex",)}, "stiffness"),
 ])
 def test_bad_fit_settings_are_named(kw, match):
     with pytest.raises(ConfigError, match=match):

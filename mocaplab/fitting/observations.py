@@ -418,7 +418,8 @@ def click_residuals(pose: Pose, obs: Joints2D):
 def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=None,
                     smooth_sigma: tuple[float, float] | None = None, reference_sigma=None,
                     shape_sigma: float | None,
-                    lengths=None, length_sigma: float | None, radius_sigma: float | None):
+                    lengths=None, length_sigma: float | None, radius_sigma: float | None,
+                    stiffness=None):
     """The priors of a frame, each over its own sigma; a sigma of None switches one off.
 
     - joint limits (D, 2): ``max(0, theta - upper) + min(0, theta - lower)``
@@ -427,6 +428,8 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
     - ``reference`` (D,): ``theta - reference`` over ``smooth_sigma`` =
       (radians for rotations, metres for translations), or over
       ``reference_sigma`` (D,) where given (also when ``smooth_sigma`` is None);
+    - ``stiffness`` (DoF indices (K,), sigmas (K,)): those DoFs near their
+      rest values, each over its sigma (a stiff articulation);
     - the shape parameters near 1 and the radius factors near 1 (a part
       seen by few points keeps the default adult's proportions), the
       length coefficients near ``lengths``.
@@ -455,6 +458,10 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
             trans = np.array([d.kind == "translation" for d in sk.dofs])
             sig = np.where(trans, smooth_sigma[1], smooth_sigma[0])
         add((th - reference) / sig, np.arange(D), 1.0)
+        Js[-1] /= sig[:, None]
+    if stiffness is not None and len(stiffness[0]):
+        idx, sig = np.asarray(stiffness[0]), np.asarray(stiffness[1], dtype=np.float64)
+        add((th[idx] - sk.rest_state()[idx]) / sig, idx, 1.0)
         Js[-1] /= sig[:, None]
     if shape_sigma is not None and S:
         add(pose.shape - 1.0, D + P + np.arange(S), shape_sigma)

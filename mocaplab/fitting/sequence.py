@@ -76,9 +76,17 @@ from .reacquire import ReacquireConfig, reacquire
 from .silhouettes import mask_distances, silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
-__all__ = ["SequenceConfig", "SequenceFit", "attach", "dof_parts", "fill_hidden",
+__all__ = ["SPINE_STIFFNESS", "SequenceConfig", "SequenceFit", "attach", "dof_parts", "fill_hidden",
            "fit_sequence", "frame_observations", "hidden_dofs", "upright_inputs",
            "upright_rotation"]
+
+
+# The spine bends little in walking (Crosbie, Vachalathiti & Smith 1997, "Patterns of spinal
+# motion during walking", Gait & Posture 5, 6-12), and its flexion is what the surface tells
+# worst from the pelvis's pitch: without a prior the default walk's fit rocked the pelvis by up
+# to 13 degrees with the stride and bent the lumbar spine against it (lumbar flexion fitted
+# -17..+11 degrees, true -3..+1).  Radians, for the default model's DoFs (FitConfig.stiffness).
+SPINE_STIFFNESS = (("lumbar_flex", 0.1), ("thorax_flex", 0.1))
 
 
 @dataclass(frozen=True)
@@ -88,9 +96,17 @@ class SequenceConfig:
     Attributes
     ----------
     body : FitConfig
-        The clicked frame's fit of the body and its posture (step 2).
+        The clicked frame's fit of the body and its posture (step 2).  Its
+        attractors' model error is 16 mm, twice the motion's: the model's
+        error is shared by neighbouring points (the default model at the
+        studio's true posture and lengths is 8.5 mm from its body on average,
+        and no shape of it comes nearer than 7.8 mm, fitted to the true mesh),
+        so 1,200 attractors measure the shape less well than 1,200
+        independent points would, and outweigh the joint centres and the
+        clicks that place the skeleton inside it.
     motion : FitConfig
-        Every frame's motion (steps 4-6): the shape held.
+        Every frame's motion (steps 4-6): the shape held.  This and the other
+        two fits hold the spine stiff (:data:`SPINE_STIFFNESS`).
     click_sigma_px : float
         A-priori standard deviation of a click, pixels.
     attach_sigma : float
@@ -143,9 +159,11 @@ class SequenceConfig:
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(
-        free=("motion", "lengths", "shape"), rounds=3, max_points=1200, max_nfev=25))
+        free=("motion", "lengths", "shape"), rounds=3, max_points=1200, max_nfev=25,
+        model_sigma=0.016, stiffness=SPINE_STIFFNESS))
     motion: FitConfig = field(default_factory=lambda: FitConfig(
-        free=("motion",), rounds=2, max_points=800, max_nfev=20, smooth_sigma=(0.2, 0.05)))
+        free=("motion",), rounds=2, max_points=800, max_nfev=20, smooth_sigma=(0.2, 0.05),
+        stiffness=SPINE_STIFFNESS))
     click_sigma_px: float = 6.0
     attach_sigma: float = 0.015
     max_attached: int = 400
@@ -155,7 +173,8 @@ class SequenceConfig:
     silhouette_spacing_px: float = 8.0
     keyframes: int = 6
     lengths: FitConfig = field(default_factory=lambda: FitConfig(
-        free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15))
+        free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15,
+        stiffness=SPINE_STIFFNESS))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
     hidden_points: int = 20
     hidden_sigma: float | None = 0.03

@@ -103,6 +103,10 @@ class FitConfig:
         Also bound every DoF by its limits in the solver.
     smooth_sigma : (float, float) or None
         (radians, metres): how far a frame may depart from its reference pose.
+    stiffness : tuple of (name, sigma)
+        DoFs held near their rest values, each with its sigma in radians (or
+        metres): a prior for articulations the data cannot tell apart, such
+        as the spine's flexion against the pelvis's pitch.
     shape_sigma, radius_sigma : float or None
         The shape parameters and radius factors near 1.
     length_sigma : float or None
@@ -135,6 +139,7 @@ class FitConfig:
     limit_sigma: float | None = 0.02
     hard_limits: bool = False
     smooth_sigma: tuple[float, float] | None = (0.5, 0.2)
+    stiffness: tuple[tuple[str, float], ...] = ()
     shape_sigma: float | None = 0.2
     radius_sigma: float | None = 0.1
     length_sigma: float | None = 0.1
@@ -158,6 +163,12 @@ class FitConfig:
                                               not all(v > 0 for v in self.smooth_sigma)):
             raise ConfigError(f"FitConfig.smooth_sigma: expected (radians, metres) > 0 or None, "
                               f"got {self.smooth_sigma!r}")
+        for item in self.stiffness:
+            if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[0], str)
+                    and isinstance(item[1], int | float) and np.isfinite(item[1])
+                    and item[1] > 0):
+                raise ConfigError(f"FitConfig.stiffness: expected (DoF name, sigma > 0) pairs, "
+                                  f"got {item!r}")
         if self.max_points is not None and self.max_points < 1:
             raise ConfigError(f"FitConfig.max_points: expected >= 1 or None, got {self.max_points}")
         if not (self.x_scale == "jac" or (isinstance(self.x_scale, int | float)
@@ -277,6 +288,14 @@ class _Problem:
             self._dense_map = m[self._used]
         free = set(ps.free)
         self.want_body = any(n.startswith(("length:", "shape:", "radius:")) for n in free)
+        sk = model.skeleton
+        names = [d.name for d in sk.dofs]
+        for name, _ in config.stiffness:
+            if name not in names:
+                raise ConfigError(f"FitConfig.stiffness: no DoF {name!r} in the model (a model "
+                                  f"without it needs stiffness=() or its own DoFs' names)")
+        self.stiffness = (np.array([names.index(n) for n, _ in config.stiffness], np.int64),
+                          np.array([float(v) for _, v in config.stiffness]))
         self._memo = None
         self._robust = None  # (M,) bool: the rows the soft-L1 loss applies to
         self.history = []
@@ -315,7 +334,7 @@ class _Problem:
                 smooth_sigma=cfg.smooth_sigma, reference_sigma=obs.reference_sigma,
                 shape_sigma=cfg.shape_sigma if k == 0 else None,
                 lengths=self.lengths0, length_sigma=cfg.length_sigma if k == 0 else None,
-                radius_sigma=cfg.radius_sigma if k == 0 else None)))
+                radius_sigma=cfg.radius_sigma if k == 0 else None, stiffness=self.stiffness)))
             for name, r, J in parts:
                 rs.append(r)
                 Js.append(J[:, self._used] @ self._dense_map if self.n_frames == 1
