@@ -151,8 +151,9 @@ class SequenceConfig:
         it out.  With the tracking's lost points found again
         (``TrackingConfig.pause``), whose trajectories run longer, it is on
         by default: `mocaplab bench fit`, with / without it, the studio walk
-        14.7 / 17.2 mm over all joints (knees 6.8 / 16.1 mm), the subject of
-        other proportions 22.4 / 23.4 mm.  Before the pause it was off: on
+        11.4 / 16.4 mm over all joints (knees 8.2 / 15.8 mm; 14.7 / 17.2
+        while the joint centres were robust, :attr:`FitConfig.robust_types`),
+        the subject of other proportions 22.4 / 23.4 mm (then).  Before the pause it was off: on
         the walk the left leg, behind the right in its last swing, ran off
         with it (20.5 against 16.6 mm), and the fit of limbs the cameras
         barely see still moves by centimetres under small changes of the body.
