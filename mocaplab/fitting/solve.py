@@ -7,9 +7,10 @@ sigma, so that the sum of squares is the joint minimum of eq. 13 with the
 weights of eq. 12, minimised by a trust-region Levenberg-Marquardt
 (``scipy.optimize.least_squares``, method ``trf``) with a robust loss against
 the points no part explains (on the types of ``FitConfig.robust_types``: all
-but the joint centres measured from the parts' motions).  Over several frames the body (lengths, shape,
-radii) is shared and the Jacobian is bundle-shaped: each frame's rows touch its
-own motion and the shared body only, and it is handed to the solver sparse.
+but the joint centres measured from the parts' motions).  Over several frames
+the body (lengths, shape, radii) is shared and the Jacobian is bundle-shaped:
+each frame's rows touch its own motion and the shared body only, and it is
+handed to the solver sparse.
 
 Segmentation (section 3.3): attractors without a part are assigned to the
 nearest part's surface at the current state and re-assigned after every
