@@ -153,7 +153,7 @@ class SequenceConfig:
         by default: `mocaplab bench fit`, with / without it, the studio walk
         11.4 / 16.4 mm over all joints (knees 8.2 / 15.8 mm; 14.7 / 17.2
         while the joint centres were robust, :attr:`FitConfig.robust_types`),
-        the subject of other proportions 22.4 / 23.4 mm (then).  Before the pause it was off: on
+        the subject of other proportions 21.8 / 27.6 mm (22.4 / 23.4).  Before the pause it was off: on
         the walk the left leg, behind the right in its last swing, ran off
         with it (20.5 against 16.6 mm), and the fit of limbs the cameras
         barely see still moves by centimetres under small changes of the body.
