@@ -76,8 +76,8 @@ from .reacquire import ReacquireConfig, reacquire
 from .silhouettes import mask_distances, silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
-__all__ = ["SPINE_STIFFNESS", "SequenceConfig", "SequenceFit", "attach", "dof_parts", "fill_hidden",
-           "fit_sequence", "frame_observations", "hidden_dofs", "upright_inputs",
+__all__ = ["SPINE_STIFFNESS", "SequenceConfig", "SequenceFit", "attach", "dof_parts",
+           "fill_hidden", "fit_sequence", "frame_observations", "hidden_dofs", "upright_inputs",
            "upright_rotation"]
 
 
@@ -153,10 +153,11 @@ class SequenceConfig:
         by default: `mocaplab bench fit`, with / without it, the studio walk
         11.4 / 16.4 mm over all joints (knees 8.2 / 15.8 mm; 14.7 / 17.2
         while the joint centres were robust, :attr:`FitConfig.robust_types`),
-        the subject of other proportions 21.8 / 27.6 mm (22.4 / 23.4).  Before the pause it was off: on
-        the walk the left leg, behind the right in its last swing, ran off
-        with it (20.5 against 16.6 mm), and the fit of limbs the cameras
-        barely see still moves by centimetres under small changes of the body.
+        the subject of other proportions 21.8 / 27.6 mm (22.4 / 23.4).
+        Before the pause it was off: on the walk the left leg, behind the
+        right in its last swing, ran off with it (20.5 against 16.6 mm), and
+        the fit of limbs the cameras barely see still moves by centimetres
+        under small changes of the body.
     """
 
     body: FitConfig = field(default_factory=lambda: FitConfig(

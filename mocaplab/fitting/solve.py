@@ -135,8 +135,7 @@ class FitConfig:
     model_sigma: float = 0.008
     outlier: float = 0.06
     robust: float = 2.0
-    robust_types: tuple[str, ...] = ("attractors", "attached", "clicks", "silhouettes",
-                                     "inside", "priors")
+    robust_types: tuple[str, ...] = tuple(t for t in OBSERVATION_TYPES if t != "joints")
     limit_sigma: float | None = 0.02
     hard_limits: bool = False
     smooth_sigma: tuple[float, float] | None = (0.5, 0.2)
@@ -361,12 +360,18 @@ class _Problem:
     def loss(self, z):
         """``scipy.optimize.least_squares``'s loss of the scaled squares ``z``: soft-L1 on
         the rows of :attr:`FitConfig.robust_types`, linear on the others."""
-        out = np.empty((3, len(z)))
-        t = 1.0 + z  # scipy's own soft-L1 expressions
-        out[0] = np.where(self._robust, 2.0 * (t**0.5 - 1.0), z)
-        out[1] = np.where(self._robust, t**-0.5, 1.0)
-        out[2] = np.where(self._robust, -0.5 * t**-1.5, 0.0)
-        return out
+        return _loss(z, self._robust)
+
+
+def _loss(z, robust) -> np.ndarray:
+    """(3, M): rho, rho' and rho'' of the scaled squares ``z`` (M,), soft-L1 on the rows
+    ``robust`` (M,) bool and linear on the others (scipy's own soft-L1 expressions)."""
+    out = np.empty((3, len(z)))
+    t = 1.0 + z
+    out[0] = np.where(robust, 2.0 * (t**0.5 - 1.0), z)
+    out[1] = np.where(robust, t**-0.5, 1.0)
+    out[2] = np.where(robust, -0.5 * t**-1.5, 0.0)
+    return out
 
 
 def _robust_rows(types, robust_types) -> np.ndarray:
@@ -375,13 +380,10 @@ def _robust_rows(types, robust_types) -> np.ndarray:
         if types else np.zeros(0, bool)
 
 
-def _cost(r, f_scale, robust=None):
-    """``0.5 sum rho``: soft-L1 of scale ``f_scale`` on the ``robust`` rows (all if None)."""
-    z = (r / f_scale) ** 2
-    rho = 2.0 * (np.sqrt(1.0 + z) - 1.0)
-    if robust is not None:
-        rho = np.where(robust, rho, z)
-    return float(0.5 * f_scale**2 * np.sum(rho))
+def _cost(r, f_scale, robust) -> float:
+    """``0.5 sum rho`` of the residuals ``r`` with the loss of :func:`_loss` at scale
+    ``f_scale``."""
+    return float(0.5 * f_scale**2 * np.sum(_loss((r / f_scale) ** 2, robust)[0]))
 
 
 def _solve(problem: _Problem):
