@@ -37,8 +37,9 @@ from contextlib import contextmanager
 from .dataset import Dataset
 from .errors import ConfigError
 
-__all__ = ["SCHEDULERS", "add_scheduler_option", "default_workers", "open_executor", "parse_scheduler",
-           "results_in"]
+__all__ = ["LOCAL_CLUSTER_CONFIG", "SCHEDULERS", "THREAD_VARIABLES", "add_scheduler_option",
+           "default_workers", "open_executor", "parse_scheduler", "results_in",
+           "worker_environment"]
 
 #: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
 #: running Dask scheduler.
@@ -112,6 +113,60 @@ def _one_thread_per_worker(threads: int) -> None:
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
 
 
+#: The environment variables that size a process's thread pools when it starts: numba's, and
+#: the BLAS and OpenMP libraries' that numpy and scipy load.
+THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                    "MKL_NUM_THREADS")
+
+
+def worker_environment(threads: int) -> dict[str, str]:
+    """The environment of a worker process that may use ``threads`` threads: every pool of
+    :data:`THREAD_VARIABLES` at that size.  Left alone, each worker's BLAS starts a thread per
+    core, and two workers run four threads on two cores: even alone, a process whose kernels
+    run one thread measured the default studio's surface in 19.7 s a frame with the BLAS's two
+    threads and in 17.8 s with one."""
+    return {name: str(threads) for name in THREAD_VARIABLES}
+
+
+@contextmanager
+def _environment(values: dict[str, str | None]) -> Iterator[None]:
+    """``os.environ`` with ``values`` set (``None``: unset) while the context lasts (processes
+    started in it inherit them), restored on exit."""
+    saved = {k: os.environ.get(k) for k in values}
+    for k, v in values.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+#: Dask settings of the ``"local"`` cluster, for stages whose tasks compute for seconds:
+#:
+#: - Dask's nannies start their workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (and leave it in
+#:   the starting process's environment, so it is unset there too): glibc then returns every
+#:   freed block above 64 KiB to the system, and the stages, which allocate and free large
+#:   temporaries per batch of points, fault the pages in again each time.  On the default
+#:   studio's surface, two workers took 22-25 s a frame each with it, 17-18 s without.
+#: - The workers' statistical profiler (a stack sample every 10 ms), and the event loops'
+#:   ticks every 20 ms and system monitors every 0.5 s in the four processes of a two-worker
+#:   cluster, take the cores from the tasks: 15 % of a core while idle, 4 % with these
+#:   settings; 15-16 s a frame each.  (Two plain worker processes: 14 s.)
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+
+
 def _distributed():
     try:
         import distributed
@@ -123,7 +178,8 @@ def _distributed():
 
 @contextmanager
 def open_executor(scheduler: str | None = None, *, workers: int | None = None,
-                  timeout: float = 10.0) -> Iterator[Executor | None]:
+                  threads: int | None = None, timeout: float = 10.0
+                  ) -> Iterator[Executor | None]:
     """The executor a scheduler names, for the stages' ``executor=`` argument; closed on exit.
 
     This is the one function a command or notebook calls to turn a
@@ -139,7 +195,8 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
         process).  ``"processes"``: a ``ProcessPoolExecutor`` of ``workers``
         spawned processes.  ``"local"``: a Dask ``LocalCluster`` on
         127.0.0.1 of ``workers`` worker processes with one thread each,
-        started here and closed on exit.  ``"tcp://HOST:PORT"``: a Dask
+        started here with :data:`LOCAL_CLUSTER_CONFIG` and closed on exit.
+        ``"tcp://HOST:PORT"``: a Dask
         ``Client`` of the running scheduler at that address (started with
         ``dask scheduler``, its workers with ``dask worker tcp://HOST:PORT``,
         or any Dask deployment); its workers must see the dataset at the
@@ -147,8 +204,13 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
     workers : int, optional
         Worker processes for ``"processes"`` and ``"local"``
         (default :func:`default_workers`: one per core).  The compiled
-        kernels of each use ``cores // workers`` threads, so the workers do
-        not compete for the cores.
+        kernels and the BLAS of each use ``cores // workers`` threads
+        (:func:`worker_environment`), so the workers do not compete for the
+        cores.
+    threads : int, optional
+        Threads of each worker of ``"processes"`` and ``"local"`` instead of
+        ``cores // workers`` (e.g. 1 for one worker that leaves the other
+        cores free).
     timeout : float
         Seconds to wait for a ``tcp://`` scheduler to answer.
 
@@ -161,7 +223,7 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
     Raises
     ------
     ConfigError
-        A scheduler that is none of the above, a bad ``workers``, Dask
+        A scheduler that is none of the above, a bad ``workers`` or ``threads``, Dask
         missing for ``"local"`` or ``tcp://``, or no scheduler answering at
         the address within ``timeout``.
 
@@ -179,22 +241,33 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
                           f"{workers!r}")
     if not (isinstance(timeout, int | float) and timeout > 0):
         raise ConfigError(f"timeout: expected a positive number of seconds, got {timeout!r}")
-    threads = max(1, default_workers() // workers)
+    if threads is None:
+        threads = max(1, default_workers() // workers)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ConfigError(f"threads: expected a whole number of threads per worker >= 1, got "
+                          f"{threads!r}")
     if kind == "serial":
         yield None
     elif kind == "processes":
         import multiprocessing
 
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_one_thread_per_worker,
-                                 initargs=(threads,)) as pool:
+        # the workers are spawned on demand, while the context lasts: they inherit its
+        # environment, which sizes their BLAS's threads before numpy is imported there
+        with _environment(worker_environment(threads)), \
+                ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=_one_thread_per_worker,
+                                    initargs=(threads,)) as pool:
             yield pool
     elif kind == "local":
         distributed = _distributed()
-        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      host="127.0.0.1", dashboard_address=":0",
-                                      env={"NUMBA_NUM_THREADS": str(threads)},
-                                      ) as cluster, distributed.Client(cluster) as client:
+        import dask
+
+        with dask.config.set(LOCAL_CLUSTER_CONFIG), \
+                _environment({"MALLOC_TRIM_THRESHOLD_": None}), \
+                distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         host="127.0.0.1", dashboard_address=":0",
+                                         env=worker_environment(threads),
+                                         ) as cluster, distributed.Client(cluster) as client:
             client.wait_for_workers(workers)
             yield client.get_executor(pure=False)
     else:

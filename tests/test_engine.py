@@ -159,6 +159,50 @@ def test_local_scheduler_starts_and_closes_its_cluster():
     assert client.status == "closed"
 
 
+def _threads_seen() -> dict:
+    """In a worker: its environment's thread variables, numba's threads, Dask's settings."""
+    import numba
+
+    from mocaplab.engine import THREAD_VARIABLES
+
+    out = {k: os.environ.get(k) for k in (*THREAD_VARIABLES, "MALLOC_TRIM_THRESHOLD_")}
+    out["numba"] = numba.get_num_threads()
+    try:
+        import dask
+
+        out["profile"] = dask.config.get("distributed.worker.profile.enabled")
+    except ImportError:  # pragma: no cover - the cluster extra
+        pass
+    return out
+
+
+def test_process_workers_size_their_thread_pools_and_leave_this_environment(monkeypatch):
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "7")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with open_executor("processes", workers=1, threads=1) as ex:
+        seen = ex.submit(_threads_seen).result()
+    assert seen["numba"] == 1
+    assert all(seen[k] == "1" for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS",
+                                        "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")), seen
+    # restored: a value that was there, and one that was not
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ
+    for bad in (0, 1.5, True, "1"):
+        with pytest.raises(ConfigError, match="threads: expected a whole number"), \
+                open_executor("processes", workers=1, threads=bad):
+            pass
+
+
+def test_local_cluster_workers_run_without_dasks_malloc_trim_and_profiler(monkeypatch):
+    # a cluster started before (the module's fixture, or the user's) leaves the variable here
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    with open_executor("local", workers=1, threads=1) as ex:
+        seen = ex.submit(_threads_seen).result()
+        assert "MALLOC_TRIM_THRESHOLD_" not in os.environ
+    assert seen["MALLOC_TRIM_THRESHOLD_"] is None and seen["profile"] is False, seen
+    assert seen["numba"] == 1 and seen["OPENBLAS_NUM_THREADS"] == "1", seen
+    assert os.environ["MALLOC_TRIM_THRESHOLD_"] == "65536"
+
+
 @pytest.mark.parametrize("bad", ["", "threads", "dask", "tcp://", "tcp://host", "tcp://host:port",
                                  "tcp://127.0.0.1:0", "tcp://127.0.0.1:70000",
                                  "http://127.0.0.1:8786", "127.0.0.1:8786", 8786, True])

@@ -1,14 +1,19 @@
 """Benchmark of the distributed engine: the surface stage on a two-worker Dask cluster.
 
 Eight frames of the studio's sequence are measured by
-:func:`mocaplab.stages.run_surface` serially in this process, then as one
-task per frame on a ``LocalCluster`` of two worker processes
+:func:`mocaplab.stages.run_surface` three ways: serially in one process of
+one thread (numba's and BLAS's: one worker alone), serially in this process
+with its compiled kernels' threads on every core, and as one task per frame
+on a ``LocalCluster`` of two worker processes of one thread each
 (:func:`mocaplab.engine.open_executor` ``("local", workers=2)``), each task
-reading its frame from the dataset folder and writing its cloud there.  Both
-are timed warm: this process has measured a frame before its run, and each
-worker one before the cluster's (compiled kernels loaded, modules imported);
-the cluster's start is a figure of its own.  The saved clouds of the two runs
-are compared array by array.
+reading its frame from the dataset folder and writing its cloud there.  The
+speedup is the engine's: two workers over one.  On two cores the threaded
+serial run already uses both cores inside the kernels, so the cluster's ratio
+to it says what the processes add to the threads (the stages' Python and
+numpy work between kernels).  Every run is timed warm: its process has
+measured a frame before (compiled kernels loaded, modules imported); the
+cluster's start is a figure of its own.  The saved clouds of the runs are
+compared array by array.
 """
 
 from __future__ import annotations
@@ -47,6 +52,16 @@ def _same(a: dict, b: dict) -> bool:
         and np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f") for k in a)
 
 
+def _one_thread_serial(root: str, warm: int) -> float:
+    """In a process of one thread: a warm-up frame, then the surface stage over
+    :data:`FRAMES`; the seconds of the latter."""
+    ds = Dataset(root)
+    run_surface(ds, SurfaceStageConfig(frames=(warm,), force=True))
+    t0 = time.perf_counter()
+    run_surface(ds, SurfaceStageConfig(frames=FRAMES, force=True))
+    return time.perf_counter() - t0
+
+
 def bench_engine(dataset: Dataset | None) -> list[Figure]:
     """Speedup of the surface stage on 8 frames with a 2-worker LocalCluster over serial."""
     src = dataset if dataset is not None else default_dataset(progress=False)
@@ -65,11 +80,14 @@ def bench_engine(dataset: Dataset | None) -> list[Figure]:
         ds.save_rig(StudioTruth.load(src).rig)
         cfg = SurfaceStageConfig(frames=FRAMES, force=True)
         run_surface(ds, SurfaceStageConfig(frames=warm[:1], force=True))  # warm, the background
+        load = os.getloadavg()[0]
+        with open_executor("processes", workers=1, threads=1) as one:
+            t_one = one.submit(_one_thread_serial, str(root), warm[0]).result()
+        one_thread = _clouds(ds, FRAMES)
         t0 = time.perf_counter()
         serial = run_surface(ds, cfg)
         t_serial = time.perf_counter() - t0
         before = _clouds(ds, FRAMES)
-        load = os.getloadavg()[0]
         t0 = time.perf_counter()
         with open_executor("local", workers=WORKERS) as ex:
             t_start = time.perf_counter() - t0
@@ -80,15 +98,22 @@ def bench_engine(dataset: Dataset | None) -> list[Figure]:
             t_cluster = time.perf_counter() - t0
         load = max(load, os.getloadavg()[0])
         after = _clouds(ds, FRAMES)
-    same = sum(_same(a, b) for a, b in zip(before, after, strict=True))
+    same = sum(_same(a, b) and _same(a, c)
+               for a, b, c in zip(before, after, one_thread, strict=True))
     points = [f["points"] for f in serial["frames"]]
     busy = (f"; the machine's load average reached {load:.1f} on {os.cpu_count()} cores during "
             "the runs (other processes share the cores)") if load > (os.cpu_count() or 1) else ""
     return [
-        Figure("speedup_2_workers", t_serial / t_cluster, "x", ">= 1.6",
-               note=f"surface stage, frames {FRAMES[0]}..{FRAMES[-1]} ({sum(points)} points), "
-                    f"serial wall time over a {WORKERS}-worker LocalCluster's (one thread each, "
-                    f"{workers} worker processes answered){busy}"),
+        Figure("speedup_2_workers", t_one / t_cluster, "x", ">= 1.6",
+               note=f"surface stage, frames {FRAMES[0]}..{FRAMES[-1]} ({sum(points)} points): "
+                    f"one process of one thread over a {WORKERS}-worker LocalCluster of one "
+                    f"thread each ({workers} worker processes answered){busy}"),
+        Figure("over_threaded_serial", t_serial / t_cluster, "x",
+               note="the threaded serial run's wall time over the cluster's: on this machine's "
+                    f"{os.cpu_count()} cores the serial run's compiled kernels already use "
+                    "every core, so this is what the processes add to the threads"),
+        Figure("one_thread_serial_s", t_one, "s", note="run_surface over the 8 frames in one "
+               "process of one thread (numba's and BLAS's): one worker alone"),
         Figure("serial_s", t_serial, "s", note="run_surface over the 8 frames in this process "
                "(its compiled kernels on every core)"),
         Figure("cluster_s", t_cluster, "s", note="the same on the cluster, one task per frame "
@@ -97,5 +122,6 @@ def bench_engine(dataset: Dataset | None) -> list[Figure]:
                note="starting the LocalCluster and connecting to it (not in cluster_s)"),
         Figure("identical_frames", same, "frames", f">= {len(FRAMES)}",
                note="frames whose saved cloud (every array: points, image coordinates, "
-                    "covariances, residuals, seeds, mask) is bit for bit the serial run's"),
+                    "covariances, residuals, seeds, mask) is bit for bit the same in the "
+                    "three runs"),
     ]
