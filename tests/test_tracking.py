@@ -502,6 +502,27 @@ def test_points_found_again_off_the_surface_are_cut_where_they_are_found():
     assert cut[6:, lost].any(0).mean() > 0.9
 
 
+@pytest.mark.parametrize("q", [0.0, 10.0, 25.0, 50.0, 75.0, 99.5, 100.0])
+def test_row_percentiles_are_numpys_nanpercentile_bit_for_bit(q):
+    import warnings
+
+    from mocaplab.tracking.filters import nanpercentile_rows
+
+    rng = np.random.default_rng(int(q * 10))
+    for k in (1, 2, 3, 4, 7, 12):
+        a = rng.normal(size=(500, k)) * rng.choice([1e-3, 1.0, 1e3], size=(500, 1))
+        a[rng.random(a.shape) < 0.35] = np.nan   # rows with no number, one, or several
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the all-NaN rows
+            ref = np.array([np.nanpercentile(row, q) for row in a])  # one row at a time
+        got = nanpercentile_rows(a, q)
+        empty = np.isnan(a).all(1)
+        assert np.array_equal(np.isnan(got), empty) and (empty.any() or k > 2)
+        assert np.array_equal(got, ref, equal_nan=True), (k, q)
+    with pytest.raises(ValueError, match="a: expected a 2-D array"):
+        nanpercentile_rows(np.zeros(3), q)
+
+
 def test_jump_filter_truncates_a_step_off_the_neighbours_step():
     rng = np.random.default_rng(23)
     tr = _surface_field(rng)

@@ -44,7 +44,6 @@ removed whole when fewer than ``min_length`` frames are left.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -61,7 +60,7 @@ from .trajectories import (
 )
 
 __all__ = ["FilterConfig", "FilterReport", "born_outliers", "drift_outliers", "filter_trajectories",
-           "found_again_outliers", "jump_outliers", "uniformity_outliers"]
+           "found_again_outliers", "jump_outliers", "nanpercentile_rows", "uniformity_outliers"]
 
 #: Median of the chi distribution with three degrees of freedom: the median normalised
 #: departure of a 3-D difference whose covariance is right.
@@ -344,11 +343,35 @@ def drift_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) ->
             change = np.abs(np.linalg.norm(traj.xyz[t, w][:, None] - traj.xyz[t][n], axis=-1)
                             - L0[live])
             enough = np.isfinite(change).sum(axis=1) >= 4
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                upper = np.nanpercentile(np.where(enough[:, None], change, 0.0), 75, axis=1)
+            upper = nanpercentile_rows(np.where(enough[:, None], change, 0.0), 75.0)
             out[t, w] = enough & (upper > config.drift_max_m)
     return out
+
+
+def nanpercentile_rows(a: np.ndarray, q: float) -> np.ndarray:
+    """(M,) the ``q``-th percentile of each row of ``a`` (M, K), NaNs left out.
+
+    The same numbers as ``np.nanpercentile(a, q, axis=1)`` (its default linear
+    interpolation between the order statistics, Hyndman & Fan 1996 type 7,
+    and its rounding), NaN for a row without a number, but from one sort of
+    the whole array: numpy takes the rows one at a time in Python, which made
+    this filter 30 of the 35 seconds of filtering 11,600 trajectories.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"a: expected a 2-D array, got shape {a.shape}")
+    s = np.sort(a, axis=1)                      # NaNs last
+    n = (~np.isnan(a)).sum(axis=1)
+    quantile = q / 100.0
+    virtual = (n - 1) * quantile                 # numpy's index of the linear method
+    lo = np.floor(virtual)
+    gamma = virtual - lo
+    rows = np.arange(len(a))
+    below = s[rows, np.clip(lo.astype(np.int64), 0, max(a.shape[1] - 1, 0))]
+    above = s[rows, np.clip(lo.astype(np.int64) + 1, 0, np.maximum(n - 1, 0))]
+    diff = above - below
+    out = np.where(gamma >= 0.5, above - diff * (1.0 - gamma), below + diff * gamma)
+    return np.where(n > 0, out, np.nan)
 
 
 def jump_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> np.ndarray:
