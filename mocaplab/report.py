@@ -233,6 +233,31 @@ STAGE_TITLES = {"calibration": "Calibration (section 2.1)",
                 "fitting": "Fitting the body model (section 4)"}
 
 
+#: The first notebook that runs the matcher: the demo waits there for the kernels' warm-up.
+WARM_BEFORE = "03_surface"
+
+
+def _start_warm_up():
+    """A spawned process compiling the surface's and tracking's kernels into numba's cache
+    (:func:`mocaplab.compiled.warm_up`) while the demo synthesizes the studio and runs the
+    first notebooks on the other core; a cold demo spends a minute of one core there."""
+    import multiprocessing
+
+    from .compiled import warm_up
+
+    proc = multiprocessing.get_context("spawn").Process(target=warm_up, name="mocaplab-warm-up",
+                                                        daemon=True)
+    proc.start()
+    return proc
+
+
+def _join_warm_up(proc):
+    """Wait for the warm-up process (if any is left); None."""
+    if proc is not None:
+        proc.join()
+    return None
+
+
 def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str | None = None,
              timeout: int = 900, progress: bool = True) -> Path:
     """Synthesize (or reuse) the dataset, execute the notebooks, write ``report/index.html``.
@@ -250,6 +275,7 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    warming = _start_warm_up()
     if dataset is None:
         cfg = make_preset(preset, seed=seed)
         ds_dir = out / "dataset"
@@ -269,6 +295,8 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
     env = {"MOCAPLAB_DATASET": str(ds.root.resolve()), "MOCAPLAB_QUICK": "0",
            "MOCAPLAB_PROGRESS": "0"}
     for nb in sorted(notebooks_dir().glob("[0-9][0-9]_*.ipynb")):
+        if nb.name >= WARM_BEFORE:
+            warming = _join_warm_up(warming)
         stamp = _stamp(nb, ds.root)
         prev = stamps.get(nb.name)
         if prev and prev["stamp"] == stamp and prev["error"] is None \
@@ -283,6 +311,7 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
         results.append(r)
         stamps[nb.name] = r
         atomic_write_text(stamps_file, json.dumps(stamps, indent=2))
+    _join_warm_up(warming)
     print("scoring the stages against the studio's truth ...", flush=True)
     studio = (ds.root / "truth" / "studio.json").is_file()
     intro = ("Every stage run by the notebooks on a synthetic studio dataset, its saved results "

@@ -78,3 +78,47 @@ def test_a_fresh_compile_and_a_cached_kernel_agree_bit_for_bit(tmp_path):
     assert np.abs(a["theta"]).max() > 0
     for k in a.files:
         assert np.array_equal(a[k], b[k]), k
+
+
+def _dispatchers() -> dict:
+    """Every compiled kernel of the matcher, the surface and the tracker: its signatures."""
+    from numba.core.dispatcher import Dispatcher
+
+    names = ["mocaplab.lsm.kernel", "mocaplab.lsm.quadratic", "mocaplab.lsm.spline",
+             "mocaplab.lsm.correlation", "mocaplab.lsm.linalg", "mocaplab.surface",
+             "mocaplab.tracking.search"]
+    out = {}
+    for name in names:
+        module = importlib.import_module(name)
+        for attr, obj in vars(module).items():
+            if isinstance(obj, Dispatcher):
+                out[f"{name}.{attr}"] = obj
+    return out
+
+
+def test_warm_up_compiles_what_the_surface_and_tracking_stages_call(small_dataset, tmp_path):
+    """After :func:`mocaplab.compiled.warm_up`, the stages on a recording (8-bit frames, its
+    masks) need no kernel specialisation it did not compile or load: a demo that warms up
+    beside its synthesis compiles nothing later."""
+    import shutil
+
+    from data_synth import StudioTruth
+    from mocaplab.compiled import warm_up
+    from mocaplab.dataset import Dataset
+    from mocaplab.stages import SurfaceStageConfig, TrackingStageConfig, run_surface, run_tracking
+    from mocaplab.surface import half_size_config
+
+    assert warm_up() > 0
+    kernels = _dispatchers()
+    before = {k: set(d.signatures) for k, d in kernels.items()}
+    for k in ("lsm.kernel.match_batch", "lsm.spline._filter_rows", "surface._farthest_kernel",
+              "tracking.search._search_batch"):  # the matcher's, the surface's, the tracker's
+        assert before[f"mocaplab.{k}"], k
+    shutil.copytree(small_dataset.root, tmp_path / "ds",
+                    ignore=shutil.ignore_patterns("results", "exports"))
+    ds = Dataset(tmp_path / "ds")
+    ds.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(ds, SurfaceStageConfig(frames=(0,), matching=half_size_config(n_seeds=8)))
+    run_tracking(ds, TrackingStageConfig(stop=3, new_every=None))
+    new = {k: set(d.signatures) - before[k] for k, d in kernels.items()}
+    assert not any(new.values()), {k: v for k, v in new.items() if v}
