@@ -239,11 +239,11 @@ WARM_BEFORE = "03_surface"
 
 def _start_warm_up():
     """A spawned process compiling the surface's and tracking's kernels into numba's cache
-    (:func:`mocaplab.compiled.warm_up`) while the demo synthesizes the studio and runs the
+    (:func:`mocaplab.warmup.warm_up`) while the demo synthesizes the studio and runs the
     first notebooks on the other core; a cold demo spends a minute of one core there."""
     import multiprocessing
 
-    from .compiled import warm_up
+    from .warmup import warm_up
 
     proc = multiprocessing.get_context("spawn").Process(target=warm_up, name="mocaplab-warm-up",
                                                         daemon=True)

@@ -97,16 +97,16 @@ def _dispatchers() -> dict:
 
 
 def test_warm_up_compiles_what_the_surface_and_tracking_stages_call(small_dataset, tmp_path):
-    """After :func:`mocaplab.compiled.warm_up`, the stages on a recording (8-bit frames, its
+    """After :func:`mocaplab.warmup.warm_up`, the stages on a recording (8-bit frames, its
     masks) need no kernel specialisation it did not compile or load: a demo that warms up
     beside its synthesis compiles nothing later."""
     import shutil
 
     from data_synth import StudioTruth
-    from mocaplab.compiled import warm_up
     from mocaplab.dataset import Dataset
     from mocaplab.stages import SurfaceStageConfig, TrackingStageConfig, run_surface, run_tracking
     from mocaplab.surface import half_size_config
+    from mocaplab.warmup import warm_up
 
     assert warm_up() > 0
     kernels = _dispatchers()
