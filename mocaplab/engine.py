@@ -38,7 +38,7 @@ from .dataset import Dataset
 from .errors import ConfigError
 
 __all__ = ["LOCAL_CLUSTER_CONFIG", "SCHEDULERS", "THREAD_VARIABLES", "add_scheduler_option",
-           "default_workers", "open_executor", "parse_scheduler", "results_in",
+           "default_workers", "environment", "open_executor", "parse_scheduler", "results_in",
            "worker_environment"]
 
 #: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
@@ -129,7 +129,7 @@ def worker_environment(threads: int) -> dict[str, str]:
 
 
 @contextmanager
-def _environment(values: dict[str, str | None]) -> Iterator[None]:
+def environment(values: dict[str, str | None]) -> Iterator[None]:
     """``os.environ`` with ``values`` set (``None``: unset) while the context lasts (processes
     started in it inherit them), restored on exit."""
     saved = {k: os.environ.get(k) for k in values}
@@ -253,7 +253,7 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
 
         # the workers are spawned on demand, while the context lasts: they inherit its
         # environment, which sizes their BLAS's threads before numpy is imported there
-        with _environment(worker_environment(threads)), \
+        with environment(worker_environment(threads)), \
                 ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                     initializer=_one_thread_per_worker,
                                     initargs=(threads,)) as pool:
@@ -263,7 +263,7 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
         import dask
 
         with dask.config.set(LOCAL_CLUSTER_CONFIG), \
-                _environment({"MALLOC_TRIM_THRESHOLD_": None}), \
+                environment({"MALLOC_TRIM_THRESHOLD_": None}), \
                 distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                          host="127.0.0.1", dashboard_address=":0",
                                          env=worker_environment(threads),

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import Dataset, atomic_write_text
+from .engine import environment
 from .errors import DatasetError
 
 __all__ = ["notebooks_dir", "poll_in_slices", "run_demo", "run_notebook", "run_stages",
@@ -166,31 +167,22 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
         raise _missing("nbclient/nbconvert") from None
     nb = nbformat.read(path, as_version=4)
     out_dir.mkdir(parents=True, exist_ok=True)
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
     t0 = time.perf_counter()
     error = None
     code_cells = sum(c.cell_type == "code" for c in nb.cells)
-    try:
-        with _Heartbeat(path.name, len(nb.cells)) as beat, \
-                progress_bar(total=code_cells, desc=path.stem, disable=not progress) as bar:
-            client = _client_class()(nb, timeout=timeout, kernel_name="python3",
-                                     resources={"metadata": {"path": str(out_dir)}},
-                                     on_cell_start=beat.cell_started,
-                                     on_cell_executed=lambda **_: bar.update())
-            try:
-                client.execute()
-            except CellExecutionError as e:
-                last = _ANSI.sub("", str(e)).strip().splitlines()[-1] if str(e) else "cell error"
-                error = f"{beat.where()}: {last}"
-            except CellTimeoutError:
-                error = f"{beat.where()}: did not finish within {timeout} s"
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    with environment(env), _Heartbeat(path.name, len(nb.cells)) as beat, \
+            progress_bar(total=code_cells, desc=path.stem, disable=not progress) as bar:
+        client = _client_class()(nb, timeout=timeout, kernel_name="python3",
+                                 resources={"metadata": {"path": str(out_dir)}},
+                                 on_cell_start=beat.cell_started,
+                                 on_cell_executed=lambda **_: bar.update())
+        try:
+            client.execute()
+        except CellExecutionError as e:
+            last = _ANSI.sub("", str(e)).strip().splitlines()[-1] if str(e) else "cell error"
+            error = f"{beat.where()}: {last}"
+        except CellTimeoutError:
+            error = f"{beat.where()}: did not finish within {timeout} s"
     seconds = time.perf_counter() - t0
     atomic_write_text(out_dir / path.name, nbformat.writes(nb))
     html_nb = nbformat.from_dict(nb)
