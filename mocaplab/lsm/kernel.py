@@ -65,7 +65,7 @@ __all__ = ["FLAT", "NOT_CONVERGED", "OK", "OUTSIDE", "REASONS", "ROUND_TRIP", "S
 # of those files (checked by tests/test_compiled_caches.py) changes this file, and so the
 # cache, when they change.
 INLINED_FROM = ("correlation.py", "linalg.py", "quadratic.py", "spline.py")
-INLINED_DIGEST = "1f862745a918bbe7"
+INLINED_DIGEST = "cf566446dc288d44"
 
 
 OK, NOT_CONVERGED, SCALE, SHIFT, OUTSIDE, SINGULAR, FLAT, ROUND_TRIP = range(8)
@@ -157,7 +157,8 @@ def _allocate_work(half):
             k += 1
     monomials(half, mono)
     return Work(t, wk, px, py, sd, gs, Hm, L, g, Ld, dp, e4, e5, hs, hd, wxs, ixs, rows, wts, idx, cw,
-                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw))
+                SecondOrderWork(mono, per, N14, L14, rhs, sol, q, wts, idx, cw,
+                                np.empty((15, 3))))
 
 
 @numba.njit(inline="always")

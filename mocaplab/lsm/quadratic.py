@@ -37,7 +37,7 @@ INLINED_FROM = ("correlation.py", "linalg.py", "spline.py")
 INLINED_DIGEST = "06c47f9a85f84aa9"
 
 
-SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw")
+SecondOrderWork = namedtuple("SecondOrderWork", "mono per N L rhs sol q wts idx cw G")
 SecondOrderWork.__doc__ = """Scratch space of :func:`gauss_newton` for patches of n pixels.
 
 mono : (15, n) the monomials ``x^a y^b`` (a + b <= 4) of the patch pixels, row
@@ -48,6 +48,7 @@ rhs, sol : (14,) right-hand side and solution
 q : (14,) the parameters ``a0..a5, b0..b5, r0, r1``: the start in, the solution out
 wts, idx : (16, n), (n,) spline weights and tap offsets (may be shared with other kernels)
 cw : (4, n) scratch of :func:`mocaplab.lsm.correlation.correlated_products` (may be shared)
+G : (15, 3) the sums of the monomials times the geometric products (see :func:`_normal_sums`)
 """
 
 
@@ -64,6 +65,81 @@ def monomials(half, mono):
                 for b in range(d + 1):
                     mono[d * (d + 1) // 2 + b, k] = float(xx) ** (d - b) * float(yy) ** b
             k += 1
+
+
+@numba.njit(inline="always")
+def _dots3(A, ra, B, rb0, rb1, rb2, n):
+    """``(A[ra] . B[rb0], A[ra] . B[rb1], A[ra] . B[rb2])`` over the first ``n`` columns.
+
+    Each sum runs in four interleaved lanes (columns k, k + 1, k + 2, k + 3),
+    added pairwise at the end: a fixed order the compiler may vectorise
+    without reassociating (the kernels do not allow it, see
+    :data:`mocaplab.compiled.FASTMATH`); one chain per sum would wait on
+    every addition.
+    """
+    a0 = a1 = a2 = a3 = 0.0
+    b0 = b1 = b2 = b3 = 0.0
+    c0 = c1 = c2 = c3 = 0.0
+    n4 = n - n % 4
+    for k in range(0, n4, 4):
+        m0, m1, m2, m3 = A[ra, k], A[ra, k + 1], A[ra, k + 2], A[ra, k + 3]
+        a0 += B[rb0, k] * m0
+        a1 += B[rb0, k + 1] * m1
+        a2 += B[rb0, k + 2] * m2
+        a3 += B[rb0, k + 3] * m3
+        b0 += B[rb1, k] * m0
+        b1 += B[rb1, k + 1] * m1
+        b2 += B[rb1, k + 2] * m2
+        b3 += B[rb1, k + 3] * m3
+        c0 += B[rb2, k] * m0
+        c1 += B[rb2, k + 1] * m1
+        c2 += B[rb2, k + 2] * m2
+        c3 += B[rb2, k + 3] * m3
+    for k in range(n4, n):
+        mk = A[ra, k]
+        a0 += B[rb0, k] * mk
+        b0 += B[rb1, k] * mk
+        c0 += B[rb2, k] * mk
+    return (a0 + a1) + (a2 + a3), (b0 + b1) + (b2 + b3), (c0 + c1) + (c2 + c3)
+
+
+@numba.njit(inline="always")
+def _normal_sums(mono, per, n, N14, rhs, G):
+    """The upper triangle of the normal matrix ``N14`` and the right-hand side ``rhs`` from the
+    per-pixel products ``per`` (see :func:`gauss_newton`).
+
+    An entry of the geometric blocks is the sum of a monomial times gx^2, gx gy
+    or gy^2, and the 21 pairs of the six monomials of degree <= 2 have the 15
+    monomials of degree <= 4 as their products: those 45 sums (``G``, (15, 3))
+    fill all 63 entries.
+    """
+    for r in range(15):
+        G[r, 0], G[r, 1], G[r, 2] = _dots3(mono, r, per, 0, 1, 2, n)
+    for a in range(6):
+        ea = (0, 1, 0, 2, 1, 0)[a]
+        fa = (0, 0, 1, 0, 1, 2)[a]
+        for b in range(a, 6):
+            d = ea + fa + (0, 1, 0, 2, 1, 0)[b] + (0, 0, 1, 0, 1, 2)[b]
+            row = d * (d + 1) // 2 + fa + (0, 0, 1, 0, 1, 2)[b]
+            N14[a, b] = G[row, 0]
+            N14[a, 6 + b] = G[row, 1]
+            N14[b, 6 + a] = G[row, 1]
+            N14[6 + a, 6 + b] = G[row, 2]
+        c0, c1, c2 = _dots3(mono, a, per, 3, 4, 5, n)
+        c3, c4, c5 = _dots3(mono, a, per, 6, 10, 11, n)
+        N14[a, 12] = c0
+        N14[6 + a, 12] = c1
+        N14[a, 13] = c2
+        N14[6 + a, 13] = c3
+        rhs[a] = c4
+        rhs[6 + a] = c5
+    c0, c1, c2 = _dots3(mono, 0, per, 7, 8, 9, n)
+    c3, c4, _ = _dots3(mono, 0, per, 12, 13, 13, n)
+    N14[12, 12] = c0
+    N14[12, 13] = c1
+    N14[13, 13] = c2
+    rhs[12] = c3
+    rhs[13] = c4
 
 
 @numba.njit(cache=True, fastmath=FASTMATH)
@@ -154,51 +230,7 @@ def gauss_newton(f, W, box, t, wk, sw, iters, tol, line, work):
             per[12, k] = w * res
             per[13, k] = w * v * res
             vtv += w * res * res
-        for a in range(6):
-            ea = (0, 1, 0, 2, 1, 0)[a]
-            fa = (0, 0, 1, 0, 1, 2)[a]
-            for b in range(a, 6):
-                d = ea + fa + (0, 1, 0, 2, 1, 0)[b] + (0, 0, 1, 0, 1, 2)[b]
-                row = d * (d + 1) // 2 + fa + (0, 0, 1, 0, 1, 2)[b]
-                s_aa = 0.0
-                s_ab = 0.0
-                s_bb = 0.0
-                for k in range(n):
-                    mk = mono[row, k]
-                    s_aa += per[0, k] * mk
-                    s_ab += per[1, k] * mk
-                    s_bb += per[2, k] * mk
-                N14[a, b] = s_aa
-                N14[a, 6 + b] = s_ab
-                N14[b, 6 + a] = s_ab
-                N14[6 + a, 6 + b] = s_bb
-            c0 = c1 = c2 = c3 = c4 = c5 = 0.0
-            for k in range(n):
-                mk = mono[a, k]
-                c0 += per[3, k] * mk
-                c1 += per[4, k] * mk
-                c2 += per[5, k] * mk
-                c3 += per[6, k] * mk
-                c4 += per[10, k] * mk
-                c5 += per[11, k] * mk
-            N14[a, 12] = c0
-            N14[6 + a, 12] = c1
-            N14[a, 13] = c2
-            N14[6 + a, 13] = c3
-            rhs[a] = c4
-            rhs[6 + a] = c5
-        c0 = c1 = c2 = c3 = c4 = 0.0
-        for k in range(n):
-            c0 += per[7, k]
-            c1 += per[8, k]
-            c2 += per[9, k]
-            c3 += per[12, k]
-            c4 += per[13, k]
-        N14[12, 12] = c0
-        N14[12, 13] = c1
-        N14[13, 13] = c2
-        rhs[12] = c3
-        rhs[13] = c4
+        _normal_sums(mono, per, n, N14, rhs, work.G)
         for a in range(m):
             for b in range(a):
                 N14[a, b] = N14[b, a]
