@@ -252,8 +252,13 @@ def open_executor(scheduler: str | None = None, *, workers: int | None = None,
         import multiprocessing
 
         # the workers are spawned on demand, while the context lasts: they inherit its
-        # environment, which sizes their BLAS's threads before numpy is imported there
-        with environment(worker_environment(threads)), \
+        # environment, which sizes their BLAS's threads before numpy is imported there.
+        # Not numba's: this process's numba rereads NUMBA_NUM_THREADS whenever it compiles
+        # and refuses a value other than that of the threads it has launched; the workers'
+        # initializer sizes theirs
+        env = worker_environment(threads)
+        del env["NUMBA_NUM_THREADS"]
+        with environment(env), \
                 ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                     initializer=_one_thread_per_worker,
                                     initargs=(threads,)) as pool:

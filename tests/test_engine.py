@@ -182,14 +182,36 @@ def test_process_workers_size_their_thread_pools_and_leave_this_environment(monk
     with open_executor("processes", workers=1, threads=1) as ex:
         seen = ex.submit(_threads_seen).result()
     assert seen["numba"] == 1
-    assert all(seen[k] == "1" for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS",
-                                        "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")), seen
+    assert all(seen[k] == "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                        "MKL_NUM_THREADS")), seen
     # restored: a value that was there, and one that was not
     assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ
     for bad in (0, 1.5, True, "1"):
         with pytest.raises(ConfigError, match="threads: expected a whole number"), \
                 open_executor("processes", workers=1, threads=bad):
             pass
+
+
+def _doubled(x):
+    import numba
+
+    @numba.njit(parallel=True)
+    def kernel(a):
+        out = np.empty_like(a)
+        for i in numba.prange(len(a)):
+            out[i] = 2.0 * a[i]
+        return out
+
+    return kernel(x)
+
+
+def test_this_process_compiles_and_runs_kernels_while_and_after_a_pool_is_open():
+    # numba rereads NUMBA_NUM_THREADS at every compilation and refuses a change once its
+    # threads run: the pool must not set it here (a fitting after a tracking pool failed so)
+    with open_executor("processes", workers=1, threads=1) as ex:
+        assert ex.submit(int, "3").result() == 3
+        assert _doubled(np.arange(4.0)).tolist() == [0.0, 2.0, 4.0, 6.0]
+    assert _doubled(np.ones(3)).tolist() == [2.0, 2.0, 2.0]
 
 
 def test_local_cluster_workers_run_without_dasks_malloc_trim_and_profiler(monkeypatch):
