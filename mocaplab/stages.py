@@ -502,8 +502,10 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             new = uncovered_points(stack_padded(frames(k)), rig, live, template=tpl, mask=mask,
                                    config=config.matching)
             new_counts.append({"frame": k, "points": int(new.shape[1])})
-            if new.shape[1]:
-                parts.append(_pad_rows(track(frames, rig, new, start=k, **run), all_rows))
+            if new.shape[1]:  # their patches weigh the surface that the live tracks and they see
+                parts.append(_pad_rows(track(frames, rig, new, start=k,
+                                             surface=np.concatenate([live, new], axis=1), **run),
+                                       all_rows))
         traj = Trajectories.concatenate(parts)
     keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
     if keypoints is not None:
@@ -511,7 +513,10 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
         if not config.start <= kf < stop - 1:
             raise ConfigError(f"{config.keypoints}: frame {kf} is outside the tracked frames "
                               f"{config.start}..{stop - 1}")
-        keys = _pad_rows(track(frames, rig, kxy, start=kf, **run), all_rows)
+        row = kf - config.start
+        seen = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
+        keys = _pad_rows(track(frames, rig, kxy, start=kf, surface=np.concatenate([seen, kxy], 1)
+                               if row else seen, **run), all_rows)
         dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
                                                        "names": np.array(names)})
     seconds = round(time.perf_counter() - t0, 2)

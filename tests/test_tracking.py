@@ -424,6 +424,179 @@ def test_agreement_variance_factor_from_the_distances():
     assert ch._variance_factor(3.0 * d) == 1.0
 
 
+def _model_error_reference(d, cov, line_cov=None):
+    out = np.zeros((len(d), 2, 2))
+    for n in range(len(d)):
+        dn = d[n]
+        if line_cov is not None:
+            w, V = np.linalg.eigh(line_cov[n])
+            v = V[:, np.argmax(w)]
+            dn = v * (dn @ v)
+        length = np.linalg.norm(dn)
+        if length == 0:
+            continue
+        u = dn / length
+        out[n] = max(0.0, length**2 - u @ cov[n] @ u) * np.outer(u, u)
+    return out
+
+
+def test_model_error_is_what_two_matches_differ_by_beyond_their_sigmas():
+    from mocaplab.tracking.tracker import _model_error
+
+    rng = np.random.default_rng(8)
+    N, s = 20000, 0.1
+    cov = np.tile(np.eye(2) * s**2, (N, 1, 1))
+    honest = rng.normal(0, s, (N, 2))
+    line = np.array([np.cos(0.3), np.sin(0.3)])
+    line_cov = np.tile(np.outer(line, line) * s**2, (N, 1, 1))
+    for d, lc in ((honest, None), (honest + [0.5, 0.0], None), (honest, line_cov)):
+        assert np.allclose(_model_error(d, cov, lc), _model_error_reference(d, cov, lc),
+                           rtol=1e-10, atol=1e-15)
+    # honest differences: only their tail, E[(chi2_2 - 1)+] = 2 exp(-1/2) = 1.213 of the variance
+    added = np.trace(_model_error(honest, cov), axis1=1, axis2=2)
+    assert 1.15 < added.mean() / s**2 < 1.28 and np.mean(added == 0) > 0.3
+    # a model error of 0.5 px between them shows as its square, along its direction
+    m = _model_error(honest + [0.5, 0.0], cov).mean(0)
+    assert 0.24 < m[0, 0] < 0.28 and abs(m[0, 1]) < 0.005 and m[1, 1] < 1.2 * s**2
+    # a check as noisy as the difference adds nothing; across a constrained match's line nothing
+    assert not _model_error(honest + [0.5, 0.0], np.tile(np.eye(2) * 4.0, (N, 1, 1))).any()
+    normal = np.array([-line[1], line[0]])
+    across = _model_error(np.outer(np.full(N, 0.5), normal) + 0.0 * honest, cov, line_cov)
+    assert np.abs(across).max() < 1e-12
+
+
+def _own_weights_reference(labels, depth, own, zc, limit, centre, lin, half, min_share):
+    H, W = labels.shape
+    P = 2 * half + 1
+    out = np.zeros((len(own), P, P))
+    for n in range(len(own)):
+        for r in range(P):
+            for c in range(P):
+                u, v = c - half, r - half
+                x = centre[n, 0] + lin[n, 0, 0] * u + lin[n, 0, 1] * v
+                y = centre[n, 1] + lin[n, 1, 0] * u + lin[n, 1, 1] * v
+                xi, yi = int(np.rint(x)), int(np.rint(y))
+                if 0 <= xi < W and 0 <= yi < H and labels[yi, xi] == own[n] \
+                        and abs(depth[yi, xi] - zc[n]) <= limit[n]:
+                    out[n, r, c] = 1.0
+        if own[n] < 0 or out[n].mean() < min_share:
+            out[n] = 1.0
+    return out
+
+
+def test_own_surface_weights_match_a_plain_reference():
+    from mocaplab.tracking.tracker import _own_weights
+
+    rng = np.random.default_rng(4)
+    H, W = 40, 50
+    labels = np.kron(rng.integers(-1, 3, (H // 5, W // 5)), np.ones((5, 5), int))  # blocks
+    depth = np.where(labels >= 0, 2.0 + 0.01 * rng.normal(size=(H, W)), np.nan)
+    M = 60
+    centre = rng.uniform([-3, -3], [W + 3, H + 3], (M, 2))
+    lin = np.eye(2) + rng.normal(0, 0.3, (M, 2, 2))
+    own = rng.integers(-1, 3, M)
+    zc = 2.0 + 0.01 * rng.normal(size=M)
+    limit = rng.uniform(0.002, 0.03, M)
+    for share in (0.3, 0.0):
+        got = _own_weights(labels, depth, own, zc, limit, centre, lin, 3, share)
+        assert np.array_equal(got, _own_weights_reference(labels, depth, own, zc, limit, centre,
+                                                          lin, 3, share))
+    assert 0.1 < got.mean() < 0.9  # both kinds of pixel
+
+
+def test_first_surfaces_split_an_arm_from_the_torso_behind_it():
+    from mocaplab.camera import Camera, Rig
+    from mocaplab.geometry import intersect
+    from mocaplab.tracking import first_surfaces
+    from mocaplab.tracking.tracker import _own_weights
+
+    # a torso plane at 3 m and an arm (a band 12 px wide) 0.2 m in front of it, on a 1-px grid
+    W, H, f = 120, 90, 900.0
+    rig = Rig([Camera(f"c{i}", W, H, f, f, (W - 1) / 2, (H - 1) / 2, tvec=(-0.3 * (i - 1), 0, 0))
+               for i in range(3)])
+    ys, xs = np.mgrid[5:85, 5:115]
+    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    arm = np.abs(txy[:, 0] - 60) < 6
+    z = np.where(arm, 2.8, 3.0)
+    X = np.concatenate([(txy - [rig[1].cx, rig[1].cy]) / f * z[:, None], z[:, None]], 1) \
+        - np.asarray(rig[1].tvec)
+    xy = np.stack([c.project(X) for c in rig])
+    labels, depth = first_surfaces(rig, xy, 1, (H, W))
+    assert np.allclose(intersect(rig, xy).xyz, X, atol=1e-9)
+    lab = labels[ys.ravel(), xs.ravel()]
+    left, right = ~arm & (txy[:, 0] < 60), ~arm & (txy[:, 0] > 60)  # the arm parts the torso
+    assert [len(np.unique(lab[m])) for m in (arm, left, right)] == [1, 1, 1]
+    assert len({lab[arm][0], lab[left][0], lab[right][0]}) == 3
+    assert (labels[:4] == -1).all() and (labels[4, 5:115] >= 0).all()  # spread 1.5 spacings
+    assert np.allclose(depth[ys.ravel(), xs.ravel()], z)
+    # a torso point beside the arm weighs the torso only; an arm point the arm only
+    pts = np.array([[52.0, 40.0], [60.0, 40.0]])
+    own = labels[40, [52, 60]]
+    w = _own_weights(labels, depth, own, np.array([3.0, 2.8]), np.full(2, 6 * 3.0 / f), pts,
+                     np.tile(np.eye(2), (2, 1, 1)), 6, 0.4)
+    cols = np.arange(-6, 7) + pts[:, :1]
+    assert np.array_equal(w[0].all(axis=0), np.abs(cols[0] - 60) >= 6)
+    assert np.array_equal(w[1].all(axis=0), np.abs(cols[1] - 60) < 6)
+
+
+def _band_over_a_wall(rng, frames=5, W=200, H=120, f=300.0, noise=2.0):
+    """A static textured wall at 2 m and, 0.25 m in front of it, a textured vertical band
+    10 cm wide (an arm before the torso) sliding left by 12 mm (2 px) a frame; three cameras
+    0.2 m apart.  Returns the images, the rig, the band's centre (world x) in every frame, its
+    half width, its depth and the wall's."""
+    from mocaplab.camera import Camera, Rig
+    from mocaplab.testing import wave_texture
+
+    wall, front, half_w = 2.0, 1.75, 0.05
+    cams = [Camera(f"c{i}", W, H, f, f, (W - 1) / 2, (H - 1) / 2, tvec=(-(i - 1) * 0.2, 0, 0))
+            for i in range(3)]
+    tw, tb = wave_texture(rng, fmax=0.2), wave_texture(rng, fmax=0.2)
+    centre = [0.02 - 0.012 * k for k in range(frames)]  # the band's centre, world x
+    ys, xs = np.mgrid[0:H, 0:W].astype(float)
+    images = np.empty((frames, 3, H, W))
+    for k in range(frames):
+        for c, cam in enumerate(cams):
+            xf = (xs - cam.cx) / f * front - cam.tvec[0]
+            on = np.abs(xf - centre[k]) < half_w
+            xw = (xs - cam.cx) / f * wall - cam.tvec[0]
+            y_f, y_w = (ys - cam.cy) / f * front, (ys - cam.cy) / f * wall
+            images[k, c] = np.where(on, tb((xf - centre[k]) / (front / f), y_f / (front / f)),
+                                    tw(xw / (wall / f), y_w / (wall / f)))
+    images += rng.normal(0, noise, images.shape)
+    return images, Rig(tuple(cams)), np.array(centre), half_w, front, wall
+
+
+def test_own_surface_tracks_a_wall_beside_an_arm_sliding_over_it():
+    rng = np.random.default_rng(12)
+    images, rig, centre, half_w, front, wall = _band_over_a_wall(rng)
+    cam, f = rig[1], rig[1].fx
+    ys, xs = np.mgrid[20:100:2, 30:170:2]
+    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    xf = (txy[:, 0] - cam.cx) / f * front
+    on = np.abs(xf - centre[0]) < half_w
+    z = np.where(on, front, wall)
+    X = np.concatenate([(txy - [cam.cx, cam.cy]) / f * z[:, None], z[:, None]], 1)
+    xy0 = np.stack([c.project(X) for c in rig])
+    truth = np.repeat(X[None], len(images), axis=0)
+    truth[:, on, 0] += (centre - centre[0])[:, None]
+    # wall points whose patch (13 px) reaches the band in the template image, never covered
+    xw = (txy[:, 0] - cam.cx) / f * wall
+    gap = (np.abs(xw - centre[0] * wall / front) - half_w * wall / front) * f / wall  # px
+    near = ~on & (gap > 0.5) & (gap < 6) & (txy[:, 0] > cam.cx)  # to the right: uncovered
+    assert near.sum() > 60
+    errs = {}
+    for own in (True, False):
+        tr = track(images, rig, xy0, template=1, fps=25.0,
+                   config=TrackingConfig(own_surface=own, pause=0))
+        e = np.linalg.norm(tr.xyz - truth, axis=-1)[1:, near]
+        errs[own] = (np.sqrt(np.nanmean(e**2)), np.isfinite(e).mean())
+    (rms_on, kept_on), (rms_off, kept_off) = errs[True], errs[False]
+    # 1 px of disparity over 0.2 m at 2 m is 67 mm of depth; without the weights the band
+    # drags the patches (measured: 2.5 mm and 94 % kept with them, 11.8 mm and 41 % without)
+    assert 0.0005 < rms_on < 0.005 and rms_on < 0.4 * rms_off, errs
+    assert kept_on > 0.85 and kept_on > kept_off + 0.3, errs
+
+
 # -- filters against the neighbours ---------------------------------------------------------------
 def _surface_field(rng, T=12, shape=(30, 40), noise=0.0005):
     """A curved patch of skin sampled on a template-image grid (4 mm across, 8 mm down a

@@ -118,6 +118,32 @@ def _round_trip(frames: np.ndarray, masks: np.ndarray, rig: Rig, xy0: np.ndarray
     return e_ours, e_lk
 
 
+def _scores(traj: Trajectories, gt: _Truth) -> dict:
+    """The trajectories against the truth, before and after the default filters."""
+    kept, rep = filter_trajectories(traj)
+    T = traj.n_frames
+    started = np.isfinite(traj.xyz[0, :, 0])
+    vis = gt.visible & started
+    err = gt.errors(traj)
+    err_kept = gt.errors(kept)
+    e = err_kept[np.isfinite(err_kept)]
+    false_before = _false(err) & started
+    good = started & ~false_before
+    removed_good = good & (kept.status >= 7)
+    # predicted against empirical 3-D error, over the kept positions
+    sig = np.sqrt(np.trace(kept.cov, axis1=-2, axis2=-1))
+    fin = np.isfinite(err_kept) & np.isfinite(sig)
+    return {
+        "kept": kept, "report": rep, "started": started, "visible": vis, "err": err,
+        "err_kept": err_kept, "e": e, "rms": float(np.sqrt(np.mean(e**2))),
+        "survival": [float(np.mean(np.isfinite(kept.xyz[k, vis, 0]))) for k in range(T)],
+        "false_before": false_before,
+        "false_after": _false(err_kept) & kept.tracked.any(0),
+        "good_removed": float(removed_good.sum() / max(good.sum(), 1)),
+        "honesty": float(np.sqrt(np.mean(err_kept[fin] ** 2)) / np.sqrt(np.mean(sig[fin] ** 2))),
+    }
+
+
 def _peak_rss_mb() -> float:
     """Peak resident memory of this process and of its finished children, MB (Linux: KiB)."""
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -182,25 +208,12 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
                      executor=pool)
         t_all = time.perf_counter() - t0
     peak = _peak_rss_mb()
-    kept, rep = filter_trajectories(traj)
-
     gt = _Truth(truth, xy0, tpl, rows)
-    started = np.isfinite(traj.xyz[0, :, 0])
-    vis = gt.visible & started
-    err = gt.errors(traj)
-    err_kept = gt.errors(kept)
+    sc = _scores(traj, gt)
+    kept, rep, started, vis = sc["kept"], sc["report"], sc["started"], sc["visible"]
+    e, rms, surv = sc["e"], sc["rms"], sc["survival"]
+    false_before, false_after, honesty = sc["false_before"], sc["false_after"], sc["honesty"]
     alive_last = np.isfinite(kept.xyz[-1, :, 0])
-    surv = [float(np.mean(np.isfinite(kept.xyz[k, vis, 0]))) for k in range(T)]
-    e = err_kept[np.isfinite(err_kept)]
-    rms = float(np.sqrt(np.mean(e**2)))
-    false_before = _false(err) & started
-    false_after = _false(err_kept) & kept.tracked.any(0)
-    good = started & ~false_before
-    removed_good = good & (kept.status >= 7)
-    # predicted against empirical 3-D error, over the kept positions
-    sig = np.sqrt(np.trace(kept.cov, axis1=-2, axis2=-1))
-    fin = np.isfinite(err_kept) & np.isfinite(sig)
-    honesty = float(np.sqrt(np.mean(err_kept[fin] ** 2)) / np.sqrt(np.mean(sig[fin] ** 2)))
     v = kept.velocity()
     v_true = np.gradient(gt.xyz, 1.0 / meta.fps, axis=0)
     ve = np.linalg.norm(v - v_true, axis=-1)
@@ -242,7 +255,7 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
                     "frame"),
         Figure("false_after_filters", float(np.mean(false_after[started])), "", "<= 0.005",
                note=f"filters: {rep.to_dict()}"),
-        Figure("good_removed_by_filters", float(removed_good.sum() / max(good.sum(), 1)), "",
+        Figure("good_removed_by_filters", sc["good_removed"], "",
                "<= 0.05", note="share of true trajectories the filters truncated or removed"),
         Figure("wall_time_s", t_all, "s", "<= 60" if full else None,
                note=f"all {N} points over {T} frames, 2 worker processes"),
@@ -264,5 +277,26 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
                                                np.median(trip_lk[both])), "x", "<= 1"),
             Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
                    note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
+        ]
+        # the options that make the trajectories better and the body fitting worse
+        options = replace(config, own_surface=True, model_error=True)
+        with open_executor("processes", workers=2) as pool:
+            t0 = time.perf_counter()
+            alt = track(images, rig, xy0, template=tpl, fps=meta.fps, config=options, masks=masks,
+                        executor=pool)
+            t_alt = time.perf_counter() - t0
+        so = _scores(alt, gt)
+        how = "TrackingConfig(own_surface=True, model_error=True)"
+        out += [
+            Figure("options_survival_visible", so["survival"][-1], "", ">= 0.85",
+                   note=f"{how}: off by default, the body fitting from them is worse"),
+            Figure("options_rms_3d_mm", 1e3 * so["rms"], "mm", "<= 2", note=how),
+            Figure("options_median_3d_mm", 1e3 * float(np.median(so["e"])), "mm", note=how),
+            Figure("options_sigma_3d_empirical_over_predicted", so["honesty"], "x", "0.7-1.5",
+                   note=how),
+            Figure("options_false_after_filters", float(np.mean(so["false_after"][so["started"]])),
+                   "", "<= 0.005", note=how),
+            Figure("options_good_removed_by_filters", so["good_removed"], "", "<= 0.05", note=how),
+            Figure("options_wall_time_s", t_alt, "s", "<= 60", note=how),
         ]
     return [replace(f, name=prefix + f.name) for f in out]

@@ -33,10 +33,10 @@ from .filters import (
 )
 from .newpoints import uncovered_points
 from .search import BoxSearch, ncc_search
-from .tracker import TrackingConfig, track
+from .tracker import TrackingConfig, first_surfaces, track
 from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
 
 __all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
            "Trajectories", "born_outliers", "drift_outliers", "filter_trajectories", "finite_differences",
-           "found_again_outliers",
+           "first_surfaces", "found_again_outliers",
            "jump_outliers", "ncc_search", "track", "uncovered_points", "uniformity_outliers"]

@@ -20,10 +20,25 @@ frame i+1 in each camera independently, then checked across the cameras:
    where it agrees with the frame-to-frame match within their sigmas);
 4. **spatial LSM** from the template camera into every other camera of frame
    i+1, starting at the temporal results, on the epipolar lines (retried
-   with simpler models where it fails);
+   with simpler models where it fails); with ``own_surface`` the template
+   camera's patches, in the temporal and the spatial matches, weigh only
+   the pixels of the point's own surface: the first frame's depths, from
+   the points themselves, split the template image at occluding contours
+   (:func:`first_surfaces`), a patch keeps the pixels of its surface within
+   ``surface_window`` footprints of its depth (the surface measurement's
+   occlusion window, :class:`mocaplab.surface.SurfaceConfig`), and later
+   frames look them up through the anchored warp, so an arm sliding over
+   the torso no longer drags the torso's points along;
 5. **agreement**: a camera's position is kept when its spatial and temporal
    results agree within their honest sigmas (a Mahalanobis distance); the
    point goes on while the template camera and at least one other keep it;
+   with ``model_error``, what the two matches of a kept position (spatial
+   and temporal; anchored and frame to frame) differ by beyond their
+   covariances is added to its covariance as a model error
+   (:func:`_model_error`; the first frame's spatial matches are matched
+   back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both make
+   the trajectories better and the body fitting from them worse (see
+   :class:`TrackingConfig`), and are off by default;
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
@@ -69,7 +84,7 @@ from .trajectories import (
     Trajectories,
 )
 
-__all__ = ["TrackingConfig", "track"]
+__all__ = ["TrackingConfig", "first_surfaces", "track"]
 
 
 @dataclass(frozen=True)
@@ -108,6 +123,19 @@ class TrackingConfig:
     #                               (dimensionless, ~1 when the image sigmas explain the rays)
     epipolar: bool = True         # spatial matches on the epipolar lines
     anchor: bool = True           # template camera: also match from the point's first frame
+    # Two options make the trajectories better but the body fitting from them worse, so
+    # they are off by default: turn them on where the trajectories themselves are the result.
+    # Studio walk (dev runs of bench track's data): own_surface then model_error take the RMS
+    # 3-D error 5.89 -> 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8
+    # -> 2.7 %, survival 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 ->
+    # 1.51 (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit
+    # from them: MPJPE 11.4 -> 27.9 -> 22.5 mm, the hidden left arm held off its course
+    # (15 -> 71 -> 70 mm), and 18.0 mm with model_error alone (these two with
+    # FilterConfig(jump_k_sigma=7)).
+    model_error: bool = False     # the two matches of a position that agree (spatial and
+    #                               temporal, anchored and frame to frame): what they differ
+    #                               by beyond their sigmas added to its covariance as a model
+    #                               error, and the first frame's spatial matches matched back
     #                               (limits drift; the other cameras follow it spatially)
     pause: int = 5                # a lost point waits this many frames (the frame it was lost
     #                               in included) to be found again from its first frame where
@@ -119,6 +147,18 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
+    own_surface: bool = False     # the template camera's patches weigh only the pixels of
+    #                               the point's own surface (the first frame's depths split the
+    #                               template image at occluding contours), mapped into later
+    #                               frames by the anchored warp
+    surface_jump: float = 8.0     # ... a depth step between neighbouring pixels above this
+    #                               many footprints of a pixel (depth / focal) splits surfaces
+    surface_window: float = 6.0   # ... and of its own surface only the pixels within this many
+    #                               footprints of the point's depth (the surface's occlusion
+    #                               window: the measured depth ramps across a contour, which
+    #                               leaves the studio body one surface; with model_error, 4:
+    #                               RMS 6.8 mm, 6: 4.9, 8: 4.9, 10: 4.8 mm)
+    min_own_share: float = 0.4    # ... a patch with less of its own surface weighs all pixels
     chunk: int = 3000             # points per task
 
     def __post_init__(self):
@@ -137,6 +177,8 @@ class TrackingConfig:
             raise ConfigError(f"TrackingConfig.leader_levels: expected an integer in 0..5, got "
                               f"{self.leader_levels!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("box_ncc", -1.0, 1.0), ("agreement", 0.0, np.inf),
+                             ("surface_jump", 0.0, np.inf), ("surface_window", 0.0, np.inf),
+                             ("min_own_share", 0.0, 1.0),
                              ("resume_k", 0.0, np.inf),
                              ("min_sigma_px", 0.0, np.inf),
                              ("min_image_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
@@ -221,6 +263,125 @@ def _fallbacks(config: LSMConfig) -> list[LSMConfig]:
     return out
 
 
+def _model_error(d: np.ndarray, cov: np.ndarray, line_cov: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """(N, 2, 2) the model error that the differences ``d`` (N, 2) of two matches of the same
+    positions show beyond their covariances' sum ``cov`` (N, 2, 2): along ``u = d / |d|``,
+    ``max(0, |d|^2 - u^T cov u) u u^T``.
+
+    With ``line_cov`` (N, 2, 2), the rank-one covariances of matches constrained to lines,
+    only ``d``'s component along each line counts (the constrained match cannot err across
+    it).  The difference of two matches with honest covariances has ``cov`` as its
+    covariance, so only what exceeds it is evidence of a model error: a noisy check, whose
+    covariance is large, adds nothing.  It is never more than the ``d d^T`` of the matcher's
+    round trip; between two honest matches whose sum is isotropic, ``sigma^2 I``, it adds
+    ``2 exp(-1/2) sigma^2 = 1.21 sigma^2`` on average (the part of a chi-square with two
+    degrees of freedom above one), the price of a model error read from one sample.
+    """
+    if line_cov is not None:
+        v = np.where((line_cov[:, 0, 0] >= line_cov[:, 1, 1])[:, None], line_cov[:, 0, :],
+                     line_cov[:, 1, :])
+        v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        d = v * np.sum(d * v, axis=1, keepdims=True)
+    n2 = np.sum(d * d, axis=1)
+    u = d / np.sqrt(np.maximum(n2, 1e-300))[:, None]
+    excess = np.maximum(n2 - np.einsum("ni,nij,nj->n", u, cov, u), 0.0)
+    return excess[:, None, None] * u[:, :, None] * u[:, None, :]
+
+
+def first_surfaces(rig: Rig, xy: np.ndarray, template: int, shape: tuple[int, int],
+                   jump: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+    """The surfaces of the template image in the first frame, from the points themselves.
+
+    The points' depths along the template camera's axis (their unweighted
+    forward intersection), at their nearest pixels and spread to the pixels
+    nearer to them than 1.5 times the points' median spacing, are split at
+    depth steps between 4-neighbours above ``jump`` footprints of a pixel
+    (depth over focal length) into connected surfaces
+    (:func:`mocaplab.surface.depth_segments`): an arm in front of the torso, or
+    the torso behind a hand, is a surface of its own.
+
+    Parameters
+    ----------
+    rig : Rig
+    xy : ndarray, shape (C, N, 2)
+        The points in the first frame of every camera (NaN where unseen).
+    template : int
+    shape : (H, W)
+        The template image's size.
+    jump : float
+
+    Returns
+    -------
+    labels : ndarray of int, shape (H, W)
+        A surface label per pixel, -1 where no point is near.
+    depth : ndarray, shape (H, W)
+        The depth of every pixel (metres along the camera's axis; NaN where no point is near).
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    from ..surface import depth_segments
+
+    H, W = shape
+    cam = rig[template]
+    X = intersect(rig, xy).xyz
+    ok = np.isfinite(X[:, 0]) & np.all(np.isfinite(xy[template]), axis=1)
+    z = np.full((H, W), np.nan)
+    if ok.sum() < 2:
+        return np.full((H, W), -1, np.int64), z
+    t = xy[template, ok]
+    ij = np.rint(t[:, ::-1]).astype(int)
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < H) & (ij[:, 1] >= 0) & (ij[:, 1] < W)
+    z[ij[inside, 0], ij[inside, 1]] = cam.world_to_camera(X[ok][inside])[:, 2]
+    spacing = float(np.median(cKDTree(t).query(t, k=2)[0][:, 1]))
+    dist, (ii, jj) = ndimage.distance_transform_edt(np.isnan(z), return_indices=True)
+    z = np.where(dist <= max(1.5 * spacing, 1.0), z[ii, jj], np.nan)
+    return depth_segments(z, jump * z / cam.fx), z
+
+
+def _own_weights(labels: np.ndarray, depth: np.ndarray, own: np.ndarray, zc: np.ndarray,
+                 limit: np.ndarray, centre: np.ndarray, lin: np.ndarray, half: int,
+                 min_share: float) -> np.ndarray:
+    """(M, P, P) 0/1 template weights (:func:`mocaplab.lsm.match`'s ``weights``): 1 on the
+    pixels of each point's own surface ``own`` (M,) in ``labels`` (H, W), the first frame's,
+    whose ``depth`` (H, W) is within ``limit`` (M,) of the point's ``zc`` (M,).
+
+    A patch pixel at offset ``(u, v)`` is looked up at ``centre + lin (u, v)`` (nearest
+    pixel): ``centre`` (M, 2) the points' first-frame positions, ``lin`` (M, 2, 2) the linear
+    map from the patch's frame to the first (the identity there).  Points without a surface,
+    or with less than ``min_share`` of their patch on it, weigh every pixel.
+    """
+    H, W = labels.shape
+    d = np.arange(-half, half + 1, dtype=np.float64)
+    u, v = np.meshgrid(d, d)  # [r, c]: the pixel (c - half, r - half) from the centre
+    x = centre[:, 0, None, None] + lin[:, 0, 0, None, None] * u + lin[:, 0, 1, None, None] * v
+    y = centre[:, 1, None, None] + lin[:, 1, 0, None, None] * u + lin[:, 1, 1, None, None] * v
+    with np.errstate(invalid="ignore"):
+        xi, yi = np.rint(x), np.rint(y)
+        inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
+    xi = np.where(inside, xi, 0).astype(np.int64)
+    yi = np.where(inside, yi, 0).astype(np.int64)
+    with np.errstate(invalid="ignore"):
+        w = inside & (labels[yi, xi] == own[:, None, None]) \
+            & (np.abs(depth[yi, xi] - zc[:, None, None]) <= limit[:, None, None])
+    weak = (own < 0) | (w.mean(axis=(1, 2)) < min_share)
+    w[weak] = True
+    return w.astype(np.float64)
+
+
+def _inverse_2x2(aff: np.ndarray) -> np.ndarray:
+    """(M, 2, 2) the inverses of the linear parts ``a1, a2, b1, b2`` (M, 4) of affine warps
+    (the identity where one is singular)."""
+    a, b, c, d = aff[:, 0], aff[:, 1], aff[:, 2], aff[:, 3]
+    det = a * d - b * c
+    good = np.abs(det) > 1e-12
+    det = np.where(good, det, 1.0)
+    out = np.stack([np.stack([d, -b], 1), np.stack([-c, a], 1)], 1) / det[:, None, None]
+    out[~good] = np.eye(2)
+    return out
+
+
 def _mahalanobis(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """sqrt(d^T cov^-1 d) for (M, 2) and (M, 2, 2) (inf where cov is not positive definite)."""
     a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
@@ -258,6 +419,41 @@ class _Chunk:
         self.carriers = np.full((N, config.neighbours), -1, np.int64)  # those neighbours
         self.resumed = np.zeros(N, bool)                 # found again after a pause
         self.factor = np.ones(C)  # the last step's variance factor of each camera's agreement
+        self.labels: np.ndarray | None = None  # the first frame's surfaces (first_surfaces)
+        self.depth: np.ndarray | None = None   # ... and depths
+        self.own = np.full(N, -1, np.int64)      # each point's surface
+        self.zc = np.full(N, np.nan)             # ... and depth there
+
+    def set_surfaces(self, surfaces: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """The template image's surfaces and depths in the first frame
+        (:func:`first_surfaces`): the template camera's patches then weigh their own
+        surface's pixels only."""
+        if surfaces is None:
+            self.labels = self.depth = None
+            return
+        labels, self.depth = surfaces
+        self.labels = labels
+        H, W = labels.shape
+        t = self.first_xy[self.tpl]
+        ok = np.all(np.isfinite(t), axis=1)
+        ij = np.where(ok[:, None], np.rint(t[:, ::-1]), -1).astype(np.int64)
+        inside = ok & (ij[:, 0] >= 0) & (ij[:, 0] < H) & (ij[:, 1] >= 0) & (ij[:, 1] < W)
+        self.own[:] = -1
+        self.zc[:] = np.nan
+        self.own[inside] = labels[ij[inside, 0], ij[inside, 1]]
+        self.zc[inside] = self.depth[ij[inside, 0], ij[inside, 1]]
+
+    def weights(self, idx: np.ndarray, half: int, *, anchored: bool = False):
+        """Own-surface template weights (len(idx), P, P) of the template camera's patches of
+        points ``idx`` (None without surfaces): in the first frame (``anchored``) or in a frame
+        the anchored warp maps the first frame's patch into."""
+        if self.labels is None:
+            return None
+        lin = np.tile(np.eye(2), (len(idx), 1, 1)) if anchored else \
+            _inverse_2x2(self.anchor_aff[self.tpl, idx])
+        limit = self.cfg.surface_window * self.zc[idx] / self.rig[self.tpl].fx
+        return _own_weights(self.labels, self.depth, self.own[idx], self.zc[idx], limit,
+                            self.first_xy[self.tpl, idx], lin, half, self.cfg.min_own_share)
 
     def floor(self, cov: np.ndarray, sigma: float | None = None) -> np.ndarray:
         s = self.cfg.min_sigma_px if sigma is None else sigma
@@ -273,7 +469,8 @@ class _Chunk:
             if s == self.tpl:
                 continue
             sel = ok_all & np.all(np.isfinite(xy0[s]), axis=1)
-            r = self._spatial(frame, s, xy0[self.tpl], xy0[s], sel)
+            r = self._spatial(frame, s, xy0[self.tpl], xy0[s], sel,
+                              round_trip=self.cfg.model_error)
             good = r[2]
             obs[s, ~good] = np.nan
             cov[s, good] = r[1][good]
@@ -282,9 +479,10 @@ class _Chunk:
         self.alive &= ok_all & np.isfinite(self.xyz[0, :, 0])
 
     def _spatial(self, frame: _Frame, s: int, txy: np.ndarray, start: np.ndarray,
-                 sel: np.ndarray):
+                 sel: np.ndarray, *, round_trip: bool = False):
         """Spatial LSM of the template camera's points ``txy`` into camera ``s`` (rows ``sel``),
-        retried with the simpler models of :func:`_fallbacks` where it fails."""
+        retried with the simpler models of :func:`_fallbacks` where it fails; ``round_trip``:
+        every model matched back, its miss in the covariance (see :func:`mocaplab.lsm.match`)."""
         cfg = self.cfg
         xy = np.full((self.N, 2), np.nan)
         cov = np.full((self.N, 2, 2), np.nan)
@@ -299,8 +497,10 @@ class _Chunk:
         for model in [cfg.spatial, *_fallbacks(cfg.spatial)]:
             if not len(todo):
                 break
+            if round_trip:
+                model = replace(model, round_trip=True)
             r = match(frame.splines[self.tpl], frame.splines[s], txy[todo], start[todo],
-                      affine=self.spatial_aff[s, todo],
+                      affine=self.spatial_aff[s, todo], weights=self.weights(todo, model.patch // 2),
                       epipolar=lines[todo] if cfg.epipolar else None,
                       template_mask=frame.masks[self.tpl], config=model, prefiltered=True)
             g = r.success & (r.ncc >= cfg.min_ncc)
@@ -372,7 +572,8 @@ class _Chunk:
             if not len(todo):
                 break
             r = match(prev.splines[c], cur.splines[c], prev_xy[todo], start[todo],
-                      template_mask=prev.masks[c], config=model, prefiltered=True)
+                      template_mask=prev.masks[c], config=model, prefiltered=True,
+                      weights=self.weights(todo, model.patch // 2) if lead else None)
             g = r.success & (r.ncc >= cfg.min_ncc)
             k = todo[g]
             xy[k], cov[k], ok[k] = r.xy[g], r.cov_xy[g], True
@@ -381,12 +582,14 @@ class _Chunk:
         if cfg.anchor and lead and row > 1 and len(j):
             a = match(self.first.splines[c], cur.splines[c], self.first_xy[c, j], xy[j],
                       affine=self.anchor_aff[c, j], template_mask=self.first.masks[c],
-                      config=cfg.temporal, prefiltered=True)
+                      config=cfg.temporal, prefiltered=True,
+                      weights=self.weights(j, cfg.temporal.patch // 2, anchored=True))
             d = a.xy - xy[j]
             agree = a.success & (a.ncc >= cfg.min_ncc) & (
                 _mahalanobis(d, self.floor(a.cov_xy) + self.floor(cov[j])) <= cfg.agreement)
             k = j[agree]
-            xy[k], cov[k] = a.xy[agree], a.cov_xy[agree]
+            extra = _model_error(d[agree], a.cov_xy[agree] + cov[k]) if cfg.model_error else 0.0
+            xy[k], cov[k] = a.xy[agree], a.cov_xy[agree] + extra
             self.anchor_aff[c, k] = a.params[agree][:, [1, 2, 4, 5]]
         return xy, cov, ok
 
@@ -479,6 +682,10 @@ class _Chunk:
             agree = sp_ok & (dist <= cfg.agreement * vf)
             disagree |= sp_ok & ~agree
             obs[s, agree], cov[s, agree] = sp_xy[agree], sp_cov[agree]
+            if cfg.model_error:
+                cov[s, agree] += _model_error(t_xy[s, agree] - sp_xy[agree],
+                                              t_cov[s, agree] + sp_cov[agree],
+                                              sp_cov[agree] if cfg.epipolar else None)
             n_views += agree
         go = live & t_ok[tpl] & (n_views >= 2)
         self._intersect(row, obs, cov, go)
@@ -567,7 +774,8 @@ class _Chunk:
         if len(j):
             a = match(self.first.splines[tpl], cur.splines[tpl], self.first_xy[tpl, idx[j]],
                       guess[tpl, j], affine=self.anchor_aff[tpl, idx[j]],
-                      template_mask=self.first.masks[tpl], config=cfg.temporal, prefiltered=True)
+                      template_mask=self.first.masks[tpl], config=cfg.temporal, prefiltered=True,
+                      weights=self.weights(idx[j], cfg.temporal.patch // 2, anchored=True))
             near = np.linalg.norm(a.xy - guess[tpl, j], axis=1) <= cfg.radius
             g = a.success & (a.ncc >= cfg.min_ncc) & near
             ok[j[~g]] = False
@@ -668,11 +876,12 @@ def _getter(source):
 
 def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndarray,
                  fps: float, config: TrackingConfig, progress: Any = None,
-                 masks=None) -> Trajectories:
+                 masks=None, surfaces: tuple | None = None) -> Trajectories:
     """Track one chunk of points over the frames ``rows`` (a task of :func:`track`)."""
     get, get_mask = _getter(frames), _getter(masks)
     levels = config.leader_levels
     ch = _Chunk(rig, xy0, template, len(rows), fps, config)
+    ch.set_surfaces(surfaces)
     first = _Frame(get(int(rows[0])), levels, get_mask(int(rows[0])))
     ch.start(first, xy0)
     prev = first
@@ -691,7 +900,7 @@ def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndar
 
 def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | None = None,
           fps: float = 25.0, config: TrackingConfig = TrackingConfig(), masks=None,
-          executor=None, progress: bool = False) -> Trajectories:
+          surface=None, executor=None, progress: bool = False) -> Trajectories:
     """Track N surface points through the frames ``start .. stop - 1``.
 
     Parameters
@@ -720,6 +929,13 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         match then weighs its template pixels on the person only, so a patch
         that straddles the silhouette follows the person and not the
         background behind it.
+    surface : array_like, shape (C, M, 2), optional
+        With ``config.own_surface``: the points of frame ``start`` whose
+        depths describe the template image's surfaces there
+        (:func:`first_surfaces`); by default ``xy`` itself.  Points tracked
+        apart from the surface they lie on (key points, new points among live
+        tracks) are given that surface's points, so that their patches weigh
+        the same pixels.
     executor : concurrent.futures.Executor, optional
         Runs the chunks (e.g. a ``ProcessPoolExecutor`` or a Dask
         ``Client``); serial without one.  Results do not depend on it.
@@ -758,6 +974,11 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
                              f"{len(probe)}")
     rows = np.arange(start, stop)
     N = xy.shape[1]
+    surfaces = None
+    if config.own_surface:
+        src = xy if surface is None else check_array("surface", surface, (C, "M", 2))
+        image = (frames(start) if callable(frames) else frames[start])[template]
+        surfaces = first_surfaces(rig, src, int(template), np.shape(image), config.surface_jump)
     order = _spatial_order(xy[template])
     chunks = [order[i:i + config.chunk] for i in range(0, N, config.chunk)] or [order]
     total = len(chunks) * (len(rows) - 1)
@@ -765,10 +986,11 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     try:
         if executor is None:
             parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
-                                  config, bar, masks) for idx in chunks]
+                                  config, bar, masks, surfaces) for idx in chunks]
         else:
             futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
-                                       rows, float(fps), config, None, masks) for idx in chunks]
+                                       rows, float(fps), config, None, masks, surfaces)
+                       for idx in chunks]
             parts = []
             for f in futures:
                 parts.append(f.result())
