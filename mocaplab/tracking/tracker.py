@@ -129,9 +129,8 @@ class TrackingConfig:
     # 3-D error 5.89 -> 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8
     # -> 2.7 %, survival 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 ->
     # 1.51 (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit
-    # from them: MPJPE 11.4 -> 27.9 -> 22.5 mm, the hidden left arm held off its course
-    # (15 -> 71 -> 70 mm), and 18.0 mm with model_error alone (these two with
-    # FilterConfig(jump_k_sigma=7)).
+    # from them: MPJPE 11.4 -> 27.9 -> 24.1 mm, the hidden left arm lost (15 -> 71 -> 72 mm);
+    # 18.0 mm with model_error alone (and FilterConfig(jump_k_sigma=7)).
     model_error: bool = False     # the two matches of a position that agree (spatial and
     #                               temporal, anchored and frame to frame): what they differ
     #                               by beyond their sigmas added to its covariance as a model
