@@ -62,6 +62,7 @@ __all__ = [
     "Cloud",
     "Growth",
     "GrowthState",
+    "OwnSurface",
     "SeedRefinement",
     "Seeds",
     "SurfaceConfig",
@@ -1290,7 +1291,7 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
     zc = z[matches.ki, matches.kj]
     limit = (np.inf if config.occlusion_window_px is None
              else config.occlusion_window_px * footprint[matches.ki, matches.kj])
-    own_surface = _OwnSurface(pixels, inside, zpix, own, zc, limit)
+    own_surface = OwnSurface(pixels, inside, zpix, own, zc, limit)
     windows = [own_surface] if config.occlusion_window_px is None else \
         [own_surface, own_surface._replace(limit=np.inf)]
     lsm = config.lsm if config.occlusion_patch is None else replace(config.lsm,
@@ -1360,7 +1361,7 @@ def _occlusion_pass(images: np.ndarray, rig: Rig, tpl: int, cams: list[int], mat
 _HAUSMAN_LIMIT = 3.84  # the chi-square quantile of one degree of freedom at 5 %
 
 
-def _model_error(T, S, txy, xy, cov, good, lines, own: _OwnSurface,
+def _model_error(T, S, txy, xy, cov, good, lines, own: OwnSurface,
                  lsm: LSMConfig) -> np.ndarray:
     """(M, 2, 2) model-error covariance of the matches ``xy`` (M, 2) of template points ``txy``.
 
@@ -1413,9 +1414,10 @@ def _model_error(T, S, txy, xy, cov, good, lines, own: _OwnSurface,
     return out
 
 
-class _OwnSurface(NamedTuple):
-    """What the occlusion pass weighs in each point's patch: the template's surface labels
-    and depths per pixel, and per point (M,) its own surface, depth and depth window."""
+class OwnSurface(NamedTuple):
+    """What a patch weighs of a template image split into surfaces: the surface labels
+    and depths per pixel, and per point (M,) its own surface, depth and depth window (the
+    occlusion pass's, and the tracker's ``TrackingConfig.own_surface``)."""
 
     pixels: np.ndarray  # (H, W) surface label of every template pixel (-1: none)
     inside: np.ndarray  # (H, W) bool: pixels the patches may weigh (the trimmed surface)
@@ -1424,19 +1426,37 @@ class _OwnSurface(NamedTuple):
     zc: np.ndarray      # (M,) each point's depth
     limit: np.ndarray | float  # (M,) or a scalar: the depth window about zc
 
-    def take(self, idx) -> _OwnSurface:
+    def take(self, idx) -> OwnSurface:
         lim = self.limit if np.isscalar(self.limit) else self.limit[idx]
         return self._replace(label=self.label[idx], zc=self.zc[idx], limit=lim)
 
-    def weights(self, centres: np.ndarray, half: int, *, trimmed: bool = True) -> np.ndarray:
-        """(M, P, P) 0/1 weights of the patches around ``centres`` (M, 2) (at their nearest
-        pixels): on the point's own surface, within its depth window, inside the trimmed
-        surface when ``trimmed``; pixels beyond the image weigh 0."""
+    def weights(self, centres: np.ndarray, half: int, *, trimmed: bool = True,
+                lin: np.ndarray | None = None) -> np.ndarray:
+        """(M, P, P) 0/1 weights (:func:`mocaplab.lsm.match`'s ``weights``) of the patches
+        around ``centres`` (M, 2) (at their nearest pixels): on the point's own surface,
+        within its depth window, inside the trimmed surface when ``trimmed``; pixels beyond
+        the image weigh 0.
+
+        With ``lin`` (M, 2, 2), a patch of another image: its pixel at offset ``(u, v)`` is
+        that of this one nearest ``centres + lin (u, v)`` (``lin`` the linear map from that
+        patch's offsets to this image's, e.g. a tracked patch's warp back to its first frame).
+        """
         H, W = self.pixels.shape
         d = np.arange(-half, half + 1)
-        ci = np.rint(centres).astype(int)
-        cx = ci[:, 0, None, None] + d[None, None, :]
-        cy = ci[:, 1, None, None] + d[None, :, None]
+        if lin is None:
+            ci = np.rint(centres).astype(int)
+            cx = ci[:, 0, None, None] + d[None, None, :]
+            cy = ci[:, 1, None, None] + d[None, :, None]
+        else:
+            u, v = np.meshgrid(d.astype(np.float64), d.astype(np.float64))  # [r, c]: (c, r)
+            with np.errstate(invalid="ignore"):
+                x = centres[:, 0, None, None] + lin[:, 0, 0, None, None] * u \
+                    + lin[:, 0, 1, None, None] * v
+                y = centres[:, 1, None, None] + lin[:, 1, 0, None, None] * u \
+                    + lin[:, 1, 1, None, None] * v
+                ok = np.isfinite(x) & np.isfinite(y)
+            cx = np.where(ok, np.rint(np.where(ok, x, -1.0)), -1).astype(int)
+            cy = np.where(ok, np.rint(np.where(ok, y, -1.0)), -1).astype(int)
         within = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
         cx, cy = np.clip(cx, 0, W - 1), np.clip(cy, 0, H - 1)
         lim = np.asarray(self.limit, dtype=np.float64)
@@ -1466,7 +1486,7 @@ def _merge_results(res: LSMResult, idx: np.ndarray, part: LSMResult) -> LSMResul
 
 
 def _shifted_match(T: np.ndarray, S: np.ndarray, cam_t: Camera, cam_s: Camera, txy: np.ndarray,
-                   start: np.ndarray, own: _OwnSurface, trimmed: bool,
+                   start: np.ndarray, own: OwnSurface, trimmed: bool,
                    config: SurfaceConfig) -> LSMResult:
     """Match template points (M, 2) from windows shifted onto their own surface.
 

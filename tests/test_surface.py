@@ -547,14 +547,14 @@ def test_a_window_shifted_onto_its_own_surface_carries_the_match_back(rng):
 
 def _whole(own, n):
     """Weights of ``n`` points on the one surface ``own`` (H, W) bool, at any depth."""
-    from mocaplab.surface import _OwnSurface
+    from mocaplab.surface import OwnSurface
 
-    return _OwnSurface(np.where(own, 0, -1), np.ones(own.shape, bool), np.zeros(own.shape),
+    return OwnSurface(np.where(own, 0, -1), np.ones(own.shape, bool), np.zeros(own.shape),
                        np.zeros(n, int), np.zeros(n), np.inf)
 
 
 def test_own_surface_weights_keep_the_surface_near_the_centre_depth():
-    from mocaplab.surface import _OwnSurface, _pixel_depths
+    from mocaplab.surface import OwnSurface, _pixel_depths
 
     H, W = 40, 50
     x = np.mgrid[0:H, 0:W][1].astype(float)
@@ -566,7 +566,7 @@ def test_own_surface_weights_keep_the_surface_near_the_centre_depth():
     inside = np.ones((H, W), bool)
     inside[:, 27:30] = False                        # a trimmed border
     centres = np.array([[20.0, 20.0], [28.0, 10.0], [4.0, 38.0]])
-    own = _OwnSurface(labels, inside, zpix, np.array([0, 0, 0]), z[[20, 10, 38], [20, 28, 4]],
+    own = OwnSurface(labels, inside, zpix, np.array([0, 0, 0]), z[[20, 10, 38], [20, 28, 4]],
                       np.array([0.035, np.inf, np.inf]))
     w = own.weights(centres, 6)
     assert w.shape == (3, 13, 13) and set(np.unique(w)) <= {0.0, 1.0}

@@ -342,31 +342,19 @@ def first_surfaces(rig: Rig, xy: np.ndarray, template: int, shape: tuple[int, in
 def _own_weights(labels: np.ndarray, depth: np.ndarray, own: np.ndarray, zc: np.ndarray,
                  limit: np.ndarray, centre: np.ndarray, lin: np.ndarray, half: int,
                  min_share: float) -> np.ndarray:
-    """(M, P, P) 0/1 template weights (:func:`mocaplab.lsm.match`'s ``weights``): 1 on the
-    pixels of each point's own surface ``own`` (M,) in ``labels`` (H, W), the first frame's,
-    whose ``depth`` (H, W) is within ``limit`` (M,) of the point's ``zc`` (M,).
-
-    A patch pixel at offset ``(u, v)`` is looked up at ``centre + lin (u, v)`` (nearest
-    pixel): ``centre`` (M, 2) the points' first-frame positions, ``lin`` (M, 2, 2) the linear
-    map from the patch's frame to the first (the identity there).  Points without a surface,
-    or with less than ``min_share`` of their patch on it, weigh every pixel.
+    """(M, P, P) 0/1 template weights: :meth:`mocaplab.surface.OwnSurface.weights` of each
+    point's own surface ``own`` (M,) in ``labels`` (H, W), the first frame's, within ``limit``
+    (M,) of its depth ``zc`` (M,) in ``depth`` (H, W), looked up at ``centre + lin (u, v)``
+    (``centre`` (M, 2) the first-frame positions, ``lin`` (M, 2, 2) the map from the patch's
+    frame to the first).  Points without a surface, or with less than ``min_share`` of their
+    patch on it, weigh every pixel.
     """
-    H, W = labels.shape
-    d = np.arange(-half, half + 1, dtype=np.float64)
-    u, v = np.meshgrid(d, d)  # [r, c]: the pixel (c - half, r - half) from the centre
-    x = centre[:, 0, None, None] + lin[:, 0, 0, None, None] * u + lin[:, 0, 1, None, None] * v
-    y = centre[:, 1, None, None] + lin[:, 1, 0, None, None] * u + lin[:, 1, 1, None, None] * v
-    with np.errstate(invalid="ignore"):
-        xi, yi = np.rint(x), np.rint(y)
-        inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
-    xi = np.where(inside, xi, 0).astype(np.int64)
-    yi = np.where(inside, yi, 0).astype(np.int64)
-    with np.errstate(invalid="ignore"):
-        w = inside & (labels[yi, xi] == own[:, None, None]) \
-            & (np.abs(depth[yi, xi] - zc[:, None, None]) <= limit[:, None, None])
-    weak = (own < 0) | (w.mean(axis=(1, 2)) < min_share)
-    w[weak] = True
-    return w.astype(np.float64)
+    from ..surface import OwnSurface
+
+    w = OwnSurface(labels, labels >= 0, depth, own, zc, limit).weights(centre, half,
+                                                                       trimmed=False, lin=lin)
+    w[(own < 0) | (w.mean(axis=(1, 2)) < min_share)] = 1.0
+    return w
 
 
 def _inverse_2x2(aff: np.ndarray) -> np.ndarray:
