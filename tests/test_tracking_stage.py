@@ -209,3 +209,50 @@ def test_dataset_masks_are_the_person_in_every_camera(tracked):
     body = truth.body_mask(ViewKey(meta.cameras[1], 1, meta.parity if meta.interlaced else None))
     assert (got[1] & body).sum() > 0.9 * body.sum()
     assert (got[1] & ~body).sum() < 0.25 * body.sum()  # a pixel or so around the edge
+
+
+def test_new_points_cover_a_surface_that_no_live_track_reaches(small_dataset):
+    """The measurement of new points grows from the live tracks and, where the person's mask holds
+    none, from seeds of its own: a part of the person cut off from every live track (here by a
+    band taken out of the mask) is measured only from those, and as well as the rest."""
+    from mocaplab.camera import default_template
+    from mocaplab.geometry import intersect
+    from mocaplab.images import stack_padded
+    from mocaplab.tracking import uncovered_points
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    truth = StudioTruth.load(small_dataset)
+    twin.save_rig(truth.rig)
+    meta = twin.load_meta()
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    xy = twin.load_result("surface", "frame000000")["xy"]
+    rig = twin.load_field_rig(truth.rig)
+    tpl = default_template(len(rig))
+    images = stack_padded(DatasetFrames(twin)(0))
+    mask = twin.foreground_mask(meta.cameras[tpl], 0)
+    xs = np.nonzero(mask)[1]
+    cut = int(np.median(xs))
+    mask[:, cut - 2:cut + 3] = False                     # the two halves apart
+    live = xy[:, xy[tpl, :, 0] < cut - 2]                # live tracks on the left half only
+
+    def right_half(points):
+        return points[:, points[tpl, :, 0] > cut + 2]
+
+    alone = right_half(uncovered_points(images, rig, live, template=tpl, mask=mask,
+                                        seed_gap=None, config=half_size_config()))
+    new = right_half(uncovered_points(images, rig, live, template=tpl, mask=mask,
+                                      config=half_size_config()))
+    whole = right_half(xy)
+    assert alone.shape[1] < 0.05 * whole.shape[1]     # the growth does not cross the band
+    assert new.shape[1] > 0.5 * whole.shape[1]
+    def to_mesh(points):
+        X = intersect(rig, points).xyz
+        return truth.distance_to_mesh(X[np.isfinite(X[:, 0])], 0, meta.parity)
+
+    d, d_whole = to_mesh(new), to_mesh(whole)
+    # as close to the true surface as the stage's own measurement of the same half (small
+    # studio, half-size matching: medians 3.8 and 4.2 mm)
+    assert 0.0002 < np.median(d) < 1.2 * np.median(d_whole)
+    assert np.percentile(d, 90) < 1.2 * np.percentile(d_whole, 90)
+    with pytest.raises(ConfigError, match="seed_gap"):
+        uncovered_points(images, rig, live, template=tpl, mask=mask, seed_gap=0.0)
