@@ -578,6 +578,16 @@ def fitting_warnings(per_frame: list, body_residuals: dict, n_points: int) -> li
     return out
 
 
+def _mesh_ply(balls, transforms, threshold: float, groups) -> bytes:
+    """The fitted model's surface in one frame (its per-part isosurfaces) as PLY bytes (a task
+    of :func:`run_fitting`)."""
+    from .body.mesh import isosurface
+    from .export import ply_bytes
+
+    iso = isosurface(balls, transforms, threshold, groups=groups)
+    return ply_bytes(iso.vertices, faces=iso.faces)
+
+
 def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfig(), *,
                 executor=None, progress: bool = False) -> dict:
     """Fit the body model to the tracked sequence from the clicked joints (section 4).
@@ -667,17 +677,16 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
         dataset.save_export("fitting/body.glb", glb_bytes(skin, sk, st.theta, st.scales,
                                                           fps=meta.fps))
         exports.append("fitting/body.glb")
-    if config.meshes:
-        from .body.mesh import isosurface
-        from .export import ply_bytes
-
+    if config.meshes:  # the frames' isosurfaces in parallel through the executor
         balls = model.metaballs(st.scales, st.shape, st.model_radii(model))
         groups = [[p] for p in range(len(sk.parts))]
-        for k, f in enumerate(seq.frames):
-            iso = isosurface(balls, model.part_transforms(st.theta[k], st.scales),
-                             model.threshold, groups=groups)
-            name = f"fitting/meshes/frame{int(f):06d}.ply"
-            dataset.save_export(name, ply_bytes(iso.vertices, faces=iso.faces))
+        jobs = [(balls, model.part_transforms(st.theta[k], st.scales), model.threshold, groups)
+                for k in range(len(seq.frames))]
+        meshes = (map(lambda job: _mesh_ply(*job), jobs) if executor is None else
+                  [executor.submit(_mesh_ply, *job) for job in jobs])
+        for f, ply in zip(seq.frames, meshes, strict=True):
+            dataset.save_export(f"fitting/meshes/frame{int(f):06d}.ply",
+                                ply if executor is None else ply.result())
         exports.append(f"fitting/meshes/ ({len(seq.frames)} frames)")
     done, joint_warnings = (fitting_exports(dataset, sk, st, seq.world_from_fit, seq.frames, meta.fps)
                             if config.joints else ([], []))

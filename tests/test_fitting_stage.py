@@ -66,6 +66,26 @@ def test_fitting_stage_exports_and_resumes(fitted):
     assert run_fitting(twin, FittingStageConfig()) == rep
 
 
+def test_fitting_stage_does_not_depend_on_the_executor(fitted):
+    """The frames' fits and meshes run as tasks through an executor: the same motion and the
+    same exports, byte for byte, as the serial run."""
+    from concurrent.futures import ThreadPoolExecutor
+    from dataclasses import replace
+
+    twin, _, rep = fitted
+    n = twin.load_meta().frame_count
+    names = ["fitting/motion.bvh", "fitting/body.glb",
+             *(f"fitting/meshes/frame{k:06d}.ply" for k in range(n))]
+    before = {name: twin.load_export(name) for name in names}
+    theta = twin.load_result("fitting", "motion")["theta"]
+    with ThreadPoolExecutor(2) as pool:
+        again = run_fitting(twin, replace(FittingStageConfig(), force=True), executor=pool)
+    assert again["lengths_m"] == rep["lengths_m"]
+    np.testing.assert_array_equal(twin.load_result("fitting", "motion")["theta"], theta)
+    for name in names:
+        assert twin.load_export(name) == before[name], name
+
+
 def test_fitting_stage_names_what_is_missing(small_dataset):
     twin = MemoryDataset.from_dataset(small_dataset, inputs=())
     truth = StudioTruth.load(small_dataset)
