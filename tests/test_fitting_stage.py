@@ -102,7 +102,7 @@ def test_fitting_stage_names_what_is_missing(small_dataset):
         run_fitting(twin)
 
 
-def test_reacquisition_finds_points_the_tracking_dropped(fitted):
+def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     """Points hidden from the tracker in the last two frames (dropped from its result) are
     found again by the matcher where the fitted model predicts them, at the tracker's
     positions; points whose prediction is moved 8 cm off are not taken."""
@@ -137,7 +137,7 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     wrong[off] += [0.0, 0.0, 0.08]
     from collections import Counter
 
-    from mocaplab.fitting.reacquire import CACHED_FRAMES
+    from mocaplab.fitting.reacquire import CACHE_BYTES
 
     reads = Counter()
     frames = DatasetFrames(twin)
@@ -149,7 +149,8 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     out, found = reacquire(model, st, cams, hidden, parts, wrong, counted, row0=0,
                            masks=DatasetMasks(twin), config=ReacquireConfig())
     # a sequence this short stays in the frame cache: every frame is decoded once
-    assert len(traj.frames) <= CACHED_FRAMES and max(reads.values()) == 1, reads
+    size = sum(np.asarray(im, dtype=np.float32).nbytes for im in frames(0))
+    assert len(traj.frames) * size <= CACHE_BYTES and max(reads.values()) == 1, reads
     right = np.setdiff1d(drop, off)
     back = np.isfinite(out.xyz[3, right, 0])
     assert found[0] == 0 and found[2:].sum() > 100               # row 0 is the reference
@@ -169,3 +170,13 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted):
     # what the tracking measured is never overwritten (only gaps are filled)
     had = np.isfinite(hidden.xyz[..., 0])
     assert np.array_equal(out.xyz[had], hidden.xyz[had])
+    # a cache of two frames reads them again and again, and finds the same
+    import mocaplab.fitting.reacquire as module
+
+    reads.clear()
+    monkeypatch.setattr(module, "CACHE_BYTES", 2 * size)
+    out2, found2 = reacquire(model, st, cams, hidden, parts, wrong, counted, row0=0,
+                             masks=DatasetMasks(twin), config=ReacquireConfig())
+    assert max(reads.values()) > 1
+    np.testing.assert_array_equal(found2, found)
+    np.testing.assert_array_equal(out2.xyz, out.xyz)

@@ -45,9 +45,11 @@ from .silhouettes import line_exponents
 __all__ = ["ReacquireConfig", "predicted_points", "reacquire", "segment_field_bounds",
            "visible_cameras"]
 
-# Frames of every camera kept in memory while re-acquiring: the frame being searched and
-# the last rows its points were seen in (a frame of four 1920x1080 cameras is 33 MB).
-CACHED_FRAMES = 8
+# Bytes of frames kept in memory while re-acquiring: the frame being searched and the last
+# rows its points were seen in, least recently used out (seven frames of four 1920x1080
+# cameras, the whole studio walk of 30 frames: its points were last seen in any of the rows
+# before, and with eight frames kept each was decoded 50 times)
+CACHE_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -248,14 +250,16 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
     cache: dict[int, list] = {}
 
     def images(row):
-        """Frame ``row`` of every camera, the last few read kept (least recently used out)."""
+        """Frame ``row`` of every camera, the last read kept up to ``CACHE_BYTES`` (least recently
+        used out)."""
         k = int(traj.frames[row])
         if k in cache:
             cache[k] = cache.pop(k)
         else:
-            if len(cache) >= CACHED_FRAMES:
-                cache.pop(next(iter(cache)))
             cache[k] = [np.asarray(im, dtype=np.float32) for im in frames(k)]
+            held = sum(im.nbytes for f in cache.values() for im in f)
+            while held > CACHE_BYTES and len(cache) > 2:   # the template's row and this one
+                held -= sum(im.nbytes for im in cache.pop(next(iter(cache))))
         return cache[k]
 
     C = len(cameras)
