@@ -48,10 +48,10 @@ def uncovered_points(images, rig: Rig, live_xy, *, template: int, mask=None, min
     seed_gap : float or None
         Seeds are also looked for (:func:`mocaplab.surface.auto_seeds`) in
         the template image's pixels (of the mask) farther than this from
-        every live track; None: the live tracks' seeds only.  On the
-        studio walk the forearm that comes into view in front of the torso
-        is measured only from such seeds when no live track's seed happens
-        to lie on it.
+        every live track, their patches inside the mask; None: the live
+        tracks' seeds only.  On the studio walk the forearm that comes into
+        view in front of the torso is measured only from such seeds when no
+        live track's seed happens to lie on it.
     config : SurfaceConfig, optional
         The surface matcher's settings (default ``SurfaceConfig()``).
     rng : int or Generator
@@ -70,11 +70,11 @@ def uncovered_points(images, rig: Rig, live_xy, *, template: int, mask=None, min
         raise ConfigError(f"template: expected a camera index in 0..{C - 1}, got {template!r}")
     if not np.isfinite(min_gap) or min_gap < 0:
         raise ConfigError(f"min_gap: expected a number >= 0, got {min_gap!r}")
+    if seed_gap is not None and (not np.isfinite(seed_gap) or seed_gap <= 0):
+        raise ConfigError(f"seed_gap: expected a positive number or None, got {seed_gap!r}")
     full = np.all(np.isfinite(live), axis=(0, 2))
     if full.sum() < 3:
         return np.zeros((C, 0, 2))
-    if seed_gap is not None and (not np.isfinite(seed_gap) or seed_gap <= 0):
-        raise ConfigError(f"seed_gap: expected a positive number or None, got {seed_gap!r}")
     config = SurfaceConfig() if config is None else config
     pick = np.nonzero(full)[0][np.sort(farthest_points(live[template, full], n_seeds, rng))]
     seeds = live[:, pick]
