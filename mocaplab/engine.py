@@ -38,8 +38,8 @@ from .dataset import Dataset
 from .errors import ConfigError
 
 __all__ = ["LOCAL_CLUSTER_CONFIG", "SCHEDULERS", "THREAD_VARIABLES", "add_scheduler_option",
-           "default_workers", "environment", "open_executor", "parse_scheduler", "results_in",
-           "worker_environment"]
+           "default_workers", "environment", "map_tasks", "open_executor", "parse_scheduler",
+           "results_in", "worker_environment"]
 
 #: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
 #: running Dask scheduler.
@@ -330,6 +330,15 @@ class _ResultsInDataset(Executor):
 
     def shutdown(self, wait: bool = True, **kwargs) -> None:  # the wrapped executor is not ours
         pass
+
+
+def map_tasks(executor: Executor | None, fn, jobs) -> Iterator:
+    """``fn(*job)`` for every job, in order: one after another without an executor, else all
+    submitted to it at once and their results yielded as they are asked for."""
+    if executor is None:
+        return (fn(*job) for job in jobs)
+    futures = [executor.submit(fn, *job) for job in jobs]
+    return (f.result() for f in futures)
 
 
 def results_in(dataset, executor: Executor | None, folder: str, kind: type):

@@ -21,7 +21,7 @@ from .biomech import fitting_exports, tracking_exports
 from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
-from .engine import results_in
+from .engine import map_tasks, results_in
 from .errors import ConfigError, DatasetError, MocaplabError
 from .export import cloud_ply_bytes
 from .fitting.sequence import SequenceConfig
@@ -682,11 +682,8 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
         groups = [[p] for p in range(len(sk.parts))]
         jobs = [(balls, model.part_transforms(st.theta[k], st.scales), model.threshold, groups)
                 for k in range(len(seq.frames))]
-        meshes = (map(lambda job: _mesh_ply(*job), jobs) if executor is None else
-                  [executor.submit(_mesh_ply, *job) for job in jobs])
-        for f, ply in zip(seq.frames, meshes, strict=True):
-            dataset.save_export(f"fitting/meshes/frame{int(f):06d}.ply",
-                                ply if executor is None else ply.result())
+        for f, ply in zip(seq.frames, map_tasks(executor, _mesh_ply, jobs), strict=True):
+            dataset.save_export(f"fitting/meshes/frame{int(f):06d}.ply", ply)
         exports.append(f"fitting/meshes/ ({len(seq.frames)} frames)")
     done, joint_warnings = (fitting_exports(dataset, sk, st, seq.world_from_fit, seq.frames, meta.fps)
                             if config.joints else ([], []))

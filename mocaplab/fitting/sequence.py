@@ -65,6 +65,7 @@ import numpy as np
 
 from ..body.model import BodyModel
 from ..camera import Camera
+from ..engine import map_tasks
 from ..errors import ConfigError, ShapeError
 from ..progress import progress_bar
 from ..tracking import Trajectories
@@ -402,12 +403,8 @@ def _displaced(model: BodyModel, theta0, parts, local, traj: Trajectories, row0:
 
 
 def _map(executor, fn, jobs, progress: bool, desc: str):
-    if executor is None:
-        it = (fn(*j) for j in jobs)
-    else:
-        futures = [executor.submit(fn, *j) for j in jobs]
-        it = (f.result() for f in futures)
-    return list(progress_bar(it, total=len(jobs), desc=desc, disable=not progress))
+    return list(progress_bar(map_tasks(executor, fn, jobs), total=len(jobs), desc=desc,
+                             disable=not progress))
 
 
 def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories, clicks: Clicks,
