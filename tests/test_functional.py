@@ -144,14 +144,53 @@ def test_the_sigmas_are_honest_over_repeated_experiments(skeleton):
         X, parts, c, _ = two_parts("hinge", np.deg2rad(g.uniform(10, 50, 25)), seed=seed,
                                    noise=0.003, n=30)
         prior = prior_with(skeleton, "shank_l", c)
-        fj, _ = functional_joints(skeleton, X, parts, 0, prior, FunctionalConfig(inflation=1.0))
+        fj, _ = functional_joints(skeleton, X, parts, 0, prior,
+                                  FunctionalConfig(inflation=1.0, jackknife=0))
         W = fj.weight[0]
         zz = W @ (fj.xyz[0] - c)
         z += list(zz[np.any(W != 0, axis=1)])
-        fj4, _ = functional_joints(skeleton, X, parts, 0, prior, FunctionalConfig(inflation=4.0))
+        fj4, _ = functional_joints(skeleton, X, parts, 0, prior,
+                                   FunctionalConfig(inflation=4.0, jackknife=0))
         assert np.allclose(fj4.weight[0], W / 4.0)
     rms = np.sqrt(np.mean(np.square(z)))
     assert 0.75 < rms < 1.3
+
+
+def z_scores(config, *, shared: float, noise: float, skeleton, runs: int = 40):
+    """Errors over sigmas in the measured directions of ``runs`` simulated hinges.
+
+    ``shared``: every point's error after the first frame, the same in every
+    frame (a point that slid on the skin, or a patch that drifted, and stays
+    off); ``noise``: fresh in every frame.
+    """
+    z = []
+    for seed in range(runs):
+        g = np.random.default_rng(300 + seed)
+        X, parts, c, _ = two_parts("hinge", np.deg2rad(g.uniform(10, 50, 25)), seed=seed,
+                                   noise=noise, n=30)
+        X[1:] += g.normal(0, shared, X.shape[1:]) if shared else 0.0
+        fj, _ = functional_joints(skeleton, X, parts, 0, prior_with(skeleton, "shank_l", c), config)
+        W = fj.weight[0]
+        zz = W @ (fj.xyz[0] - c)
+        z += list(zz[np.any(W != 0, axis=1)])
+    return np.sqrt(np.mean(np.square(z)))
+
+
+def test_the_jackknife_keeps_the_sigmas_honest_when_the_frames_share_the_points_errors(skeleton):
+    """Least squares take the frames as independent; leaving out blocks of points does not.
+
+    With errors the frames share, the least squares sigmas (no inflation, no
+    jackknife) are several times too small; the delete-a-group jackknife over
+    slices of points makes them honest, and leaves honest sigmas honest
+    where the noise is fresh in every frame.
+    """
+    plain = FunctionalConfig(inflation=1.0, jackknife=0)
+    jack = FunctionalConfig(inflation=1.0, jackknife=10)
+    assert z_scores(plain, shared=0.003, noise=0.0005, skeleton=skeleton) > 2.5
+    assert 0.75 < z_scores(jack, shared=0.003, noise=0.0005, skeleton=skeleton) < 1.3
+    assert 0.7 < z_scores(jack, shared=0.0, noise=0.003, skeleton=skeleton) < 1.3
+    with pytest.raises(ConfigError, match="jackknife"):
+        FunctionalConfig(jackknife=1)
 
 
 def test_a_weighted_joint_pulls_the_fit_only_where_it_is_measured():
