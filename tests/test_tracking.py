@@ -265,6 +265,39 @@ def test_track_finds_lost_points_again_after_a_gap(plane):
     assert np.sqrt(np.mean(e_back**2)) < 2.0 * np.sqrt(np.mean(e_rest**2))
 
 
+def test_a_point_hidden_longer_than_the_pause_waits_as_long_as_its_neighbours_carry_it():
+    rng = np.random.default_rng(7)
+    v, a = np.array([3.0, 1.0]), np.array([0.5, -0.2])      # image motion, px per frame (^2)
+    images, rig, motion = moving_plane(rng, frames=10, size=(240, 140), noise=4.0, velocity=v,
+                                       acceleration=a)
+    ys, xs = np.mgrid[30:110:4, 40:150:4]
+    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    cam = rig[1]
+    X0 = np.concatenate([(txy - [cam.cx, cam.cy]) / cam.fx * 2.0, np.full((len(txy), 1), 2.0)], 1)
+    X0 -= np.asarray(cam.tvec)
+    xy0 = np.stack([c.project(X0) for c in rig])
+    truth = np.stack([X0 + motion(k) for k in range(len(images))])
+    seq = images.copy()
+    x0, y0 = 70, 50                              # a 50 x 45 box of the texture, in frame 2
+    for k in range(2, 8):                        # blank in the template camera for six frames,
+        dx, dy = np.round(v * (k - 2) + 0.5 * a * (k * k - 4)).astype(int)   # moving with it
+        seq[k, 1, y0 + dy:y0 + dy + 45, x0 + dx:x0 + dx + 50] = 128.0
+    at2 = rig[1].project(truth[2])
+    hit = (at2[:, 0] > x0 + 8) & (at2[:, 0] < x0 + 42) & (at2[:, 1] > y0 + 8) & (at2[:, 1] < y0 + 37)
+    assert hit.sum() >= 20
+    waits = track(seq, rig, xy0, template=1, fps=50.0)
+    five = track(seq, rig, xy0, template=1, fps=50.0, config=TrackingConfig(pause=5))
+    assert not waits.tracked[2:8, hit].any() and not five.tracked[2:8, hit].any()
+    assert not five.tracked[8:, hit].any()  # five frames' wait is over before they show again
+    back = hit & waits.tracked[-1]
+    assert back.sum() >= 0.8 * hit.sum()  # found again in frame 8 or 9, and right
+    assert np.all(waits.gaps()[back] >= 1)
+    err = np.linalg.norm(waits.xyz[8:, back] - truth[8:, back], axis=-1)
+    rest = ~hit & waits.tracked.all(0)
+    e_rest = np.linalg.norm(waits.xyz[8:, rest] - truth[8:, rest], axis=-1)
+    assert np.sqrt(np.nanmean(err**2)) < 2.0 * np.sqrt(np.nanmean(e_rest**2))
+
+
 def test_track_reads_frames_through_a_callable(plane):
     images, rig, xy0, _ = plane
     asked = []

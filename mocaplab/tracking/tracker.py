@@ -42,9 +42,10 @@ frame i+1 in each camera independently, then checked across the cameras:
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
-   median 3-D step of its nearest tracked neighbours for up to ``pause``
-   frames and looked for there each frame, its first frame's patch matched
-   in the template camera (as the anchored match), then spatially into the
+   median 3-D step of its nearest tracked neighbours (as long as they are
+   tracked, or up to ``pause`` frames) and looked for there each frame, its
+   first frame's patch matched in the template camera (as the anchored
+   match), then spatially into the
    other cameras and checked against their own matches from the first
    frame; found within ``resume_k`` standard deviations of the carried
    position (the carriers' robust scatter, summed over the frames, and its
@@ -136,12 +137,16 @@ class TrackingConfig:
     #                               by beyond their sigmas added to its covariance as a model
     #                               error, and the first frame's spatial matches matched back
     #                               (limits drift; the other cameras follow it spatially)
-    pause: int = 5                # a lost point waits this many frames (the frame it was lost
-    #                               in included) to be found again from its first frame where
-    #                               its neighbours' motion puts it; 0: it ends where it is lost.
-    #                               Studio walk (mocaplab bench track, 0 -> 5): survival of the
-    #                               visible points 0.54 -> 0.66, false trajectories after the
-    #                               filters 3.4 -> 3.9 %, RMS 5.75 -> 5.89 mm
+    pause: int | None = None      # a lost point waits this many frames at most (the frame it
+    #                               was lost in included) to be found again from its first frame
+    #                               where its neighbours' motion puts it; None: as long as its
+    #                               neighbours carry it; 0: it ends where it is lost.  Studio
+    #                               walk (dev runs of bench track's tracking; 0 / 5 / 12 / None):
+    #                               survival of the visible points 0.54 / 0.657 / 0.693 / 0.739,
+    #                               false trajectories after the filters 3.4 / 3.89 / 3.94 /
+    #                               4.00 %, RMS 5.75 / 5.89 / 5.89 / 5.91 mm; of the points
+    #                               found again 3.1 % are 2 cm off after 1-4 frames, 3.9 % after
+    #                               10 or more: the gate, not the wait, keeps them right
     resume_neighbours: int = 3    # ... while at least this many of its 3-D neighbours are
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
@@ -166,8 +171,10 @@ class TrackingConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"TrackingConfig.{name}: expected an integer >= 1, got {v!r}")
-        if isinstance(self.pause, bool) or not isinstance(self.pause, int) or self.pause < 0:
-            raise ConfigError(f"TrackingConfig.pause: expected an integer >= 0, got {self.pause!r}")
+        if self.pause is not None and (isinstance(self.pause, bool) or not isinstance(self.pause, int)
+                                       or self.pause < 0):
+            raise ConfigError(f"TrackingConfig.pause: expected None or an integer >= 0, got "
+                              f"{self.pause!r}")
         if self.resume_neighbours > self.neighbours:
             raise ConfigError(f"TrackingConfig.resume_neighbours: expected at most neighbours "
                               f"({self.neighbours}), got {self.resume_neighbours!r}")
@@ -682,7 +689,7 @@ class _Chunk:
                                    np.where(disagree, DISAGREE, SPATIAL)))
         fresh = ended & (self.status == TRACKED)
         self.status[fresh] = reason[fresh]
-        if cfg.pause > 0:
+        if cfg.pause is None or cfg.pause > 0:
             self._pause(row, ended)
             self._resume(row, cur)
         else:
@@ -721,8 +728,8 @@ class _Chunk:
         the other cameras spatially from there.  A point is found again when both
         converge within ``radius`` pixels of the prediction's projections, at least one
         other camera agrees, and the intersection passes its sigma0 test; the track then
-        goes on from ``row`` (the frames it waited are NaN).  A point waits ``pause``
-        frames at most, and only while ``resume_neighbours`` of its carriers are tracked.
+        goes on from ``row`` (the frames it waited are NaN).  A point waits while
+        ``resume_neighbours`` of its carriers are tracked (and ``pause`` frames at most).
         """
         cfg, tpl = self.cfg, self.tpl
         idx = np.nonzero(self.paused)[0]
@@ -818,7 +825,8 @@ class _Chunk:
         self.paused[back] = False
         self.resumed |= back
         # those whose wait is over, or whose carriers are gone, end where they were lost
-        waited = row - self.pause_row[idx] + 1 >= cfg.pause
+        waited = (np.zeros(len(idx), bool) if cfg.pause is None
+                  else row - self.pause_row[idx] + 1 >= cfg.pause)
         over = idx[self.paused[idx] & (~carried | waited)]
         self.status[over] = self.pending[over]
         self.paused[over] = False
