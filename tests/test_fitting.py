@@ -161,6 +161,30 @@ def test_fit_recovers_pose_and_lengths_from_the_models_own_surface(model, scene)
     assert res.outliers < 0.05 * min(len(X), 1500)
 
 
+def test_a_part_without_points_keeps_the_bodys_proportions(model):
+    """The proportion prior: the hands, seen by no point, scale with the rest of the body."""
+    sk = model.skeleton
+    theta = pose_of(model)
+    s = np.full(len(sk.parts), 1.06)
+    groups = [[p] for p in range(len(sk.parts)) if not sk.parts[p].name.startswith("hand")]
+    iso = isosurface(model.metaballs(s), model.part_transforms(theta, s), model.threshold,
+                     voxel=0.01, groups=groups)
+    X = iso.vertices + np.random.default_rng(2).normal(0, 0.002, iso.vertices.shape)
+    hands = [sk.part_index("hand_l"), sk.part_index("hand_r")]
+    got = {}
+    for sigma in (None, 0.05):
+        res = fit(model, [FrameObservations(attractors=Attractors(X, 0.002))],
+                  BodyState.initial(model, theta), FitConfig(max_points=1500,
+                                                             proportion_sigma=sigma))
+        got[sigma] = res.state.scales
+    others = np.delete(np.arange(len(sk.parts)), hands)
+    assert np.all(np.abs(got[None][others].mean() - 1.06) < 0.02)  # the rest found either way
+    assert np.all(np.abs(got[None][hands] - 1.0) < 0.01)           # the hands stay at the start
+    assert np.all(got[0.05][hands] > 1.03)                          # ... or follow the body
+    with pytest.raises(ConfigError, match="proportion_sigma"):
+        FitConfig(proportion_sigma=0.0)
+
+
 def test_fit_down_weights_and_reports_points_far_from_every_part(model, scene):
     sk = model.skeleton
     theta, s, X = scene

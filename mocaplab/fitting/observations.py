@@ -419,7 +419,7 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
                     smooth_sigma: tuple[float, float] | None = None, reference_sigma=None,
                     shape_sigma: float | None,
                     lengths=None, length_sigma: float | None, radius_sigma: float | None,
-                    stiffness=None):
+                    stiffness=None, proportion_sigma: float | None = None):
     """The priors of a frame, each over its own sigma; a sigma of None switches one off.
 
     - joint limits (D, 2): ``max(0, theta - upper) + min(0, theta - lower)``
@@ -432,7 +432,8 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
       rest values, each over its sigma (a stiff articulation);
     - the shape parameters near 1 and the radius factors near 1 (a part
       seen by few points keeps the default adult's proportions), the
-      length coefficients near ``lengths``.
+      length coefficients near ``lengths`` and (``proportion_sigma``) near
+      their mean.
     """
     sk = pose.model.skeleton
     D, P, S = pose.D, pose.P, pose.S
@@ -467,6 +468,10 @@ def prior_residuals(pose: Pose, *, limits, limit_sigma: float | None, reference=
         add(pose.shape - 1.0, D + P + np.arange(S), shape_sigma)
     if length_sigma is not None and lengths is not None:
         add(pose.scales - lengths, D + np.arange(P), length_sigma)
+    if proportion_sigma is not None:
+        sc = pose.scales
+        add(sc - sc.mean(), D + np.arange(P), proportion_sigma)
+        Js[-1][:, D:D + P] -= 1.0 / (P * proportion_sigma)
     if radius_sigma is not None:
         add(pose.factors.ravel() - 1.0, D + P + S + np.arange(3 * pose.M), radius_sigma)
     if not rs:

@@ -112,6 +112,18 @@ class FitConfig:
         The shape parameters and radius factors near 1.
     length_sigma : float or None
         The length coefficients near their initial values.
+    proportion_sigma : float or None
+        Every length coefficient near their mean: a person's segments scale
+        together with their stature (segment lengths as fractions of height,
+        Drillis & Contini 1966, as tabulated in Winter, *Biomechanics and
+        Motor Control of Human Movement*, fig. 4.1), so a part that few
+        points see keeps the body's proportions instead of its starting
+        length.  A prior of the person's build, not a measurement: 0.05
+        leaves each part five per cent to depart from the others.  On the
+        default walk (dev runs of bench fit's fit, the tracks of the day):
+        limb lengths 5.6 -> 5.25 mm off, MPJPE 11.6 -> 11.4 mm (0.03: 4.9 and
+        11.4, but the studio's person is the default model scaled as one,
+        which a tighter prior would favour unfairly).
     symmetric : bool
         One length coefficient for a left and a right part.
     max_points : int or None
@@ -143,6 +155,7 @@ class FitConfig:
     shape_sigma: float | None = 0.2
     radius_sigma: float | None = 0.1
     length_sigma: float | None = 0.1
+    proportion_sigma: float | None = 0.05
     symmetric: bool = True
     max_points: int | None = 2500
     max_nfev: int = 40
@@ -155,7 +168,8 @@ class FitConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"FitConfig.{name}: expected a positive number, got {v!r}")
-        for name in ("limit_sigma", "shape_sigma", "radius_sigma", "length_sigma"):
+        for name in ("limit_sigma", "shape_sigma", "radius_sigma", "length_sigma",
+                     "proportion_sigma"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"FitConfig.{name}: expected a positive number or None, got {v!r}")
@@ -334,6 +348,7 @@ class _Problem:
                 smooth_sigma=cfg.smooth_sigma, reference_sigma=obs.reference_sigma,
                 shape_sigma=cfg.shape_sigma if k == 0 else None,
                 lengths=self.lengths0, length_sigma=cfg.length_sigma if k == 0 else None,
+                proportion_sigma=cfg.proportion_sigma if k == 0 else None,
                 radius_sigma=cfg.radius_sigma if k == 0 else None, stiffness=self.stiffness)))
             for name, r, J in parts:
                 rs.append(r)
