@@ -457,6 +457,33 @@ def test_agreement_variance_factor_from_the_distances():
     assert ch._variance_factor(3.0 * d) == 1.0
 
 
+def test_a_carrier_taken_by_another_surface_carries_no_more():
+    """Carriers whose step jumps beyond a body's acceleration are dropped for good."""
+    from mocaplab.tracking.tracker import _Chunk
+
+    ch = _Chunk.__new__(_Chunk)
+    ch.cfg, ch.fps = TrackingConfig(), 50.0
+    rows, N = 5, 9
+    g = np.random.default_rng(3)
+    walk = np.array([0.01, 0.0, 0.0])                       # 0.5 m/s, steady
+    ch.xyz = np.cumsum(np.broadcast_to(walk, (rows, N, 3)), axis=0) + g.normal(0, 0.01, (1, N, 3))
+    ch.xyz[:, 0] = np.nan                                   # point 0: paused, carried by 1..8
+    ch.xyz[3:, [1, 2]] += np.array([0.07, 0.0, 0.0]) * np.arange(1, 3)[:, None, None]  # dragged
+    ch.carriers = np.full((N, 8), -1)
+    ch.carriers[0] = np.arange(1, 9)
+    step = ch._carrier_steps(3, np.array([0]))
+    # 1 and 2 jumped by 7 cm in one step at 50 fps: 175 m/s^2, beyond 120
+    assert np.isnan(step[0, :2]).all() and np.allclose(step[0, 2:], walk)
+    assert list(ch.carriers[0]) == [-1, -1, 3, 4, 5, 6, 7, 8]
+    step = ch._carrier_steps(4, np.array([0]))              # and they stay out
+    assert np.isnan(step[0, :2]).all() and np.allclose(step[0, 2:], walk)
+    ch.cfg = TrackingConfig(carry_acceleration=1000.0)      # a looser limit keeps them
+    ch.carriers[0] = np.arange(1, 9)
+    assert np.isfinite(ch._carrier_steps(3, np.array([0]))).all()
+    with pytest.raises(ConfigError, match="carry_acceleration"):
+        TrackingConfig(carry_acceleration=0.0)
+
+
 def _model_error_reference(d, cov, line_cov=None):
     out = np.zeros((len(d), 2, 2))
     for n in range(len(d)):
