@@ -144,7 +144,8 @@ class TrackingConfig:
     #                               walk (dev runs of bench track's tracking; 0 / 5 / 12 / None):
     #                               survival of the visible points 0.54 / 0.657 / 0.693 / 0.739,
     #                               false trajectories after the filters 3.4 / 3.89 / 3.94 /
-    #                               4.00 %, RMS 5.75 / 5.89 / 5.89 / 5.91 mm; of the points
+    #                               4.00 %, RMS 5.75 / 5.89 / 5.89 / 5.91 mm (50 fps, 5 / None:
+    #                               0.750 / 0.757, 3.1 / 3.1 %, 5.77 / 5.96 mm); of the points
     #                               found again 3.1 % are 2 cm off after 1-4 frames, 3.9 % after
     #                               10 or more: the gate, not the wait, keeps them right
     carry_acceleration: float = 120.0  # m/s^2: a carrier whose 3-D step changes faster no
