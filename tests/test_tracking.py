@@ -173,11 +173,11 @@ def test_trajectories_round_trip_and_reshape():
 
 
 # -- tracking on a moving plane with known motion ---------------------------------------------
-@pytest.fixture(scope="module")
-def plane():
-    rng = np.random.default_rng(5)
-    images, rig, motion = moving_plane(rng, frames=6, size=(240, 140), noise=4.0)
-    # grid points of the middle camera, their true matches in the others at frame 0
+def plane_sequence(seed: int, **kw):
+    """A moving plane (:func:`moving_plane`, 240 x 140, noise 4) with grid points of the middle
+    camera, their true matches in the others at frame 0, and their true positions per frame."""
+    images, rig, motion = moving_plane(np.random.default_rng(seed), size=(240, 140), noise=4.0,
+                                       **kw)
     ys, xs = np.mgrid[30:110:4, 40:150:4]
     txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
     cam = rig[1]
@@ -186,6 +186,11 @@ def plane():
     xy0 = np.stack([c.project(X0) for c in rig])
     truth = np.stack([X0 + motion(k) for k in range(len(images))])
     return images, rig, xy0, truth
+
+
+@pytest.fixture(scope="module")
+def plane():
+    return plane_sequence(5, frames=6)
 
 
 def test_track_follows_a_moving_plane(plane):
@@ -266,17 +271,8 @@ def test_track_finds_lost_points_again_after_a_gap(plane):
 
 
 def test_a_point_hidden_longer_than_the_pause_waits_as_long_as_its_neighbours_carry_it():
-    rng = np.random.default_rng(7)
     v, a = np.array([3.0, 1.0]), np.array([0.5, -0.2])      # image motion, px per frame (^2)
-    images, rig, motion = moving_plane(rng, frames=10, size=(240, 140), noise=4.0, velocity=v,
-                                       acceleration=a)
-    ys, xs = np.mgrid[30:110:4, 40:150:4]
-    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
-    cam = rig[1]
-    X0 = np.concatenate([(txy - [cam.cx, cam.cy]) / cam.fx * 2.0, np.full((len(txy), 1), 2.0)], 1)
-    X0 -= np.asarray(cam.tvec)
-    xy0 = np.stack([c.project(X0) for c in rig])
-    truth = np.stack([X0 + motion(k) for k in range(len(images))])
+    images, rig, xy0, truth = plane_sequence(7, frames=10, velocity=v, acceleration=a)
     seq = images.copy()
     x0, y0 = 70, 50                              # a 50 x 45 box of the texture, in frame 2
     for k in range(2, 8):                        # blank in the template camera for six frames,

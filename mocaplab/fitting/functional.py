@@ -277,8 +277,7 @@ def _centre(motions_p, motions_c, prior: np.ndarray, config: FunctionalConfig, r
     chi2 = sum(float(e @ np.linalg.solve(a.covariance(c) + b.covariance(c), e))
                for a, b in pairs for e in [a.apply(c) - b.apply(c)])
     vf = max(1.0, chi2 / max(3 * len(pairs) - int(keep.sum()), 1))
-    sigma_ls = config.inflation * np.sqrt(vf) / np.maximum(root, 1e-300)
-    sigma = sigma_ls.copy()
+    sigma = config.inflation * np.sqrt(vf) / np.maximum(root, 1e-300)
     centres = []
     for mp, mc in resampled:
         sub = [(mp[k], mc[k]) for k in rows if mp[k] is not None and mc[k] is not None]
