@@ -78,3 +78,23 @@ def test_visibility_agrees_with_sampling_every_ray(scene):
         assert (facing & inside & ~ref).sum() > 10        # points hidden by the body
         assert ref.sum() > 80
     assert min(agree) > 0.995, agree
+
+
+def test_the_sampled_field_kernel_matches_numpy_on_lines_near_the_threshold():
+    """``_reaches`` (compiled) against the field summed by numpy at every sample."""
+    from mocaplab.fitting.reacquire import _reaches
+
+    g = np.random.default_rng(5)
+    n, m = 400, 12
+    A = g.uniform(1.0, 40.0, (n, m))
+    t_min = g.uniform(-0.2, 1.2, (n, m))                  # each quadratic's vertex
+    B = -2.0 * A * t_min
+    C = A * t_min**2 + g.uniform(0.3, 2.0, (n, m))
+    logw = np.log(g.uniform(0.3, 1.0, m))
+    s = np.arange(0.025, 0.8 + 1e-9, 0.02)
+    F = np.exp(logw - 2.0 * ((A[:, None] * s[None, :, None] + B[:, None]) * s[None, :, None]
+                             + C[:, None])).sum(axis=2)
+    for T in (0.35, 0.5, 0.65):
+        ref = (F >= T).any(axis=1)
+        assert 0.1 < ref.mean() < 0.9                        # both answers occur
+        np.testing.assert_array_equal(_reaches(A, B, C, logw, s, T), ref)

@@ -31,10 +31,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from ..body.model import BodyModel
 from ..camera import Camera
+from ..compiled import FASTMATH
 from ..errors import ConfigError
 from ..geometry import epipolar_tangents, intersect
 from ..lsm.matching import LSMConfig, match
@@ -127,6 +129,14 @@ def _normals(pose: Pose, X: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _segment_terms(pose: Pose, X, u, t0: float, t1: float):
+    """The primitives' exponents along ``X + t u`` (:func:`line_exponents`) and each one's
+    largest term on ``t0 <= t <= t1`` (N, M): the parabola's vertex, clamped to the segment."""
+    A, B, C, logw = line_exponents(pose, X, u)
+    t = np.clip(-B / (2.0 * A), t0, t1)
+    return A, B, C, logw, np.exp(logw - 2.0 * ((A * t + B) * t + C))
+
+
 def segment_field_bounds(pose: Pose, X, u, t0: float, t1: float, *, chunk: int = 4096):
     """Bounds on the body's largest field on the segments ``X + t u``, ``t0 <= t <= t1``.
 
@@ -143,22 +153,38 @@ def segment_field_bounds(pose: Pose, X, u, t0: float, t1: float, *, chunk: int =
     lower, upper = np.zeros(len(X)), np.zeros(len(X))
     for a0 in range(0, len(X), chunk):
         sl = slice(a0, a0 + chunk)
-        A, B, C, logw = line_exponents(pose, X[sl], u[sl])
-        t = np.clip(-B / (2.0 * A), t0, t1)
-        term = np.exp(logw - 2.0 * ((A * t + B) * t + C))
+        term = _segment_terms(pose, X[sl], u[sl], t0, t1)[-1]
         lower[sl], upper[sl] = term.max(axis=1), term.sum(axis=1)
     return lower, upper
 
 
+@numba.njit(cache=True, fastmath=FASTMATH)
+def _reaches(A, B, C, logw, s, T):
+    """Whether the field ``sum_m exp(logw_m - 2 (A t^2 + B t + C))`` of each line (rows of A,
+    B, C: (N, M)) reaches ``T`` at any of the parameters ``s``."""
+    out = np.zeros(A.shape[0], np.bool_)
+    for n in range(A.shape[0]):
+        for t in s:
+            f = 0.0
+            for m in range(A.shape[1]):
+                f += np.exp(logw[m] - 2.0 * ((A[n, m] * t + B[n, m]) * t + C[n, m]))
+            if f >= T:
+                out[n] = True
+                break
+    return out
+
+
 def visible_cameras(pose: Pose, cameras: Sequence[Camera], X, normals, *, margin: float,
-                    reach: float, border: float = 10.0, step: float = 0.02) -> np.ndarray:
+                    reach: float, border: float = 10.0, step: float = 0.02,
+                    chunk: int = 1024) -> np.ndarray:
     """Which cameras see each surface point (C, N): inside the image by ``border`` pixels,
     the surface facing the camera, and the body nowhere on the ray from the point towards the
     camera between ``margin`` and ``reach`` metres.
 
-    Most rays are decided by :func:`segment_field_bounds` (a primitive alone reaches the
-    threshold on the segment, or all of them together do not); the few in between are
-    sampled every ``step`` metres.
+    Most rays are decided by the bounds of :func:`segment_field_bounds` (a primitive alone
+    reaches the threshold on the segment, or all of them together do not); on the few in
+    between the field is sampled every ``step`` metres, from the same quadratics (the field
+    itself, without the pose's derivatives that :meth:`Pose.body_field` computes).
     """
     X = np.asarray(X, dtype=np.float64)
     out = np.zeros((len(cameras), len(X)), bool)
@@ -173,14 +199,14 @@ def visible_cameras(pose: Pose, cameras: Sequence[Camera], X, normals, *, margin
         xy = cam.project(np.where(finite[:, None], X, 0.0))
         ok &= cam.in_image(xy, margin=border) & (cam.world_to_camera(np.nan_to_num(X))[:, 2] > 0)
         idx = np.nonzero(ok)[0]
-        if len(idx):
-            lower, upper = segment_field_bounds(pose, X[idx], u[idx], margin, reach)
-            ok[idx[lower >= T]] = False
-            unsure = idx[(lower < T) & (upper >= T)]
-            if len(unsure):
-                P = X[unsure, None] + s[None, :, None] * u[unsure, None]
-                F, _ = pose.body_field(P.reshape(-1, 3))
-                ok[unsure] = (F.reshape(len(unsure), len(s)) < T).all(axis=1)
+        for a0 in range(0, len(idx), chunk):
+            sub = idx[a0:a0 + chunk]
+            A, B, C, logw, term = _segment_terms(pose, X[sub], u[sub], margin, reach)
+            hidden = term.max(axis=1) >= T
+            unsure = ~hidden & (term.sum(axis=1) >= T)
+            if unsure.any():
+                hidden[unsure] = _reaches(A[unsure], B[unsure], C[unsure], logw, s, T)
+            ok[sub[hidden]] = False
         out[c] = ok
     return out
 

@@ -233,12 +233,18 @@ def line_exponents(pose: Pose, origin, direction, prim=None):
     Rw, cw = balls.world(pose.T)
     L = np.asarray(balls.radii, dtype=np.float64)
     logw = np.log(np.asarray(balls.weight, dtype=np.float64))
-    if prim is not None:
+    o = np.asarray(origin, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    if prim is None:
+        # every line against every primitive: one (N, 3) x (3, 3M) product for each of o, d
+        n, m = len(o), len(L)
+        Rf = Rw.transpose(1, 0, 2).reshape(3, 3 * m)        # columns R_m[:, i], by (m, i)
+        a = ((o @ Rf).reshape(n, m, 3) - np.einsum("mj,mji->mi", cw, Rw)) / L
+        b = (d @ Rf).reshape(n, m, 3) / L
+    else:
         Rw, cw, L, logw = Rw[prim], cw[prim], L[prim], logw[prim]
-    o = np.asarray(origin, dtype=np.float64)[:, None]
-    d = np.asarray(direction, dtype=np.float64)[:, None]
-    a = np.einsum("...ji,...j->...i", Rw, o - cw) / L
-    b = np.einsum("...ji,...j->...i", Rw, d) / L
+        a = np.matmul((o[:, None] - cw)[..., None, :], Rw)[..., 0, :] / L
+        b = np.matmul(np.broadcast_to(d[:, None], cw.shape)[..., None, :], Rw)[..., 0, :] / L
     return (np.maximum(np.sum(b * b, -1), 1e-12), 2.0 * np.sum(a * b, -1), np.sum(a * a, -1),
             logw)
 
