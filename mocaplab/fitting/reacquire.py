@@ -39,7 +39,7 @@ from ..camera import Camera
 from ..compiled import FASTMATH
 from ..errors import ConfigError
 from ..geometry import epipolar_tangents, intersect
-from ..lsm.matching import LSMConfig, match
+from ..lsm import LSMConfig, match, prefilter_region
 from .layout import BodyState
 from .observations import Pose
 from .silhouettes import line_exponents
@@ -47,11 +47,12 @@ from .silhouettes import line_exponents
 __all__ = ["ReacquireConfig", "predicted_points", "reacquire", "segment_field_bounds",
            "visible_cameras"]
 
-# Bytes of frames kept in memory while re-acquiring: the frame being searched and the last
-# rows its points were seen in, least recently used out (seven frames of four 1920x1080
-# cameras, the whole studio walk of 30 frames: its points were last seen in any of the rows
-# before, and with eight frames kept each was decoded 50 times)
-CACHE_BYTES = 256 * 2**20
+# Bytes of frames kept in memory while re-acquiring, as decoded and as the matcher's spline
+# coefficients (9 bytes a pixel): the frame being searched and the last rows its points were
+# seen in, least recently used out (seven frames of four 1920x1080 cameras, the whole studio
+# walk of 30 frames: its points were last seen in any of the rows before, and with eight
+# frames kept each was decoded 50 times)
+CACHE_BYTES = 512 * 2**20
 
 
 @dataclass(frozen=True)
@@ -273,22 +274,30 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
     xyz, cov, xy, s0 = (np.array(a) for a in (traj.xyz, traj.cov, traj.xy, traj.sigma0))
     parts = np.asarray(parts)
     found = np.zeros(n_rows, np.int64)
-    cache: dict[int, list] = {}
+    C = len(cameras)
+    cache: dict[int, tuple[list, list]] = {}
 
-    def images(row):
-        """Frame ``row`` of every camera, the last read kept up to ``CACHE_BYTES`` (least recently
-        used out)."""
+    def held(entry) -> int:
+        raw, coef = entry
+        return sum(im.nbytes for im in raw) + sum(p.coef.nbytes for p in coef if p is not None)
+
+    def image(row, c):
+        """Camera c's frame of row ``row`` as cubic B-spline coefficients, prefiltered once for
+        every match in it; the frames last used kept up to ``CACHE_BYTES`` (least recently used
+        out)."""
         k = int(traj.frames[row])
         if k in cache:
             cache[k] = cache.pop(k)
         else:
-            cache[k] = [np.asarray(im, dtype=np.float32) for im in frames(k)]
-            held = sum(im.nbytes for f in cache.values() for im in f)
-            while held > CACHE_BYTES and len(cache) > 2:   # the template's row and this one
-                held -= sum(im.nbytes for im in cache.pop(next(iter(cache))))
-        return cache[k]
+            cache[k] = ([np.asarray(im) for im in frames(k)], [None] * C)
+        raw, coef = cache[k]
+        if coef[c] is None:
+            coef[c] = prefilter_region(raw[c])
+            total = sum(held(e) for e in cache.values())
+            while total > CACHE_BYTES and len(cache) > 2:   # the template's row and this one
+                total -= held(cache.pop(next(iter(cache))))
+        return coef[c]
 
-    C = len(cameras)
     for rows in (range(row0 + 1, n_rows), range(row0 - 1, -1, -1)):
         rows = list(rows)
         last = np.where(np.isfinite(xyz[row0]).all(axis=1) & (parts >= 0), row0, -1)
@@ -350,7 +359,7 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
                     if not fine.any():
                         continue
                     g, aff, pred, txy = g[fine], aff[fine], pred[fine], txy[fine]
-                    res = match(images(int(jr))[r], images(row)[r], txy, pred, affine=aff,
+                    res = match(image(int(jr), r), image(row, r), txy, pred, affine=aff,
                                 config=cfg.lsm)
                     good = res.success & (res.ncc >= cfg.min_ncc) & \
                         (np.linalg.norm(res.xy - pred, axis=1) <= cfg.max_image_px)
@@ -374,7 +383,7 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
                         continue
                     g, txy, pred, aff = g[fine], txy[fine], pred[fine], aff[fine]
                     lines = epipolar_tangents(cameras[r], cameras[s], txy, pred)
-                    res = match(images(row)[r], images(row)[s], txy, pred, affine=aff,
+                    res = match(image(row, r), image(row, s), txy, pred, affine=aff,
                                 epipolar=lines, config=cfg.lsm)
                     good = res.success & (res.ncc >= cfg.min_ncc) & \
                         (np.linalg.norm(res.xy - pred, axis=1) <= 2 * cfg.max_image_px)
