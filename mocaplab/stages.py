@@ -13,6 +13,7 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -638,13 +639,16 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
     clicks = clicks_from_dict(clicks_doc, list(rig.names), source=config.clicks)
     model_path = None if config.model is None else Path(getattr(dataset, "root", ".")) / config.model
     model = default_model() if model_path is None else load_model(model_path)
+    # the packaged model is an input too: a fit saved before an upgrade changed it is stale
+    model_bytes = (resources.files("mocaplab.body").joinpath("data/human.toml").read_bytes()
+                   if model_path is None else model_path.read_bytes())
     try:
         tracking_key = dataset.load_report("tracking").get("key")
     except DatasetError:
         tracking_key = None
     key = _key({"sequence": asdict(config.sequence), "clicks": clicks_doc,
                 "trajectories": config.trajectories, "tracking": tracking_key,
-                "model": model_path and hashlib.sha256(model_path.read_bytes()).hexdigest(),
+                "model": hashlib.sha256(model_bytes).hexdigest(),
                 "rig": rig_to_dict(rig), "exports": [config.bvh, config.glb, config.meshes]})
     old = saved_report(dataset, "fitting", key, force=config.force, reads_back=lambda: (
         BodyState.from_arrays(dataset.load_result("fitting", "motion"))))

@@ -75,6 +75,13 @@ def test_each_limbs_own_surface_ends_near_its_joints_and_the_feet_have_soles(mod
         on = s[inside(p, s[:, None] * bone / L)]
         assert on.min() < 0.02 and on.max() > L - 0.02, name       # covers its bone
         assert -on.min() < 0.08 and on.max() - L < 0.06, name      # and stops at the joints
+    for name in ("hand_l", "hand_r"):                  # a hand's bone ends at the fingertips
+        p = sk.part_index(name)
+        bone = np.array(sk.parts[p].bone)
+        L = np.linalg.norm(bone)
+        s = np.arange(-0.1, L + 0.1, 0.0005)
+        on = s[inside(p, s[:, None] * bone / L)]
+        assert abs(on.max() - L) < 0.003 and -0.05 < on.min() < 0, name   # (10 mm short before)
     foot = sk.part_index("foot_l")
     z = np.arange(0.05, -0.2, -0.0005)                              # straight down the ankle
     for x in (-0.03, 0.0, 0.05):                                    # heel to instep
