@@ -149,7 +149,7 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     out, found = reacquire(model, st, cams, hidden, parts, wrong, counted, row0=0,
                            masks=DatasetMasks(twin), config=ReacquireConfig())
     # a sequence this short stays in the frame cache: every frame is decoded once
-    size = sum(np.asarray(im, dtype=np.float32).nbytes for im in frames(0))
+    size = sum(np.asarray(im).nbytes + 8 * np.asarray(im).size for im in frames(0))  # + coefficients
     assert len(traj.frames) * size <= CACHE_BYTES and max(reads.values()) == 1, reads
     right = np.setdiff1d(drop, off)
     back = np.isfinite(out.xyz[3, right, 0])
