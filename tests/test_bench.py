@@ -153,3 +153,28 @@ def test_bench_loading_measures_memory_and_decoding(tmp_path, rng):
     assert figs["decode_grey_fps"].peer["name"] == "opencv_read_cvtcolor"
     assert figs["background_model_s"].value > 0 and figs["foreground_mask_kept_model_s"].value > 0
     assert "surface_one_frame_s" not in figs  # no true rig: no surface stage
+
+
+def test_peak_memory_counts_the_workers_and_forgets_what_came_before():
+    """The bench's memory meter: a worker holding 150 MB is counted; 400 MB this process held
+    and freed before the block is not (``ru_maxrss`` would report it, and a child's would
+    count the parent's size at the fork)."""
+    import subprocess
+    import sys
+
+    from mocaplab.bench.memory import PeakMemory, high_water_bytes, reset_high_water, tree_bytes
+
+    if not reset_high_water():
+        pytest.skip("needs Linux /proc")
+    base = tree_bytes()
+    before = np.ones(400_000_000 // 8)                  # 400 MB, touched, then freed
+    del before
+    assert high_water_bytes() > base + 390e6            # what ru_maxrss would go on reporting
+    hold = "import numpy as np, time; a = np.ones(150_000_000 // 8); time.sleep(1.0)"
+    with PeakMemory(interval=0.05) as m:
+        subprocess.run([sys.executable, "-c", hold], check=True)
+    # the worker's 150 MB and its interpreter; not the 400 MB of before
+    assert base + 150e6 < m.peak < base + 330e6, (base / 1e6, m.peak / 1e6)
+    with PeakMemory() as idle:
+        pass
+    assert idle.peak < base + 50e6, (base / 1e6, idle.peak / 1e6)

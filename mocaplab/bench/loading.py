@@ -1,8 +1,10 @@
 """``mocaplab bench loading``: memory and time of reading a recording, and decode speed.
 
 Every measurement runs in a fresh Python process, so that its peak resident
-memory (``getrusage``'s ``ru_maxrss``, less the process's size after its
-imports) is its own: what it holds, OpenCV's decoders included.
+memory (its high-water mark, :func:`~mocaplab.bench.memory.high_water_bytes`,
+less the process's size after its imports) is its own: what it holds,
+OpenCV's decoders included.  (``getrusage``'s ``ru_maxrss`` would not do: a
+child's counts its parent's size at the fork, 2.7 GB in ``bench all``.)
 
 - one frame of every camera (:meth:`~mocaplab.dataset.Dataset.frames_at`)
   against the whole sequence (:meth:`~mocaplab.dataset.Dataset.load_frames`),
@@ -29,6 +31,7 @@ from ..camera import default_template
 from ..dataset import Dataset
 from .data import default_dataset
 from .figures import Figure
+from .memory import high_water_bytes, reset_high_water
 
 __all__ = ["bench_loading"]
 
@@ -46,7 +49,6 @@ def _rss_bytes() -> int:
 
 def _child(what: str, root: str, arg: str) -> dict:
     """One measurement (run as ``python -m mocaplab.bench.loading WHAT ROOT ARG``)."""
-    import resource
     import time
 
     import cv2
@@ -56,6 +58,7 @@ def _child(what: str, root: str, arg: str) -> dict:
 
     ds = Dataset(root)
     ds.load_meta()
+    reset_high_water()
     base = _rss_bytes()
     t0 = time.perf_counter()
     nbytes, frames = 0, 0
@@ -70,7 +73,7 @@ def _child(what: str, root: str, arg: str) -> dict:
         seconds = time.perf_counter() - t0
         t1 = time.perf_counter()
         ds.foreground_mask(cam, 0)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        peak = high_water_bytes()
         return {"seconds": seconds, "peak_bytes": max(0, peak - base), "nbytes": nbytes,
                 "mask_seconds": time.perf_counter() - t1}
     elif what == "surface":
@@ -91,7 +94,7 @@ def _child(what: str, root: str, arg: str) -> dict:
                     frames += 1
                 cap.release()
     seconds = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kilobytes on Linux
+    peak = high_water_bytes()
     return {"seconds": seconds, "peak_bytes": max(0, peak - base), "nbytes": nbytes,
             "frames": frames}
 

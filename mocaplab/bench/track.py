@@ -10,7 +10,6 @@ tracks go through the same forward intersection.
 
 from __future__ import annotations
 
-import resource
 import time
 from dataclasses import replace
 from itertools import pairwise
@@ -28,6 +27,7 @@ from ..surface import SurfaceConfig, auto_seeds, measure
 from ..tracking import TrackingConfig, Trajectories, filter_trajectories, track
 from .data import default_dataset, processed_view
 from .figures import Figure
+from .memory import PeakMemory
 from .peers import lucas_kanade
 
 __all__ = ["bench_track"]
@@ -144,13 +144,6 @@ def _scores(traj: Trajectories, gt: _Truth) -> dict:
     }
 
 
-def _peak_rss_mb() -> float:
-    """Peak resident memory of this process and of its finished children, MB (Linux: KiB)."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return max(own, kids) / 1024.0
-
-
 def progressive_dataset(progress: bool = False) -> Dataset:
     """The default walk filmed progressively at 50 frames per second (full frames, 30 of them:
     0.6 s), synthesized into the cache the first time."""
@@ -202,12 +195,12 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
             track(images, rig, half, template=tpl, fps=meta.fps, config=config, masks=masks,
                   executor=pool)
             t_half = time.perf_counter() - t0
-    with open_executor("processes", workers=2) as pool:
+    with PeakMemory() as memory, open_executor("processes", workers=2) as pool:
         t0 = time.perf_counter()
         traj = track(images, rig, xy0, template=tpl, fps=meta.fps, config=config, masks=masks,
                      executor=pool)
         t_all = time.perf_counter() - t0
-    peak = _peak_rss_mb()
+    peak = memory.peak / 2**20
     gt = _Truth(truth, xy0, tpl, rows)
     sc = _scores(traj, gt)
     kept, rep, started, vis = sc["kept"], sc["report"], sc["started"], sc["visible"]
@@ -259,8 +252,9 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
                "<= 0.05", note="share of true trajectories the filters truncated or removed"),
         Figure("wall_time_s", t_all, "s", "<= 60" if full else None,
                note=f"all {N} points over {T} frames, 2 worker processes"),
-        Figure("peak_memory_mb", peak, "MB", note="largest resident set of the bench process or "
-                                                  "of a worker"),
+        Figure("peak_memory_mb", peak, "MB", note="largest resident size of the bench process "
+                                                  "and its 2 workers together while they track "
+                                                  "all points"),
     ]
     if full:
         sub = np.arange(0, N, max(1, N // 600))
