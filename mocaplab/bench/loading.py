@@ -31,20 +31,11 @@ from ..camera import default_template
 from ..dataset import Dataset
 from .data import default_dataset
 from .figures import Figure
-from .memory import high_water_bytes, reset_high_water
+from .memory import high_water_bytes, reset_high_water, resident_bytes
 
 __all__ = ["bench_loading"]
 
 _MB = 1e6
-
-
-def _rss_bytes() -> int:
-    """The process's resident size now (Linux), or 0 where it cannot be read."""
-    try:
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-    except (OSError, ValueError, IndexError):
-        return 0
-    return pages * os.sysconf("SC_PAGE_SIZE")
 
 
 def _child(what: str, root: str, arg: str) -> dict:
@@ -59,7 +50,7 @@ def _child(what: str, root: str, arg: str) -> dict:
     ds = Dataset(root)
     ds.load_meta()
     reset_high_water()
-    base = _rss_bytes()
+    base = resident_bytes()
     t0 = time.perf_counter()
     nbytes, frames = 0, 0
     if what == "frame":

@@ -17,7 +17,7 @@ import os
 import threading
 from pathlib import Path
 
-__all__ = ["PeakMemory", "high_water_bytes", "reset_high_water", "tree_bytes"]
+__all__ = ["PeakMemory", "high_water_bytes", "reset_high_water", "resident_bytes", "tree_bytes"]
 
 
 def _status_kb(pid: int | str, key: str) -> int:
@@ -38,6 +38,11 @@ def reset_high_water() -> bool:
         return True
     except OSError:
         return False
+
+
+def resident_bytes() -> int:
+    """This process's resident size now (``VmRSS``), bytes; 0 where it cannot be read."""
+    return 1024 * _status_kb("self", "VmRSS")
 
 
 def high_water_bytes() -> int:

@@ -701,8 +701,7 @@ class _Chunk:
     # -- lost points: paused, carried by their neighbours, found again from the first frame --
     def _pause(self, row: int, lost: np.ndarray) -> None:
         """Points ``lost`` at ``row`` wait to be found again: their position is carried on by
-        the median 3-D step of their nearest neighbours that were tracked into ``row``.
-        """
+        the median 3-D step of their nearest neighbours that were tracked into ``row``."""
         from scipy.spatial import cKDTree
 
         idx = np.nonzero(lost)[0]
