@@ -102,15 +102,13 @@ def test_fitting_stage_names_what_is_missing(small_dataset):
         run_fitting(twin)
 
 
-def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
-    """Points hidden from the tracker in the last two frames (dropped from its result) are
-    found again by the matcher where the fitted model predicts them, at the tracker's
-    positions; points whose prediction is moved 8 cm off are not taken."""
+def _dropped(fitted):
+    """The small studio's fit in its own frame, with 300 tracked points dropped from frame 2 on:
+    model, state, cameras, tracks, the dropped tracks, parts, local coordinates, the points."""
     from dataclasses import replace
 
-    from mocaplab.fitting.reacquire import ReacquireConfig, reacquire
     from mocaplab.fitting.sequence import attach
-    from mocaplab.stages import DatasetFrames, DatasetMasks
+    from mocaplab.tracking import Trajectories
 
     twin, _, _ = fitted
     model = default_model()
@@ -119,8 +117,6 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     W = saved["world_from_fit"]                                  # fit frame -> world
     rig = twin.load_field_rig(twin.load_rig())
     cams = [cam.with_pose(cam.R @ W, cam.t) for cam in rig]
-    from mocaplab.tracking import Trajectories
-
     traj = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
     traj = replace(traj, xyz=traj.xyz @ W, cov=W.T @ traj.cov @ W)
     parts, local = attach(model, st.with_theta(st.theta[:1]), np.nan_to_num(traj.xyz[0], nan=1e6),
@@ -132,6 +128,18 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     hidden = replace(traj, xyz=traj.xyz.copy(), xy=traj.xy.copy())
     hidden.xyz[2:, drop] = np.nan
     hidden.xy[2:, :, drop] = np.nan
+    return model, st, cams, traj, hidden, parts, local, drop
+
+
+def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
+    """Points hidden from the tracker in the last two frames (dropped from its result) are
+    found again by the matcher where the fitted model predicts them, at the tracker's
+    positions; points whose prediction is moved 8 cm off are not taken."""
+    from mocaplab.fitting.reacquire import ReacquireConfig, reacquire
+    from mocaplab.stages import DatasetFrames, DatasetMasks
+
+    twin = fitted[0]
+    model, st, cams, traj, hidden, parts, local, drop = _dropped(fitted)
     wrong = local.copy()
     off = drop[::2]
     wrong[off] += [0.0, 0.0, 0.08]
@@ -155,17 +163,31 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     back = np.isfinite(out.xyz[3, right, 0])
     assert found[0] == 0 and found[2:].sum() > 100               # row 0 is the reference
     assert back.mean() > 0.3, back.mean()
-    err = np.linalg.norm(out.xyz[3, right[back]] - traj.xyz[3, right[back]], axis=1)
-    # the matcher's position, not the model's prediction: nearer the tracker's (the model was
-    # fitted to these very points, so its prediction is already within about 6 mm)
+    # the matcher's position, not the model's prediction: nearer the true surface point
+    from mocaplab.bench.data import processed_view
     from mocaplab.fitting.observations import Pose
     from mocaplab.fitting.reacquire import predicted_points
 
+    truth = fitted[1]
+    W = twin.load_result("fitting", "motion")["world_from_fit"]    # fit frame -> world
+    meta = truth.meta
+    k = right[back]
+    tri, bary, _ = truth.surface_points(processed_view(meta, traj.template, int(traj.frames[0])),
+                                        traj.xy[0, traj.template, k])
+    true3 = truth.pose_surface_points(tri, bary, int(traj.frames[3]),
+                                      meta.parity if meta.interlaced else 0) @ W
+    on = np.isfinite(true3).all(axis=1)            # template pixels on the studio's mesh
+    assert on.mean() > 0.9, on.mean()
+    k, true3 = k[on], true3[on]
+    err = np.linalg.norm(out.xyz[3, k] - true3, axis=1)
     pose = Pose(model, st.theta[3], st.scales, st.shape, st.radii)
-    pred, _ = predicted_points(pose, parts[right[back]], local[right[back]])
-    pred_err = np.linalg.norm(pred - traj.xyz[3, right[back]], axis=1)
-    assert np.median(err) < 0.8 * np.median(pred_err), (np.median(err), np.median(pred_err))
+    pred, _ = predicted_points(pose, parts[k], local[k])
+    pred_err = np.linalg.norm(pred - true3, axis=1)
+    # nearer the truth than the prediction (5.2 against 5.6 mm with the default tracks; 4.4
+    # against 5.3 with the tracks without own_surface and model_error), and not a copy of it
+    assert np.median(err) < np.median(pred_err), (np.median(err), np.median(pred_err))
     assert np.median(err) < 0.006, np.median(err)
+    assert np.median(np.linalg.norm(out.xyz[3, k] - pred, axis=1)) > 0.001
     assert np.isfinite(out.xyz[3, off, 0]).mean() < 0.5 * back.mean()
     # what the tracking measured is never overwritten (only gaps are filled)
     had = np.isfinite(hidden.xyz[..., 0])
@@ -180,3 +202,91 @@ def test_reacquisition_finds_points_the_tracking_dropped(fitted, monkeypatch):
     assert max(reads.values()) > 1
     np.testing.assert_array_equal(found2, found)
     np.testing.assert_array_equal(out2.xyz, out.xyz)
+
+
+def test_reacquisition_row_by_row_of_some_parts(fitted):
+    """Re-acquisition one row at a time (as the frame-after-frame fit does it) restricted to the
+    left side's parts finds those parts' dropped points only, each where the whole sequence's
+    re-acquisition finds it; the rows must come outward from the attachment row."""
+    from mocaplab.errors import ConfigError
+    from mocaplab.fitting.reacquire import ReacquireConfig, Reacquisition, reacquire
+    from mocaplab.stages import DatasetFrames, DatasetMasks
+
+    twin = fitted[0]
+    model, st, cams, _, hidden, parts, local, _ = _dropped(fitted)
+    frames, masks = DatasetFrames(twin), DatasetMasks(twin)
+    whole, found = reacquire(model, st, cams, hidden, parts, local, frames, row0=0, masks=masks,
+                             config=ReacquireConfig())
+    left = np.array([name.endswith("_l") for name in model.skeleton.part_names])
+    work = Reacquisition(model, cams, hidden, parts, local, frames, row0=0, masks=masks,
+                         config=ReacquireConfig())
+    counts = [work.row(st, row, only=left) for row in range(1, len(hidden.frames))]
+    out = work.trajectories()
+    new = np.isfinite(out.xyz[..., 0]) & ~np.isfinite(hidden.xyz[..., 0])
+    on_left = left[np.maximum(parts, 0)] & (parts >= 0)
+    whole_new = np.isfinite(whole.xyz[..., 0]) & ~np.isfinite(hidden.xyz[..., 0])
+    assert new.sum() > 20 and whole_new[:, ~on_left].sum() > 20, (new.sum(), whole_new.sum())
+    assert not new[:, ~on_left].any()                      # the other parts' points untouched
+    np.testing.assert_array_equal(new, whole_new & on_left[None])
+    np.testing.assert_allclose(out.xyz[new], whole.xyz[new], rtol=0, atol=1e-12)
+    assert counts == [int(n) for n in new.sum(axis=1)[1:]] and work.found.sum() == new.sum()
+    assert found.sum() == whole_new.sum()
+    # a row visited again finds nothing more; an inner row after an outer one is refused
+    assert work.row(st, len(hidden.frames) - 1, only=left) == 0
+    with pytest.raises(ConfigError, match="outward"):
+        work.row(st, 1)
+
+
+def test_frame_after_frame_fit_reacquires_a_limb_whose_tracks_end(fitted, monkeypatch):
+    """With every track on the left leg cut from frame 2 on, step 4 re-acquires the leg's
+    points (the parts its tracks no longer hold) where each frame's start and fit put them and
+    fits the frame again: the leg follows the truth, where without it the outline alone lets
+    the shank and foot go by 15-20 cm."""
+    from dataclasses import replace
+
+    from mocaplab.fitting.initial import clicks_from_dict
+    from mocaplab.fitting.reacquire import Reacquisition
+    from mocaplab.fitting.sequence import SequenceConfig, fit_sequence
+    from mocaplab.stages import DatasetFrames, DatasetMasks
+    from mocaplab.tracking import Trajectories
+
+    twin, truth, _ = fitted
+    model, _, _, _, _, parts, _, _ = _dropped(fitted)
+    names = model.skeleton.part_names
+    leg = [names.index(n) for n in ("thigh_l", "shank_l", "foot_l")]
+    world = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
+    cut = np.isin(parts, leg)
+    assert cut.sum() > 30
+    xyz, xy = world.xyz.copy(), world.xy.copy()
+    xyz[2:, cut] = np.nan
+    xy[2:, :, cut] = np.nan
+    world = replace(world, xyz=xyz, xy=xy)
+    calls = []
+    row = Reacquisition.row
+
+    def recorded(self, state, r, only=None):
+        n = row(self, state, r, only)
+        calls.append((r, None if only is None else np.nonzero(only)[0], n))
+        return n
+
+    monkeypatch.setattr(Reacquisition, "row", recorded)
+    rig = twin.load_field_rig(twin.load_rig())
+    clicks = clicks_from_dict(twin.load_json("clicks.json"), list(rig.names))
+    column = truth.time_index(twin.load_meta().parity)
+
+    def worst(weak):
+        seq = fit_sequence(model, list(rig), world, clicks, SequenceConfig(reacquire_weak=weak),
+                           masks=DatasetMasks(twin), images=DatasetFrames(twin))
+        n = len(seq.frames)
+        err = joint_errors(model, seq.state.theta, seq.state.scales, truth.joints[:n, column],
+                           names, seq.world_from_fit)
+        return err[2:, leg].max()
+
+    with_it = worst(0.2)
+    step4 = [c for c in calls if c[1] is not None]           # step 6 takes every part
+    assert step4 and all(set(leg) <= set(c[1]) for c in step4 if c[0] >= 2)
+    assert sum(c[2] for c in step4 if c[0] >= 2) > 100
+    calls.clear()
+    without = worst(None)
+    assert not [c for c in calls if c[1] is not None]
+    assert with_it < 0.08 and with_it < 0.5 * without, (with_it, without)

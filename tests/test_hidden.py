@@ -110,6 +110,10 @@ def test_a_reference_sigma_per_dof_weighs_each_dof_and_inf_leaves_it_free():
         SequenceConfig(hidden_sigma=0.0)
     with pytest.raises(ConfigError, match="hidden_points"):
         SequenceConfig(hidden_points=-1)
+    for bad in (0.0, -0.5, float("nan"), True, "half"):
+        with pytest.raises(ConfigError, match="reacquire_weak"):
+            SequenceConfig(reacquire_weak=bad)
+    assert SequenceConfig(reacquire_weak=None).reacquire_weak is None
 
 
 def test_a_fit_counts_the_observations_that_fell_on_every_part():

@@ -267,143 +267,199 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
     found : ndarray of int, shape (F,)
         Points re-acquired in each row.
     """
-    from dataclasses import replace
+    work = Reacquisition(model, cameras, traj, parts, local, frames, row0=row0, masks=masks,
+                         config=config)
+    for rows in (range(row0 + 1, len(traj.frames)), range(row0 - 1, -1, -1)):
+        for row in rows:
+            work.row(state, row)
+    return work.trajectories(), work.found.copy()
 
-    cfg = config
-    n_rows = len(traj.frames)
-    xyz, cov, xy, s0 = (np.array(a) for a in (traj.xyz, traj.cov, traj.xy, traj.sigma0))
-    parts = np.asarray(parts)
-    found = np.zeros(n_rows, np.int64)
-    C = len(cameras)
-    cache: dict[int, tuple[list, list]] = {}
 
-    def held(entry) -> int:
+class Reacquisition:
+    """Re-acquisition one row at a time, outward from the attachment row (:func:`reacquire`).
+
+    The frame-after-frame fit (:func:`~mocaplab.fitting.sequence.fit_sequence`, step 4)
+    re-acquires each row as it reaches it, at the posture it predicts and again at the
+    posture it fits, so that a limb whose tracks end (a leg passing behind the other) keeps
+    points to hold it before a wrong posture carries the predictions off.  A point
+    re-acquired in a row is the template of the rows beyond it, as in :func:`reacquire`.
+
+    Parameters are those of :func:`reacquire`; :meth:`row` takes the postures.
+    """
+
+    def __init__(self, model: BodyModel, cameras: Sequence[Camera], traj, parts, local, frames,
+                 *, row0: int, masks=None, config: ReacquireConfig = ReacquireConfig()):
+        self.model, self.cameras, self.config = model, list(cameras), config
+        self.traj, self.frames, self.masks = traj, frames, masks
+        self.row0 = int(row0)
+        self.xyz, self.cov, self.xy, self.s0 = (np.array(a) for a in (traj.xyz, traj.cov, traj.xy,
+                                                                      traj.sigma0))
+        self.parts = np.asarray(parts)
+        self.local = np.asarray(local)
+        self.found = np.zeros(len(traj.frames), np.int64)
+        start = np.where(np.isfinite(self.xyz[self.row0]).all(axis=1) & (self.parts >= 0),
+                         self.row0, -1)
+        # the last row each point was observed in, on each side of row0
+        self._last = {1: start.copy(), -1: start.copy()}
+        self._reached = {1: self.row0, -1: self.row0}
+        self._cache: dict[int, tuple[list, list]] = {}
+
+    def trajectories(self):
+        """The trajectories with every point re-acquired so far."""
+        from dataclasses import replace
+
+        return replace(self.traj, xyz=self.xyz.copy(), cov=self.cov.copy(), xy=self.xy.copy(),
+                       sigma0=self.s0.copy())
+
+    def _held(self, entry) -> int:
         raw, coef = entry
         return sum(im.nbytes for im in raw) + sum(p.coef.nbytes for p in coef if p is not None)
 
-    def image(row, c):
+    def _image(self, row, c):
         """Camera c's frame of row ``row`` as cubic B-spline coefficients, prefiltered once for
         every match in it; the frames last used kept up to ``CACHE_BYTES`` (least recently used
         out)."""
-        k = int(traj.frames[row])
+        cache = self._cache
+        k = int(self.traj.frames[row])
         if k in cache:
             cache[k] = cache.pop(k)
         else:
-            cache[k] = ([np.asarray(im) for im in frames(k)], [None] * C)
+            cache[k] = ([np.asarray(im) for im in self.frames(k)], [None] * len(self.cameras))
         raw, coef = cache[k]
         if coef[c] is None:
             coef[c] = prefilter_region(raw[c])
-            total = sum(held(e) for e in cache.values())
+            total = sum(self._held(e) for e in cache.values())
             while total > CACHE_BYTES and len(cache) > 2:   # the template's row and this one
-                total -= held(cache.pop(next(iter(cache))))
+                total -= self._held(cache.pop(next(iter(cache))))
         return coef[c]
 
-    for rows in (range(row0 + 1, n_rows), range(row0 - 1, -1, -1)):
-        rows = list(rows)
-        last = np.where(np.isfinite(xyz[row0]).all(axis=1) & (parts >= 0), row0, -1)
-        for row in rows:
-            seen = np.isfinite(xyz[row]).all(axis=1)
-            last[seen & (parts >= 0)] = row
-            cand = np.nonzero(~seen & (last >= 0))[0]
-            if not len(cand):
-                continue
-            pose = _pose(model, state, row)
-            Xp, Rk = predicted_points(pose, parts[cand], local[cand])
-            nk = _normals(pose, Xp)
-            vis = visible_cameras(pose, cameras, Xp, nk, margin=cfg.occlusion_margin,
-                                  reach=cfg.occlusion_reach)
-            if masks is not None:
-                mk = masks(int(traj.frames[row]))
-                for c, cam in enumerate(cameras):
-                    if mk[c] is None:
-                        continue
-                    p = np.round(cam.project(np.nan_to_num(Xp))).astype(int)
-                    inside = (p[:, 0] >= 0) & (p[:, 0] < cam.width) & (p[:, 1] >= 0) & \
-                        (p[:, 1] < cam.height)
-                    on = np.zeros(len(p), bool)
-                    on[inside] = mk[c][p[inside, 1], p[inside, 0]]
-                    vis[c] &= on
-            ok = vis.sum(axis=0) >= 2
-            cand, Xp, Rk, nk, vis = cand[ok], Xp[ok], Rk[ok], nk[ok], vis[:, ok]
-            if not len(cand):
-                continue
-            j = last[cand]
-            # the reference camera: observed the point in its last row and sees it now
-            had = np.isfinite(xy[j, :, cand, 0]).T                    # (C, n)
-            facing = np.stack([np.einsum("ij,ij->i", nk, cam.centre[None] - Xp)
-                               / np.linalg.norm(cam.centre[None] - Xp, axis=1)
-                               for cam in cameras])
-            score = np.where(had & vis, facing, -np.inf)
-            ref = np.argmax(score, axis=0)
-            usable = np.isfinite(score[ref, np.arange(len(cand))])
-            E1, E2 = _tangents(nk)
-            obs = np.full((C, len(cand), 2), np.nan)
-            ocov = np.full((C, len(cand), 2, 2), np.nan)
-            # 1. temporal match in the reference camera, grouped by (last row, camera): each
-            # last row's images are read once for all cameras
-            for jr in np.unique(j[usable]):
-                pose_j = _pose(model, state, int(jr))
-                for r in range(C):
-                    g = np.nonzero(usable & (ref == r) & (j == jr))[0]
-                    if not len(g):
-                        continue
-                    Xj_model, Rj = predicted_points(pose_j, parts[cand[g]], local[cand[g]])
-                    back = np.einsum("nij,nkj->nik", Rj, Rk[g])     # R_j R_k^T
-                    Ej = [np.einsum("nij,nj->ni", back, e[g]) for e in (E1, E2)]
-                    Xj = xyz[jr, cand[g]]
-                    Xj = np.where(np.isfinite(Xj), Xj, Xj_model)
-                    aff = _local_affine(cameras[r], Xj, Ej, cameras[r], Xp[g], [E1[g], E2[g]])
-                    pred = cameras[r].project(Xp[g])
-                    txy = xy[jr, r, cand[g]]
-                    fine = np.isfinite(aff).all(axis=1) & np.isfinite(txy).all(axis=1)
-                    if not fine.any():
-                        continue
-                    g, aff, pred, txy = g[fine], aff[fine], pred[fine], txy[fine]
-                    res = match(image(int(jr), r), image(row, r), txy, pred, affine=aff,
-                                config=cfg.lsm)
-                    good = res.success & (res.ncc >= cfg.min_ncc) & \
-                        (np.linalg.norm(res.xy - pred, axis=1) <= cfg.max_image_px)
-                    obs[r, g[good]] = res.xy[good]
-                    ocov[r, g[good]] = res.cov_xy[good]
-            have = np.isfinite(obs[ref, np.arange(len(cand)), 0])
-            # 2. spatial matches from the reference camera into the others that see it
+    def row(self, state: BodyState, row: int, only=None) -> int:
+        """Re-acquire the lost points of ``row`` at ``state``'s posture there (the rows before it
+        on its side of row0 give the points' last observations); the number found.  ``only``
+        (P,) bool: the points of these parts only.
+
+        Rows must come outward from row0 on each side (a row may be visited again, e.g. at a
+        refitted posture); ``state`` needs the postures of ``row`` and of the rows the
+        candidates were last observed in.
+        """
+        if row == self.row0:
+            return 0
+        side = 1 if row > self.row0 else -1
+        if side * (row - self._reached[side]) < 0:
+            raise ConfigError(f"row: expected rows outward from row {self.row0}, got {row} after "
+                              f"{self._reached[side]}")
+        self._reached[side] = row
+        model, cameras, cfg = self.model, self.cameras, self.config
+        xyz, cov, xy, s0 = self.xyz, self.cov, self.xy, self.s0
+        parts, local, masks, traj = self.parts, self.local, self.masks, self.traj
+        last, found, image = self._last[side], self.found, self._image
+        C = len(cameras)
+        before = int(found[row])
+        seen = np.isfinite(xyz[row]).all(axis=1)
+        last[seen & (parts >= 0)] = row
+        want = ~seen & (last >= 0)
+        if only is not None:
+            want &= np.asarray(only, bool)[np.maximum(parts, 0)] & (parts >= 0)
+        cand = np.nonzero(want)[0]
+        if not len(cand):
+            return 0
+        pose = _pose(model, state, row)
+        Xp, Rk = predicted_points(pose, parts[cand], local[cand])
+        nk = _normals(pose, Xp)
+        vis = visible_cameras(pose, cameras, Xp, nk, margin=cfg.occlusion_margin,
+                              reach=cfg.occlusion_reach)
+        if masks is not None:
+            mk = masks(int(traj.frames[row]))
+            for c, cam in enumerate(cameras):
+                if mk[c] is None:
+                    continue
+                p = np.round(cam.project(np.nan_to_num(Xp))).astype(int)
+                inside = (p[:, 0] >= 0) & (p[:, 0] < cam.width) & (p[:, 1] >= 0) & \
+                    (p[:, 1] < cam.height)
+                on = np.zeros(len(p), bool)
+                on[inside] = mk[c][p[inside, 1], p[inside, 0]]
+                vis[c] &= on
+        ok = vis.sum(axis=0) >= 2
+        cand, Xp, Rk, nk, vis = cand[ok], Xp[ok], Rk[ok], nk[ok], vis[:, ok]
+        if not len(cand):
+            return 0
+        j = last[cand]
+        # the reference camera: observed the point in its last row and sees it now
+        had = np.isfinite(xy[j, :, cand, 0]).T                    # (C, n)
+        facing = np.stack([np.einsum("ij,ij->i", nk, cam.centre[None] - Xp)
+                           / np.linalg.norm(cam.centre[None] - Xp, axis=1)
+                           for cam in cameras])
+        score = np.where(had & vis, facing, -np.inf)
+        ref = np.argmax(score, axis=0)
+        usable = np.isfinite(score[ref, np.arange(len(cand))])
+        E1, E2 = _tangents(nk)
+        obs = np.full((C, len(cand), 2), np.nan)
+        ocov = np.full((C, len(cand), 2, 2), np.nan)
+        # 1. temporal match in the reference camera, grouped by (last row, camera): each
+        # last row's images are read once for all cameras
+        for jr in np.unique(j[usable]):
+            pose_j = _pose(model, state, int(jr))
             for r in range(C):
-                for s in range(C):
-                    if s == r:
-                        continue
-                    g = np.nonzero(have & (ref == r) & vis[s])[0]
-                    if not len(g):
-                        continue
-                    txy = obs[r, g]
-                    pred = cameras[s].project(Xp[g])
-                    aff = _local_affine(cameras[r], Xp[g], [E1[g], E2[g]], cameras[s], Xp[g],
-                                        [E1[g], E2[g]])
-                    fine = np.isfinite(aff).all(axis=1)
-                    if not fine.any():
-                        continue
-                    g, txy, pred, aff = g[fine], txy[fine], pred[fine], aff[fine]
-                    lines = epipolar_tangents(cameras[r], cameras[s], txy, pred)
-                    res = match(image(row, r), image(row, s), txy, pred, affine=aff,
-                                epipolar=lines, config=cfg.lsm)
-                    good = res.success & (res.ncc >= cfg.min_ncc) & \
-                        (np.linalg.norm(res.xy - pred, axis=1) <= 2 * cfg.max_image_px)
-                    obs[s, g[good]] = res.xy[good]
-                    ocov[s, g[good]] = res.cov_xy[good]
-            # 3. forward intersection and the tests
-            n_rays = np.isfinite(obs[..., 0]).sum(axis=0)
-            sel = np.nonzero(have & (n_rays >= 2))[0]
-            if not len(sel):
-                continue
-            floor = cfg.min_image_sigma_px ** 2 * np.eye(2)
-            inter = intersect(cameras, obs[:, sel], cov=np.nan_to_num(ocov[:, sel]) + floor)
-            near = np.linalg.norm(inter.xyz - Xp[sel], axis=1) <= cfg.max_distance
-            keep = inter.success & near & (np.isnan(inter.sigma0) |
-                                           (inter.sigma0 <= cfg.max_sigma0))
-            idx = cand[sel[keep]]
-            xyz[row, idx] = inter.xyz[keep]
-            cov[row, idx] = inter.cov[keep]
-            s0[row, idx] = inter.sigma0[keep]
-            xy[row][:, idx] = obs[:, sel[keep]]
-            last[idx] = row
-            found[row] += len(idx)
-    return replace(traj, xyz=xyz, cov=cov, xy=xy, sigma0=s0), found
+                g = np.nonzero(usable & (ref == r) & (j == jr))[0]
+                if not len(g):
+                    continue
+                Xj_model, Rj = predicted_points(pose_j, parts[cand[g]], local[cand[g]])
+                back = np.einsum("nij,nkj->nik", Rj, Rk[g])     # R_j R_k^T
+                Ej = [np.einsum("nij,nj->ni", back, e[g]) for e in (E1, E2)]
+                Xj = xyz[jr, cand[g]]
+                Xj = np.where(np.isfinite(Xj), Xj, Xj_model)
+                aff = _local_affine(cameras[r], Xj, Ej, cameras[r], Xp[g], [E1[g], E2[g]])
+                pred = cameras[r].project(Xp[g])
+                txy = xy[jr, r, cand[g]]
+                fine = np.isfinite(aff).all(axis=1) & np.isfinite(txy).all(axis=1)
+                if not fine.any():
+                    continue
+                g, aff, pred, txy = g[fine], aff[fine], pred[fine], txy[fine]
+                res = match(image(int(jr), r), image(row, r), txy, pred, affine=aff,
+                            config=cfg.lsm)
+                good = res.success & (res.ncc >= cfg.min_ncc) & \
+                    (np.linalg.norm(res.xy - pred, axis=1) <= cfg.max_image_px)
+                obs[r, g[good]] = res.xy[good]
+                ocov[r, g[good]] = res.cov_xy[good]
+        have = np.isfinite(obs[ref, np.arange(len(cand)), 0])
+        # 2. spatial matches from the reference camera into the others that see it
+        for r in range(C):
+            for s in range(C):
+                if s == r:
+                    continue
+                g = np.nonzero(have & (ref == r) & vis[s])[0]
+                if not len(g):
+                    continue
+                txy = obs[r, g]
+                pred = cameras[s].project(Xp[g])
+                aff = _local_affine(cameras[r], Xp[g], [E1[g], E2[g]], cameras[s], Xp[g],
+                                    [E1[g], E2[g]])
+                fine = np.isfinite(aff).all(axis=1)
+                if not fine.any():
+                    continue
+                g, txy, pred, aff = g[fine], txy[fine], pred[fine], aff[fine]
+                lines = epipolar_tangents(cameras[r], cameras[s], txy, pred)
+                res = match(image(row, r), image(row, s), txy, pred, affine=aff,
+                            epipolar=lines, config=cfg.lsm)
+                good = res.success & (res.ncc >= cfg.min_ncc) & \
+                    (np.linalg.norm(res.xy - pred, axis=1) <= 2 * cfg.max_image_px)
+                obs[s, g[good]] = res.xy[good]
+                ocov[s, g[good]] = res.cov_xy[good]
+        # 3. forward intersection and the tests
+        n_rays = np.isfinite(obs[..., 0]).sum(axis=0)
+        sel = np.nonzero(have & (n_rays >= 2))[0]
+        if not len(sel):
+            return 0
+        floor = cfg.min_image_sigma_px ** 2 * np.eye(2)
+        inter = intersect(cameras, obs[:, sel], cov=np.nan_to_num(ocov[:, sel]) + floor)
+        near = np.linalg.norm(inter.xyz - Xp[sel], axis=1) <= cfg.max_distance
+        keep = inter.success & near & (np.isnan(inter.sigma0) |
+                                       (inter.sigma0 <= cfg.max_sigma0))
+        idx = cand[sel[keep]]
+        xyz[row, idx] = inter.xyz[keep]
+        cov[row, idx] = inter.cov[keep]
+        s0[row, idx] = inter.sigma0[keep]
+        xy[row][:, idx] = obs[:, sel[keep]]
+        last[idx] = row
+        found[row] += len(idx)
+        return int(found[row]) - before

@@ -20,7 +20,9 @@ steps of :func:`fit_sequence`:
    the frames before it (constant angular velocity), then the motion fitted to
    the frame's tracked points, both as attractors of their nearest part's
    surface (eq. 15) and as points carried by their part (section 4.2), with
-   the shape held;
+   the shape held; the lost points of the parts the frame's tracks hold
+   weakly re-acquired where that fit puts them (step 6's matcher), and the
+   frame fitted again with them;
 4b. past the paper: the limbs' lengths refined over key frames spread over the
    sequence, jointly with their postures: one frame fixes a joint's position
    along a limb only through the clicks, a joint that bends over the
@@ -73,7 +75,7 @@ from .functional import FunctionalConfig, functional_joints
 from .initial import Clicks, initial_posture, triangulate_clicks
 from .layout import BodyState
 from .observations import Attached, Attractors, FrameObservations, Joints2D, Pose
-from .reacquire import ReacquireConfig, reacquire
+from .reacquire import ReacquireConfig, Reacquisition, reacquire
 from .silhouettes import mask_distances, silhouettes_from_masks
 from .solve import FitConfig, FitResult, fit, segment
 
@@ -135,6 +137,27 @@ class SequenceConfig:
         sees them, and their frames refitted
         (:mod:`mocaplab.fitting.reacquire`); None (or no images given) leaves
         it out.
+    reacquire_weak : float or None
+        Step 6's re-acquisition also in step 4, frame after frame, for the
+        parts a frame's tracks hold weakly: those on which fewer of the
+        frame's tracked points lie (segmented at its start) than this share
+        of the clicked frame's.  Their lost points are looked for where the
+        frame's start puts them and, after its fit, where the fit puts them,
+        and the frame is fitted again with them.  A limb whose tracks all end
+        (on the studio walk the left leg, behind the right in its last
+        swing, from frame 22) is otherwise held by its outline alone until
+        step 6; that outline fits two postures of it about equally (frame 23:
+        costs 253 and 251 at the wrong and the right one), and a wrong one
+        carries the next frame's start off (frame 24's fit stops at cost 296
+        where the right posture's basin reaches 211): with the tracking's
+        ``own_surface`` and ``model_error`` the left foot ended 104 mm off,
+        0.3-0.55 m in the last frames.  Dev fits of `mocaplab bench fit`'s
+        walk from those tracks, without / with: MPJPE 16.6 / 11.0 mm, the left
+        foot 104 / 21 mm, limb lengths 4.6 / 3.4 mm (a share of 0.5: 11.0-11.2
+        mm and more parts searched; after the fit only: 11.0 mm; at the start
+        only: 15.9 mm).  On the small studio with the left leg's tracks cut
+        after two frames, the leg's worst joint 220 / 51 mm off.  None leaves
+        step 4 to the tracks.
     hidden_points : int
         A rotation DoF is hidden in a frame when the parts it moves drew
         fewer attractors and outline rays than this in the frame's fit.  At
@@ -179,6 +202,7 @@ class SequenceConfig:
         free=("motion", "lengths"), rounds=2, max_points=600, max_nfev=15,
         stiffness=SPINE_STIFFNESS))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
+    reacquire_weak: float | None = 0.2
     hidden_points: int = 20
     hidden_sigma: float | None = 0.03
     functional: FunctionalConfig | None = field(default_factory=FunctionalConfig)
@@ -198,6 +222,11 @@ class SequenceConfig:
         if not isinstance(self.hidden_points, int) or self.hidden_points < 0:
             raise ConfigError(f"SequenceConfig.hidden_points: expected an integer >= 0, got "
                               f"{self.hidden_points!r}")
+        v = self.reacquire_weak
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or not np.isfinite(v) or v <= 0):
+            raise ConfigError(f"SequenceConfig.reacquire_weak: expected None or a positive "
+                              f"number (a share of the clicked frame's observations), got {v!r}")
         v = self.hidden_sigma
         if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
             raise ConfigError(f"SequenceConfig.hidden_sigma: expected a positive number (radians) "
@@ -512,6 +541,38 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     thetas = np.zeros((len(frames), model.skeleton.n_dofs))
     per_frame: list = [None] * len(frames)
     thetas[row0], seen[row0], per_frame[row0] = _fit_one(model, obs[row0], shape, motion)
+    # the lost points of the parts a frame's tracks hold weakly, re-acquired frame after
+    # frame where its start and its fit put them (SequenceConfig.reacquire_weak)
+    work = None
+    if images is not None and config.reacquire is not None and config.reacquire_weak is not None:
+        work = Reacquisition(model, cameras, traj, parts, local, images, row0=row0, masks=masks,
+                             config=config.reacquire)
+    P = len(sk.parts)
+
+    def on_parts(row, theta) -> np.ndarray:
+        """(P,) how many of row ``row``'s tracked points lie on each part at posture ``theta``
+        (the segmentation of the fit, section 3.3)."""
+        X = traj.xyz[row][np.isfinite(traj.xyz[row]).all(axis=1)]
+        pose = Pose(model, theta, shape.scales, shape.shape, shape.radii)
+        part = segment(model, pose, X, outlier=config.motion.outlier)[0]
+        return np.bincount(part[part >= 0], minlength=P)
+
+    held0 = on_parts(row0, thetas[row0]) if work is not None else None
+
+    def reacquired(row, weak) -> bool:
+        """Re-acquire the ``weak`` parts' lost points of row ``row`` at ``thetas[row]``; the
+        row's observations renewed if any were found."""
+        if work is None or not weak.any() or \
+                not work.row(replace(shape, theta=thetas), row, only=weak):
+            return False
+        now = replace(traj, xyz=work.xyz, cov=work.cov)
+        obs[row] = replace(obs[row], attractors=frame_observations(now, row).attractors,
+                           attached=frame_observations(
+                               now, row, parts=parts, local=local,
+                               attach_sigma=config.attach_sigma,
+                               max_attached=config.max_attached).attached)
+        return True
+
     bar = progress_bar(total=len(frames), desc="fit frames", disable=not progress)
     for rows in (range(row0 + 1, len(frames)), range(row0 - 1, -1, -1)):
         rows = list(rows)
@@ -526,12 +587,26 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             # stays where it was rather than flying off on its last velocity (held
             # tighter where the previous frame saw nothing of it)
             hidden[row] = hidden_in(row, seen[prev])
-            thetas[row], seen[row], per_frame[row] = _fit_one(
-                model, replace(obs[row], reference=thetas[prev],
-                               reference_sigma=reference_sigma(row, config.motion.smooth_sigma)),
-                shape.with_theta(start), config.motion)
+
+            def fit_row(posture, row=row, prev=prev):
+                thetas[row], seen[row], per_frame[row] = _fit_one(
+                    model, replace(obs[row], reference=thetas[prev],
+                                   reference_sigma=reference_sigma(row, config.motion.smooth_sigma)),
+                    shape.with_theta(posture), config.motion)
+
+            # the parts that hold less than reacquire_weak of the clicked frame's tracked points
+            weak = (on_parts(row, start) < config.reacquire_weak * held0
+                    if work is not None else np.zeros(P, bool))
+            thetas[row] = start
+            reacquired(row, weak)       # their lost points, where the start puts them
+            fit_row(start)
+            if reacquired(row, weak):   # and where the fit puts them
+                fit_row(thetas[row].copy())
             bar.update(1)
     bar.close()
+    found = np.zeros(len(frames), np.int64)
+    if work is not None:
+        traj, found = work.trajectories(), work.found.copy()
     hidden = np.stack([hidden_in(row, seen[row]) for row in range(len(frames))])
     # 4b. the lengths over key frames, then the points attached again with them
     if config.keyframes > 1 and len(frames) > 2:
@@ -570,7 +645,6 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         thetas = refit(range(len(frames)), thetas, per_frame, "smooth")
     # 6. the points the tracking lost, re-acquired where the model sees them; their
     # frames refitted
-    found = np.zeros(len(frames), np.int64)
     tracks = None
     if images is not None and config.reacquire is not None:
         for _ in range(config.reacquire.passes):

@@ -36,9 +36,8 @@ frame i+1 in each camera independently, then checked across the cameras:
    and temporal; anchored and frame to frame) differ by beyond their
    covariances is added to its covariance as a model error
    (:func:`_model_error`; the first frame's spatial matches are matched
-   back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both make
-   the trajectories better and the body fitting from them worse (see
-   :class:`TrackingConfig`), and are off by default;
+   back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both are on
+   by default (see :class:`TrackingConfig`);
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
@@ -124,15 +123,16 @@ class TrackingConfig:
     #                               (dimensionless, ~1 when the image sigmas explain the rays)
     epipolar: bool = True         # spatial matches on the epipolar lines
     anchor: bool = True           # template camera: also match from the point's first frame
-    # Two options make the trajectories better but the body fitting from them worse, so
-    # they are off by default: turn them on where the trajectories themselves are the result.
-    # Studio walk (dev runs of bench track's data): own_surface then model_error take the RMS
-    # 3-D error 5.89 -> 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8
-    # -> 2.7 %, survival 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 ->
-    # 1.51 (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit
-    # from them: MPJPE 11.4 -> 27.9 -> 24.1 mm, the hidden left arm lost (15 -> 71 -> 72 mm);
-    # 18.0 mm with model_error alone (and FilterConfig(jump_k_sigma=7)).
-    model_error: bool = False     # the two matches of a position that agree (spatial and
+    # Two options make the trajectories better, and are on by default.  Studio walk (dev runs
+    # of bench track's data): own_surface then model_error take the RMS 3-D error 5.89 ->
+    # 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8 -> 2.7 %, survival
+    # 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 -> 1.51 (50 fps: 5.77
+    # -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  They were off while the body
+    # fitting from them lost a limb whose tracks all end (the left leg behind the right in its
+    # last swing, the foot 104 mm off); the fit's frame-after-frame pass now re-acquires such
+    # a limb's points (SequenceConfig.reacquire_weak), and bench fit from these tracks gives
+    # MPJPE 10.9 mm (11.3 from the tracks without them), limb lengths 3.5 mm (4.3).
+    model_error: bool = True      # the two matches of a position that agree (spatial and
     #                               temporal, anchored and frame to frame): what they differ
     #                               by beyond their sigmas added to its covariance as a model
     #                               error, and the first frame's spatial matches matched back
@@ -154,7 +154,7 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
-    own_surface: bool = False     # the template camera's patches weigh only the pixels of
+    own_surface: bool = True      # the template camera's patches weigh only the pixels of
     #                               the point's own surface (the first frame's depths split the
     #                               template image at occluding contours), mapped into later
     #                               frames by the anchored warp
