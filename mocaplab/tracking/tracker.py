@@ -36,8 +36,9 @@ frame i+1 in each camera independently, then checked across the cameras:
    and temporal; anchored and frame to frame) differ by beyond their
    covariances is added to its covariance as a model error
    (:func:`_model_error`; the first frame's spatial matches are matched
-   back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both are on
-   by default (see :class:`TrackingConfig`);
+   back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both make
+   the trajectories better (see :class:`TrackingConfig`) and are off by
+   default;
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
@@ -123,16 +124,18 @@ class TrackingConfig:
     #                               (dimensionless, ~1 when the image sigmas explain the rays)
     epipolar: bool = True         # spatial matches on the epipolar lines
     anchor: bool = True           # template camera: also match from the point's first frame
-    # Two options make the trajectories better, and are on by default.  Studio walk (dev runs
-    # of bench track's data): own_surface then model_error take the RMS 3-D error 5.89 ->
-    # 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8 -> 2.7 %, survival
-    # 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 -> 1.51 (50 fps: 5.77
-    # -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  They were off while the body
-    # fitting from them lost a limb whose tracks all end (the left leg behind the right in its
-    # last swing, the foot 104 mm off); the fit's frame-after-frame pass now re-acquires such
-    # a limb's points (SequenceConfig.reacquire_weak), and bench fit from these tracks gives
-    # MPJPE 10.9 mm (11.3 from the tracks without them), limb lengths 3.5 mm (4.3).
-    model_error: bool = True      # the two matches of a position that agree (spatial and
+    # Two options make the trajectories better, and the body fitting from them too.  Studio
+    # walk (dev runs of bench track's data): own_surface then model_error take the RMS 3-D
+    # error 5.89 -> 4.99 -> 4.86 mm, the false trajectories after the filters 3.9 -> 2.8 ->
+    # 2.7 %, survival 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 -> 1.51
+    # (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit from
+    # them, since the fit's frame-after-frame pass re-acquires the parts its tracks hold
+    # weakly (SequenceConfig.reacquire_weak): MPJPE 11.0 mm, limb lengths 3.4 mm (11.2 and
+    # 3.7 mm from the tracks without them).  They stay off by default until own_surface's
+    # maps travel to the workers by path: each task carries a window of the template image's
+    # surface labels and depths (on the small studio 0.9 MB a task, whole; a Dask task is to
+    # carry paths and points only).
+    model_error: bool = False     # the two matches of a position that agree (spatial and
     #                               temporal, anchored and frame to frame): what they differ
     #                               by beyond their sigmas added to its covariance as a model
     #                               error, and the first frame's spatial matches matched back
@@ -154,7 +157,7 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
-    own_surface: bool = True      # the template camera's patches weigh only the pixels of
+    own_surface: bool = False     # the template camera's patches weigh only the pixels of
     #                               the point's own surface (the first frame's depths split the
     #                               template image at occluding contours), mapped into later
     #                               frames by the anchored warp
@@ -418,20 +421,23 @@ class _Chunk:
         self.factor = np.ones(C)  # the last step's variance factor of each camera's agreement
         self.labels: np.ndarray | None = None  # the first frame's surfaces (first_surfaces)
         self.depth: np.ndarray | None = None   # ... and depths
+        self.corner = np.zeros(2)                # ... of the window of them held, in the image
         self.own = np.full(N, -1, np.int64)      # each point's surface
         self.zc = np.full(N, np.nan)             # ... and depth there
 
-    def set_surfaces(self, surfaces: tuple[np.ndarray, np.ndarray] | None) -> None:
+    def set_surfaces(self, surfaces: tuple | None) -> None:
         """The template image's surfaces and depths in the first frame
-        (:func:`first_surfaces`): the template camera's patches then weigh their own
+        (:func:`first_surfaces`), or a window of them and its corner ``(x0, y0)`` in the
+        image (:func:`_surface_window`): the template camera's patches then weigh their own
         surface's pixels only."""
         if surfaces is None:
             self.labels = self.depth = None
             return
-        labels, self.depth = surfaces
+        labels, self.depth = surfaces[:2]
+        self.corner = np.asarray(surfaces[2] if len(surfaces) > 2 else (0, 0), np.float64)
         self.labels = labels
         H, W = labels.shape
-        t = self.first_xy[self.tpl]
+        t = self.first_xy[self.tpl] - self.corner
         ok = np.all(np.isfinite(t), axis=1)
         ij = np.where(ok[:, None], np.rint(t[:, ::-1]), -1).astype(np.int64)
         inside = ok & (ij[:, 0] >= 0) & (ij[:, 0] < H) & (ij[:, 1] >= 0) & (ij[:, 1] < W)
@@ -450,7 +456,8 @@ class _Chunk:
             _inverse_2x2(self.anchor_aff[self.tpl, idx])
         limit = self.cfg.surface_window * self.zc[idx] / self.rig[self.tpl].fx
         return _own_weights(self.labels, self.depth, self.own[idx], self.zc[idx], limit,
-                            self.first_xy[self.tpl, idx], lin, half, self.cfg.min_own_share)
+                            self.first_xy[self.tpl, idx] - self.corner, lin, half,
+                            self.cfg.min_own_share)
 
     def floor(self, cov: np.ndarray, sigma: float | None = None) -> np.ndarray:
         s = self.cfg.min_sigma_px if sigma is None else sigma
@@ -885,6 +892,27 @@ class _Chunk:
                             np.asarray(frames), self.fps, self.tpl, cameras)
 
 
+def _surface_window(surfaces: tuple | None, xy: np.ndarray, config: TrackingConfig):
+    """The part of the template image's surfaces and depths (:func:`first_surfaces`) that a
+    chunk's points, at first-frame positions ``xy`` (M, 2), look their weights up in, and its
+    corner ``(x0, y0)``: their bounding box and three patch sides around it (a patch's pixels
+    are looked up through the inverse of its anchored warp, whose scale the matcher keeps
+    within ``1 / LSMConfig.min_scale = 2``, so they lie within 2 sqrt(2) half sides of its
+    centre).  A task then carries this window instead of the whole image's."""
+    if surfaces is None:
+        return None
+    labels, depth = surfaces
+    ok = np.all(np.isfinite(xy), axis=1)
+    if not ok.any():
+        return None
+    H, W = labels.shape
+    m = 3 * max(config.temporal.patch, config.spatial.patch, config.check.patch)
+    lo = np.maximum(np.floor(xy[ok].min(axis=0)).astype(int) - m, 0)
+    hi = np.minimum(np.ceil(xy[ok].max(axis=0)).astype(int) + m + 1, (W, H))
+    (x0, y0), (x1, y1) = lo, hi
+    return labels[y0:y1, x0:x1].copy(), depth[y0:y1, x0:x1].copy(), (int(x0), int(y0))
+
+
 def _getter(source):
     """``source(k)`` or ``source[k]``; ``None`` for every frame when there is no source."""
     if source is None:
@@ -1004,10 +1032,13 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     try:
         if executor is None:
             parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
-                                  config, bar, masks, surfaces) for idx in chunks]
+                                  config, bar, masks,
+                                  _surface_window(surfaces, xy[template, idx], config))
+                     for idx in chunks]
         else:
             futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
-                                       rows, float(fps), config, None, masks, surfaces)
+                                       rows, float(fps), config, None, masks,
+                                       _surface_window(surfaces, xy[template, idx], config))
                        for idx in chunks]
             parts = []
             for f in futures:
