@@ -31,6 +31,7 @@ from .surface import Cloud, SurfaceConfig, auto_seeds, measure
 from .tracking import (
     STATUS,
     FilterConfig,
+    SurfaceMaps,
     TrackingConfig,
     Trajectories,
     filter_trajectories,
@@ -491,35 +492,57 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     executor = results_in(dataset, executor, "results/tracking/tasks", Trajectories)
     run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, masks=masks,
                executor=executor, progress=progress)
-    traj = track(frames, rig, cloud.xy, start=config.start, **run)
-    all_rows = np.arange(config.start, stop)
-    parts, new_counts = [traj], []
-    if config.new_every:
-        for k in range(config.start + config.new_every, stop - 1, config.new_every):
-            row = k - config.start
-            live = np.concatenate([p.xy[row] for p in parts], axis=1)
-            mask = (None if config.mask_threshold is None else dataset.foreground_mask(
-                meta.cameras[tpl], k, threshold=config.mask_threshold))
-            new = uncovered_points(stack_padded(frames(k)), rig, live, template=tpl, mask=mask,
-                                   config=config.matching)
-            new_counts.append({"frame": k, "points": int(new.shape[1])})
-            if new.shape[1]:  # their patches weigh the surface that the live tracks and they see
-                parts.append(_pad_rows(track(frames, rig, new, start=k,
-                                             surface=np.concatenate([live, new], axis=1), **run),
-                                       all_rows))
-        traj = Trajectories.concatenate(parts)
-    keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
-    if keypoints is not None:
-        kf, names, kxy = keypoints
-        if not config.start <= kf < stop - 1:
-            raise ConfigError(f"{config.keypoints}: frame {kf} is outside the tracked frames "
-                              f"{config.start}..{stop - 1}")
-        row = kf - config.start
-        seen = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
-        keys = _pad_rows(track(frames, rig, kxy, start=kf, surface=np.concatenate([seen, kxy], 1)
-                               if row else seen, **run), all_rows)
-        dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
-                                                       "names": np.array(names)})
+    stored: list[str] = []  # the surface maps this run writes for its tasks, removed at its end
+
+    def surfaces(points: np.ndarray, k: int):
+        """With ``TrackingConfig.own_surface``: the template image's surface maps of frame
+        ``k`` from ``points`` (C, M, 2), stored in the dataset once when the tasks run
+        elsewhere (a task then carries their path, not their pixels)."""
+        if not config.tracking.own_surface:
+            return None
+        maps = SurfaceMaps.measure(rig, points, tpl, np.shape(frames(k)[tpl]),
+                                   config.tracking.surface_jump)
+        if executor is None or not isinstance(dataset, Dataset):
+            return maps
+        relpath = f"results/tracking/surfaces/frame-{k:05d}"
+        maps = maps.store(dataset, relpath)
+        stored.append(relpath)
+        return maps
+
+    try:
+        traj = track(frames, rig, cloud.xy, start=config.start,
+                     surface=surfaces(cloud.xy, config.start), **run)
+        all_rows = np.arange(config.start, stop)
+        parts, new_counts = [traj], []
+        if config.new_every:
+            for k in range(config.start + config.new_every, stop - 1, config.new_every):
+                row = k - config.start
+                live = np.concatenate([p.xy[row] for p in parts], axis=1)
+                mask = (None if config.mask_threshold is None else dataset.foreground_mask(
+                    meta.cameras[tpl], k, threshold=config.mask_threshold))
+                new = uncovered_points(stack_padded(frames(k)), rig, live, template=tpl,
+                                       mask=mask, config=config.matching)
+                new_counts.append({"frame": k, "points": int(new.shape[1])})
+                if new.shape[1]:  # their patches weigh the surface the live tracks and they see
+                    seen = surfaces(np.concatenate([live, new], axis=1), k)
+                    parts.append(_pad_rows(track(frames, rig, new, start=k, surface=seen, **run),
+                                           all_rows))
+            traj = Trajectories.concatenate(parts)
+        keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
+        if keypoints is not None:
+            kf, names, kxy = keypoints
+            if not config.start <= kf < stop - 1:
+                raise ConfigError(f"{config.keypoints}: frame {kf} is outside the tracked frames "
+                                  f"{config.start}..{stop - 1}")
+            row = kf - config.start
+            seen = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
+            seen = surfaces(np.concatenate([seen, kxy], 1) if row else seen, kf)
+            keys = _pad_rows(track(frames, rig, kxy, start=kf, surface=seen, **run), all_rows)
+            dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
+                                                           "names": np.array(names)})
+    finally:
+        for relpath in stored:
+            dataset.remove_arrays(relpath)
     seconds = round(time.perf_counter() - t0, 2)
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", traj.to_arrays())

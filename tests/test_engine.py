@@ -117,11 +117,15 @@ def test_tracking_on_the_cluster_is_the_serial_tracking_bit_for_bit(runs):
     sent, _ = c["tracking_tasks"]
     assert len(sent) >= 3  # several chunks: both workers had work
     assert not list((c["ds"].root / "results" / "tracking").glob("tasks/*.npz"))  # read, removed
+    # the tasks read the template image's surface maps from the dataset; the run removes them
+    assert TRACKING.tracking.own_surface
+    assert not list((c["ds"].root / "results" / "tracking").glob("surfaces/*.npz"))
 
 
 def test_frames_and_results_travel_as_paths(runs):
     """A task carries the dataset's path, the rig, the config and (for tracking) its points;
-    never a frame or a background model (a half-size field alone is 384 x 288 bytes)."""
+    never a frame, a background model or surface maps (a half-size field alone is 384 x 288
+    bytes, its surface labels and depths 16 times that)."""
     c = runs["cluster"]
     sent, back = c["surface_tasks"]
     assert len(sent) == 2 and max(sent) < 20_000 and max(back) < 20_000

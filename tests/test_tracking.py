@@ -653,6 +653,47 @@ def test_own_surface_tracks_a_wall_beside_an_arm_sliding_over_it():
     assert kept_on > 0.85 and kept_on > kept_off + 0.3, errs
 
 
+def test_surface_maps_stored_in_a_dataset_travel_as_their_path(tmp_path):
+    """A chunk's task carries a window of the maps: their pixels from maps in memory, the
+    dataset and path of stored maps (read where the task runs), with the same trajectories."""
+    import pickle
+
+    from mocaplab.dataset import Dataset
+    from mocaplab.errors import DatasetError, ShapeError
+    from mocaplab.tracking import SurfaceMaps
+
+    rng = np.random.default_rng(12)
+    images, rig, centre, half_w, front, wall = _band_over_a_wall(rng, frames=3)
+    cam, f = rig[1], rig[1].fx
+    ys, xs = np.mgrid[20:100:2, 30:170:2]
+    txy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    z = np.where(np.abs((txy[:, 0] - cam.cx) / f * front - centre[0]) < half_w, front, wall)
+    X = np.concatenate([(txy - [cam.cx, cam.cy]) / f * z[:, None], z[:, None]], 1)
+    xy0 = np.stack([c.project(X) for c in rig])
+    config = TrackingConfig(chunk=700)
+    assert config.own_surface
+    maps = SurfaceMaps.measure(rig, xy0, 1, images.shape[2:])
+    ds = Dataset(tmp_path / "ds")
+    stored = maps.store(ds, "results/tracking/surfaces/frame-00000")
+    some = xy0[1, :700]
+    here, there = maps.window(some, config), stored.window(some, config)
+    assert len(pickle.dumps(there)) < 2_000 < 20_000 < len(pickle.dumps(here))
+    a, b = here.load(), pickle.loads(pickle.dumps(there)).load()
+    assert a[2] == b[2] and np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1],
+                                                                          equal_nan=True)
+    assert a[0].size < 0.7 * maps.labels.size  # a window, not the whole image
+    runs = [track(images, rig, xy0, template=1, fps=25.0, config=config, surface=m)
+            for m in (None, maps, stored)]
+    for other in runs[1:]:
+        assert np.array_equal(runs[0].xyz, other.xyz, equal_nan=True)
+    assert runs[0].tracked[-1].mean() > 0.8
+    with pytest.raises(ShapeError, match="template image's size"):
+        track(images[:, :, :60], rig, xy0, template=1, config=config, surface=maps)
+    ds.remove_arrays("results/tracking/surfaces/frame-00000")
+    with pytest.raises(DatasetError, match="frame-00000.npz"):
+        pickle.loads(pickle.dumps(there)).load()
+
+
 # -- filters against the neighbours ---------------------------------------------------------------
 def _surface_field(rng, T=12, shape=(30, 40), noise=0.0005):
     """A curved patch of skin sampled on a template-image grid (4 mm across, 8 mm down a

@@ -272,25 +272,24 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
             Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
                    note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
         ]
-        # the tracker's two options (own_surface, model_error): what they buy
-        options = replace(config, own_surface=True, model_error=True)
+        # the tracker without its two options (own_surface, model_error): what they buy
+        plain = replace(config, own_surface=False, model_error=False)
         with open_executor("processes", workers=2) as pool:
             t0 = time.perf_counter()
-            alt = track(images, rig, xy0, template=tpl, fps=meta.fps, config=options, masks=masks,
+            alt = track(images, rig, xy0, template=tpl, fps=meta.fps, config=plain, masks=masks,
                         executor=pool)
             t_alt = time.perf_counter() - t0
         so = _scores(alt, gt)
-        how = "TrackingConfig(own_surface=True, model_error=True): off by default"
+        how = "TrackingConfig(own_surface=False, model_error=False): without the two options"
         out += [
-            Figure("options_survival_visible", so["survival"][-1], "", ">= 0.85", note=how),
-            Figure("options_rms_3d_mm", 1e3 * so["rms"], "mm", "<= 2", note=how),
-            Figure("options_median_3d_mm", 1e3 * float(np.median(so["e"])), "mm", note=how),
-            Figure("options_sigma_3d_empirical_over_predicted", so["honesty"], "x", "0.7-1.5",
+            Figure("plain_survival_visible", so["survival"][-1], "", ">= 0.85", note=how),
+            Figure("plain_rms_3d_mm", 1e3 * so["rms"], "mm", "<= 2", note=how),
+            Figure("plain_median_3d_mm", 1e3 * float(np.median(so["e"])), "mm", note=how),
+            Figure("plain_sigma_3d_empirical_over_predicted", so["honesty"], "x", "0.7-1.5",
                    note=how),
-            Figure("options_false_after_filters",
-                   float(np.mean(so["false_after"][so["started"]])), "", "<= 0.005", note=how),
-            Figure("options_good_removed_by_filters", so["good_removed"], "", "<= 0.05",
-                   note=how),
-            Figure("options_wall_time_s", t_alt, "s", "<= 60", note=how),
+            Figure("plain_false_after_filters", float(np.mean(so["false_after"][so["started"]])),
+                   "", "<= 0.005", note=how),
+            Figure("plain_good_removed_by_filters", so["good_removed"], "", "<= 0.05", note=how),
+            Figure("plain_wall_time_s", t_alt, "s", "<= 60", note=how),
         ]
     return [replace(f, name=prefix + f.name) for f in out]

@@ -33,10 +33,11 @@ from .filters import (
 )
 from .newpoints import uncovered_points
 from .search import BoxSearch, ncc_search
-from .tracker import TrackingConfig, first_surfaces, track
+from .tracker import SurfaceMaps, TrackingConfig, first_surfaces, track
 from .trajectories import STATUS, TRACKED, Trajectories, finite_differences
 
-__all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "TrackingConfig",
+__all__ = ["STATUS", "TRACKED", "BoxSearch", "FilterConfig", "FilterReport", "SurfaceMaps",
+           "TrackingConfig",
            "Trajectories", "born_outliers", "drift_outliers", "filter_trajectories", "finite_differences",
            "first_surfaces", "found_again_outliers",
            "jump_outliers", "ncc_search", "track", "uncovered_points", "uniformity_outliers"]

@@ -69,7 +69,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import Rig
-from ..errors import ConfigError, ShapeError, check_array
+from ..errors import ConfigError, DatasetError, ShapeError, check_array
 from ..geometry import epipolar_tangents, intersect
 from ..lsm import LSMConfig, match, prefilter
 from ..progress import progress_bar
@@ -85,7 +85,7 @@ from .trajectories import (
     Trajectories,
 )
 
-__all__ = ["TrackingConfig", "first_surfaces", "track"]
+__all__ = ["SurfaceMaps", "TrackingConfig", "first_surfaces", "track"]
 
 
 @dataclass(frozen=True)
@@ -130,12 +130,9 @@ class TrackingConfig:
     # 2.7 %, survival 0.657 -> 0.680 -> 0.686, error over predicted sigma 3.10 -> 2.74 -> 1.51
     # (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit from
     # them, since the fit's frame-after-frame pass re-acquires the parts its tracks hold
-    # weakly (SequenceConfig.reacquire_weak): MPJPE 11.0 mm, limb lengths 3.4 mm (11.2 and
-    # 3.7 mm from the tracks without them).  They stay off by default until own_surface's
-    # maps travel to the workers by path: each task carries a window of the template image's
-    # surface labels and depths (on the small studio 0.9 MB a task, whole; a Dask task is to
-    # carry paths and points only).
-    model_error: bool = False     # the two matches of a position that agree (spatial and
+    # weakly (SequenceConfig.reacquire_weak): MPJPE 11.0 mm, limb lengths 3.4 mm (11.3 and
+    # 3.6 mm from the tracks without them).  They cost a fifth more time (bench track).
+    model_error: bool = True      # the two matches of a position that agree (spatial and
     #                               temporal, anchored and frame to frame): what they differ
     #                               by beyond their sigmas added to its covariance as a model
     #                               error, and the first frame's spatial matches matched back
@@ -157,7 +154,7 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
-    own_surface: bool = False     # the template camera's patches weigh only the pixels of
+    own_surface: bool = True      # the template camera's patches weigh only the pixels of
     #                               the point's own surface (the first frame's depths split the
     #                               template image at occluding contours), mapped into later
     #                               frames by the anchored warp
@@ -425,11 +422,13 @@ class _Chunk:
         self.own = np.full(N, -1, np.int64)      # each point's surface
         self.zc = np.full(N, np.nan)             # ... and depth there
 
-    def set_surfaces(self, surfaces: tuple | None) -> None:
+    def set_surfaces(self, surfaces) -> None:
         """The template image's surfaces and depths in the first frame
         (:func:`first_surfaces`), or a window of them and its corner ``(x0, y0)`` in the
-        image (:func:`_surface_window`): the template camera's patches then weigh their own
-        surface's pixels only."""
+        image, or a :class:`_SurfaceWindow` of :class:`SurfaceMaps`: the template camera's
+        patches then weigh their own surface's pixels only."""
+        if isinstance(surfaces, _SurfaceWindow):
+            surfaces = surfaces.load()
         if surfaces is None:
             self.labels = self.depth = None
             return
@@ -892,25 +891,94 @@ class _Chunk:
                             np.asarray(frames), self.fps, self.tpl, cameras)
 
 
-def _surface_window(surfaces: tuple | None, xy: np.ndarray, config: TrackingConfig):
-    """The part of the template image's surfaces and depths (:func:`first_surfaces`) that a
-    chunk's points, at first-frame positions ``xy`` (M, 2), look their weights up in, and its
-    corner ``(x0, y0)``: their bounding box and three patch sides around it (a patch's pixels
-    are looked up through the inverse of its anchored warp, whose scale the matcher keeps
-    within ``1 / LSMConfig.min_scale = 2``, so they lie within 2 sqrt(2) half sides of its
-    centre).  A task then carries this window instead of the whole image's."""
-    if surfaces is None:
-        return None
-    labels, depth = surfaces
-    ok = np.all(np.isfinite(xy), axis=1)
-    if not ok.any():
-        return None
-    H, W = labels.shape
-    m = 3 * max(config.temporal.patch, config.spatial.patch, config.check.patch)
-    lo = np.maximum(np.floor(xy[ok].min(axis=0)).astype(int) - m, 0)
-    hi = np.minimum(np.ceil(xy[ok].max(axis=0)).astype(int) + m + 1, (W, H))
-    (x0, y0), (x1, y1) = lo, hi
-    return labels[y0:y1, x0:x1].copy(), depth[y0:y1, x0:x1].copy(), (int(x0), int(y0))
+class SurfaceMaps:
+    """The template image's surfaces and depths in one frame (:func:`first_surfaces`), held
+    in memory or stored in a dataset.
+
+    A chunk of points looks its own-surface weights up in a window of them
+    (:meth:`window`): from maps in memory the task carries that window's
+    pixels; from stored maps (:meth:`store`) only where they are and the
+    window's corners, and the worker reads them, so that a cluster's task
+    carries paths and points, not images.
+
+    Parameters
+    ----------
+    labels : ndarray of int, shape (H, W)
+        A surface label per pixel, -1 where no point is near.
+    depth : ndarray, shape (H, W)
+        Metres along the template camera's axis, NaN where no point is near.
+    """
+
+    def __init__(self, labels: np.ndarray, depth: np.ndarray):
+        labels, depth = np.asarray(labels), np.asarray(depth, np.float64)
+        if labels.ndim != 2 or depth.shape != labels.shape:
+            raise ShapeError(f"SurfaceMaps: expected labels and depth of one (H, W) shape, got "
+                             f"{labels.shape} and {depth.shape}")
+        self.labels, self.depth = labels, depth
+        self.shape = labels.shape
+        self._stored: tuple | None = None
+
+    @classmethod
+    def measure(cls, rig: Rig, xy: np.ndarray, template: int, shape: tuple[int, int],
+                jump: float = 8.0) -> SurfaceMaps:
+        """:func:`first_surfaces` of the points ``xy`` (C, M, 2)."""
+        return cls(*first_surfaces(rig, xy, template, shape, jump))
+
+    def store(self, dataset, relpath: str) -> SurfaceMaps:
+        """These maps saved to ``<relpath>.npz`` in ``dataset`` (a folder
+        :class:`~mocaplab.dataset.Dataset`): the windows of the returned maps
+        pickle as the dataset's path, ``relpath`` and their corners."""
+        dataset.save_arrays(relpath, {"labels": self.labels, "depth": self.depth})
+        out = SurfaceMaps(self.labels, self.depth)
+        out._stored = (dataset, relpath)
+        return out
+
+    def window(self, xy: np.ndarray, config: TrackingConfig) -> _SurfaceWindow | None:
+        """The part of the maps that points at first-frame positions ``xy`` (M, 2) look
+        their weights up in: their bounding box and three patch sides around it (a patch's
+        pixels are looked up through the inverse of its anchored warp, whose scale the
+        matcher keeps within ``1 / LSMConfig.min_scale = 2``, so they lie within
+        2 sqrt(2) half sides of its centre).  None when no point is in the image."""
+        ok = np.all(np.isfinite(xy), axis=1)
+        if not ok.any():
+            return None
+        H, W = self.shape
+        m = 3 * max(config.temporal.patch, config.spatial.patch, config.check.patch)
+        lo = np.maximum(np.floor(xy[ok].min(axis=0)).astype(int) - m, 0)
+        hi = np.minimum(np.ceil(xy[ok].max(axis=0)).astype(int) + m + 1, (W, H))
+        box = (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
+        if self._stored is not None:
+            return _SurfaceWindow(box, stored=self._stored)
+        x0, y0, x1, y1 = box
+        return _SurfaceWindow(box, labels=self.labels[y0:y1, x0:x1].copy(),
+                              depth=self.depth[y0:y1, x0:x1].copy())
+
+
+class _SurfaceWindow:
+    """A window ``(x0, y0, x1, y1)`` of :class:`SurfaceMaps`: its pixels, or the dataset and
+    path of the stored maps they are read from where the task runs (:meth:`load`)."""
+
+    def __init__(self, box: tuple, *, labels=None, depth=None, stored: tuple | None = None):
+        self.box, self.labels, self.depth, self.stored = box, labels, depth, stored
+
+    def load(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        """``(labels, depth, (x0, y0))`` for :meth:`_Chunk.set_surfaces`."""
+        x0, y0, x1, y1 = self.box
+        if self.labels is None:
+            dataset, relpath = self.stored
+            maps = dataset.load_arrays(relpath)  # a DatasetError names the file
+            if "labels" not in maps or "depth" not in maps:
+                raise DatasetError(f"{relpath}.npz: expected the tracking's surface maps "
+                                   f"(labels, depth), got {sorted(maps)}")
+            self.labels = maps["labels"][y0:y1, x0:x1].copy()
+            self.depth = maps["depth"][y0:y1, x0:x1].copy()
+        return self.labels, self.depth, (x0, y0)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        if state["stored"] is not None:  # the worker reads them
+            state["labels"] = state["depth"] = None
+        return state
 
 
 def _getter(source):
@@ -922,7 +990,7 @@ def _getter(source):
 
 def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndarray,
                  fps: float, config: TrackingConfig, progress: Any = None,
-                 masks=None, surfaces: tuple | None = None) -> Trajectories:
+                 masks=None, surfaces=None) -> Trajectories:
     """Track one chunk of points over the frames ``rows`` (a task of :func:`track`)."""
     get, get_mask = _getter(frames), _getter(masks)
     levels = config.leader_levels
@@ -975,13 +1043,16 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         match then weighs its template pixels on the person only, so a patch
         that straddles the silhouette follows the person and not the
         background behind it.
-    surface : array_like, shape (C, M, 2), optional
+    surface : array_like, shape (C, M, 2), or SurfaceMaps, optional
         With ``config.own_surface``: the points of frame ``start`` whose
         depths describe the template image's surfaces there
         (:func:`first_surfaces`); by default ``xy`` itself.  Points tracked
         apart from the surface they lie on (key points, new points among live
         tracks) are given that surface's points, so that their patches weigh
-        the same pixels.
+        the same pixels.  Or the maps themselves, measured from such points
+        (:meth:`SurfaceMaps.measure`), e.g. stored in the dataset
+        (:meth:`SurfaceMaps.store`) so that a task carries where they are and
+        not their pixels.
     executor : concurrent.futures.Executor, optional
         Runs the chunks (e.g. a ``ProcessPoolExecutor`` or a Dask
         ``Client``); serial without one.  Results do not depend on it.
@@ -1022,9 +1093,17 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     N = xy.shape[1]
     surfaces = None
     if config.own_surface:
-        src = xy if surface is None else check_array("surface", surface, (C, "M", 2))
-        image = (frames(start) if callable(frames) else frames[start])[template]
-        surfaces = first_surfaces(rig, src, int(template), np.shape(image), config.surface_jump)
+        shape = np.shape((frames(start) if callable(frames) else frames[start])[template])
+        if isinstance(surface, SurfaceMaps):
+            if surface.shape != shape:
+                raise ShapeError(f"surface: expected maps of the template image's size {shape}, "
+                                 f"got {surface.shape}")
+            surfaces = surface
+        else:
+            src = xy if surface is None else check_array("surface", surface, (C, "M", 2))
+            surfaces = SurfaceMaps.measure(rig, src, int(template), shape, config.surface_jump)
+    windows = (lambda idx: None) if surfaces is None else \
+        (lambda idx: surfaces.window(xy[template, idx], config))
     order = _spatial_order(xy[template])
     chunks = [order[i:i + config.chunk] for i in range(0, N, config.chunk)] or [order]
     total = len(chunks) * (len(rows) - 1)
@@ -1032,13 +1111,11 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     try:
         if executor is None:
             parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
-                                  config, bar, masks,
-                                  _surface_window(surfaces, xy[template, idx], config))
+                                  config, bar, masks, windows(idx))
                      for idx in chunks]
         else:
             futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
-                                       rows, float(fps), config, None, masks,
-                                       _surface_window(surfaces, xy[template, idx], config))
+                                       rows, float(fps), config, None, masks, windows(idx))
                        for idx in chunks]
             parts = []
             for f in futures:
