@@ -543,6 +543,9 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     finally:
         for relpath in stored:
             dataset.remove_arrays(relpath)
+        folder = getattr(dataset, "root", None)
+        if stored and folder is not None and not any((folder / "results/tracking/surfaces").iterdir()):
+            (folder / "results/tracking/surfaces").rmdir()  # the folder this run made for them
     seconds = round(time.perf_counter() - t0, 2)
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", traj.to_arrays())

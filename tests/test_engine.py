@@ -119,7 +119,7 @@ def test_tracking_on_the_cluster_is_the_serial_tracking_bit_for_bit(runs):
     assert not list((c["ds"].root / "results" / "tracking").glob("tasks/*.npz"))  # read, removed
     # the tasks read the template image's surface maps from the dataset; the run removes them
     assert TRACKING.tracking.own_surface
-    assert not list((c["ds"].root / "results" / "tracking").glob("surfaces/*.npz"))
+    assert not (c["ds"].root / "results" / "tracking" / "surfaces").exists()
 
 
 def test_frames_and_results_travel_as_paths(runs):

@@ -131,7 +131,7 @@ class TrackingConfig:
     # (50 fps: 5.77 -> 5.68 mm, 3.1 -> 2.6 %, 0.750 -> 0.778, 3.34 -> 2.55).  bench fit from
     # them, since the fit's frame-after-frame pass re-acquires the parts its tracks hold
     # weakly (SequenceConfig.reacquire_weak): MPJPE 11.0 mm, limb lengths 3.4 mm (11.3 and
-    # 3.6 mm from the tracks without them).  They cost a fifth more time (bench track).
+    # 3.6 mm from the tracks without them).  bench track: 55.5 s with them, 52.2 s without.
     model_error: bool = True      # the two matches of a position that agree (spatial and
     #                               temporal, anchored and frame to frame): what they differ
     #                               by beyond their sigmas added to its covariance as a model
