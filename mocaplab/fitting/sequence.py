@@ -156,8 +156,11 @@ class SequenceConfig:
         foot 104 / 21 mm, limb lengths 4.6 / 3.4 mm (a share of 0.5: 11.0-11.2
         mm and more parts searched; after the fit only: 11.0 mm; at the start
         only: 15.9 mm).  On the small studio with the left leg's tracks cut
-        after two frames, the leg's worst joint 220 / 51 mm off.  None leaves
-        step 4 to the tracks.
+        after two frames, the leg's worst joint 220 / 51 mm off (161 mm when
+        looked for after the fit only: the outline alone has put the leg
+        wrong, and its points are not where that fit looks; `bench fit`
+        after the fit only, 10.89 mm in 100 s against 10.97 mm in 109 s,
+        without the second fit 15.5 mm).  None leaves step 4 to the tracks.
     hidden_points : int
         A rotation DoF is hidden in a frame when the parts it moves drew
         fewer attractors and outline rays than this in the frame's fit.  At
