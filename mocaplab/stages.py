@@ -541,11 +541,10 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
                                                            "names": np.array(names)})
     finally:
-        for relpath in stored:
+        for relpath in stored:  # only a folder dataset stores them
             dataset.remove_arrays(relpath)
-        folder = getattr(dataset, "root", None)
-        if stored and folder is not None and not any((folder / "results/tracking/surfaces").iterdir()):
-            (folder / "results/tracking/surfaces").rmdir()  # the folder this run made for them
+        if stored and not any((dataset.root / "results/tracking/surfaces").iterdir()):
+            (dataset.root / "results/tracking/surfaces").rmdir()  # the folder made for them
     seconds = round(time.perf_counter() - t0, 2)
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", traj.to_arrays())

@@ -422,18 +422,15 @@ class _Chunk:
         self.own = np.full(N, -1, np.int64)      # each point's surface
         self.zc = np.full(N, np.nan)             # ... and depth there
 
-    def set_surfaces(self, surfaces) -> None:
-        """The template image's surfaces and depths in the first frame
-        (:func:`first_surfaces`), or a window of them and its corner ``(x0, y0)`` in the
-        image, or a :class:`_SurfaceWindow` of :class:`SurfaceMaps`: the template camera's
-        patches then weigh their own surface's pixels only."""
-        if isinstance(surfaces, _SurfaceWindow):
-            surfaces = surfaces.load()
-        if surfaces is None:
+    def set_surfaces(self, window: _SurfaceWindow | None) -> None:
+        """The window of the first frame's :class:`SurfaceMaps` that this chunk's points look
+        their weights up in (:meth:`SurfaceMaps.window`): the template camera's patches then
+        weigh their own surface's pixels only; None: all pixels."""
+        if window is None:
             self.labels = self.depth = None
             return
-        labels, self.depth = surfaces[:2]
-        self.corner = np.asarray(surfaces[2] if len(surfaces) > 2 else (0, 0), np.float64)
+        labels, self.depth, corner = window.load()
+        self.corner = np.asarray(corner, np.float64)
         self.labels = labels
         H, W = labels.shape
         t = self.first_xy[self.tpl] - self.corner
@@ -909,14 +906,14 @@ class SurfaceMaps:
         Metres along the template camera's axis, NaN where no point is near.
     """
 
-    def __init__(self, labels: np.ndarray, depth: np.ndarray):
+    def __init__(self, labels: np.ndarray, depth: np.ndarray, *, stored: tuple | None = None):
         labels, depth = np.asarray(labels), np.asarray(depth, np.float64)
         if labels.ndim != 2 or depth.shape != labels.shape:
             raise ShapeError(f"SurfaceMaps: expected labels and depth of one (H, W) shape, got "
                              f"{labels.shape} and {depth.shape}")
         self.labels, self.depth = labels, depth
         self.shape = labels.shape
-        self._stored: tuple | None = None
+        self._stored = stored  # (dataset, relpath) where store() saved them
 
     @classmethod
     def measure(cls, rig: Rig, xy: np.ndarray, template: int, shape: tuple[int, int],
@@ -929,9 +926,7 @@ class SurfaceMaps:
         :class:`~mocaplab.dataset.Dataset`): the windows of the returned maps
         pickle as the dataset's path, ``relpath`` and their corners."""
         dataset.save_arrays(relpath, {"labels": self.labels, "depth": self.depth})
-        out = SurfaceMaps(self.labels, self.depth)
-        out._stored = (dataset, relpath)
-        return out
+        return SurfaceMaps(self.labels, self.depth, stored=(dataset, relpath))
 
     def window(self, xy: np.ndarray, config: TrackingConfig) -> _SurfaceWindow | None:
         """The part of the maps that points at first-frame positions ``xy`` (M, 2) look
@@ -990,7 +985,7 @@ def _getter(source):
 
 def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndarray,
                  fps: float, config: TrackingConfig, progress: Any = None,
-                 masks=None, surfaces=None) -> Trajectories:
+                 masks=None, surfaces: _SurfaceWindow | None = None) -> Trajectories:
     """Track one chunk of points over the frames ``rows`` (a task of :func:`track`)."""
     get, get_mask = _getter(frames), _getter(masks)
     levels = config.leader_levels
