@@ -264,8 +264,8 @@ def test_frame_after_frame_fit_reacquires_a_limb_whose_tracks_end(fitted, monkey
     calls = []
     row = Reacquisition.row
 
-    def recorded(self, state, r, only=None):
-        n = row(self, state, r, only)
+    def recorded(self, state, r, only=None, per_part=None):
+        n = row(self, state, r, only, per_part)
         calls.append((r, None if only is None else np.nonzero(only)[0], n))
         return n
 

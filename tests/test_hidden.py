@@ -114,6 +114,10 @@ def test_a_reference_sigma_per_dof_weighs_each_dof_and_inf_leaves_it_free():
         with pytest.raises(ConfigError, match="reacquire_weak"):
             SequenceConfig(reacquire_weak=bad)
     assert SequenceConfig(reacquire_weak=None).reacquire_weak is None
+    for bad in (0, -3, 2.5, True, "all"):
+        with pytest.raises(ConfigError, match="reacquire_weak_points"):
+            SequenceConfig(reacquire_weak_points=bad)
+    assert SequenceConfig(reacquire_weak_points=None).reacquire_weak_points is None
 
 
 def test_a_fit_counts_the_observations_that_fell_on_every_part():

@@ -8,7 +8,7 @@ from data_synth.cameras import look_at
 from mocaplab.body.model import default_model
 from mocaplab.camera import Camera
 from mocaplab.fitting.observations import Pose
-from mocaplab.fitting.reacquire import segment_field_bounds, visible_cameras
+from mocaplab.fitting.reacquire import _first_per_part, segment_field_bounds, visible_cameras
 
 
 def camera(name, centre, target, f=400.0, size=(384, 288)):
@@ -98,3 +98,22 @@ def test_the_sampled_field_kernel_matches_numpy_on_lines_near_the_threshold():
         ref = (F >= T).any(axis=1)
         assert 0.1 < ref.mean() < 0.9                        # both answers occur
         np.testing.assert_array_equal(_reaches(A, B, C, logw, s, T), ref)
+
+
+def test_first_per_part_keeps_the_first_entries_of_every_part_in_the_keys_order():
+    """Against sorting each part's entries by the keys one part at a time."""
+    rng = np.random.default_rng(3)
+    parts = rng.integers(-1, 6, 500)
+    recent = rng.integers(0, 8, 500)          # ties, broken by the second key
+    rank = rng.permutation(500)
+    for n in (1, 7, 40, 1000):
+        got = _first_per_part(parts, -recent, rank, n=n)
+        want = []
+        for p in np.unique(parts):
+            idx = np.nonzero(parts == p)[0]
+            idx = sorted(idx, key=lambda i: (-recent[i], rank[i]))
+            want += idx[:n]
+        assert got.tolist() == sorted(want)
+        counts = np.bincount(parts[got] + 1, minlength=7)
+        assert counts.max() <= n and (n < 1000 or len(got) == 500)
+    assert len(_first_per_part(parts[:0], recent[:0], rank[:0], n=3)) == 0

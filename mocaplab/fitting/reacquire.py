@@ -106,6 +106,17 @@ class ReacquireConfig:
                               f"{self.passes!r}")
 
 
+def _first_per_part(parts, *keys, n: int) -> np.ndarray:
+    """The sorted indices of at most ``n`` entries of each value of ``parts``: the first in
+    the order of ``keys`` (arrays like ``parts``, the first the most significant)."""
+    parts = np.asarray(parts)
+    order = np.lexsort(tuple(reversed(keys)) + (parts,))
+    p = parts[order]
+    start = np.r_[0, np.flatnonzero(p[1:] != p[:-1]) + 1]
+    within = np.arange(len(p)) - np.repeat(start, np.diff(np.r_[start, len(p)]))
+    return np.sort(order[within < n])
+
+
 def _pose(model: BodyModel, state: BodyState, row: int) -> Pose:
     return Pose(model, state.theta[row], state.scales, state.shape, state.radii)
 
@@ -303,6 +314,8 @@ class Reacquisition:
         self._last = {1: start.copy(), -1: start.copy()}
         self._reached = {1: self.row0, -1: self.row0}
         self._cache: dict[int, tuple[list, list]] = {}
+        # a fixed order of the points, spread over every part (row's per_part)
+        self._rank = np.argsort(np.random.default_rng(0).permutation(len(self.parts)))
 
     def trajectories(self):
         """The trajectories with every point re-acquired so far."""
@@ -333,10 +346,12 @@ class Reacquisition:
                 total -= self._held(cache.pop(next(iter(cache))))
         return coef[c]
 
-    def row(self, state: BodyState, row: int, only=None) -> int:
+    def row(self, state: BodyState, row: int, only=None, per_part: int | None = None) -> int:
         """Re-acquire the lost points of ``row`` at ``state``'s posture there (the rows before it
         on its side of row0 give the points' last observations); the number found.  ``only``
-        (P,) bool: the points of these parts only.
+        (P,) bool: the points of these parts only.  ``per_part``: at most this many of each
+        part's candidates (of those the cameras see) are looked for, the most recently
+        observed first, then in a fixed order spread over the part.
 
         Rows must come outward from row0 on each side (a row may be visited again, e.g. at a
         refitted posture); ``state`` needs the postures of ``row`` and of the rows the
@@ -381,6 +396,11 @@ class Reacquisition:
                 vis[c] &= on
         ok = vis.sum(axis=0) >= 2
         cand, Xp, Rk, nk, vis = cand[ok], Xp[ok], Rk[ok], nk[ok], vis[:, ok]
+        if per_part is not None and len(cand):
+            # the most recently observed first (the shortest gap to match across), the
+            # rest in a fixed order spread over the part
+            keep = _first_per_part(parts[cand], -last[cand], self._rank[cand], n=per_part)
+            cand, Xp, Rk, nk, vis = cand[keep], Xp[keep], Rk[keep], nk[keep], vis[:, keep]
         if not len(cand):
             return 0
         j = last[cand]

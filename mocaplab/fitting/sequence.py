@@ -143,7 +143,10 @@ class SequenceConfig:
         frame's tracked points lie (segmented at its start) than this share
         of the clicked frame's.  Their lost points are looked for where the
         frame's start puts them and, after its fit, where the fit puts them,
-        and the frame is fitted again with them.  A limb whose tracks all end
+        and the frame is fitted again with them, the DoFs that move nothing
+        but weak parts free (the rest of the body is held by the tracks the
+        first fit had; on the demo's dataset this refit takes half the
+        time of a whole one).  A limb whose tracks all end
         (on the studio walk the left leg, behind the right in its last
         swing, from frame 22) is otherwise held by its outline alone until
         step 6; that outline fits two postures of it about equally (frame 23:
@@ -161,6 +164,14 @@ class SequenceConfig:
         wrong, and its points are not where that fit looks; `bench fit`
         after the fit only, 10.89 mm in 100 s against 10.97 mm in 109 s,
         without the second fit 15.5 mm).  None leaves step 4 to the tracks.
+    reacquire_weak_points : int or None
+        At most this many of a weak part's lost points are looked for in a
+        frame (the most recently observed first, so that the points found in
+        the frame before carry on): the frame's fit uses ``motion.max_points``
+        attractors of the whole body, and step 6 looks for every lost point
+        of every part afterwards.  From frame 10 of the demo's walk on, 6-7
+        parts are weak with about 2,000 lost points among them, which three
+        matches each cost; None looks for them all.
     hidden_points : int
         A rotation DoF is hidden in a frame when the parts it moves drew
         fewer attractors and outline rays than this in the frame's fit.  At
@@ -206,6 +217,7 @@ class SequenceConfig:
         stiffness=SPINE_STIFFNESS))
     reacquire: ReacquireConfig | None = field(default_factory=ReacquireConfig)
     reacquire_weak: float | None = 0.2
+    reacquire_weak_points: int | None = 200
     hidden_points: int = 20
     hidden_sigma: float | None = 0.03
     functional: FunctionalConfig | None = field(default_factory=FunctionalConfig)
@@ -230,6 +242,10 @@ class SequenceConfig:
                               or not np.isfinite(v) or v <= 0):
             raise ConfigError(f"SequenceConfig.reacquire_weak: expected None or a positive "
                               f"number (a share of the clicked frame's observations), got {v!r}")
+        v = self.reacquire_weak_points
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ConfigError(f"SequenceConfig.reacquire_weak_points: expected None or an "
+                              f"integer >= 1, got {v!r}")
         v = self.hidden_sigma
         if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
             raise ConfigError(f"SequenceConfig.hidden_sigma: expected a positive number (radians) "
@@ -561,12 +577,23 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         return np.bincount(part[part >= 0], minlength=P)
 
     held0 = on_parts(row0, thetas[row0]) if work is not None else None
+    moves = dof_parts(sk)
+
+    def weak_fit(weak) -> FitConfig | None:
+        """The refit of the ``weak`` parts: the motion fit with only the DoFs free that move
+        nothing but weak parts (None if there are none)."""
+        own = moves.any(axis=1) & ~(moves & ~weak[None]).any(axis=1)
+        if not own.any():
+            return None
+        return replace(config.motion, fixed=config.motion.fixed + tuple(
+            d.name for d, o in zip(sk.dofs, own, strict=True) if not o))
 
     def reacquired(row, weak) -> bool:
         """Re-acquire the ``weak`` parts' lost points of row ``row`` at ``thetas[row]``; the
         row's observations renewed if any were found."""
         if work is None or not weak.any() or \
-                not work.row(replace(shape, theta=thetas), row, only=weak):
+                not work.row(replace(shape, theta=thetas), row, only=weak,
+                             per_part=config.reacquire_weak_points):
             return False
         now = replace(traj, xyz=work.xyz, cov=work.cov)
         obs[row] = replace(obs[row], attractors=frame_observations(now, row).attractors,
@@ -591,20 +618,21 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             # tighter where the previous frame saw nothing of it)
             hidden[row] = hidden_in(row, seen[prev])
 
-            def fit_row(posture, row=row, prev=prev):
+            def fit_row(posture, cfg, row=row, prev=prev):
                 thetas[row], seen[row], per_frame[row] = _fit_one(
                     model, replace(obs[row], reference=thetas[prev],
                                    reference_sigma=reference_sigma(row, config.motion.smooth_sigma)),
-                    shape.with_theta(posture), config.motion)
+                    shape.with_theta(posture), cfg)
 
             # the parts that hold less than reacquire_weak of the clicked frame's tracked points
             weak = (on_parts(row, start) < config.reacquire_weak * held0
                     if work is not None else np.zeros(P, bool))
             thetas[row] = start
             reacquired(row, weak)       # their lost points, where the start puts them
-            fit_row(start)
-            if reacquired(row, weak):   # and where the fit puts them
-                fit_row(thetas[row].copy())
+            fit_row(start, config.motion)
+            again = weak_fit(weak)
+            if again is not None and reacquired(row, weak):     # and where the fit puts them
+                fit_row(thetas[row].copy(), again)
             bar.update(1)
     bar.close()
     found = np.zeros(len(frames), np.int64)
