@@ -12,6 +12,7 @@ import json
 import math
 import time
 import warnings
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -336,17 +337,39 @@ class DatasetFrames:
 
 class DatasetMasks:
     """The person's masks in frame ``k`` of every camera (background subtraction of the
-    processed images, :meth:`Dataset.foreground_mask`), read when asked; picklable like
-    :class:`DatasetFrames`."""
+    processed images, :meth:`Dataset.foreground_mask`), made when asked; picklable like
+    :class:`DatasetFrames`.
 
-    def __init__(self, dataset, *, threshold: float = 12.0):
+    The frames' masks last asked for are kept, up to ``cache_bytes`` (least recently used
+    out; not pickled): the fitting asks for a frame's masks for its outline and again for
+    every re-acquisition in it, and each costs a background subtraction and a morphological
+    clean-up per camera (about 18 ms for a 768 x 288 field).
+    """
+
+    def __init__(self, dataset, *, threshold: float = 12.0, cache_bytes: int = 64 << 20):
         self.dataset = dataset
         self.threshold = threshold
         self.cameras = list(dataset.load_meta().cameras)
+        self.cache_bytes = int(cache_bytes)
+        self._cache: OrderedDict[int, list[np.ndarray]] = OrderedDict()
 
     def __call__(self, k: int) -> list[np.ndarray]:
-        return [self.dataset.foreground_mask(c, int(k), threshold=self.threshold)
-                for c in self.cameras]
+        k = int(k)
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        out = [self.dataset.foreground_mask(c, k, threshold=self.threshold)
+               for c in self.cameras]
+        for m in out:
+            m.setflags(write=False)         # shared by every caller of this frame
+        self._cache[k] = out
+        held = sum(m.nbytes for ms in self._cache.values() for m in ms)
+        while held > self.cache_bytes and len(self._cache) > 1:
+            held -= sum(m.nbytes for m in self._cache.popitem(last=False)[1])
+        return out
+
+    def __getstate__(self):
+        return {**self.__dict__, "_cache": OrderedDict()}
 
 
 def save_keypoints(dataset: Dataset, names, xy, *, frame: int = 0) -> None:

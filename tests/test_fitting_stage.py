@@ -235,6 +235,47 @@ def test_reacquisition_row_by_row_of_some_parts(fitted):
     assert work.row(st, len(hidden.frames) - 1, only=left) == 0
     with pytest.raises(ConfigError, match="outward"):
         work.row(st, 1)
+    # at most per_part of each part's candidates looked for: fewer found, each as before
+    few = Reacquisition(model, cams, hidden, parts, local, frames, row0=0, masks=masks,
+                        config=ReacquireConfig())
+    for row in range(1, len(hidden.frames)):
+        few.row(st, row, only=left, per_part=3)
+    got = np.isfinite(few.xyz[..., 0]) & ~np.isfinite(hidden.xyz[..., 0])
+    per_row_part = [np.bincount(parts[got[k]], minlength=len(left)) for k in range(len(got))]
+    assert 0 < got.sum() < new.sum() and max(c.max() for c in per_row_part) <= 3
+    np.testing.assert_allclose(few.xyz[got], whole.xyz[got], rtol=0, atol=1e-12)
+
+
+def test_reacquisition_in_shares_of_the_points_is_the_same(fitted, small_dataset):
+    """reacquire with an executor: the points in interleaved shares, one task each (in worker
+    processes, the frames and masks read there from the dataset's folder) find the same points
+    as one pass over all of them, at the same positions to rounding (a worker's kernels run
+    one thread, and sum in another order)."""
+    import pickle
+
+    from mocaplab.dataset import Dataset
+    from mocaplab.engine import open_executor
+    from mocaplab.fitting.reacquire import ReacquireConfig, reacquire
+    from mocaplab.fitting.sequence import _travels
+    from mocaplab.stages import DatasetFrames, DatasetMasks
+
+    model, st, cams, _, hidden, parts, local, _ = _dropped(fitted)
+    assert isinstance(small_dataset, Dataset)
+    frames, masks = DatasetFrames(small_dataset), DatasetMasks(small_dataset)
+    assert _travels(frames) and _travels(masks) and _travels(None)
+    assert not _travels(DatasetFrames(fitted[0]))          # a dataset in memory holds its frames
+    assert len(pickle.dumps(frames)) < 10_000
+    one, found = reacquire(model, st, cams, hidden, parts, local, frames, row0=0, masks=masks,
+                           config=ReacquireConfig())
+    assert found.sum() > 100
+    with open_executor("processes", workers=2) as pool:
+        shared, found3 = reacquire(model, st, cams, hidden, parts, local, frames, row0=0,
+                                   masks=masks, config=ReacquireConfig(), executor=pool, tasks=3)
+    np.testing.assert_array_equal(found3, found)
+    for a, b, tol in ((shared.xyz, one.xyz, 1e-12), (shared.cov, one.cov, 1e-15),
+                      (shared.xy, one.xy, 1e-9), (shared.sigma0, one.sigma0, 1e-9)):
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=tol)
 
 
 def test_frame_after_frame_fit_reacquires_a_limb_whose_tracks_end(fitted, monkeypatch):

@@ -209,6 +209,34 @@ def test_dataset_masks_are_the_person_in_every_camera(tracked):
     body = truth.body_mask(ViewKey(meta.cameras[1], 1, meta.parity if meta.interlaced else None))
     assert (got[1] & body).sum() > 0.9 * body.sum()
     assert (got[1] & ~body).sum() < 0.25 * body.sum()  # a pixel or so around the edge
+    # the frames last asked for are kept (read-only) up to cache_bytes, and never pickled
+    calls = []
+
+    class Counted:
+        def __init__(self, ds):
+            self.ds = ds
+
+        def load_meta(self):
+            return self.ds.load_meta()
+
+        def foreground_mask(self, cam, k, threshold):
+            calls.append(k)
+            return self.ds.foreground_mask(cam, k, threshold=threshold)
+
+    one_frame = sum(m.nbytes for m in got)
+    masks = DatasetMasks(Counted(twin), cache_bytes=2 * one_frame)
+    first = masks(1)
+    assert masks(1) is first and len(calls) == len(meta.cameras)
+    assert not first[0].flags.writeable
+    masks(2), masks(3)                          # frame 1 is the least recently used: out
+    assert masks(3) is not None and len(calls) == 3 * len(meta.cameras)
+    masks(1)
+    assert len(calls) == 4 * len(meta.cameras)
+    for a, b in zip(masks(1), got, strict=True):
+        assert np.array_equal(a, b)
+    kept = DatasetMasks(twin)
+    kept(1)
+    assert len(kept._cache) == 1 and pickle.loads(pickle.dumps(kept))._cache == {}
 
 
 def test_new_points_cover_a_surface_that_no_live_track_reaches(small_dataset):

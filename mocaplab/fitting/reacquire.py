@@ -29,7 +29,7 @@ attached points) and the frames are refitted (:func:`fit_sequence`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
@@ -247,7 +247,8 @@ def _local_affine(cam_a: Camera, Xa, Ea, cam_b: Camera, Xb, Eb, eps: float = 0.0
 
 
 def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], traj, parts, local,
-              frames, *, row0: int, masks=None, config: ReacquireConfig = ReacquireConfig()):
+              frames, *, row0: int, masks=None, config: ReacquireConfig = ReacquireConfig(),
+              executor=None, tasks: int | None = None):
     """Re-acquire the attached points the tracking lost where the fitted model sees them.
 
     Parameters
@@ -270,6 +271,16 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
         ``masks(k)``: the person's masks; a prediction outside the mask is
         not looked for.
     config : ReacquireConfig
+    executor : concurrent.futures.Executor, optional
+        The points split into ``tasks`` interleaved shares, each re-acquired
+        through all rows by a task of its own (a point's re-acquisition
+        depends on its own last observation only, so the same points are
+        found as without, at the same positions to rounding).  ``frames``
+        and ``masks`` travel to the tasks, so they should be light to pickle
+        (e.g. :class:`mocaplab.stages.DatasetFrames` of a dataset in a
+        folder).
+    tasks : int, optional
+        Default: :func:`mocaplab.engine.default_workers`.
 
     Returns
     -------
@@ -278,12 +289,35 @@ def reacquire(model: BodyModel, state: BodyState, cameras: Sequence[Camera], tra
     found : ndarray of int, shape (F,)
         Points re-acquired in each row.
     """
+    parts = np.asarray(parts)
+    if executor is not None:
+        from ..engine import default_workers, map_tasks
+
+        n = max(1, int(tasks or default_workers()))
+        shares = [idx for idx in (np.arange(i, len(parts), n) for i in range(n)) if len(idx)]
+        jobs = [(model, state, cameras, traj.take(idx), parts[idx], np.asarray(local)[idx],
+                 frames, row0, masks, config) for idx in shares]
+        xyz, cov, xy, s0 = (np.array(a) for a in (traj.xyz, traj.cov, traj.xy, traj.sigma0))
+        found = np.zeros(len(traj.frames), np.int64)
+        for idx, (sub, got) in zip(shares, map_tasks(executor, _reacquire_share, jobs),
+                                   strict=True):
+            xyz[:, idx], cov[:, idx], xy[:, :, idx], s0[:, idx] = sub
+            found += got
+        return replace(traj, xyz=xyz, cov=cov, xy=xy, sigma0=s0), found
     work = Reacquisition(model, cameras, traj, parts, local, frames, row0=row0, masks=masks,
                          config=config)
     for rows in (range(row0 + 1, len(traj.frames)), range(row0 - 1, -1, -1)):
         for row in rows:
             work.row(state, row)
     return work.trajectories(), work.found.copy()
+
+
+def _reacquire_share(model, state, cameras, traj, parts, local, frames, row0, masks, config):
+    """A task of :func:`reacquire` with an executor: its share of the points' arrays and the
+    counts found per row."""
+    out, found = reacquire(model, state, cameras, traj, parts, local, frames, row0=row0,
+                           masks=masks, config=config)
+    return (out.xyz, out.cov, out.xy, out.sigma0), found
 
 
 class Reacquisition:
@@ -319,8 +353,6 @@ class Reacquisition:
 
     def trajectories(self):
         """The trajectories with every point re-acquired so far."""
-        from dataclasses import replace
-
         return replace(self.traj, xyz=self.xyz.copy(), cov=self.cov.copy(), xy=self.xy.copy(),
                        sigma0=self.s0.copy())
 

@@ -67,6 +67,7 @@ import numpy as np
 
 from ..body.model import BodyModel
 from ..camera import Camera
+from ..dataset import Dataset
 from ..engine import map_tasks
 from ..errors import ConfigError, ShapeError
 from ..progress import progress_bar
@@ -450,6 +451,14 @@ def _displaced(model: BodyModel, theta0, parts, local, traj: Trajectories, row0:
     return theta
 
 
+def _travels(source) -> bool:
+    """Whether a source of frames or masks is light to send to a task elsewhere: none, or one
+    that reads a dataset in a folder (:class:`~mocaplab.stages.DatasetFrames`,
+    :class:`~mocaplab.stages.DatasetMasks`: the task opens it there), not one that holds its
+    images."""
+    return source is None or isinstance(getattr(source, "dataset", None), Dataset)
+
+
 def _map(executor, fn, jobs, progress: bool, desc: str):
     return list(progress_bar(map_tasks(executor, fn, jobs), total=len(jobs), desc=desc,
                              disable=not progress))
@@ -481,7 +490,10 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         e.g. :class:`mocaplab.stages.DatasetFrames`): the matcher re-acquires
         lost points there (step 6).
     executor : concurrent.futures.Executor, optional
-        Fits the frames in parallel (the results do not depend on it).
+        Fits the frames in parallel, and runs step 6's re-acquisition as
+        shares of the points when ``images`` and ``masks`` read a dataset in
+        a folder (the results do not depend on it, but for the rounding of
+        the re-acquired positions).
     progress : bool
 
     Returns
@@ -682,7 +694,9 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
             before = traj.xyz
             traj, new = reacquire(model, replace(shape, theta=thetas), cameras, traj, parts,
                                   local, images, row0=row0, masks=masks,
-                                  config=config.reacquire)
+                                  config=config.reacquire,
+                                  executor=executor if _travels(images) and _travels(masks)
+                                  else None)
             found += new
             rows = [int(k) for k in np.nonzero(new)[0]]
             if not rows:
