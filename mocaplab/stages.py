@@ -744,7 +744,7 @@ def run_fitting(dataset: Dataset, config: FittingStageConfig = FittingStageConfi
     report = {"stage": "fitting", "key": key, "frames": [int(seq.frames[0]),
                                                           int(seq.frames[-1]) + 1],
               "clicked_frame": clicks.frame, "clicks_note": clicks.note,
-              "seconds": seq.seconds,
+              "seconds": seq.seconds, "seconds_by_step": seq.steps,
               "lengths_m": {p: round(float(v), 4) for p, v in
                             zip(sk.part_names, sk.bone_lengths(st.scales), strict=True)},
               "shape": {n: round(float(v), 4) for n, v in

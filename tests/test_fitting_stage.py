@@ -54,6 +54,13 @@ def test_fitting_stage_follows_the_true_skeleton(fitted):
     assert np.median(np.abs(lengths - true)) < 0.03
     assert rep["body_fit"]["cost"][-1] < rep["body_fit"]["cost"][0]
     assert len(rep["per_frame"]) == n
+    # where the time went, step by step, within the whole
+    steps = rep["seconds_by_step"]
+    assert list(steps) == ["initial", "body", "attachment", "frame_after_frame", "keyframes",
+                           "smoothing", "reacquisition"]
+    assert min(steps.values()) >= 0 and steps["frame_after_frame"] > 0
+    assert sum(steps.values()) <= rep["seconds"] + 0.05
+    assert steps["body"] >= rep["body_fit"]["seconds"] - 0.05
 
 
 def test_fitting_stage_exports_and_resumes(fitted):

@@ -291,6 +291,12 @@ class SequenceFit:
     hidden : ndarray of bool, shape (F, D)
         The DoFs held as hidden in every frame (the smoothing pass's, with
         the re-acquired points' frames updated).
+    steps : dict
+        Wall seconds of each step, in order: ``initial`` (the clicks'
+        posture), ``body`` (2), ``attachment`` (3 and 3b), ``frame_after_frame``
+        (4: every frame's outline and motion, with the re-acquisition of weak
+        parts), ``keyframes`` (4b),
+        ``smoothing`` (5) and ``reacquisition`` (6 and its refits).
     """
 
     state: BodyState
@@ -304,6 +310,7 @@ class SequenceFit:
     reacquired: np.ndarray | None = None
     functional: dict = field(default_factory=dict)
     hidden: np.ndarray | None = None
+    steps: dict = field(default_factory=dict)
 
 
 def upright_rotation(joints) -> np.ndarray:
@@ -501,6 +508,15 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     SequenceFit
     """
     t0 = time.perf_counter()
+    steps: dict[str, float] = {}
+    last = [t0]
+
+    def lap() -> float:
+        """Seconds since the last lap (the steps' wall times, SequenceFit.steps)."""
+        now = time.perf_counter()
+        out, last[0] = round(now - last[0], 2), now
+        return out
+
     frames = np.asarray(traj.frames)
     if clicks.frame not in frames:
         raise ConfigError(f"clicks: frame {clicks.frame} is not one of the tracked frames "
@@ -508,6 +524,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     row0 = int(np.nonzero(frames == clicks.frame)[0][0])
     R, cameras, traj, j2, j3 = upright_inputs(cameras, traj, clicks, config.click_sigma_px)
     initial = initial_posture(model, j3, clicks=j2)
+    steps["initial"] = lap()
     # 2. the body in the clicked frame
     def outline(row):
         if masks is None or config.silhouette_sigma_px is None:
@@ -521,6 +538,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     obs0 = replace(frame_observations(traj, row0, clicks=j2), **outline(row0))
     body = fit(model, [obs0], initial, config.body)
     shape = body.state
+    steps["body"] = lap()
     # 3. tracked points attached to their parts
     parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                           outlier=config.body.outlier)
@@ -539,6 +557,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         shape = body.state
         parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                               outlier=config.body.outlier)
+    steps["attachment"] = lap()
     # 4. every frame's motion, outward from the clicked frame: each starts from its
     # predecessors' (constant angular velocity), so a limb with few points follows
     # the motion instead of starting from the clicked frame's posture
@@ -651,6 +670,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     if work is not None:
         traj, found = work.trajectories(), work.found.copy()
     hidden = np.stack([hidden_in(row, seen[row]) for row in range(len(frames))])
+    steps["frame_after_frame"] = lap()
     # 4b. the lengths over key frames, then the points attached again with them
     if config.keyframes > 1 and len(frames) > 2:
         keys = np.unique(np.r_[row0, np.round(np.linspace(0, len(frames) - 1,
@@ -667,6 +687,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                    traj, row, parts=parts, local=local, attach_sigma=config.attach_sigma,
                    max_attached=config.max_attached).attached)
                for row, o in enumerate(obs)]
+    steps["keyframes"] = lap()
     # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
     # postures as its reference; a hidden DoF's reference is its gap's interpolation
     def refit(rows, thetas, per_frame, desc):
@@ -686,6 +707,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
 
     if config.smooth and len(frames) > 2:
         thetas = refit(range(len(frames)), thetas, per_frame, "smooth")
+    steps["smoothing"] = lap()
     # 6. the points the tracking lost, re-acquired where the model sees them; their
     # frames refitted
     tracks = None
@@ -712,8 +734,10 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                     silhouettes=obs[k].silhouettes, inside=obs[k].inside, joints=obs[k].joints)
             thetas = refit(rows, thetas, per_frame, "refit")
         tracks = replace(traj, xyz=traj.xyz @ R, cov=R.T @ traj.cov @ R)
+    steps["reacquisition"] = lap()
     for k in range(len(frames)):
         per_frame[k] = {**per_frame[k], "reacquired": int(found[k])}
     state = replace(shape, theta=thetas)
     return SequenceFit(state, frames, R.T, initial, body, per_frame,
-                       round(time.perf_counter() - t0, 2), tracks, found, functional, hidden)
+                       round(time.perf_counter() - t0, 2), tracks, found, functional, hidden,
+                       steps)
