@@ -508,14 +508,13 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     SequenceFit
     """
     t0 = time.perf_counter()
-    steps: dict[str, float] = {}
-    last = [t0]
+    steps: dict[str, float] = {}     # each step's wall seconds (SequenceFit.steps)
+    mark = t0
 
-    def lap() -> float:
-        """Seconds since the last lap (the steps' wall times, SequenceFit.steps)."""
+    def lap(step: str) -> None:
+        nonlocal mark
         now = time.perf_counter()
-        out, last[0] = round(now - last[0], 2), now
-        return out
+        steps[step], mark = round(now - mark, 2), now
 
     frames = np.asarray(traj.frames)
     if clicks.frame not in frames:
@@ -524,7 +523,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     row0 = int(np.nonzero(frames == clicks.frame)[0][0])
     R, cameras, traj, j2, j3 = upright_inputs(cameras, traj, clicks, config.click_sigma_px)
     initial = initial_posture(model, j3, clicks=j2)
-    steps["initial"] = lap()
+    lap("initial")
     # 2. the body in the clicked frame
     def outline(row):
         if masks is None or config.silhouette_sigma_px is None:
@@ -538,7 +537,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     obs0 = replace(frame_observations(traj, row0, clicks=j2), **outline(row0))
     body = fit(model, [obs0], initial, config.body)
     shape = body.state
-    steps["body"] = lap()
+    lap("body")
     # 3. tracked points attached to their parts
     parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                           outlier=config.body.outlier)
@@ -557,7 +556,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
         shape = body.state
         parts, local = attach(model, shape, np.nan_to_num(traj.xyz[row0], nan=1e6),
                               outlier=config.body.outlier)
-    steps["attachment"] = lap()
+    lap("attachment")
     # 4. every frame's motion, outward from the clicked frame: each starts from its
     # predecessors' (constant angular velocity), so a limb with few points follows
     # the motion instead of starting from the clicked frame's posture
@@ -670,7 +669,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
     if work is not None:
         traj, found = work.trajectories(), work.found.copy()
     hidden = np.stack([hidden_in(row, seen[row]) for row in range(len(frames))])
-    steps["frame_after_frame"] = lap()
+    lap("frame_after_frame")
     # 4b. the lengths over key frames, then the points attached again with them
     if config.keyframes > 1 and len(frames) > 2:
         keys = np.unique(np.r_[row0, np.round(np.linspace(0, len(frames) - 1,
@@ -687,7 +686,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                    traj, row, parts=parts, local=local, attach_sigma=config.attach_sigma,
                    max_attached=config.max_attached).attached)
                for row, o in enumerate(obs)]
-    steps["keyframes"] = lap()
+    lap("keyframes")
     # 5. smoothing, every frame independently (in parallel): the mean of its neighbours'
     # postures as its reference; a hidden DoF's reference is its gap's interpolation
     def refit(rows, thetas, per_frame, desc):
@@ -707,7 +706,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
 
     if config.smooth and len(frames) > 2:
         thetas = refit(range(len(frames)), thetas, per_frame, "smooth")
-    steps["smoothing"] = lap()
+    lap("smoothing")
     # 6. the points the tracking lost, re-acquired where the model sees them; their
     # frames refitted
     tracks = None
@@ -734,7 +733,7 @@ def fit_sequence(model: BodyModel, cameras: Sequence[Camera], traj: Trajectories
                     silhouettes=obs[k].silhouettes, inside=obs[k].inside, joints=obs[k].joints)
             thetas = refit(rows, thetas, per_frame, "refit")
         tracks = replace(traj, xyz=traj.xyz @ R, cov=R.T @ traj.cov @ R)
-    steps["reacquisition"] = lap()
+    lap("reacquisition")
     for k in range(len(frames)):
         per_frame[k] = {**per_frame[k], "reacquired": int(found[k])}
     state = replace(shape, theta=thetas)
