@@ -294,6 +294,97 @@ def test_a_point_hidden_longer_than_the_pause_waits_as_long_as_its_neighbours_ca
     assert np.sqrt(np.nanmean(err**2)) < 2.0 * np.sqrt(np.nanmean(e_rest**2))
 
 
+def test_a_point_whose_match_fails_is_retried_from_its_neighbours_motion(plane, monkeypatch):
+    """A wrong box-search result (as a wrong correlation peak gives): the first pass's
+    temporal match fails; the retry, from the motion the neighbours were tracked with in
+    that frame, finds the point where it is, as accurately as its neighbours."""
+    from mocaplab.tracking import tracker
+
+    images, rig, xy0, truth = plane
+
+    def chosen(xy):  # one grid point in seven, wherever the chunk holds it
+        k = np.rint(xy[:, 0] / 4).astype(int) + 3 * np.rint(xy[:, 1] / 4).astype(int)
+        return k % 7 == 0
+
+    bad = chosen(xy0[1])
+    search = tracker._Chunk._search
+
+    def wrong_peak(self, row, prev, cur, c, prev_xy, inside):
+        start, found = search(self, row, prev, cur, c, prev_xy, inside)
+        if row == 3 and c == self.tpl:  # one frame, the template camera: 25 px off,
+            hit = np.nonzero(chosen(self.first_xy[self.tpl]))[0]
+            start, found = start.copy(), found.copy()
+            start[hit] += [25.0, -10.0]
+            found[hit[::2]] = False     # half of them with no candidate at all
+        return start, found
+
+    monkeypatch.setattr(tracker._Chunk, "_search", wrong_peak)
+    cfg = TrackingConfig(pause=0)       # a point lost ends, so the first pass alone shows
+    retried = track(images, rig, xy0, template=1, fps=50.0, config=cfg)
+    once = track(images, rig, xy0, template=1, fps=50.0,
+                 config=replace(cfg, retry_tracked=False))
+    seen = np.stack([np.stack([c.project(X) for c in rig]) for X in truth])
+    inside = np.all((seen > 10) & (seen < [230, 130]), axis=(0, 1, 3))  # far from the borders
+    picked, bad = bad, bad & inside
+    assert bad.sum() > 60
+    assert not once.tracked[3, bad].any()  # the first pass loses them all, in frame 3:
+    failed = np.isin(once.status, [STATUS.index("lost: no good correlation in the search box"),
+                                   STATUS.index("lost: temporal matching failed")])
+    assert (bad & failed).sum() > 0.9 * bad.sum()  # most of them in the template camera
+    retry = bad & failed
+    # the retry keeps them to the end (the 3-D gate at 1 sigma drops a few good ones)
+    assert retried.tracked[-1, retry].mean() > 0.85
+    assert not retried.tracked[3:, bad & ~failed].any()  # the others are not retried
+    err = np.linalg.norm(retried.xyz - truth, axis=-1)
+    rest = ~bad & inside & retried.tracked.all(0)
+    e_bad = err[3:, retry][np.isfinite(err[3:, retry])]
+    assert np.sqrt(np.mean(e_bad**2)) < 1.5 * np.sqrt(np.mean(err[3:, rest] ** 2))
+    # the others are as they were without the retry
+    assert np.array_equal(retried.xyz[:, ~picked], once.xyz[:, ~picked], equal_nan=True)
+    loose = track(images, rig, xy0, template=1, fps=50.0, config=replace(cfg, retry_k=3.0))
+    assert loose.tracked[-1, retry].mean() > retried.tracked[-1, retry].mean()
+
+
+def test_a_retried_point_is_kept_where_its_neighbours_step_puts_it():
+    """The retry's 3-D gate against a plain loop: within retry_k standard deviations of the
+    neighbours' median step (their robust scatter plus its covariances), else dropped."""
+    from scipy.spatial import cKDTree
+
+    from mocaplab.tracking.tracker import _Chunk
+
+    g = np.random.default_rng(4)
+    ch = _Chunk.__new__(_Chunk)
+    ch.cfg = TrackingConfig()
+    N = 300
+    ch.xyz = np.full((3, N, 3), np.nan)
+    ch.xyz[1] = g.uniform(0, 0.5, (N, 3))
+    ch.xyz[2] = ch.xyz[1] + [0.02, 0.0, -0.01] + g.normal(0, 0.001, (N, 3))
+    ch.cov = np.tile(np.eye(3) * 1e-6, (3, N, 1, 1))
+    ch.sigma0 = np.ones((3, N))
+    ch.xy = np.zeros((3, 2, N, 2))
+    back = np.zeros(N, bool)
+    back[:60] = True
+    ch.xyz[2, :30] += g.normal(0, 0.004, (30, 3)) * [1, 1, 1]   # some of them off their step
+    before = ch.xyz[2].copy()
+    ch._gate_retried(2, back, ~back)
+    carry = np.nonzero(~back)[0]
+    tree = cKDTree(ch.xyz[1, carry])
+    for i in range(N):
+        if not back[i]:
+            assert np.array_equal(ch.xyz[2, i], before[i])
+            continue
+        _, nb = tree.query(ch.xyz[1, i], k=ch.cfg.neighbours)
+        steps = before[carry[nb]] - ch.xyz[1, carry[nb]]
+        med = np.median(steps, axis=0)
+        spread2 = sum((1.4826 * np.median(np.abs(steps[:, j] - med[j]))) ** 2 for j in range(3))
+        sig = np.sqrt(spread2 + 3e-6 + 3e-6)
+        keep = np.linalg.norm(before[i] - ch.xyz[1, i] - med) <= ch.cfg.retry_k * sig
+        assert np.isfinite(ch.xyz[2, i, 0]) == keep
+        assert np.isfinite(ch.xy[2, :, i]).all() == keep
+    kept = np.isfinite(ch.xyz[2, :60, 0])
+    assert 0 < kept[:30].sum() < 30 and kept[30:].mean() > 0.3   # it tells them apart
+
+
 def test_track_reads_frames_through_a_callable(plane):
     images, rig, xy0, _ = plane
     asked = []
@@ -324,6 +415,9 @@ def test_track_bad_arguments(plane):
         TrackingConfig(pause=-1)
     with pytest.raises(ConfigError, match="resume_neighbours"):
         TrackingConfig(resume_neighbours=9)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ConfigError, match="retry_k"):
+            TrackingConfig(retry_k=bad)
     assert pickle.loads(pickle.dumps(TrackingConfig())) == TrackingConfig()
 
 

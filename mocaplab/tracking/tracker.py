@@ -39,6 +39,13 @@ frame i+1 in each camera independently, then checked across the cameras:
    back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both make
    the trajectories better (see :class:`TrackingConfig`) and are off by
    default;
+   A point whose temporal match fails in the template camera (or whose box
+   holds no candidate) is retried once, in every camera, from where the
+   motion of its neighbours tracked into this frame puts it
+   (:meth:`_Chunk._retry_starts`: 0.3-0.7 px from the truth on the studio
+   walk, against 1-4 px for the box search of the points that fail), and kept
+   when every camera matched agrees and its 3-D step is its neighbours'
+   (``retry_tracked``);
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
@@ -106,7 +113,23 @@ class TrackingConfig:
     spatial: LSMConfig = field(default_factory=lambda: LSMConfig(round_trip=False))  # template
     #                               camera to the others
     radius: int = 4               # search box half side around the prediction, pixels
-    retry_radius: int = 12        # the one retry, around the neighbours' motion
+    retry_radius: int = 12        # the box search's one retry, around the neighbours' motion
+    retry_tracked: bool = True    # a point whose temporal match fails in the template camera
+    #                               (or whose box holds no candidate) is matched once more, in
+    #                               every camera, from where the motion of its neighbours
+    #                               tracked into this frame puts it; kept when every camera
+    #                               matched agrees and its 3-D step is its neighbours' (within
+    #                               resume_k sigmas).  Studio walk (dev runs of bench track's
+    #                               tracking): survival 0.764 -> 0.795, RMS 4.86 -> 4.85 mm,
+    #                               false after the filters 2.75 -> 2.85 %, true ones cut
+    #                               4.88 -> 4.91 %.  Retrying the disagreements too: 0.801,
+    #                               2.93 %, 5.21 % cut; without the every-camera rule 0.804,
+    #                               2.99 %, 5.28 %
+    retry_k: float = 1.0          # ... its 3-D step no farther from its neighbours' than this
+    #                               many standard deviations (their robust scatter and its own
+    #                               covariances; as resume_k).  It drops a few good points too
+    #                               (8 % on a moving plane); at 2 and 3 the studio walk keeps
+    #                               0.798 of its points, false 2.90 %, cut 4.99 %
     leader_spacing: int = 8       # points with no history: leaders this far apart (pixels)
     leader_levels: int = 2        # ... searched on the image pyramid's level 2 (quarter size)
     leader_radius: int = 12       # ... over this box at that level (48 pixels at full size)
@@ -187,7 +210,7 @@ class TrackingConfig:
                               f"{self.leader_levels!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("box_ncc", -1.0, 1.0), ("agreement", 0.0, np.inf),
                              ("surface_jump", 0.0, np.inf), ("surface_window", 0.0, np.inf),
-                             ("min_own_share", 0.0, 1.0),
+                             ("min_own_share", 0.0, 1.0), ("retry_k", 0.0, np.inf),
                              ("resume_k", 0.0, np.inf), ("carry_acceleration", 0.0, np.inf),
                              ("min_sigma_px", 0.0, np.inf),
                              ("min_image_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
@@ -626,12 +649,17 @@ class _Chunk:
                        patch=cfg.temporal.patch, min_contrast=cfg.temporal.min_contrast)
         return np.where((b.score >= cfg.box_ncc)[:, None], b.xy, np.nan)
 
-    def step(self, row: int, prev: _Frame, cur: _Frame) -> None:
-        cfg, C, N = self.cfg, self.C, self.N
-        live = self.alive & ~self.paused
-        if not live.any():
-            self._resume(row, cur)
-            return
+    def _measure(self, row: int, prev: _Frame, cur: _Frame, live: np.ndarray,
+                 starts: np.ndarray | None = None):
+        """Temporal matches (steps 1-3) of the points ``live`` in every camera.
+
+        From the prediction and its box search; with ``starts`` (C, N, 2), the
+        retry's start in every camera, the temporal LSM starts there instead
+        (NaN: the camera is not matched).  Returns positions, covariances and
+        success (C, N, ...) and, per camera, whether the box search found a
+        candidate.
+        """
+        C, N = self.C, self.N
         t_xy = np.full((C, N, 2), np.nan)
         t_cov = np.full((C, N, 2, 2), np.nan)
         t_ok = np.zeros((C, N), bool)
@@ -644,26 +672,43 @@ class _Chunk:
             H, W = cur.images[c].shape
             inside = live & (prev_xy[:, 0] >= 0) & (prev_xy[:, 1] >= 0) & \
                 (prev_xy[:, 0] <= W - 1) & (prev_xy[:, 1] <= H - 1)
-            pred = self._predict(row, c, prev_xy)
-            no_pred = inside & ~np.all(np.isfinite(pred), axis=1)
-            if np.any(no_pred):
-                pred[no_pred] = self._from_neighbours(prev, cur, c, prev_xy, pred, inside,
-                                                      no_pred)
-            start, found = self._find(prev, cur, c, prev_xy, pred, inside, cfg.radius)
-            # One retry with a larger box around the motion of the neighbours found.
-            again = inside & ~found
-            if np.any(again):
-                motion = start - prev_xy
-                nb = _neighbour_motion(prev_xy, found, motion, again, cfg.neighbours)
-                guess = np.full((N, 2), np.nan)
-                guess[again] = prev_xy[again] + np.where(np.isfinite(nb), nb,
-                                                         (pred - prev_xy)[again])
-                s2, f2 = self._find(prev, cur, c, prev_xy, guess, again, cfg.retry_radius)
-                start[f2], found[f2] = s2[f2], True
+            if starts is not None:
+                start = starts[c]
+                found = inside & np.all(np.isfinite(start), axis=1)
+            else:
+                start, found = self._search(row, prev, cur, c, prev_xy, inside)
             found_any[c] = found
             t_xy[c], t_cov[c], t_ok[c] = self._temporal(row, prev, cur, c, prev_xy, start,
                                                        found)
-        tpl = self.tpl
+        return t_xy, t_cov, t_ok, found_any
+
+    def _search(self, row: int, prev: _Frame, cur: _Frame, c: int, prev_xy, inside):
+        """Steps 1-2 in camera ``c``: the prediction, its box search, and the one retry of
+        the box with a larger box around the motion of the neighbours found."""
+        cfg, N = self.cfg, self.N
+        pred = self._predict(row, c, prev_xy)
+        no_pred = inside & ~np.all(np.isfinite(pred), axis=1)
+        if np.any(no_pred):
+            pred[no_pred] = self._from_neighbours(prev, cur, c, prev_xy, pred, inside, no_pred)
+        start, found = self._find(prev, cur, c, prev_xy, pred, inside, cfg.radius)
+        again = inside & ~found
+        if np.any(again):
+            motion = start - prev_xy
+            nb = _neighbour_motion(prev_xy, found, motion, again, cfg.neighbours)
+            guess = np.full((N, 2), np.nan)
+            guess[again] = prev_xy[again] + np.where(np.isfinite(nb), nb,
+                                                     (pred - prev_xy)[again])
+            s2, f2 = self._find(prev, cur, c, prev_xy, guess, again, cfg.retry_radius)
+            start[f2], found[f2] = s2[f2], True
+        return start, found
+
+    def _agree(self, cur: _Frame, t_xy, t_cov, t_ok, *, calibrate: bool):
+        """Steps 4-5: spatial LSM into every other camera and its agreement with that
+        camera's temporal match.  Returns the observations and covariances (C, N, ...) for
+        the intersection, the number of views kept and whether some camera disagreed.
+        ``calibrate``: the agreement's variance factors are estimated from these points
+        (else the last ones are used: a retry's few hard points would loosen them)."""
+        cfg, C, N, tpl = self.cfg, self.C, self.N, self.tpl
         obs = np.full((C, N, 2), np.nan)
         cov = np.zeros((C, N, 2, 2))
         obs[tpl], cov[tpl] = t_xy[tpl], t_cov[tpl]
@@ -675,11 +720,11 @@ class _Chunk:
             sel = t_ok[tpl] & t_ok[s]
             sp_xy, sp_cov, sp_ok = self._spatial(cur, s, t_xy[tpl], t_xy[s], sel)
             dist = _mahalanobis(t_xy[s] - sp_xy, self.floor(t_cov[s]) + self.floor(sp_cov))
-            # the factor of the points never lost: those found again are the harder ones
-            # (near contours), and would loosen the test for all
-            vf = self._variance_factor(dist[sp_ok & ~self.resumed])
-            self.factor[s] = vf
-            agree = sp_ok & (dist <= cfg.agreement * vf)
+            if calibrate:
+                # the factor of the points never lost: those found again are the harder
+                # ones (near contours), and would loosen the test for all
+                self.factor[s] = self._variance_factor(dist[sp_ok & ~self.resumed])
+            agree = sp_ok & (dist <= cfg.agreement * self.factor[s])
             disagree |= sp_ok & ~agree
             obs[s, agree], cov[s, agree] = sp_xy[agree], sp_cov[agree]
             if cfg.model_error:
@@ -687,12 +732,95 @@ class _Chunk:
                                               t_cov[s, agree] + sp_cov[agree],
                                               sp_cov[agree] if cfg.epipolar else None)
             n_views += agree
+        return obs, cov, n_views, disagree
+
+    def _retry_starts(self, row: int, obs: np.ndarray, go: np.ndarray, again: np.ndarray
+                      ) -> np.ndarray:
+        """Where the points ``again`` are retried in every camera (C, N, 2): their last
+        position moved by the median motion of their ``neighbours`` nearest points that
+        this frame has tracked, in that camera.
+
+        On the studio walk this lands 0.3-0.7 px from the truth (median) for the points the
+        first pass loses, against 1-4 px for their box search and 1.5-7 px for their
+        constant-velocity prediction: the neighbours' motion measured in this frame knows
+        the limb's acceleration, the point's own history does not."""
+        starts = np.full((self.C, self.N, 2), np.nan)
+        for c in range(self.C):
+            prev_xy = self.xy[row - 1, c].copy()
+            miss = again & ~np.all(np.isfinite(prev_xy), axis=1)
+            if np.any(miss):
+                prev_xy[miss] = self.rig[c].project(self.xyz[row - 1, miss])
+            motion = obs[c] - prev_xy
+            have = go & np.all(np.isfinite(motion), axis=1)
+            if np.count_nonzero(have) < self.cfg.resume_neighbours:
+                continue
+            nb = _neighbour_motion(prev_xy, have, motion, again, self.cfg.neighbours)
+            starts[c, again] = prev_xy[again] + nb
+        return starts
+
+    def _gate_retried(self, row: int, back: np.ndarray, go: np.ndarray) -> None:
+        """Keep the retried points ``back`` whose 3-D position lies where the 3-D step of
+        their nearest neighbours tracked by the first pass (``go``) puts them: within
+        ``resume_k`` standard deviations of the steps' robust scatter and its own covariance
+        (the gate of a point found again, :meth:`_resume`)."""
+        from scipy.spatial import cKDTree
+
+        cfg = self.cfg
+        idx = np.nonzero(back & np.isfinite(self.xyz[row, :, 0]))[0]
+        carry = np.nonzero(go & np.isfinite(self.xyz[row, :, 0])
+                           & np.isfinite(self.xyz[row - 1, :, 0]))[0]
+        k = min(cfg.neighbours, len(carry))
+        if not len(idx):
+            return
+        off = idx
+        if k >= cfg.resume_neighbours:
+            _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
+            nb = carry[nb.reshape(len(idx), k)]
+            steps = self.xyz[row, nb] - self.xyz[row - 1, nb]
+            med = np.median(steps, axis=1)
+            spread2 = np.sum((1.4826 * np.median(np.abs(steps - med[:, None]), axis=1)) ** 2,
+                             axis=1)
+            dev = np.linalg.norm(self.xyz[row, idx] - self.xyz[row - 1, idx] - med, axis=1)
+            sig = np.sqrt(spread2 + np.trace(self.cov[row, idx], axis1=-2, axis2=-1)
+                          + np.trace(self.cov[row - 1, idx], axis1=-2, axis2=-1))
+            off = idx[dev > cfg.retry_k * sig]
+        self.xyz[row, off] = np.nan
+        self.cov[row, off] = np.nan
+        self.sigma0[row, off] = np.nan
+        self.xy[row][:, off] = np.nan
+
+    def step(self, row: int, prev: _Frame, cur: _Frame) -> None:
+        cfg, N, tpl = self.cfg, self.N, self.tpl
+        live = self.alive & ~self.paused
+        if not live.any():
+            self._resume(row, cur)
+            return
+        warps = self.anchor_aff.copy(), self.spatial_aff.copy()
+        t_xy, t_cov, t_ok, found_any = self._measure(row, prev, cur, live)
+        obs, cov, n_views, disagree = self._agree(cur, t_xy, t_cov, t_ok, calibrate=True)
         go = live & t_ok[tpl] & (n_views >= 2)
-        self._intersect(row, obs, cov, go)
-        ended = live & ~np.isfinite(self.xyz[row, :, 0])
         reason = np.where(~found_any[tpl], NO_CORRELATION,
                           np.where(~t_ok[tpl], TEMPORAL,
                                    np.where(disagree, DISAGREE, SPATIAL)))
+        again = live & ~t_ok[tpl] if cfg.retry_tracked else np.zeros(N, bool)
+        if np.any(again):
+            # the one retry of a point that failed: from where this frame's tracked
+            # neighbours' motion puts it, with the warps it came into this frame with
+            self.anchor_aff[:, again], self.spatial_aff[:, again] = (warps[0][:, again],
+                                                                     warps[1][:, again])
+            starts = self._retry_starts(row, obs, go, again)
+            r_xy, r_cov, r_ok, _ = self._measure(row, prev, cur, again, starts)
+            r_obs, r_cov_obs, r_views, _ = self._agree(cur, r_xy, r_cov, r_ok,
+                                                       calibrate=False)
+            # stricter than the first pass: every camera matched must agree
+            back = again & r_ok[tpl] & (r_views >= 2) & (r_views >= r_ok.sum(0))
+            obs[:, back], cov[:, back] = r_obs[:, back], r_cov_obs[:, back]
+        else:
+            back = again
+        self._intersect(row, obs, cov, go | back)
+        if np.any(back):
+            self._gate_retried(row, back, go)
+        ended = live & ~np.isfinite(self.xyz[row, :, 0])
         fresh = ended & (self.status == TRACKED)
         self.status[fresh] = reason[fresh]
         if cfg.pause is None or cfg.pause > 0:
