@@ -881,8 +881,7 @@ class _Chunk:
         """Look for the paused points in ``row`` where their carriers' step puts them.
 
         In the template camera the point's first-frame patch is matched (with the warp
-        last found for it, as the anchored match, and with the simpler models of
-        :func:`_fallbacks` where that fails) from the prediction's projection; into
+        last found for it, as the anchored match) from the prediction's projection; into
         the other cameras spatially from there.  A point is found again when both
         converge within ``radius`` pixels of the prediction's projections, at least one
         other camera agrees, and the intersection passes its sigma0 test; the track then
@@ -920,24 +919,18 @@ class _Chunk:
             guess[c] = np.where(inside[:, None], g, np.nan)
         ok &= np.all(np.isfinite(guess[tpl]), axis=1)
         j = np.nonzero(ok)[0]
-        found_tpl = np.zeros(0, np.int64)
-        aff_new = np.zeros((0, 4))
-        todo = j
-        for model in [cfg.temporal, *_fallbacks(cfg.temporal)]:  # simpler ones where it fails
-            if not len(todo):
-                break
-            a = match(self.first.splines[tpl], cur.splines[tpl], self.first_xy[tpl, idx[todo]],
-                      guess[tpl, todo], affine=self.anchor_aff[tpl, idx[todo]],
-                      template_mask=self.first.masks[tpl], config=model, prefiltered=True,
-                      weights=self.weights(idx[todo], model.patch // 2, anchored=True))
-            near = np.linalg.norm(a.xy - guess[tpl, todo], axis=1) <= cfg.radius
+        if len(j):
+            a = match(self.first.splines[tpl], cur.splines[tpl], self.first_xy[tpl, idx[j]],
+                      guess[tpl, j], affine=self.anchor_aff[tpl, idx[j]],
+                      template_mask=self.first.masks[tpl], config=cfg.temporal, prefiltered=True,
+                      weights=self.weights(idx[j], cfg.temporal.patch // 2, anchored=True))
+            near = np.linalg.norm(a.xy - guess[tpl, j], axis=1) <= cfg.radius
             g = a.success & (a.ncc >= cfg.min_ncc) & near
-            obs[tpl, idx[todo[g]]] = a.xy[g]
-            cov[tpl, idx[todo[g]]] = a.cov_xy[g]
-            aff_new = np.concatenate([aff_new, a.params[g][:, [1, 2, 4, 5]]])
-            found_tpl = np.concatenate([found_tpl, idx[todo[g]]])
-            todo = todo[~g]
-        ok[todo] = False
+            ok[j[~g]] = False
+            obs[tpl, idx[j[g]]] = a.xy[g]
+            cov[tpl, idx[j[g]]] = a.cov_xy[g]
+            aff_new = a.params[g][:, [1, 2, 4, 5]]
+            found_tpl = idx[j[g]]
         # every other camera: the spatial match from the template camera's position, checked
         # as a tracked point's is, against the camera's own match from its first frame
         n_views = ok.astype(int)
@@ -980,7 +973,7 @@ class _Chunk:
             self.sigma0[row, off] = np.nan
             self.xy[row][:, off] = np.nan
         back = go & np.isfinite(self.xyz[row, :, 0])
-        if len(found_tpl) and back.any():
+        if len(j) and back.any():
             keep = np.isin(found_tpl, np.nonzero(back)[0])
             self.anchor_aff[tpl, found_tpl[keep]] = aff_new[keep]
         self.paused[back] = False
