@@ -319,7 +319,7 @@ def test_a_point_whose_match_fails_is_retried_from_its_neighbours_motion(plane, 
         return start, found
 
     monkeypatch.setattr(tracker._Chunk, "_search", wrong_peak)
-    cfg = TrackingConfig(pause=0)       # a point lost ends, so the first pass alone shows
+    cfg = TrackingConfig(pause=0, retry_tracked=True)  # a lost point ends: the first pass shows
     retried = track(images, rig, xy0, template=1, fps=50.0, config=cfg)
     once = track(images, rig, xy0, template=1, fps=50.0,
                  config=replace(cfg, retry_tracked=False))

@@ -45,7 +45,7 @@ frame i+1 in each camera independently, then checked across the cameras:
    (:meth:`_Chunk._retry_starts`: 0.3-0.7 px from the truth on the studio
    walk, against 1-4 px for the box search of the points that fail), and kept
    when every camera matched agrees and its 3-D step is its neighbours'
-   (``retry_tracked``);
+   (``retry_tracked``, off by default);
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame is carried on by the
@@ -114,17 +114,21 @@ class TrackingConfig:
     #                               camera to the others
     radius: int = 4               # search box half side around the prediction, pixels
     retry_radius: int = 12        # the box search's one retry, around the neighbours' motion
-    retry_tracked: bool = True    # a point whose temporal match fails in the template camera
+    retry_tracked: bool = False   # a point whose temporal match fails in the template camera
     #                               (or whose box holds no candidate) is matched once more, in
     #                               every camera, from where the motion of its neighbours
     #                               tracked into this frame puts it; kept when every camera
     #                               matched agrees and its 3-D step is its neighbours' (within
-    #                               resume_k sigmas).  Studio walk (dev runs of bench track's
-    #                               tracking): survival 0.764 -> 0.795, RMS 4.86 -> 4.85 mm,
-    #                               false after the filters 2.75 -> 2.85 %, true ones cut
-    #                               4.88 -> 4.91 %.  Retrying the disagreements too: 0.801,
-    #                               2.93 %, 5.21 % cut; without the every-camera rule 0.804,
-    #                               2.99 %, 5.28 %
+    #                               retry_k sigmas).  Studio walk (bench track): survival
+    #                               0.764 -> 0.795, RMS 4.86 -> 4.85 mm, false after the
+    #                               filters 2.75 -> 2.85 %, true ones cut 4.88 -> 4.91 %;
+    #                               retrying the disagreements too: 0.801, 2.93 %, 5.21 % cut;
+    #                               without the every-camera rule 0.804, 2.99 %, 5.28 %.  Off
+    #                               by default: the body fitting from these tracks on the
+    #                               demo's self-calibrated rig lost the hidden left arm (MPJPE
+    #                               21.3 mm against 11.4 mm, the left hand up to 0.31 m off in
+    #                               frames 8-20), although on the true rig it fits as well
+    #                               (bench fit: MPJPE 11.1 mm against 11.05 mm)
     retry_k: float = 1.0          # ... its 3-D step no farther from its neighbours' than this
     #                               many standard deviations (their robust scatter and its own
     #                               covariances; as resume_k).  It drops a few good points too
