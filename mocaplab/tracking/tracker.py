@@ -37,9 +37,8 @@ frame i+1 in each camera independently, then checked across the cameras:
    covariances is added to its covariance as a model error
    (:func:`_model_error`; the first frame's spatial matches are matched
    back instead, as :func:`mocaplab.lsm.match`'s round trip).  Both make
-   the trajectories better (see :class:`TrackingConfig`) and are off by
-   default;
-   A point whose temporal match fails in the template camera (or whose box
+   the trajectories better (see :class:`TrackingConfig`) and are on by
+   default.  A point whose temporal match fails in the template camera (or whose box
    holds no candidate) is retried once, in every camera, from where the
    motion of its neighbours tracked into this frame puts it
    (:meth:`_Chunk._retry_starts`: 0.3-0.7 px from the truth on the studio
@@ -799,7 +798,7 @@ class _Chunk:
         if not live.any():
             self._resume(row, cur)
             return
-        warps = self.anchor_aff.copy(), self.spatial_aff.copy()
+        warps = (self.anchor_aff.copy(), self.spatial_aff.copy()) if cfg.retry_tracked else None
         t_xy, t_cov, t_ok, found_any = self._measure(row, prev, cur, live)
         obs, cov, n_views, disagree = self._agree(cur, t_xy, t_cov, t_ok, calibrate=True)
         go = live & t_ok[tpl] & (n_views >= 2)
