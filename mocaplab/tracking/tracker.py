@@ -276,6 +276,14 @@ def _neighbour_motion(xy_from: np.ndarray, have: np.ndarray, motion: np.ndarray,
     return np.median(motion[have][idx], axis=1)
 
 
+def _robust_step(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Median (M, 3) of neighbours' 3-D steps (M, K, 3), NaN ignored, and its robust variance
+    (M,): the squared 1.4826 MAD of each coordinate, summed."""
+    med = np.nanmedian(steps, axis=1)
+    mad = np.nanmedian(np.abs(steps - med[:, None]), axis=1)
+    return med, np.sum((1.4826 * mad) ** 2, axis=1)
+
+
 def _leaders(xy: np.ndarray, candidates: np.ndarray, spacing: int) -> np.ndarray:
     """A sparse subset of ``candidates`` (indices): the first point of every spacing^2 cell."""
     idx = np.nonzero(candidates)[0]
@@ -652,6 +660,15 @@ class _Chunk:
                        patch=cfg.temporal.patch, min_contrast=cfg.temporal.min_contrast)
         return np.where((b.score >= cfg.box_ncc)[:, None], b.xy, np.nan)
 
+    def _previous_xy(self, row: int, c: int, sel: np.ndarray) -> np.ndarray:
+        """The points' positions (N, 2) in camera ``c`` at ``row - 1``; those of ``sel`` not
+        measured there in that frame: where their 3-D position projects."""
+        prev_xy = self.xy[row - 1, c].copy()
+        lost = sel & ~np.all(np.isfinite(prev_xy), axis=1)
+        if np.any(lost):
+            prev_xy[lost] = self.rig[c].project(self.xyz[row - 1, lost])
+        return prev_xy
+
     def _measure(self, row: int, prev: _Frame, cur: _Frame, live: np.ndarray,
                  starts: np.ndarray | None = None):
         """Temporal matches (steps 1-3) of the points ``live`` in every camera.
@@ -668,10 +685,7 @@ class _Chunk:
         t_ok = np.zeros((C, N), bool)
         found_any = np.zeros((C, N), bool)
         for c in range(C):
-            prev_xy = self.xy[row - 1, c].copy()
-            lost = live & ~np.all(np.isfinite(prev_xy), axis=1)
-            if np.any(lost):  # not measured in this camera last frame: where it should be
-                prev_xy[lost] = self.rig[c].project(self.xyz[row - 1, lost])
+            prev_xy = self._previous_xy(row, c, live)
             H, W = cur.images[c].shape
             inside = live & (prev_xy[:, 0] >= 0) & (prev_xy[:, 1] >= 0) & \
                 (prev_xy[:, 0] <= W - 1) & (prev_xy[:, 1] <= H - 1)
@@ -749,10 +763,7 @@ class _Chunk:
         the limb's acceleration, the point's own history does not."""
         starts = np.full((self.C, self.N, 2), np.nan)
         for c in range(self.C):
-            prev_xy = self.xy[row - 1, c].copy()
-            miss = again & ~np.all(np.isfinite(prev_xy), axis=1)
-            if np.any(miss):
-                prev_xy[miss] = self.rig[c].project(self.xyz[row - 1, miss])
+            prev_xy = self._previous_xy(row, c, again)
             motion = obs[c] - prev_xy
             have = go & np.all(np.isfinite(motion), axis=1)
             if np.count_nonzero(have) < self.cfg.resume_neighbours:
@@ -764,25 +775,22 @@ class _Chunk:
     def _gate_retried(self, row: int, back: np.ndarray, go: np.ndarray) -> None:
         """Keep the retried points ``back`` whose 3-D position lies where the 3-D step of
         their nearest neighbours tracked by the first pass (``go``) puts them: within
-        ``resume_k`` standard deviations of the steps' robust scatter and its own covariance
-        (the gate of a point found again, :meth:`_resume`)."""
+        ``retry_k`` standard deviations of the steps' robust scatter and its own covariances
+        (as the gate of a point found again, :meth:`_resume`)."""
         from scipy.spatial import cKDTree
 
         cfg = self.cfg
         idx = np.nonzero(back & np.isfinite(self.xyz[row, :, 0]))[0]
         carry = np.nonzero(go & np.isfinite(self.xyz[row, :, 0])
                            & np.isfinite(self.xyz[row - 1, :, 0]))[0]
-        k = min(cfg.neighbours, len(carry))
         if not len(idx):
             return
+        k = min(cfg.neighbours, len(carry))
         off = idx
         if k >= cfg.resume_neighbours:
             _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
             nb = carry[nb.reshape(len(idx), k)]
-            steps = self.xyz[row, nb] - self.xyz[row - 1, nb]
-            med = np.median(steps, axis=1)
-            spread2 = np.sum((1.4826 * np.median(np.abs(steps - med[:, None]), axis=1)) ** 2,
-                             axis=1)
+            med, spread2 = _robust_step(self.xyz[row, nb] - self.xyz[row - 1, nb])
             dev = np.linalg.norm(self.xyz[row, idx] - self.xyz[row - 1, idx] - med, axis=1)
             sig = np.sqrt(spread2 + np.trace(self.cov[row, idx], axis1=-2, axis2=-1)
                           + np.trace(self.cov[row - 1, idx], axis1=-2, axis2=-1))
@@ -900,12 +908,9 @@ class _Chunk:
         med = np.full((len(idx), 3), np.nan)
         spread2 = np.zeros(len(idx))
         if carried.any():
-            sc = step[carried]
-            med[carried] = np.nanmedian(sc, axis=1)
             # the carriers' steps scatter about their median as the patch bends and turns:
             # their robust spread, summed over the frames carried, is the prediction's variance
-            mad = np.nanmedian(np.abs(sc - med[carried][:, None]), axis=1)
-            spread2[carried] = np.sum((1.4826 * mad) ** 2, axis=1)
+            med[carried], spread2[carried] = _robust_step(step[carried])
         self.pred_xyz[idx] += med
         self.pred_var[idx] += spread2
         pred = self.pred_xyz[idx]
