@@ -270,6 +270,31 @@ def test_track_finds_lost_points_again_after_a_gap(plane):
     assert np.sqrt(np.mean(e_back**2)) < 2.0 * np.sqrt(np.mean(e_rest**2))
 
 
+def test_a_point_seen_by_three_cameras_is_found_again_where_the_rays_meet(plane):
+    """resume_rays: a point found again in the template camera and two others is checked by
+    the rays' sigma0, not by the other cameras' first-frame patches."""
+    images, rig, xy0, truth = plane
+    seq = images.copy()
+    y0, y1, x0, x1 = 50, 95, 70, 120
+    seq[2, 1, y0:y1, x0:x1] = 128.0
+    at2 = rig[1].project(truth[2])
+    hit = (at2[:, 0] > x0 + 7) & (at2[:, 0] < x1 - 7) & (at2[:, 1] > y0 + 7) & (at2[:, 1] < y1 - 7)
+    found = {}
+    for name, cfg in {"rays": TrackingConfig(resume_rays=True),
+                      "patches": TrackingConfig(),
+                      "strict": TrackingConfig(resume_rays=True, resume_sigma0=1e-6)}.items():
+        tr = track(seq, rig, xy0, template=1, fps=50.0, config=cfg)
+        assert not tr.tracked[2, hit].any()
+        found[name] = hit & tr.tracked[-1]
+        if name == "rays":
+            err = np.linalg.norm(tr.xyz[3:] - truth[3:], axis=-1)
+            rest = ~hit & tr.tracked.all(0)
+            e_back = err[:, found[name]][np.isfinite(err[:, found[name]])]
+            assert np.sqrt(np.mean(e_back**2)) < 2.0 * np.sqrt(np.nanmean(err[:, rest] ** 2))
+    assert found["rays"].sum() >= 0.9 * hit.sum() and found["patches"].sum() >= 0.9 * hit.sum()
+    assert found["strict"].sum() <= 0.1 * hit.sum()  # the rays never meet within 1e-6 sigmas
+
+
 def test_a_point_hidden_longer_than_the_pause_waits_as_long_as_its_neighbours_carry_it():
     v, a = np.array([3.0, 1.0]), np.array([0.5, -0.2])      # image motion, px per frame (^2)
     images, rig, xy0, truth = plane_sequence(7, frames=10, velocity=v, acceleration=a)
@@ -545,6 +570,110 @@ def test_agreement_variance_factor_from_the_distances():
     assert ch._variance_factor(3.0 * d[:10]) == 1.0                # too few to calibrate
     ch.cfg = TrackingConfig(agreement_calibrated=False)
     assert ch._variance_factor(3.0 * d) == 1.0
+
+
+def test_rigid_motion_matches_a_plain_reference():
+    from scipy.spatial.transform import Rotation
+
+    from mocaplab.tracking.tracker import _rigid_motion
+
+    g = np.random.default_rng(11)
+    M, K = 40, 8
+    src = g.normal(0, 0.05, (M, K, 3))
+    R_true = Rotation.random(M, random_state=2).as_matrix()
+    dst = np.einsum("mij,mkj->mki", R_true, src) + g.normal(0, 1, (M, 1, 3))
+    dst += g.normal(0, 0.002, dst.shape)                       # not exactly rigid
+    src[0, 3] = np.nan
+    dst[1, :2] = np.nan
+    src[2, 3:] = np.nan                                        # 3 points left
+    dst[3, 2:] = np.nan                                        # 2: no fit
+    R, a, b, mse = _rigid_motion(src, dst)
+    for m in range(M):
+        ok = np.all(np.isfinite(src[m]), 1) & np.all(np.isfinite(dst[m]), 1)
+        if ok.sum() < 3:
+            assert np.isnan(mse[m])
+            continue
+        p, q = src[m, ok], dst[m, ok]
+        rot, _ = Rotation.align_vectors(q - q.mean(0), p - p.mean(0))
+        assert np.allclose(R[m], rot.as_matrix(), atol=1e-9)
+        assert np.allclose(a[m], p.mean(0)) and np.allclose(b[m], q.mean(0))
+        res = q - q.mean(0) - (p - p.mean(0)) @ rot.as_matrix().T
+        assert mse[m] == pytest.approx(np.mean(np.sum(res**2, 1)), rel=1e-9)
+        assert np.linalg.det(R[m]) == pytest.approx(1.0)
+    assert 1e-6 < np.nanmedian(mse) < 3 * 3 * 0.002**2          # the noise, not zero
+
+
+def _turning_patch(rows=9, N=13, turn=0.12, seed=4):
+    """A patch of N points 5 cm across turning by ``turn`` rad per frame about a vertical axis
+    10 cm away, and walking 1 cm per frame; (rows, N, 3) true positions."""
+    from scipy.spatial.transform import Rotation
+
+    g = np.random.default_rng(seed)
+    P = np.c_[g.uniform(-0.025, 0.025, (N, 2)), np.zeros(N)] + [0.1, 0.0, 2.0]
+    P[0, :2] = [0.1, 0.0]                                    # the paused point, in the middle
+    axis = np.array([0.0, 0.0, 2.0])
+    return np.stack([Rotation.from_rotvec([0, turn * k, 0]).apply(P - axis) + axis
+                     + [0.01 * k, 0, 0] for k in range(rows)])
+
+
+def test_a_paused_point_is_predicted_by_its_carriers_rigid_motion():
+    """carry="rigid": the first position moved by the carriers' rigid motion, not the last
+    (already drifted) position moved by their steps; an honest variance that does not grow
+    with the wait; a carrier that slid off the patch is left out."""
+    from mocaplab.tracking.tracker import _Chunk
+
+    truth = _turning_patch()
+    rows, N = truth.shape[:2]
+    sigma = 0.0005
+    pred, var = {}, {}
+    for carry in ("rigid", "step"):
+        ch = _Chunk.__new__(_Chunk)
+        ch.cfg, ch.fps = TrackingConfig(carry=carry), 50.0
+        ch.xyz = truth + np.random.default_rng(6).normal(0, sigma, truth.shape)
+        ch.cov = np.broadcast_to(sigma**2 * np.eye(3), (rows, N, 3, 3)).copy()
+        ch.xyz[1, 0] += [0.0, 0.005, 0.0]                   # drifted 5 mm before it is lost
+        ch.xyz[2:, 0] = np.nan                               # lost in frame 2
+        ch.xyz[4:, 5] += [0.0, 0.004, 0.0]                  # a carrier slides 4 mm off, slowly
+        ch.xyz[4:, 5] += np.arange(rows - 4)[:, None] * [0.0, 0.002, 0.0]
+        ch.carriers = np.full((N, 8), -1)
+        ch.pred_xyz = np.full((N, 3), np.nan)
+        ch.pred_var = np.zeros(N)
+        ch.status = np.zeros(N, np.int64)
+        ch.pending = np.zeros(N, np.int64)
+        ch.paused = np.zeros(N, bool)
+        ch.pause_row = np.zeros(N, np.int64)
+        ch.alive = np.ones(N, bool)
+        lost = np.zeros(N, bool)
+        lost[0] = True
+        ch._pause(2, lost)
+        assert (ch.carriers[0] > 0).sum() == 8 and ch.paused[0]
+        idx = np.array([0])
+        for row in range(2, rows):
+            step = ch._carrier_steps(row, idx)
+            carried = np.sum(np.isfinite(step[..., 0]), axis=1) >= 3
+            if carry == "rigid":
+                ch._rigid_prediction(row, idx, step, carried)
+            else:
+                from mocaplab.tracking.tracker import _robust_step
+                med, spread2 = _robust_step(step)
+                ch.pred_xyz[idx] += med
+                ch.pred_var[idx] += spread2
+            pred[carry, row], var[carry, row] = ch.pred_xyz[0].copy(), ch.pred_var[0]
+    err = {k: np.linalg.norm(pred[k] - truth[k[1], 0]) for k in pred}
+    for row in (3, rows - 1):
+        assert err["rigid", row] < 0.0025                        # the noise of a few points
+        assert err["step", row] > 0.004                          # its drift carried on
+        assert err["rigid", row] < 3 * np.sqrt(var["rigid", row])  # honest
+        assert np.sqrt(var["rigid", row]) > sigma                # ... and not the noise alone
+    assert err["rigid", 3] > 1e-5                                # noise: not exact
+    assert var["rigid", rows - 1] < 2.0 * var["rigid", 3]       # does not grow with the wait
+    with pytest.raises(ConfigError, match="carry"):
+        TrackingConfig(carry="median")
+    for bad in (0.0, -1.0, np.inf, True):
+        with pytest.raises(ConfigError, match="resume_sigma0"):
+            TrackingConfig(resume_sigma0=bad)
+    with pytest.raises(ConfigError, match="resume_rays"):
+        TrackingConfig(resume_rays=1)
 
 
 def test_a_carrier_taken_by_another_surface_carries_no_more():

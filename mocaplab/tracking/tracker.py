@@ -47,19 +47,22 @@ frame i+1 in each camera independently, then checked across the cameras:
    (``retry_tracked``, off by default);
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
-7. **lost and found again**: a point lost in a frame is carried on by the
-   median 3-D step of its nearest tracked neighbours (as long as they are
-   tracked, or up to ``pause`` frames) and looked for there each frame, its
-   first frame's patch matched in the template camera (as the anchored
-   match), then spatially into the
-   other cameras and checked against their own matches from the first
-   frame; found within ``resume_k`` standard deviations of the carried
-   position (the carriers' robust scatter, summed over the frames, and its
-   own covariance), it goes on.  On the studio walk a point's last position
-   before it is lost is already 3.6 mm off (median; p90 15 mm), while its
-   neighbours' step alone carries the true position within 0.8 mm: the
-   points lost are mostly those that drifted first, and the gate keeps the
-   ones found again near where their neighbours put them.
+7. **lost and found again**: a point lost in a frame waits, carried by its
+   nearest neighbours in the first frame (as long as enough of them are
+   tracked, or up to ``pause`` frames): the rigid motion that takes them
+   from the first frame to this one (Horn 1987) predicts where it is, with
+   their residual scatter as the prediction's variance (``carry``).  It is
+   looked for there each frame: its first frame's patch matched in the
+   template camera (as the anchored match), then spatially into the other
+   cameras, each checked against its own match from the first frame (with
+   ``resume_rays``, off by default, where three or more cameras see it the
+   rays must meet within their sigmas instead).  Found within ``resume_k``
+   standard deviations of the prediction, it goes on.  On the studio walk
+   a point's last position before it is lost is already 3.6 mm off (median;
+   p90 15 mm): the points lost are mostly those that drifted first, which is
+   why the prediction starts from the first frame, not from the last
+   position (5.0 mm from the truth against 7.2 mm, for the points seen
+   throughout; the neighbours themselves have drifted by 4 mm there).
 
 :func:`track` runs it for all points, in spatially compact chunks that can go
 through any ``concurrent.futures``-style executor; each chunk reads frames as
@@ -69,6 +72,7 @@ frames per camera and the first frame (for the anchored matches).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -180,6 +184,34 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
+    carry: str = "rigid"          # the prediction of a waiting point: "rigid", its first
+    #                               frame's position moved by the rigid motion of its carriers
+    #                               (its nearest neighbours there) since the first frame, or by
+    #                               their mean shift alone where that predicts it better (the
+    #                               carriers too few or too close together for their rotation
+    #                               to be known), the fit's residual scatter its variance;
+    #                               "step", its last position moved by the carriers' median 3-D
+    #                               step frame after frame, their scatter summed.  A point is
+    #                               mostly lost after it drifted: on the studio walk the rigid
+    #                               prediction lands 6.1 mm from the truth (median, points seen
+    #                               throughout) against 7.2 mm, and its variance does not grow
+    #                               with the wait
+    resume_rays: bool = False     # a waiting point found in the template camera and matched
+    #                               spatially into two or more other cameras is checked by the
+    #                               rays' agreement (the intersection's sigma0 at most
+    #                               resume_sigma0) instead of each camera's match of its first
+    #                               frame's patch, which fails where the patch has turned or
+    #                               changed (it passes 28 % of the spatial matches on the walk).
+    #                               Studio walk (dev runs of bench track's data): survival
+    #                               0.794 -> 0.820, RMS 4.84 -> 4.89 mm, error over predicted
+    #                               sigma 1.51 -> 1.54, false after the filters 2.89 -> 2.89 %,
+    #                               true ones cut 5.00 -> 5.53 %.  Off by default: a rays check
+    #                               of a template camera that slipped onto a look-alike patch
+    #                               passes (three rays meet on the wrong point), and on the
+    #                               small studio the new points measured in the holes it leaves
+    #                               pass their first spatial check less often (43 of 80, 57 of
+    #                               75 without it)
+    resume_sigma0: float = 1.0    # ... the rays' largest a-posteriori sigma0
     own_surface: bool = True      # the template camera's patches weigh only the pixels of
     #                               the point's own surface (the first frame's depths split the
     #                               template image at occluding contours), mapped into later
@@ -204,6 +236,12 @@ class TrackingConfig:
                                        or self.pause < 0):
             raise ConfigError(f"TrackingConfig.pause: expected None or an integer >= 0, got "
                               f"{self.pause!r}")
+        if self.carry not in ("rigid", "step"):
+            raise ConfigError(f"TrackingConfig.carry: expected 'rigid' or 'step', got "
+                              f"{self.carry!r}")
+        if not isinstance(self.resume_rays, bool):
+            raise ConfigError(f"TrackingConfig.resume_rays: expected True or False, got "
+                              f"{self.resume_rays!r}")
         if self.resume_neighbours > self.neighbours:
             raise ConfigError(f"TrackingConfig.resume_neighbours: expected at most neighbours "
                               f"({self.neighbours}), got {self.resume_neighbours!r}")
@@ -215,6 +253,7 @@ class TrackingConfig:
                              ("surface_jump", 0.0, np.inf), ("surface_window", 0.0, np.inf),
                              ("min_own_share", 0.0, 1.0), ("retry_k", 0.0, np.inf),
                              ("resume_k", 0.0, np.inf), ("carry_acceleration", 0.0, np.inf),
+                             ("resume_sigma0", 0.0, np.inf),
                              ("min_sigma_px", 0.0, np.inf),
                              ("min_image_sigma_px", 0.0, np.inf), ("max_sigma0", 0.0, np.inf)):
             v = getattr(self, name)
@@ -282,6 +321,31 @@ def _robust_step(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     med = np.nanmedian(steps, axis=1)
     mad = np.nanmedian(np.abs(steps - med[:, None]), axis=1)
     return med, np.sum((1.4826 * mad) ** 2, axis=1)
+
+
+def _rigid_motion(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Least squares rigid motions (Horn 1987; Kabsch) of M sets of K points, NaN rows left
+    out: rotations (M, 3, 3), the centroids (M, 3) of ``src`` and ``dst`` it maps between
+    (``dst ~ R (src - a) + b``), and the mean squared residual (M,) (NaN where fewer than 3
+    points are given)."""
+    ok = np.all(np.isfinite(src), axis=-1) & np.all(np.isfinite(dst), axis=-1)
+    w = ok.astype(np.float64)
+    n = w.sum(1)
+    nn = np.maximum(n, 1.0)[:, None]
+    a = np.einsum("mk,mki->mi", w, np.where(ok[..., None], src, 0.0)) / nn
+    b = np.einsum("mk,mki->mi", w, np.where(ok[..., None], dst, 0.0)) / nn
+    P = np.where(ok[..., None], src - a[:, None], 0.0)
+    Q = np.where(ok[..., None], dst - b[:, None], 0.0)
+    H = np.einsum("mki,mkj->mij", P, Q)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("mji,mkj->mik", Vt, U)))  # no reflection
+    D = np.tile(np.eye(3), (len(src), 1, 1))
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.einsum("mji,mjk,mlk->mil", Vt, D, U)
+    r = Q - np.einsum("mij,mkj->mki", R, P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mse = np.where(n >= 3, np.sum(w * np.sum(r * r, axis=-1), axis=1) / nn[:, 0], np.nan)
+    return R, a, b, mse
 
 
 def _leaders(xy: np.ndarray, candidates: np.ndarray, spacing: int) -> np.ndarray:
@@ -842,8 +906,11 @@ class _Chunk:
 
     # -- lost points: paused, carried by their neighbours, found again from the first frame --
     def _pause(self, row: int, lost: np.ndarray) -> None:
-        """Points ``lost`` at ``row`` wait to be found again: their position is carried on by
-        the median 3-D step of their nearest neighbours that were tracked into ``row``."""
+        """Points ``lost`` at ``row`` wait to be found again, carried by their nearest
+        neighbours tracked into ``row`` (``carriers``; nearest in the first frame with
+        ``carry="rigid"``, else in the last): their position is predicted by the carriers'
+        rigid motion since the first frame, or by their median 3-D step frame after frame
+        (:meth:`_resume`)."""
         from scipy.spatial import cKDTree
 
         idx = np.nonzero(lost)[0]
@@ -855,7 +922,15 @@ class _Chunk:
         if k < self.cfg.resume_neighbours:
             self.alive[idx] = False
             return
-        _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
+        if self.cfg.carry == "rigid":
+            carry = carry[np.isfinite(self.xyz[0, carry, 0])]
+            k = min(self.cfg.neighbours, len(carry))
+            if k < self.cfg.resume_neighbours:
+                self.alive[idx] = False
+                return
+            _, nb = cKDTree(self.xyz[0, carry]).query(self.xyz[0, idx], k=k)
+        else:
+            _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
         self.carriers[idx] = -1
         self.carriers[idx, :k] = carry[nb.reshape(len(idx), k)]
         self.pred_xyz[idx] = self.xyz[row - 1, idx]
@@ -888,6 +963,72 @@ class _Chunk:
             step[jerk] = np.nan
         return step
 
+    def _rigid_prediction(self, row: int, idx: np.ndarray, step: np.ndarray,
+                          carried: np.ndarray) -> None:
+        """``carry="rigid"``: where the paused points ``idx`` are at ``row``, and its variance.
+
+        The rigid motion (:func:`_rigid_motion`) that takes the carriers from the
+        first frame to ``row`` moves the point's first position; carriers more than
+        three times the median residual off the fit are left out of a second fit.  Its
+        variance (the trace of the prediction's covariance) is the point's own in the
+        first frame plus the residual scatter (corrected for the six parameters fitted,
+        no less than the carriers' own variances) times ``1 + 1/n + L^2 / S``: the
+        fit's error at the carriers' centroid, and its rotation's (the scatter over
+        ``S``, the carriers' summed squared distances from their centroid) levered out
+        to the point ``L`` from it.  The carriers' mean shift alone predicts it too,
+        with its own residual scatter times ``1 + 1/n``; the one with the smaller
+        variance is taken (the shift where a whole region is lost and its carriers sit
+        on one side of it: on a moving plane whose centre is hidden, the rigid
+        prediction alone finds 78 % of the points again in the first frame they are
+        seen, with the choice 98 %).  Points with fewer than ``resume_neighbours``
+        carriers left are no longer ``carried`` (updated in place).
+        """
+        nb = self.carriers[idx]
+        have = (nb >= 0) & np.isfinite(step[..., 0])
+        nbc = np.where(have, nb, 0)
+        src = np.where(have[..., None], self.xyz[0, nbc], np.nan)
+        dst = np.where(have[..., None], self.xyz[row, nbc], np.nan)
+        R, a, b, mse = _rigid_motion(src, dst)
+        r = np.linalg.norm(dst - (np.einsum("mij,mkj->mki", R, src - a[:, None]) + b[:, None]),
+                           axis=-1)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # rows without carriers
+            out = r > 3.0 * np.nanmedian(r, axis=1, keepdims=True)
+            own = np.where(have, np.trace(self.cov[row, nbc], axis1=-2, axis2=-1)
+                           + np.trace(self.cov[0, nbc], axis1=-2, axis2=-1), np.nan)
+            floor = np.nanmedian(own, axis=1)
+        keep = have & ~out
+        refit = out.any(1) & (keep.sum(1) >= 3)
+        if refit.any():
+            R[refit], a[refit], b[refit], mse[refit] = _rigid_motion(
+                np.where(keep[refit, :, None], src[refit], np.nan), dst[refit])
+            have[refit] = keep[refit]
+        n = have.sum(1).astype(np.float64)
+        X0 = self.xyz[0, idx]
+        # the rigid motion's prediction and its variance: the residual scatter, the fit's
+        # error at the centroid and its rotation's error levered out to the point
+        P = np.where(have[..., None], src - a[:, None], 0.0)
+        spread = np.maximum(np.sum(P * P, axis=(1, 2)), 1e-300)
+        lever = np.sum((X0 - a) ** 2, axis=1)
+        pred_r = np.einsum("mij,mj->mi", R, X0 - a) + b
+        var_r = np.fmax(mse * n / np.maximum(n - 2.0, 1.0), floor) * \
+            (1.0 + 1.0 / np.maximum(n, 1.0) + lever / spread)
+        # ... and the translation's alone, for carriers too few or too close together for
+        # their rotation to be known better than it matters
+        shift = np.where(have[..., None], dst - src, np.nan)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean_shift = np.nanmean(shift, axis=1)
+            mse_t = np.nanmean(np.sum((shift - mean_shift[:, None]) ** 2, axis=-1), axis=1)
+        pred_t = X0 + mean_shift
+        var_t = np.fmax(mse_t * n / np.maximum(n - 1.0, 1.0), floor) * (1.0 + 1.0 / np.maximum(n, 1.0))
+        rigid = ~(var_t < var_r)
+        pred = np.where(rigid[:, None], pred_r, pred_t)
+        var = np.trace(self.cov[0, idx], axis1=-2, axis2=-1) + np.where(rigid, var_r, var_t)
+        carried &= (n >= self.cfg.resume_neighbours) & np.isfinite(pred[:, 0]) & np.isfinite(var)
+        self.pred_xyz[idx] = np.where(carried[:, None], pred, np.nan)
+        self.pred_var[idx] = np.where(carried, var, 0.0)
+
     def _resume(self, row: int, cur: _Frame) -> None:
         """Look for the paused points in ``row`` where their carriers' step puts them.
 
@@ -911,8 +1052,11 @@ class _Chunk:
             # the carriers' steps scatter about their median as the patch bends and turns:
             # their robust spread, summed over the frames carried, is the prediction's variance
             med[carried], spread2[carried] = _robust_step(step[carried])
-        self.pred_xyz[idx] += med
-        self.pred_var[idx] += spread2
+        if cfg.carry == "rigid":
+            self._rigid_prediction(row, idx, step, carried)
+        else:
+            self.pred_xyz[idx] += med
+            self.pred_var[idx] += spread2
         pred = self.pred_xyz[idx]
         ok = carried.copy()
         obs = np.full((self.C, self.N, 2), np.nan)
@@ -941,7 +1085,8 @@ class _Chunk:
             found_tpl = idx[j[g]]
         # every other camera: the spatial match from the template camera's position, checked
         # as a tracked point's is, against the camera's own match from its first frame
-        n_views = ok.astype(int)
+        # every other camera: the spatial match from the template camera's position
+        spatial = {}
         for s in range(self.C):
             if s == tpl or not ok.any():
                 continue
@@ -951,31 +1096,41 @@ class _Chunk:
             start[idx] = guess[s]
             sel &= np.all(np.isfinite(start), axis=1)
             sp_xy, sp_cov, sp_ok = self._spatial(cur, s, obs[tpl], start, sel)
-            k = np.nonzero(sp_ok)[0]
-            if not len(k):
-                continue
-            t = match(self.first.splines[s], cur.splines[s], self.first_xy[s, k], sp_xy[k],
-                      template_mask=self.first.masks[s], config=cfg.check, prefiltered=True)
-            dist = _mahalanobis(t.xy - sp_xy[k], self.floor(t.cov_xy) + self.floor(sp_cov[k]))
             with np.errstate(invalid="ignore"):
-                good = t.success & (t.ncc >= cfg.min_ncc) & (dist <= cfg.agreement * self.factor[s]) \
-                    & (np.linalg.norm(sp_xy[k] - start[k], axis=1) <= cfg.radius)
-            k = k[good]
-            obs[s, k], cov[s, k] = sp_xy[k], sp_cov[k]
-            in_idx = np.zeros(self.N, bool)
-            in_idx[k] = True
-            n_views += in_idx[idx]
+                sp_ok &= np.linalg.norm(sp_xy - start, axis=1) <= cfg.radius
+            spatial[s] = sp_xy, sp_cov, sp_ok
+        # checked by the rays' agreement where three or more cameras see it (resume_rays),
+        # else, as a tracked point is, against each camera's own match from its first frame
+        n_spatial = sum(r[2].astype(int) for r in spatial.values()) if spatial else 0
+        by_rays = (n_spatial >= 2) if cfg.resume_rays else np.zeros(self.N, bool)
+        n_views = ok.astype(int)
+        for s, (sp_xy, sp_cov, sp_ok) in spatial.items():
+            keep = sp_ok & by_rays
+            k = np.nonzero(sp_ok & ~by_rays)[0]
+            if len(k):
+                t = match(self.first.splines[s], cur.splines[s], self.first_xy[s, k], sp_xy[k],
+                          template_mask=self.first.masks[s], config=cfg.check, prefiltered=True)
+                dist = _mahalanobis(t.xy - sp_xy[k], self.floor(t.cov_xy) + self.floor(sp_cov[k]))
+                with np.errstate(invalid="ignore"):
+                    good = t.success & (t.ncc >= cfg.min_ncc) & \
+                        (dist <= cfg.agreement * self.factor[s])
+                keep[k[good]] = True
+            obs[s, keep], cov[s, keep] = sp_xy[keep], sp_cov[keep]
+            n_views += keep[idx]
         go = np.zeros(self.N, bool)
         go[idx[ok & (n_views >= 2)]] = True
         if go.any():
             status = self.status.copy()  # a failed attempt does not end the point
             self._intersect(row, obs, cov, go)
             self.status[:] = status
-            # found where the carriers put it, within the prediction's spread and its own sigma
+            # found where the carriers put it, within the prediction's spread and its own
+            # sigma; checked by the rays: where they meet within their sigmas
             g = np.nonzero(go & np.isfinite(self.xyz[row, :, 0]))[0]
             dev = np.linalg.norm(self.xyz[row, g] - self.pred_xyz[g], axis=1)
             sig = np.sqrt(self.pred_var[g] + np.trace(self.cov[row, g], axis1=-2, axis2=-1))
-            off = g[dev > cfg.resume_k * sig]
+            with np.errstate(invalid="ignore"):
+                off = g[(dev > cfg.resume_k * sig)
+                        | (by_rays[g] & ~(self.sigma0[row, g] <= cfg.resume_sigma0))]
             self.xyz[row, off] = np.nan
             self.cov[row, off] = np.nan
             self.sigma0[row, off] = np.nan
