@@ -245,7 +245,8 @@ def test_track_stops_points_that_leave_with_a_reason(plane):
     assert np.all(tr.last[right & (tr.status > 0)] == 2) or np.all(tr.last[right] <= 3)
 
 
-def test_track_finds_lost_points_again_after_a_gap(plane):
+@pytest.mark.parametrize("carry", ["step", "rigid"])
+def test_track_finds_lost_points_again_after_a_gap(plane, carry):
     images, rig, xy0, truth = plane
     seq = images.copy()
     y0, y1, x0, x1 = 50, 95, 70, 120
@@ -253,8 +254,8 @@ def test_track_finds_lost_points_again_after_a_gap(plane):
     at2 = rig[1].project(truth[2])
     hit = (at2[:, 0] > x0 + 7) & (at2[:, 0] < x1 - 7) & (at2[:, 1] > y0 + 7) & (at2[:, 1] < y1 - 7)
     assert hit.sum() >= 20
-    tr = track(seq, rig, xy0, template=1, fps=50.0)
-    ended = track(seq, rig, xy0, template=1, fps=50.0, config=TrackingConfig(pause=0))
+    tr = track(seq, rig, xy0, template=1, fps=50.0, config=TrackingConfig(carry=carry))
+    ended = track(seq, rig, xy0, template=1, fps=50.0, config=TrackingConfig(pause=0, carry=carry))
     assert not tr.tracked[2, hit].any() and not ended.tracked[2, hit].any()  # lost in frame 2
     assert not ended.tracked[3:, hit].any()  # without the pause they end there
     assert np.all(ended.status[hit] > 0)
@@ -280,8 +281,8 @@ def test_a_point_seen_by_three_cameras_is_found_again_where_the_rays_meet(plane)
     at2 = rig[1].project(truth[2])
     hit = (at2[:, 0] > x0 + 7) & (at2[:, 0] < x1 - 7) & (at2[:, 1] > y0 + 7) & (at2[:, 1] < y1 - 7)
     found = {}
-    for name, cfg in {"rays": TrackingConfig(resume_rays=True),
-                      "patches": TrackingConfig(),
+    for name, cfg in {"rays": TrackingConfig(resume_rays=True, carry="rigid"),
+                      "patches": TrackingConfig(carry="rigid"),
                       "strict": TrackingConfig(resume_rays=True, resume_sigma0=1e-6)}.items():
         tr = track(seq, rig, xy0, template=1, fps=50.0, config=cfg)
         assert not tr.tracked[2, hit].any()

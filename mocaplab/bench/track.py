@@ -97,9 +97,12 @@ def _lk_tracks(frames: np.ndarray, rig: Rig, xy0: np.ndarray, template: int, fps
 
 
 def _round_trip(frames: np.ndarray, masks: np.ndarray, rig: Rig, xy0: np.ndarray, template: int,
-                depth: int, config: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+                depth: int, config: TrackingConfig, true_xy: np.ndarray | None = None
+                ) -> tuple[np.ndarray, ...]:
     """Template-camera round-trip error (N,) of ours and of LK: tracked over frames 0 .. depth,
-    then tracked anew (no history) from where they arrived back over depth .. 0."""
+    then tracked anew (no history) from where they arrived back over depth .. 0; and, with
+    ``true_xy`` (N, 2) the points' true positions in frame ``depth``, how far each arrived
+    there (N,), ours and LK's (else NaN)."""
     there = track(frames[: depth + 1], rig, xy0, template=template, config=config,
                   masks=masks[: depth + 1])
     back = track(frames[depth::-1], rig, there.xy[-1], template=template, config=config,
@@ -107,15 +110,22 @@ def _round_trip(frames: np.ndarray, masks: np.ndarray, rig: Rig, xy0: np.ndarray
     e_ours = np.linalg.norm(back.xy[-1, template] - xy0[template], axis=1)
     p = xy0[template].copy()
     ok = np.all(np.isfinite(p), axis=1)
+    at_depth = np.full_like(p, np.nan)
     path = list(range(depth + 1)) + list(range(depth - 1, -1, -1))
-    for a, b in pairwise(path):
+    for i, (a, b) in enumerate(pairwise(path)):
         idx = np.nonzero(ok)[0]
         q, good = lucas_kanade(frames[a, template], frames[b, template], p[idx], p[idx],
                                max_level=3)
         p[idx[good]] = q[good]
         ok[idx[~good]] = False
+        if i == depth - 1:
+            at_depth = np.where(ok[:, None], p, np.nan)
     e_lk = np.where(ok, np.linalg.norm(p - xy0[template], axis=1), np.nan)
-    return e_ours, e_lk
+    if true_xy is None:
+        true_xy = np.full_like(p, np.nan)
+    f_ours = np.linalg.norm(there.xy[-1, template] - true_xy, axis=1)
+    f_lk = np.linalg.norm(at_depth - true_xy, axis=1)
+    return e_ours, e_lk, f_ours, f_lk
 
 
 def _scores(traj: Trajectories, gt: _Truth) -> dict:
@@ -258,9 +268,11 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
     ]
     if full:
         sub = np.arange(0, N, max(1, N // 600))
-        trip_ours, trip_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl, min(5, T - 1),
-                                          config)
+        depth = min(5, T - 1)
+        trip_ours, trip_lk, fwd_ours, fwd_lk = _round_trip(images, masks, rig, xy0[:, sub], tpl,
+                                                           depth, config, gt.xy[depth, tpl, sub])
         both = np.isfinite(trip_ours) & np.isfinite(trip_lk)
+        fwd = both & np.isfinite(fwd_ours) & np.isfinite(fwd_lk)
         out += [
             Figure("round_trip_median_px", float(np.median(trip_ours[both])), "px",
                    peer={"name": lk_name, "value": float(np.median(trip_lk[both]))},
@@ -269,6 +281,11 @@ def _bench(ds: Dataset, *, prefix: str = "", thin: int = 1, full: bool = True) -
                         f"peer's)"),
             Figure("round_trip_over_lk", float(np.median(trip_ours[both]) /
                                                np.median(trip_lk[both])), "x", "<= 1"),
+            Figure("round_trip_forward_error_px", float(np.median(fwd_ours[fwd])), "px",
+                   peer={"name": lk_name, "value": float(np.median(fwd_lk[fwd]))},
+                   note=f"the same points in frame {depth}, median distance from the truth "
+                        f"where they arrived: what the round trip's consistency says about "
+                        f"accuracy ({int(fwd.sum())} points)"),
             Figure("half_to_whole_cost", t_all / t_half, "x", "<= 2.2",
                    note=f"{N // 2 + N % 2} points took {t_half:.1f} s"),
         ]

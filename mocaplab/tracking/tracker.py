@@ -48,10 +48,12 @@ frame i+1 in each camera independently, then checked across the cameras:
 6. **forward intersection** with the matcher's covariances
    (:func:`mocaplab.geometry.intersect`), its sigma0 tested;
 7. **lost and found again**: a point lost in a frame waits, carried by its
-   nearest neighbours in the first frame (as long as enough of them are
-   tracked, or up to ``pause`` frames): the rigid motion that takes them
-   from the first frame to this one (Horn 1987) predicts where it is, with
-   their residual scatter as the prediction's variance (``carry``).  It is
+   nearest neighbours (as long as enough of them are tracked, or up to
+   ``pause`` frames): their median 3-D step moves its position frame after
+   frame, their scatter summed as the prediction's variance; with
+   ``carry="rigid"`` the rigid motion that takes its nearest neighbours in
+   the first frame from there to this frame (Horn 1987) moves its first
+   position instead, with their residual scatter as the variance.  It is
    looked for there each frame: its first frame's patch matched in the
    template camera (as the anchored match), then spatially into the other
    cameras, each checked against its own match from the first frame (with
@@ -60,8 +62,8 @@ frame i+1 in each camera independently, then checked across the cameras:
    standard deviations of the prediction, it goes on.  On the studio walk
    a point's last position before it is lost is already 3.6 mm off (median;
    p90 15 mm): the points lost are mostly those that drifted first, which is
-   why the prediction starts from the first frame, not from the last
-   position (5.0 mm from the truth against 7.2 mm, for the points seen
+   why the rigid prediction starts from the first frame, not from the last
+   position (5.1 mm from the truth against 7.2 mm, for the points seen
    throughout; the neighbours themselves have drifted by 4 mm there).
 
 :func:`track` runs it for all points, in spatially compact chunks that can go
@@ -184,7 +186,7 @@ class TrackingConfig:
     #                               tracked to carry its predicted position
     resume_k: float = 1.0         # ... and found no farther from that prediction than this
     #                               many of its standard deviations
-    carry: str = "rigid"          # the prediction of a waiting point: "rigid", its first
+    carry: str = "step"           # the prediction of a waiting point: "rigid", its first
     #                               frame's position moved by the rigid motion of its carriers
     #                               (its nearest neighbours there) since the first frame, or by
     #                               their mean shift alone where that predicts it better (the
@@ -193,24 +195,32 @@ class TrackingConfig:
     #                               "step", its last position moved by the carriers' median 3-D
     #                               step frame after frame, their scatter summed.  A point is
     #                               mostly lost after it drifted: on the studio walk the rigid
-    #                               prediction lands 6.1 mm from the truth (median, points seen
+    #                               prediction lands 5.1 mm from the truth (median, points seen
     #                               throughout) against 7.2 mm, and its variance does not grow
-    #                               with the wait
+    #                               with the wait.  bench track: survival 0.764 -> 0.794, RMS
+    #                               4.86 -> 4.84 mm, false after the filters 2.75 -> 2.89 %,
+    #                               true ones cut 4.88 -> 4.995 %.  "step" by default: as with
+    #                               retry_tracked, the body fitting from the rigid tracks on
+    #                               the demo's self-calibrated rig lost the hidden left arm
+    #                               (MPJPE 19.3 mm against 11.4 mm, the left hand up to 0.30 m
+    #                               off in frames 0-15)
     resume_rays: bool = False     # a waiting point found in the template camera and matched
     #                               spatially into two or more other cameras is checked by the
     #                               rays' agreement (the intersection's sigma0 at most
     #                               resume_sigma0) instead of each camera's match of its first
     #                               frame's patch, which fails where the patch has turned or
     #                               changed (it passes 28 % of the spatial matches on the walk).
-    #                               Studio walk (dev runs of bench track's data): survival
-    #                               0.794 -> 0.820, RMS 4.84 -> 4.89 mm, error over predicted
-    #                               sigma 1.51 -> 1.54, false after the filters 2.89 -> 2.89 %,
-    #                               true ones cut 5.00 -> 5.53 %.  Off by default: a rays check
-    #                               of a template camera that slipped onto a look-alike patch
+    #                               Studio walk (dev runs of bench track's data, with
+    #                               carry="rigid"): survival 0.794 -> 0.820, RMS 4.84 -> 4.89
+    #                               mm, error over predicted sigma 1.51 -> 1.54, false after
+    #                               the filters 2.89 -> 2.89 %, true ones cut 5.00 -> 5.53 %
+    #                               (with "step": 0.764 -> 0.801, 4.88 mm, 2.93 %, 4.74 %).
+    #                               Off by default: a rays check of a template camera that
+    #                               slipped onto a look-alike patch
     #                               passes (three rays meet on the wrong point), and on the
     #                               small studio the new points measured in the holes it leaves
     #                               pass their first spatial check less often (43 of 80, 57 of
-    #                               75 without it)
+    #                               75 without it; both with carry="rigid")
     resume_sigma0: float = 1.0    # ... the rays' largest a-posteriori sigma0
     own_surface: bool = True      # the template camera's patches weigh only the pixels of
     #                               the point's own surface (the first frame's depths split the
@@ -979,9 +989,10 @@ class _Chunk:
         with its own residual scatter times ``1 + 1/n``; the one with the smaller
         variance is taken (the shift where a whole region is lost and its carriers sit
         on one side of it: on a moving plane whose centre is hidden, the rigid
-        prediction alone finds 78 % of the points again in the first frame they are
-        seen, with the choice 98 %).  Points with fewer than ``resume_neighbours``
-        carriers left are no longer ``carried`` (updated in place).
+        prediction alone finds 79 % of the points again in the first frame they are
+        seen, with the choice 100 %, the step prediction 90 %).  Points with fewer
+        than ``resume_neighbours`` carriers left are no longer ``carried`` (updated in
+        place).
         """
         nb = self.carriers[idx]
         have = (nb >= 0) & np.isfinite(step[..., 0])
