@@ -1112,7 +1112,7 @@ class _Chunk:
             spatial[s] = sp_xy, sp_cov, sp_ok
         # checked by the rays' agreement where three or more cameras see it (resume_rays),
         # else, as a tracked point is, against each camera's own match from its first frame
-        n_spatial = sum(r[2].astype(int) for r in spatial.values()) if spatial else 0
+        n_spatial = sum((r[2].astype(int) for r in spatial.values()), np.zeros(self.N, int))
         by_rays = (n_spatial >= 2) if cfg.resume_rays else np.zeros(self.N, bool)
         n_views = ok.astype(int)
         for s, (sp_xy, sp_cov, sp_ok) in spatial.items():
