@@ -926,21 +926,14 @@ class _Chunk:
         idx = np.nonzero(lost)[0]
         if not len(idx):
             return
-        carry = np.nonzero(np.isfinite(self.xyz[row - 1, :, 0])
-                           & np.isfinite(self.xyz[row, :, 0]))[0]
+        ref = 0 if self.cfg.carry == "rigid" else row - 1  # where the nearest are chosen
+        carry = np.nonzero(np.isfinite(self.xyz[row - 1, :, 0]) & np.isfinite(self.xyz[row, :, 0])
+                           & np.isfinite(self.xyz[ref, :, 0]))[0]
         k = min(self.cfg.neighbours, len(carry))
         if k < self.cfg.resume_neighbours:
             self.alive[idx] = False
             return
-        if self.cfg.carry == "rigid":
-            carry = carry[np.isfinite(self.xyz[0, carry, 0])]
-            k = min(self.cfg.neighbours, len(carry))
-            if k < self.cfg.resume_neighbours:
-                self.alive[idx] = False
-                return
-            _, nb = cKDTree(self.xyz[0, carry]).query(self.xyz[0, idx], k=k)
-        else:
-            _, nb = cKDTree(self.xyz[row - 1, carry]).query(self.xyz[row - 1, idx], k=k)
+        _, nb = cKDTree(self.xyz[ref, carry]).query(self.xyz[ref, idx], k=k)
         self.carriers[idx] = -1
         self.carriers[idx, :k] = carry[nb.reshape(len(idx), k)]
         self.pred_xyz[idx] = self.xyz[row - 1, idx]
@@ -1057,15 +1050,16 @@ class _Chunk:
             return
         step = self._carrier_steps(row, idx)
         carried = np.sum(np.isfinite(step[..., 0]), axis=1) >= cfg.resume_neighbours
-        med = np.full((len(idx), 3), np.nan)
-        spread2 = np.zeros(len(idx))
-        if carried.any():
-            # the carriers' steps scatter about their median as the patch bends and turns:
-            # their robust spread, summed over the frames carried, is the prediction's variance
-            med[carried], spread2[carried] = _robust_step(step[carried])
         if cfg.carry == "rigid":
             self._rigid_prediction(row, idx, step, carried)
         else:
+            med = np.full((len(idx), 3), np.nan)
+            spread2 = np.zeros(len(idx))
+            if carried.any():
+                # the carriers' steps scatter about their median as the patch bends and
+                # turns: their robust spread, summed over the frames carried, is the
+                # prediction's variance
+                med[carried], spread2[carried] = _robust_step(step[carried])
             self.pred_xyz[idx] += med
             self.pred_var[idx] += spread2
         pred = self.pred_xyz[idx]
@@ -1094,8 +1088,6 @@ class _Chunk:
             cov[tpl, idx[j[g]]] = a.cov_xy[g]
             aff_new = a.params[g][:, [1, 2, 4, 5]]
             found_tpl = idx[j[g]]
-        # every other camera: the spatial match from the template camera's position, checked
-        # as a tracked point's is, against the camera's own match from its first frame
         # every other camera: the spatial match from the template camera's position
         spatial = {}
         for s in range(self.C):
