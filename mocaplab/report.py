@@ -16,17 +16,17 @@ import os
 import re
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from .dataset import Dataset, atomic_write_text
-from .engine import environment
 from .errors import DatasetError
 
 __all__ = ["notebooks_dir", "poll_in_slices", "run_demo", "run_notebook", "run_stages",
            "stage_figures", "stage_pictures", "strip_widget_views", "summary_page",
-           "truth_figures"]
+           "truth_figures", "write_html"]
 
 
 def notebooks_dir() -> Path:
@@ -148,21 +148,23 @@ def strip_widget_views(nb) -> int:
 
 
 def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int = 900,
-                 progress: bool = False) -> dict:
-    """Execute one notebook with ``env`` set; write ``<name>.ipynb`` and ``<name>.html``.
+                 progress: bool = False, html: bool = True) -> dict:
+    """Execute one notebook with ``env`` set; write ``<name>.ipynb`` and (``html``)
+    ``<name>.html``.
 
     A cell that errors or runs longer than ``timeout`` seconds stops the
     notebook; the returned ``error`` names the cell.  While a cell runs, a
     line every ``HEARTBEAT_S`` seconds says which one; with ``progress`` a bar
-    counts the cells.  Widgets' outputs are left out of the HTML
-    (:func:`strip_widget_views`).
+    counts the cells.  ``env`` is given to the notebook's kernel alone (this
+    process's environment is left as it is, so notebooks may run in several
+    threads at once).  Without ``html``, :func:`write_html` makes the page
+    later.
     """
     from .progress import progress_bar
 
     try:
         import nbformat
         from nbclient.exceptions import CellExecutionError, CellTimeoutError
-        from nbconvert import HTMLExporter
     except ImportError:
         raise _missing("nbclient/nbconvert") from None
     nb = nbformat.read(path, as_version=4)
@@ -170,14 +172,14 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
     t0 = time.perf_counter()
     error = None
     code_cells = sum(c.cell_type == "code" for c in nb.cells)
-    with environment(env), _Heartbeat(path.name, len(nb.cells)) as beat, \
+    with _Heartbeat(path.name, len(nb.cells)) as beat, \
             progress_bar(total=code_cells, desc=path.stem, disable=not progress) as bar:
         client = _client_class()(nb, timeout=timeout, kernel_name="python3",
                                  resources={"metadata": {"path": str(out_dir)}},
                                  on_cell_start=beat.cell_started,
                                  on_cell_executed=lambda **_: bar.update())
         try:
-            client.execute()
+            client.execute(env={**os.environ, **env})
         except CellExecutionError as e:
             last = _ANSI.sub("", str(e)).strip().splitlines()[-1] if str(e) else "cell error"
             error = f"{beat.where()}: {last}"
@@ -185,13 +187,27 @@ def run_notebook(path: Path, out_dir: Path, env: dict[str, str], *, timeout: int
             error = f"{beat.where()}: did not finish within {timeout} s"
     seconds = time.perf_counter() - t0
     atomic_write_text(out_dir / path.name, nbformat.writes(nb))
-    html_nb = nbformat.from_dict(nb)
-    html_nb.metadata.pop("widgets", None)  # widgets cannot run in a static page
-    strip_widget_views(html_nb)
-    body, _ = HTMLExporter().from_notebook_node(html_nb)
-    atomic_write_text(out_dir / (path.stem + ".html"), _offline(body))
+    if html:
+        write_html(out_dir / path.name)
     return {"notebook": path.name, "html": path.stem + ".html", "seconds": round(seconds, 1),
             "cells": code_cells, "error": error}
+
+
+def write_html(executed: Path) -> Path:
+    """The static page of an executed notebook beside it (``<name>.html``): widgets' outputs
+    left out (:func:`strip_widget_views`), no script loaded from the network."""
+    try:
+        import nbformat
+        from nbconvert import HTMLExporter
+    except ImportError:
+        raise _missing("nbclient/nbconvert") from None
+    nb = nbformat.read(executed, as_version=4)
+    nb.metadata.pop("widgets", None)  # widgets cannot run in a static page
+    strip_widget_views(nb)
+    body, _ = HTMLExporter().from_notebook_node(nb)
+    page = executed.with_suffix(".html")
+    atomic_write_text(page, _offline(body))
+    return page
 
 
 _REMOTE_SCRIPT = re.compile(r"<script[^>]*\ssrc=[\"']https?://[^>]*>\s*</script>", re.I)
@@ -250,6 +266,22 @@ def _join_warm_up(proc):
     return None
 
 
+#: Notebooks that read only the studio's truth and none of the stages' results: a cold demo
+#: runs them in a second thread while it waits for the kernels' warm-up (which keeps one
+#: core) before the first notebook that matches.
+BESIDE_WARM_UP = ("05_body_model.ipynb",)
+
+
+def _save_stamps(path: Path, stamps: dict, results: list) -> None:
+    """The stamps of the notebooks whose pages are written, kept for the next run (a notebook
+    whose stamp is unchanged, that ran without error and whose page is there, is not executed
+    again)."""
+    for r in list(results):
+        if "stamp" in r:
+            stamps[r["notebook"]] = r
+    atomic_write_text(path, json.dumps(stamps, indent=2))
+
+
 def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str | None = None,
              timeout: int = 900, progress: bool = True) -> Path:
     """Synthesize (or reuse) the dataset, execute the notebooks, write ``report/index.html``.
@@ -259,6 +291,12 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
     saved results against the studio's truth (:func:`truth_figures`), lists
     their own precision figures (:func:`stage_figures`), draws a picture per
     stage and links the notebooks' HTML and the exports.
+
+    A second thread writes each notebook's HTML page while the next one runs
+    and, on a cold run, executes the notebooks of :data:`BESIDE_WARM_UP` while
+    the demo waits for the kernels' warm-up.  A notebook's stamp is saved once
+    its page is written, so an interrupted run executes again only what has
+    no page.
     """
     from data_synth import preset as make_preset
     from data_synth import synthesize
@@ -283,26 +321,58 @@ def run_demo(out: Path, *, preset: str = "default", seed: int = 0, dataset: str 
     report = out / "report"
     stamps_file = report / "stamps.json"
     stamps = json.loads(stamps_file.read_text()) if stamps_file.is_file() else {}
-    results = []
     env = {"MOCAPLAB_DATASET": str(ds.root.resolve()), "MOCAPLAB_QUICK": "0",
            "MOCAPLAB_PROGRESS": "0"}
-    for nb in sorted(notebooks_dir().glob("[0-9][0-9]_*.ipynb")):
-        if nb.name >= WARM_BEFORE:
-            warming = _join_warm_up(warming)
-        stamp = _stamp(nb, ds.root)
+    results, pages = [], []
+
+    def execute(nb: Path, *, bar: bool, note: str = "") -> None:
+        print(f"executing {nb.name}{note} ...", flush=True)
+        r = run_notebook(nb, report, env, timeout=timeout, progress=bar, html=False)
+        print(f"  {nb.name}: {r['seconds']} s" + (f", ERROR: {r['error']}" if r["error"] else ""),
+              flush=True)
+        results.append(r)   # list.append is atomic: the side lane's notebooks append too
+        pages.append(side.submit(publish, nb, r))
+
+    def publish(nb: Path, r: dict) -> None:
+        write_html(report / nb.name)
+        r["stamp"] = _stamp(nb, ds.root)    # kept for the next run once its page is written
+
+    def up_to_date(nb: Path) -> bool:
         prev = stamps.get(nb.name)
-        if prev and prev["stamp"] == stamp and prev["error"] is None \
-                and (report / prev["html"]).is_file():
-            print(f"{nb.name}: up to date", flush=True)
-            results.append(prev)
-            continue
-        print(f"executing {nb.name} ...", flush=True)
-        r = run_notebook(nb, report, env, timeout=timeout, progress=progress)
-        r["stamp"] = stamp
-        print(f"  {r['seconds']} s" + (f", ERROR: {r['error']}" if r["error"] else ""), flush=True)
-        results.append(r)
-        stamps[nb.name] = r
-        atomic_write_text(stamps_file, json.dumps(stamps, indent=2))
+        return bool(prev) and prev["stamp"] == _stamp(nb, ds.root) and prev["error"] is None \
+            and (report / prev["html"]).is_file()
+
+    # the side lane: the static pages, and the notebooks that read only the studio while
+    # the kernels' warm-up keeps one core and the next notebook waits for it
+    notebooks = sorted(notebooks_dir().glob("[0-9][0-9]_*.ipynb"))
+    side = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mocaplab-demo")
+    beside, running = set(), []
+    try:
+        for nb in notebooks:
+            if nb.name >= WARM_BEFORE and warming is not None:
+                if warming.is_alive():
+                    for b in notebooks:
+                        if b.name in BESIDE_WARM_UP and b.name > nb.name and not up_to_date(b):
+                            beside.add(b.name)
+                            running.append(side.submit(execute, b, bar=False,
+                                                       note=" (beside the kernels' warm-up)"))
+                warming = _join_warm_up(warming)
+            if nb.name in beside:
+                continue
+            if up_to_date(nb):
+                print(f"{nb.name}: up to date", flush=True)
+                results.append(stamps[nb.name])
+                continue
+            execute(nb, bar=progress)
+            _save_stamps(stamps_file, stamps, results)
+        for f in running:
+            f.result()
+        for f in list(pages):     # the side lane's notebooks have added theirs
+            f.result()
+        _save_stamps(stamps_file, stamps, results)
+    finally:
+        side.shutdown(wait=True, cancel_futures=True)
+    results.sort(key=lambda r: r["notebook"])
     _join_warm_up(warming)
     print("scoring the stages against the studio's truth ...", flush=True)
     studio = (ds.root / "truth" / "studio.json").is_file()

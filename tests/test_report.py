@@ -1,6 +1,7 @@
 """Running notebooks for the report: waits that cannot hang, errors that name the cell."""
 
 import asyncio
+import os
 import time
 from queue import Empty
 
@@ -62,3 +63,23 @@ def test_a_failing_cell_is_named(tmp_path):
     nb = notebook(tmp_path / "bad.ipynb", "x = 1", "raise RuntimeError('broken')")
     r = run_notebook(nb, tmp_path / "out", {}, timeout=60)
     assert r["error"] == "bad.ipynb, cell 2 of 2 (raise RuntimeError('broken')): RuntimeError: broken"
+
+
+@pytest.mark.slow
+def test_notebooks_in_two_threads_see_their_own_environment_and_leave_ours(tmp_path, monkeypatch):
+    from concurrent.futures import ThreadPoolExecutor
+
+    monkeypatch.delenv("MOCAPLAB_TEST_LANE", raising=False)
+    runs = []
+    for lane in ("a", "b"):
+        runs.append((notebook(tmp_path / f"{lane}.ipynb",
+                              "import os, time\ntime.sleep(1)\nlane = os.environ['MOCAPLAB_TEST_LANE']",
+                              f"assert lane == {lane!r}, lane"), lane))
+    with ThreadPoolExecutor(2) as pool:
+        out = list(pool.map(lambda r: run_notebook(r[0], tmp_path / "out",
+                                                   {"MOCAPLAB_TEST_LANE": r[1]}, timeout=60,
+                                                   html=r[1] == "a"), runs))
+    assert [r["error"] for r in out] == [None, None]
+    assert "MOCAPLAB_TEST_LANE" not in os.environ
+    assert (tmp_path / "out" / "a.html").is_file() and not (tmp_path / "out" / "b.html").is_file()
+    assert report.write_html(tmp_path / "out" / "b.ipynb").is_file()
