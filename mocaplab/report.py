@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration import correlation_warnings
 from .dataset import Dataset, atomic_write_text
 from .errors import DatasetError
 
@@ -956,10 +957,19 @@ def summary_page(dataset, report: Path, *, title: str, intro: str, notebooks=(),
         if stage in own:
             parts.append("<p>From the stage's report (no truth needed):</p>")
             parts.append(_figure_rows(own[stage], truth=False))
-            warned = (_report(dataset, stage) or {}).get("warnings") or []
+            rep = _report(dataset, stage) or {}
+            warned, expected = rep.get("warnings") or [], []
+            if stage == "calibration":
+                warned, expected = correlation_warnings(warned, rep.get("parameters") or {})
             if warned:
                 parts.append("<p>Warnings:</p><ul>" + "".join(
                     f"<li>{html.escape(str(w))}</li>" for w in warned) + "</ul>")
+            if expected:
+                pairs = "; ".join(w.split(" between ", 1)[1].split(":", 1)[0] for w in expected)
+                parts.append(f"<p>{len(expected)} high correlations between parameters that are "
+                             "precise nonetheless, as expected for a rig calibrated from a bar "
+                             f"(nothing to do; see the calibration notebook): "
+                             f"{html.escape(pairs)}.</p>")
         if stage in pictures:
             parts.append(f"<p><img src='{html.escape(pictures[stage])}' alt='{stage}'></p>")
     if notebooks:

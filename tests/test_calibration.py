@@ -12,6 +12,7 @@ from mocaplab.calibration import (
     bar_observations,
     bundle_adjust,
     camera_from_vector,
+    correlation_warnings,
     initial_rig,
     project_camera_jacobian,
     vector_from_camera,
@@ -270,3 +271,23 @@ def test_observations_check_their_shapes(scene):
         bar_observations(dets, 1.0, rig.names)
     with pytest.raises(ShapeError, match=r"detections\[0\]: expected one array per camera"):
         bar_observations([dets[0][:2]], 1.0, rig.names)
+
+
+def test_high_correlations_between_precise_parameters_need_no_action():
+    params = {"left.f": {"value": 900.0, "std": 0.2}, "left.cy": {"value": 288.0, "std": 0.3},
+              "left.rz": {"value": 0.01, "std": 1e-4}, "right.fx": {"value": 900.0, "std": 1.5},
+              "right.cx": {"value": 384.0, "std": 0.7}, "right.p2": {"value": 1e-4, "std": 1e-5}}
+
+    def corr(a, b):
+        return f"high correlation +0.970 between {a} and {b}: the bar positions do not separate them well"
+
+    other = "sigma0 = 4.10 (converged): the adjustment does not explain the observations"
+    warnings = [corr("left.rz", "left.cy"), corr("left.f", "right.fx"), corr("right.cx", "right.p2"),
+                corr("left.rz", "right.p2"), other]
+    act, expected = correlation_warnings(warnings, params)
+    # right.fx: 1.5 px is 0.17 % of 900 (> 0.1 %); right.cx: 0.7 px (> 0.5 px)
+    assert act == [corr("left.f", "right.fx"), corr("right.cx", "right.p2"), other]
+    assert expected == [corr("left.rz", "left.cy"), corr("left.rz", "right.p2")]
+    # a parameter the report does not list is taken as precise; nothing is lost or doubled
+    act, expected = correlation_warnings([corr("a.f", "b.cy")], {})
+    assert (act, expected) == ([], [corr("a.f", "b.cy")])

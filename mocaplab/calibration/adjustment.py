@@ -20,6 +20,7 @@ is held at its starting value (``R = I, t = 0`` after
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -42,6 +43,7 @@ __all__ = [
     "bundle_adjust",
     "camera_from_vector",
     "camera_parameters",
+    "correlation_warnings",
     "perturbed_rig",
     "project_camera_jacobian",
     "vector_from_camera",
@@ -49,6 +51,14 @@ __all__ = [
 
 PARAM_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz", "fx", "fy", "cx", "cy",
                "k1", "k2", "p1", "p2", "k3")
+
+#: A high correlation needs action only where one of its two parameters is also imprecise: a
+#: focal length whose standard deviation exceeds this share of it, or a principal point
+#: coordinate whose exceeds ``PRINCIPAL_STD_PX`` (``mocaplab bench calib``'s goals for their
+#: errors: 0.1 % and 0.5 px).
+FOCAL_STD_SHARE = 0.001
+PRINCIPAL_STD_PX = 0.5
+_HIGH_CORRELATION = re.compile(r"high correlation [+-]?[0-9.]+ between (\S+) and (\S+):")
 
 
 @dataclass(frozen=True)
@@ -211,6 +221,35 @@ class Calibration:
                            zip(self.param_names, self.param_values, self.param_std, strict=True)},
             "warnings": list(self.warnings),
         }
+
+
+def correlation_warnings(warnings, parameters: dict) -> tuple[list[str], list[str]]:
+    """The adjustment's ``warnings`` split into those that need action and the high
+    correlations that do not; ``parameters`` as in :meth:`Calibration.summary`
+    (``{"left.fx": {"value": ..., "std": ...}, ...}``).
+
+    Some correlations above 0.95 come with any rig calibrated from a bar: a
+    camera's rotation about its optical axis against its principal point
+    (``rz`` with ``cy``), the principal point against the decentring
+    distortion (``cx`` with ``p2``), and the same parameter of neighbouring
+    cameras, because every camera sees the bar in nearly the same directions.
+    They need action only where a parameter involved is also imprecise
+    (:data:`FOCAL_STD_SHARE`, :data:`PRINCIPAL_STD_PX`); every other warning
+    needs action.
+    """
+    def imprecise(name: str) -> bool:
+        q = name.rpartition(".")[2]
+        p = parameters.get(name) or {}
+        sd = float(p.get("std", 0.0))
+        if q in ("f", "fx", "fy"):
+            return sd > FOCAL_STD_SHARE * abs(float(p.get("value", np.inf)))
+        return q in ("cx", "cy") and sd > PRINCIPAL_STD_PX
+
+    act, expected = [], []
+    for w in warnings:
+        m = _HIGH_CORRELATION.match(w)
+        (expected if m and not (imprecise(m[1]) or imprecise(m[2])) else act).append(w)
+    return act, expected
 
 
 # -- camera parameters --------------------------------------------------------------------
