@@ -37,9 +37,9 @@ from contextlib import contextmanager
 from .dataset import Dataset
 from .errors import ConfigError
 
-__all__ = ["LOCAL_CLUSTER_CONFIG", "SCHEDULERS", "THREAD_VARIABLES", "add_scheduler_option",
-           "default_workers", "environment", "map_tasks", "open_executor", "parse_scheduler",
-           "results_in", "worker_environment"]
+__all__ = ["LOCAL_CLUSTER_CONFIG", "SCHEDULERS", "THREAD_VARIABLES", "abandon",
+           "add_scheduler_option", "default_workers", "environment", "map_tasks", "open_executor",
+           "parse_scheduler", "results_in", "worker_environment"]
 
 #: The scheduler names :func:`open_executor` takes, besides the address ``tcp://HOST:PORT`` of a
 #: running Dask scheduler.
@@ -314,6 +314,16 @@ class _Loaded(Future):
     def cancel(self) -> bool:
         return self._inner.cancel()
 
+    def discard(self) -> None:
+        """The result is not wanted: the task is cancelled if it has not started, else its
+        file is removed when it ends (at once if it has)."""
+        if not self._inner.cancel():
+            self._inner.add_done_callback(self._remove)
+
+    def _remove(self, inner: Future) -> None:
+        if not inner.cancelled() and inner.exception() is None:
+            self._dataset.remove_arrays(inner.result())
+
 
 class _ResultsInDataset(Executor):
     """An executor whose tasks write their results into the dataset (see :func:`results_in`)."""
@@ -330,6 +340,17 @@ class _ResultsInDataset(Executor):
 
     def shutdown(self, wait: bool = True, **kwargs) -> None:  # the wrapped executor is not ours
         pass
+
+
+def abandon(futures) -> None:
+    """Futures whose results are no longer wanted (a run that failed or was interrupted):
+    those not started are cancelled, and the files of those whose results travel through a
+    dataset (:func:`results_in`) are removed when they end, so that nothing is left behind."""
+    for f in futures:
+        if isinstance(f, _Loaded):
+            f.discard()
+        else:
+            f.cancel()
 
 
 def map_tasks(executor: Executor | None, fn, jobs) -> Iterator:

@@ -17,6 +17,7 @@ __all__ = [
     "gradients",
     "median_background",
     "ncc",
+    "pad_mask",
     "sample_patches",
     "stack_padded",
     "subtract_background",
@@ -105,6 +106,20 @@ def stack_padded(images) -> np.ndarray:
     out = np.zeros((len(arrs), H, W), arrs[0].dtype)
     for c, a in enumerate(arrs):
         out[c, :a.shape[0], :a.shape[1]] = a
+    return out
+
+
+def pad_mask(mask, shape) -> np.ndarray:
+    """One camera's mask (H_c, W_c) on a :func:`stack_padded` stack's image size ``shape``
+    (H, W): at the top left, False beyond the camera's own pixels (unchanged when the sizes
+    match)."""
+    m = np.asarray(mask, dtype=bool)
+    if m.shape == tuple(shape):
+        return m
+    if m.ndim != 2 or m.shape[0] > shape[0] or m.shape[1] > shape[1]:
+        raise ShapeError(f"mask: expected shape (H, W) within {tuple(shape)}, got {m.shape}")
+    out = np.zeros(shape, bool)
+    out[:m.shape[0], :m.shape[1]] = m
     return out
 
 

@@ -199,7 +199,7 @@ def _surface_frame(dataset: Dataset, config: SurfaceStageConfig, rig, key: str, 
     the frame from the dataset and writes the cloud there, so only the
     dataset's path and the row travel.
     """
-    from .images import stack_padded
+    from .images import pad_mask, stack_padded
 
     meta = dataset.load_meta()
     name = f"frame{k:06d}"
@@ -221,10 +221,8 @@ def _surface_frame(dataset: Dataset, config: SurfaceStageConfig, rig, key: str, 
     t0 = time.perf_counter()
     mask = None if config.mask_threshold is None else dataset.foreground_mask(
         meta.cameras[tpl], k, threshold=config.mask_threshold)
-    if mask is not None and mask.shape != images.shape[1:]:  # a smaller template camera
-        full = np.zeros(images.shape[1:], bool)
-        full[:mask.shape[0], :mask.shape[1]] = mask
-        mask = full
+    if mask is not None:  # a smaller template camera's on the stack's size
+        mask = pad_mask(mask, images.shape[1:])
     seeds = auto_seeds(images, rig, mask, template=tpl, config=config.matching)
     cloud = measure(images, rig, mask=mask, seeds=seeds, config=config.matching,
                     progress=progress)
@@ -496,13 +494,24 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 "new": [config.new_every, asdict(config.matching), config.mask_threshold],
                 "keypoints": keyfile,
                 "rig": rig_to_dict(rig), "cloud": str(saved.get("key", "")),
-                "rows": [config.start, stop], "images": dataset.input_fingerprint("frames")})
+                "rows": [config.start, stop], "fps": meta.fps,
+                "images": dataset.input_fingerprint("frames")})
     old = saved_report(dataset, "tracking", key, force=config.force, reads_back=lambda: [
         Trajectories.from_arrays(dataset.load_result("tracking", n))
         for n in ("trajectories", "filtered")])
     if old is not None:
+        # exports asked for now that the saved run did not write: from its trajectories
+        trc = config.trc and not dataset.has_export("tracking/trajectories.trc")
+        c3d = config.c3d and not dataset.has_export("tracking/trajectories.c3d")
+        if trc or c3d:
+            kept = Trajectories.from_arrays(dataset.load_result("tracking", "filtered"))
+            done, said = tracking_exports(dataset, kept, trc=trc, c3d=c3d)
+            old = {**old, "exports": [*old.get("exports", []), *done],
+                   "warnings": [*old.get("warnings", []),
+                                *(w for w in said if w not in old.get("warnings", []))]}
+            dataset.save_report("tracking", old)
         return old
-    from .images import stack_padded
+    from .images import pad_mask, stack_padded
 
     t0 = time.perf_counter()
     tpl = default_template(len(rig))
@@ -532,6 +541,21 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
         stored.append(relpath)
         return maps
 
+    def track_few(points: np.ndarray, k: int, live: np.ndarray, seen) -> Trajectories:
+        """Track ``points`` (C, M, 2) from frame ``k``.  Fewer than the agreement test needs
+        to estimate its variance factors (``TrackingConfig.min_calibration``) go with as
+        many of the live tracks ``live`` (C, L, 2) of frame ``k``, spread over them, whose
+        trajectories are dropped: the test is then calibrated as the main pass's is, not
+        taken at one sigma."""
+        need = config.tracking.min_calibration
+        M = points.shape[1]
+        ok = np.nonzero(np.all(np.isfinite(live[tpl]), axis=1))[0]
+        if M >= need or not len(ok):
+            return track(frames, rig, points, start=k, surface=seen, **run)
+        extra = ok[np.linspace(0, len(ok) - 1, min(len(ok), 2 * need)).astype(int)]
+        both = np.concatenate([points, live[:, extra]], axis=1)
+        return track(frames, rig, both, start=k, surface=seen, **run).take(np.arange(M))
+
     try:
         traj = track(frames, rig, cloud.xy, start=config.start,
                      surface=surfaces(cloud.xy, config.start), **run)
@@ -543,24 +567,27 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 live = np.concatenate([p.xy[row] for p in parts], axis=1)
                 mask = (None if config.mask_threshold is None else dataset.foreground_mask(
                     meta.cameras[tpl], k, threshold=config.mask_threshold))
-                new = uncovered_points(stack_padded(frames(k)), rig, live, template=tpl,
-                                       mask=mask, config=config.matching)
+                images = stack_padded(frames(k))
+                new = uncovered_points(images, rig, live, template=tpl,
+                                       mask=None if mask is None else pad_mask(
+                                           mask, images.shape[1:]),
+                                       config=config.matching)
                 new_counts.append({"frame": k, "points": int(new.shape[1])})
                 if new.shape[1]:  # their patches weigh the surface the live tracks and they see
                     seen = surfaces(np.concatenate([live, new], axis=1), k)
-                    parts.append(_pad_rows(track(frames, rig, new, start=k, surface=seen, **run),
-                                           all_rows))
+                    parts.append(_pad_rows(track_few(new, k, live, seen), all_rows))
             traj = Trajectories.concatenate(parts)
         keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
         if keypoints is not None:
             kf, names, kxy = keypoints
             if not config.start <= kf < stop - 1:
-                raise ConfigError(f"{config.keypoints}: frame {kf} is outside the tracked frames "
-                                  f"{config.start}..{stop - 1}")
+                raise ConfigError(f"{config.keypoints}: frame {kf}: expected one of the tracked "
+                                  f"frames {config.start}..{stop - 2} (the key points are "
+                                  "tracked from it to the next)")
             row = kf - config.start
-            seen = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
-            seen = surfaces(np.concatenate([seen, kxy], 1) if row else seen, kf)
-            keys = _pad_rows(track(frames, rig, kxy, start=kf, surface=seen, **run), all_rows)
+            live = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
+            seen = surfaces(np.concatenate([live, kxy], 1) if row else live, kf)
+            keys = _pad_rows(track_few(kxy, kf, live, seen), all_rows)
             dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
                                                            "names": np.array(names)})
     finally:

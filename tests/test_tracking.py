@@ -34,6 +34,7 @@ from mocaplab.tracking.trajectories import (
     FILTER_JUMP,
     FILTER_SPEED,
     FILTER_UNIFORMITY,
+    OUTSIDE,
 )
 
 
@@ -221,6 +222,22 @@ def test_track_follows_a_moving_plane(plane):
     assert np.median(ve[fin]) < 0.1  # m/s, for a plane moving at about 0.9 m/s
 
 
+def test_points_that_leave_the_image_are_said_to_have_left_it():
+    images, rig, xy0, truth = plane_sequence(5, frames=6, velocity=(20.0, 0.0),
+                                             acceleration=(0.0, 0.0))
+    tr = track(images, rig, xy0, template=1, fps=50.0, config=TrackingConfig(pause=0))
+    seen = np.stack([rig[1].project(X) for X in truth])           # (T, N, 2), template camera
+    out = seen[..., 0] > rig[1].width - 1
+    leaves = out[-1] & ~out[0]
+    assert leaves.sum() > 20
+    # lost where they leave (a patch's half-width before, at the latest), and said so
+    gone = leaves & ~tr.tracked[-1]
+    assert gone.mean() > 0.9 * leaves.mean()
+    assert np.mean(tr.status[gone] == OUTSIDE) > 0.9, [STATUS[s] for s in tr.status[gone]]
+    stay = ~out.any(0) & (seen[..., 0].max(0) < rig[1].width - 20)
+    assert np.mean(tr.status[stay] == OUTSIDE) == 0 and tr.tracked[-1, stay].mean() > 0.9
+
+
 def test_track_results_do_not_depend_on_chunks_or_executor(plane):
     images, rig, xy0, _ = plane
     cfg = TrackingConfig(chunk=1000)
@@ -336,13 +353,13 @@ def test_a_point_whose_match_fails_is_retried_from_its_neighbours_motion(plane, 
     search = tracker._Chunk._search
 
     def wrong_peak(self, row, prev, cur, c, prev_xy, inside):
-        start, found = search(self, row, prev, cur, c, prev_xy, inside)
+        start, found, pred = search(self, row, prev, cur, c, prev_xy, inside)
         if row == 3 and c == self.tpl:  # one frame, the template camera: 25 px off,
             hit = np.nonzero(chosen(self.first_xy[self.tpl]))[0]
             start, found = start.copy(), found.copy()
             start[hit] += [25.0, -10.0]
             found[hit[::2]] = False     # half of them with no candidate at all
-        return start, found
+        return start, found, pred
 
     monkeypatch.setattr(tracker._Chunk, "_search", wrong_peak)
     cfg = TrackingConfig(pause=0, retry_tracked=True)  # a lost point ends: the first pass shows
@@ -425,6 +442,72 @@ def test_track_reads_frames_through_a_callable(plane):
         track(frames, rig, xy0, template=1)
 
 
+def test_track_takes_any_integer_or_float_images(plane):
+    images, rig, xy0, truth = plane
+    want = track(images[:3].astype(np.float32), rig, xy0, template=1, fps=50.0)
+    for dtype in (np.int32, np.int64):   # OpenCV's pyramids take neither
+        got = track(np.rint(images[:3]).astype(dtype), rig, xy0, template=1, fps=50.0)
+        ok = got.tracked[-1] & want.tracked[-1]
+        assert ok.mean() > 0.8
+        err = np.linalg.norm(got.xyz[-1, ok] - truth[2, ok], axis=-1)
+        assert np.median(err) < 0.01
+
+
+def test_a_last_chunk_too_small_to_calibrate_goes_with_the_one_before(plane, monkeypatch):
+    from mocaplab.tracking import tracker
+
+    images, rig, xy0, _ = plane
+    sizes = []
+    run = tracker._track_chunk
+
+    def recorded(frames, rig, xy, *args):
+        sizes.append(xy.shape[1])
+        return run(frames, rig, xy, *args)
+
+    monkeypatch.setattr(tracker, "_track_chunk", recorded)
+    N = xy0.shape[1]
+    cfg = TrackingConfig(chunk=(N - 20) // 4)          # four chunks and 20 points left over
+    track(images[:2], rig, xy0, template=1, config=cfg)
+    assert sizes == [cfg.chunk] * 3 + [cfg.chunk + 20]
+    sizes.clear()
+    track(images[:2], rig, xy0, template=1, config=replace(cfg, min_calibration=20))
+    assert sizes == [cfg.chunk] * 4 + [20]
+
+
+def test_a_run_that_fails_leaves_no_task_results_in_the_dataset(plane, tmp_path, monkeypatch):
+    from mocaplab.dataset import Dataset
+    from mocaplab.engine import results_in
+    from mocaplab.tracking import tracker
+
+    images, rig, xy0, _ = plane
+    ds = Dataset(tmp_path / "d")
+    run = tracker._track_chunk
+
+    top = np.nanmin(xy0[1, :, 1])
+
+    def one_fails(frames, rig, xy, *args):
+        if np.nanmin(xy[1, :, 1]) == top:    # the first chunk: the others go on and end
+            raise RuntimeError("a chunk failed")
+        return run(frames, rig, xy, *args)
+
+    monkeypatch.setattr(tracker, "_track_chunk", one_fails)
+    cfg = TrackingConfig(chunk=60)
+    with ThreadPoolExecutor(2) as pool:
+        ex = results_in(ds, pool, "results/tracking/tasks", Trajectories)
+        with pytest.raises(RuntimeError, match="a chunk failed"):
+            track(images[:3], rig, xy0, template=1, fps=50.0, config=cfg, executor=ex)
+    folder = tmp_path / "d" / "results" / "tracking" / "tasks"
+    assert not folder.is_dir() or not any(folder.iterdir())
+    # the same run without the failure leaves nothing either, and gives the serial result
+    monkeypatch.setattr(tracker, "_track_chunk", run)
+    with ThreadPoolExecutor(2) as pool:
+        got = track(images[:3], rig, xy0, template=1, fps=50.0, config=cfg,
+                    executor=results_in(ds, pool, "results/tracking/tasks", Trajectories))
+    assert not any(folder.iterdir())
+    want = track(images[:3], rig, xy0, template=1, fps=50.0, config=cfg)
+    assert np.array_equal(got.xyz, want.xyz, equal_nan=True)
+
+
 def test_track_bad_arguments(plane):
     images, rig, xy0, _ = plane
     with pytest.raises(ShapeError, match="xy"):
@@ -433,6 +516,14 @@ def test_track_bad_arguments(plane):
         track(images, rig, xy0, template=3)
     with pytest.raises(ConfigError, match="start, stop"):
         track(images, rig, xy0, template=1, start=6)
+    with pytest.raises(ConfigError, match=r"start, stop: .* <= 6 \(the frames given\)"):
+        track(images, rig, xy0, template=1, stop=8)   # before any frame is tracked
+    for bad in ("25", True, 0.0):
+        with pytest.raises(ConfigError, match="fps"):
+            track(images, rig, xy0, template=1, fps=bad)
+    # float images in 0..1 would fail every point for want of contrast: said, not lost
+    with pytest.raises(ConfigError, match="frames: .* grey levels"):
+        track(images / 255.0, rig, xy0, template=1)
     with pytest.raises(ConfigError, match="radius"):
         TrackingConfig(radius=0)
     with pytest.raises(ConfigError, match="agreement"):
@@ -489,6 +580,26 @@ def test_speed_and_acceleration_thresholds():
     assert rep.speed_truncated == 0
     with pytest.raises(ConfigError, match="max_speed"):
         FilterConfig(max_speed=-1.0)
+
+
+def test_a_trajectory_cut_with_fewer_positions_left_than_min_length_is_removed():
+    rng = np.random.default_rng(3)
+    tr = _trajectories(rng, T=10, N=3)
+    # points 0 and 1 lost for rows 2-4 and found again at 5; a slip of 0.5 m from row 8 on
+    # (point 0: seen at row 7, 4 positions left), from row 6 on (point 1: seen at row 5, 2
+    # positions left, though they span 5 rows) and from row 3 on (point 2, never lost: 2 left)
+    xyz = tr.xyz.copy()
+    xyz[2:5, :2] = np.nan
+    xyz[8:, 0] += 0.5
+    xyz[6:, 1] += 0.5
+    xyz[3:, 2] += 0.5
+    tr = replace(tr, xyz=xyz, xy=np.where(np.isnan(xyz[:, None, :, :1]), np.nan, tr.xy))
+    out, rep = filter_trajectories(tr, FilterConfig(max_speed=5.0, max_acceleration=1e6,
+                                                    uniformity=False, born=False, jump=False,
+                                                    drift=False, min_length=3))
+    assert out.tracked.sum(0).tolist() == [4, 0, 0]
+    assert (rep.speed_truncated, rep.speed_removed) == (1, 2)
+    assert (out.status == FILTER_SPEED).all()
 
 
 def test_uniformity_outliers_match_a_brute_force_reference():

@@ -284,3 +284,83 @@ def test_new_points_cover_a_surface_that_no_live_track_reaches(small_dataset):
     assert np.percentile(d, 90) < 1.2 * np.percentile(d_whole, 90)
     with pytest.raises(ConfigError, match="seed_gap"):
         uncovered_points(images, rig, live, template=tpl, mask=mask, seed_gap=0.0)
+
+
+def test_tracking_stage_with_a_template_camera_smaller_than_the_others(small_dataset):
+    # a real rig's cameras need not share one image size; the template camera's own mask
+    # is laid on the padded stack of the frames when new points are measured
+    twin = MemoryDataset.from_dataset(small_dataset)
+    truth = StudioTruth.load(small_dataset)
+    meta = twin.load_meta()
+    centre = meta.cameras[1]
+    frames = twin.load_frames(centre)
+    W, H = meta.image_size
+    crop = 24
+    sizes = tuple((W - crop, H) if c == centre else (W, H) for c in meta.cameras)
+    twin.save_meta(replace(meta, image_sizes=sizes))
+    twin.save_frames(centre, np.ascontiguousarray(frames[:, :, :W - crop]))
+    twin.save_rig(type(truth.rig)(tuple(replace(cam, width=cam.width - crop) if cam.name == centre
+                                        else cam for cam in truth.rig), truth.rig.meta))
+    assert twin.frames_at(0)[1].shape == (H, W - crop)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    rep = run_tracking(twin, TrackingStageConfig(new_every=2, matching=half_size_config()))
+    assert rep["new_points"][0]["frame"] == 2 and rep["new_points"][0]["points"] > 20
+    traj = Trajectories.from_arrays(twin.load_result("tracking", "filtered"))
+    assert np.nanmax(traj.xy[:, 1, :, 0]) < W - crop   # nothing beyond the smaller image
+    assert traj.survival()[-1] > 0.3
+
+
+def test_tracking_stage_cache_follows_the_frame_rate_and_writes_exports_asked_for_later(
+        small_dataset):
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    rep = run_tracking(twin, TrackingStageConfig(stop=3, new_every=None, trc=False, c3d=False))
+    assert rep["exports"] == [] and not twin.has_export("tracking/trajectories.trc")
+    # the same run with an export asked for: written from the saved trajectories, not tracked again
+    again = run_tracking(twin, TrackingStageConfig(stop=3, new_every=None, trc=True, c3d=False))
+    assert again["key"] == rep["key"] and again["seconds"] == rep["seconds"]
+    assert again["exports"] == ["tracking/trajectories.trc"]
+    assert twin.has_export("tracking/trajectories.trc")
+    # a corrected frame rate changes every velocity: tracked again, at the new rate
+    meta = twin.load_meta()
+    twin.save_meta(replace(meta, fps=2 * meta.fps))
+    faster = run_tracking(twin, TrackingStageConfig(stop=3, new_every=None, trc=True, c3d=False))
+    assert faster["key"] != rep["key"]
+    assert Trajectories.from_arrays(twin.load_result("tracking", "trajectories")).fps == 2 * meta.fps
+
+
+def test_a_few_key_points_are_tracked_with_companions_that_calibrate_the_agreement(
+        small_dataset, monkeypatch):
+    from mocaplab.stages import save_keypoints
+    from mocaplab.tracking import tracker
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    cloud = twin.load_result("surface", "frame000000")
+    pick = np.nonzero(np.all(np.isfinite(cloud["xy"]), axis=(0, 2)))[0][::97][:30]
+    save_keypoints(twin, [f"k{i}" for i in range(len(pick))], cloud["xy"][:, pick])
+    sizes = []
+    factor = tracker._Chunk._variance_factor
+
+    def recorded(self, dist):
+        sizes.append(self.N)
+        return factor(self, dist)
+
+    monkeypatch.setattr(tracker._Chunk, "_variance_factor", recorded)
+    cfg = TrackingStageConfig(new_every=None)
+    run_tracking(twin, cfg)
+    # the main pass, then the 30 key points with 100 live tracks beside them: no step of
+    # either estimated its variance factor from fewer points than it needs
+    need = cfg.tracking.min_calibration
+    assert min(sizes) == len(pick) + 2 * need
+    keys = Trajectories.from_arrays(twin.load_result("tracking", "keypoints"))
+    main = Trajectories.from_arrays(twin.load_result("tracking", "trajectories"))
+    assert len(keys) == len(pick)
+    # so they are tracked as the same points are in the main pass (alone, on this studio:
+    # 12 of its 15 at the last frame, 58 % of the positions the same)
+    same = np.all(np.isclose(keys.xyz, main.xyz[:, pick], atol=1e-4)
+                  | (np.isnan(keys.xyz) & np.isnan(main.xyz[:, pick])), axis=-1)
+    assert same[-1].mean() > 0.75
+    assert keys.tracked[-1].sum() >= main.tracked[-1, pick].sum()

@@ -452,8 +452,10 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
     def cut(t: Trajectories, bad: np.ndarray, reason: int, name: str) -> Trajectories:
         row = _first_true(bad)
         before = t.tracked.any(0)
-        first = t.first
-        short = (row >= 0) & (row - np.maximum(first, 0) < config.min_length)
+        # the positions left before the cut (a gap of a point found again does not count)
+        left = np.count_nonzero(t.tracked & (np.arange(t.n_frames)[:, None] < row[None, :]),
+                                axis=0)
+        short = (row >= 0) & (left < config.min_length)
         row = np.where(short, 0, row)
         out = t.truncate(row, reason)
         after = out.tracked.any(0)

@@ -81,6 +81,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import Rig
+from ..engine import abandon
 from ..errors import ConfigError, DatasetError, ShapeError, check_array
 from ..geometry import epipolar_tangents, intersect
 from ..lsm import LSMConfig, match, prefilter
@@ -296,11 +297,18 @@ class _Frame:
 
             self._pyramids = []
             for im in self.images:
-                p = [np.ascontiguousarray(im)]
+                # OpenCV's pyramids take 8- and 16-bit and float images, not 32- or 64-bit
+                # integers
+                p = [np.ascontiguousarray(im, dtype=im.dtype if im.dtype in _PYRAMID_TYPES
+                                          else np.float32)]
                 for _ in range(self._levels):
                     p.append(cv2.pyrDown(p[-1]))
                 self._pyramids.append(p)
         return self._pyramids[c][level]
+
+
+_PYRAMID_TYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.int16),
+                  np.dtype(np.float32), np.dtype(np.float64))
 
 
 def _spatial_order(xy: np.ndarray, tile: float = 32.0) -> np.ndarray:
@@ -378,6 +386,12 @@ def _fallbacks(config: LSMConfig) -> list[LSMConfig]:
     if config.patch > 9:
         out.append(replace(config, model="affine", patch=9))
     return out
+
+
+def _in_image(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) whether the positions ``xy`` (N, 2) lie on an image's pixels (NaN: no)."""
+    return (xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] <= width - 1) & \
+        (xy[:, 1] <= height - 1)
 
 
 def _model_error(d: np.ndarray, cov: np.ndarray, line_cov: np.ndarray | None = None
@@ -750,32 +764,42 @@ class _Chunk:
         From the prediction and its box search; with ``starts`` (C, N, 2), the
         retry's start in every camera, the temporal LSM starts there instead
         (NaN: the camera is not matched).  Returns positions, covariances and
-        success (C, N, ...) and, per camera, whether the box search found a
-        candidate.
+        success (C, N, ...), per camera whether the box search found a candidate,
+        and whether the point left the image (C, N): not matched, and its last
+        position, its prediction or its candidate within half a patch of the
+        border or beyond it.
         """
         C, N = self.C, self.N
         t_xy = np.full((C, N, 2), np.nan)
         t_cov = np.full((C, N, 2, 2), np.nan)
         t_ok = np.zeros((C, N), bool)
         found_any = np.zeros((C, N), bool)
+        left = np.zeros((C, N), bool)
         for c in range(C):
             prev_xy = self._previous_xy(row, c, live)
             H, W = cur.images[c].shape
-            inside = live & (prev_xy[:, 0] >= 0) & (prev_xy[:, 1] >= 0) & \
-                (prev_xy[:, 0] <= W - 1) & (prev_xy[:, 1] <= H - 1)
+            inside = live & _in_image(prev_xy, W, H)
             if starts is not None:
                 start = starts[c]
                 found = inside & np.all(np.isfinite(start), axis=1)
             else:
-                start, found = self._search(row, prev, cur, c, prev_xy, inside)
+                start, found, pred = self._search(row, prev, cur, c, prev_xy, inside)
             found_any[c] = found
             t_xy[c], t_cov[c], t_ok[c] = self._temporal(row, prev, cur, c, prev_xy, start,
                                                        found)
-        return t_xy, t_cov, t_ok, found_any
+            if starts is None:  # lost within half a patch of the border or beyond it
+                m = self.cfg.temporal.patch // 2
+                edge = np.zeros(N, bool)
+                for xy in (prev_xy, start, pred):
+                    edge |= np.all(np.isfinite(xy), axis=1) & \
+                        ~_in_image(xy - m, W - 2 * m, H - 2 * m)
+                left[c] = live & ~t_ok[c] & edge
+        return t_xy, t_cov, t_ok, found_any, left
 
     def _search(self, row: int, prev: _Frame, cur: _Frame, c: int, prev_xy, inside):
         """Steps 1-2 in camera ``c``: the prediction, its box search, and the one retry of
-        the box with a larger box around the motion of the neighbours found."""
+        the box with a larger box around the motion of the neighbours found.  Returns the
+        start and whether one was found (N, ...), and the prediction (N, 2)."""
         cfg, N = self.cfg, self.N
         pred = self._predict(row, c, prev_xy)
         no_pred = inside & ~np.all(np.isfinite(pred), axis=1)
@@ -791,7 +815,7 @@ class _Chunk:
                                                      (pred - prev_xy)[again])
             s2, f2 = self._find(prev, cur, c, prev_xy, guess, again, cfg.retry_radius)
             start[f2], found[f2] = s2[f2], True
-        return start, found
+        return start, found, pred
 
     def _agree(self, cur: _Frame, t_xy, t_cov, t_ok, *, calibrate: bool):
         """Steps 4-5: spatial LSM into every other camera and its agreement with that
@@ -881,12 +905,17 @@ class _Chunk:
             self._resume(row, cur)
             return
         warps = (self.anchor_aff.copy(), self.spatial_aff.copy()) if cfg.retry_tracked else None
-        t_xy, t_cov, t_ok, found_any = self._measure(row, prev, cur, live)
+        t_xy, t_cov, t_ok, found_any, left = self._measure(row, prev, cur, live)
         obs, cov, n_views, disagree = self._agree(cur, t_xy, t_cov, t_ok, calibrate=True)
         go = live & t_ok[tpl] & (n_views >= 2)
-        reason = np.where(~found_any[tpl], NO_CORRELATION,
-                          np.where(~t_ok[tpl], TEMPORAL,
-                                   np.where(disagree, DISAGREE, SPATIAL)))
+        # left the image: the template camera's, or every other camera's that it failed in
+        others = np.delete(np.arange(self.C), tpl)
+        gone = left[tpl] | (t_ok[tpl] & (n_views < 2) & np.all(left[others] | t_ok[others], 0)
+                            & np.any(left[others], 0))
+        reason = np.where(gone, OUTSIDE,
+                          np.where(~found_any[tpl], NO_CORRELATION,
+                                   np.where(~t_ok[tpl], TEMPORAL,
+                                            np.where(disagree, DISAGREE, SPATIAL))))
         again = live & ~t_ok[tpl] if cfg.retry_tracked else np.zeros(N, bool)
         if np.any(again):
             # the one retry of a point that failed: from where this frame's tracked
@@ -894,7 +923,7 @@ class _Chunk:
             self.anchor_aff[:, again], self.spatial_aff[:, again] = (warps[0][:, again],
                                                                      warps[1][:, again])
             starts = self._retry_starts(row, obs, go, again)
-            r_xy, r_cov, r_ok, _ = self._measure(row, prev, cur, again, starts)
+            r_xy, r_cov, r_ok, _, _ = self._measure(row, prev, cur, again, starts)
             r_obs, r_cov_obs, r_views, _ = self._agree(cur, r_xy, r_cov, r_ok,
                                                        calibrate=False)
             # stricter than the first pass: every camera matched must agree
@@ -1369,20 +1398,29 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         if callable(frames):
             raise ConfigError("stop: required when frames is a callable")
         stop = len(frames)
-    if not 0 <= start < stop:
-        raise ConfigError(f"start, stop: expected 0 <= start < stop, got {start}, {stop}")
-    if not np.isfinite(fps) or fps <= 0:
+    if not 0 <= start < stop or (not callable(frames) and stop > len(frames)):
+        raise ConfigError("start, stop: expected 0 <= start < stop"
+                          + ("" if callable(frames) else f" <= {len(frames)} (the frames given)")
+                          + f", got {start}, {stop}")
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.number) \
+            or not np.isfinite(fps) or fps <= 0:
         raise ConfigError(f"fps: expected a positive number, got {fps!r}")
-    if not callable(frames):
-        probe = frames[start]
-        if len(probe) != C:
-            raise ShapeError(f"frames: expected {C} images per frame (one per camera), got "
-                             f"{len(probe)}")
+    probe = frames(start) if callable(frames) else frames[start]
+    if len(probe) != C:
+        raise ShapeError(f"frames: expected {C} images per frame (one per camera), got "
+                         f"{len(probe)}")
+    spread = float(np.ptp(np.asarray(probe[template], dtype=np.float64)))
+    if not spread >= 10 * config.temporal.min_contrast:
+        raise ConfigError(
+            f"frames: the template camera's image of frame {start} spans {spread:.3g} grey "
+            f"levels, too few for patches of {config.temporal.min_contrast:g} grey levels' "
+            "contrast (TrackingConfig.temporal.min_contrast): give images in grey levels "
+            "(0..255 for 8 bits; float images in 0..1 times 255)")
     rows = np.arange(start, stop)
     N = xy.shape[1]
     surfaces = None
     if config.own_surface:
-        shape = np.shape((frames(start) if callable(frames) else frames[start])[template])
+        shape = np.shape(probe[template])
         if isinstance(surface, SurfaceMaps):
             if surface.shape != shape:
                 raise ShapeError(f"surface: expected maps of the template image's size {shape}, "
@@ -1395,8 +1433,13 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         (lambda idx: surfaces.window(xy[template, idx], config))
     order = _spatial_order(xy[template])
     chunks = [order[i:i + config.chunk] for i in range(0, N, config.chunk)] or [order]
+    if len(chunks) > 1 and len(chunks[-1]) < config.min_calibration:
+        # a last chunk too small to estimate its agreement's variance factors goes with the one
+        # before it
+        chunks[-2:] = [np.concatenate(chunks[-2:])]
     total = len(chunks) * (len(rows) - 1)
     bar = progress_bar(total=total, desc="tracking", disable=not progress)
+    futures = []
     try:
         if executor is None:
             parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
@@ -1410,6 +1453,9 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
             for f in futures:
                 parts.append(f.result())
                 bar.update(len(rows) - 1)
+    except BaseException:   # a chunk failed or the run was interrupted: nothing left behind
+        abandon(futures)
+        raise
     finally:
         bar.close()
     out = Trajectories.concatenate(parts)
