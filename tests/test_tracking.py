@@ -582,12 +582,13 @@ def test_speed_and_acceleration_thresholds():
         FilterConfig(max_speed=-1.0)
 
 
-def test_a_trajectory_cut_with_fewer_positions_left_than_min_length_is_removed():
+def test_a_trajectory_cut_within_min_length_rows_of_its_first_is_removed():
     rng = np.random.default_rng(3)
     tr = _trajectories(rng, T=10, N=3)
     # points 0 and 1 lost for rows 2-4 and found again at 5; a slip of 0.5 m from row 8 on
-    # (point 0: seen at row 7, 4 positions left), from row 6 on (point 1: seen at row 5, 2
-    # positions left, though they span 5 rows) and from row 3 on (point 2, never lost: 2 left)
+    # (point 0: cut at row 7), from row 6 on (point 1: cut at row 5, 5 rows after its first
+    # though only 2 positions are left: the rows count, the gap included) and from row 3 on
+    # (point 2, never lost: cut at row 2, removed)
     xyz = tr.xyz.copy()
     xyz[2:5, :2] = np.nan
     xyz[8:, 0] += 0.5
@@ -597,8 +598,9 @@ def test_a_trajectory_cut_with_fewer_positions_left_than_min_length_is_removed()
     out, rep = filter_trajectories(tr, FilterConfig(max_speed=5.0, max_acceleration=1e6,
                                                     uniformity=False, born=False, jump=False,
                                                     drift=False, min_length=3))
-    assert out.tracked.sum(0).tolist() == [4, 0, 0]
-    assert (rep.speed_truncated, rep.speed_removed) == (1, 2)
+    assert out.tracked.sum(0).tolist() == [4, 2, 0]
+    assert out.last.tolist() == [6, 1, -1]
+    assert (rep.speed_truncated, rep.speed_removed) == (2, 1)
     assert (out.status == FILTER_SPEED).all()
 
 

@@ -37,7 +37,8 @@ neighbourhood moves as one:
   the point slipped and is truncated at that frame.
 
 A filtered trajectory is truncated at the first frame that fails, and
-removed whole when fewer than ``min_length`` frames are left.
+removed whole when that frame is fewer than ``min_length`` rows after its
+first (a gap of a point lost and found again counts).
 :func:`filter_trajectories` returns the trajectories and a
 :class:`FilterReport` that counts what each filter removed or truncated.
 """
@@ -79,7 +80,8 @@ class FilterConfig:
     #                               every false one; the filters below see slips more sharply)
     min_departure: float = 0.2    # m/s: departures below this always pass (a 2 cm slip
     #                               between frames at 25 fps departs by 0.25 m/s)
-    min_length: int = 3           # trajectories shorter than this after truncation are removed
+    min_length: int = 3           # trajectories cut fewer than this many rows after their first
+    #                               row are removed (a found-again point's gap counts)
     uniformity: bool = True
     born: bool = True             # first positions (and those of points found again after a
     #                               gap) against their neighbours' in the template image
@@ -452,10 +454,11 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
     def cut(t: Trajectories, bad: np.ndarray, reason: int, name: str) -> Trajectories:
         row = _first_true(bad)
         before = t.tracked.any(0)
-        # the positions left before the cut (a gap of a point found again does not count)
-        left = np.count_nonzero(t.tracked & (np.arange(t.n_frames)[:, None] < row[None, :]),
-                                axis=0)
-        short = (row >= 0) & (left < config.min_length)
+        # the rows from the first position to the cut, a found-again point's gap included
+        # (counting only the positions left removes a few more short ones: on the studio walk
+        # 2.75 -> 2.73 % false kept, and it turned the demo's fit of the hidden arm, MPJPE
+        # 11.4 -> 21.3 mm; see the README)
+        short = (row >= 0) & (row - np.maximum(t.first, 0) < config.min_length)
         row = np.where(short, 0, row)
         out = t.truncate(row, reason)
         after = out.tracked.any(0)
