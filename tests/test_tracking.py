@@ -538,6 +538,23 @@ def test_track_bad_arguments(plane):
     assert pickle.loads(pickle.dumps(TrackingConfig())) == TrackingConfig()
 
 
+
+def test_track_names_the_frame_and_camera_of_colour_or_missing_images(plane):
+    images, rig, xy0, _ = plane
+    colour = np.repeat(images[:3, ..., None], 3, axis=-1)   # (T, C, H, W, 3)
+    with pytest.raises(ShapeError, match=r"grey images .* \(140, 240, 3\) from camera 0 in frame 0"):
+        track(colour, rig, xy0, template=1)
+
+    def short(k):  # the third camera's recording ends after frame 1
+        return list(images[k]) if k < 2 else list(images[k, :2])
+
+    with pytest.raises(ShapeError, match="expected 3 images per frame .* got 2 in frame 2"):
+        track(short, rig, xy0, template=1, stop=4)
+    for name, kw in (("start", {"start": 1.0}), ("stop", {"stop": 3.0})):
+        with pytest.raises(ConfigError, match=f"{name}: expected a frame number"):
+            track(images, rig, xy0, template=1, **kw)
+
+
 # -- filters ----------------------------------------------------------------------------------
 def _field_with_slips(rng, T=12, N=400, jump=0.03):
     """Points on a body moving at 1.4 m/s; a few slip off by ``jump`` metres at a known frame."""

@@ -278,8 +278,9 @@ class _Frame:
     """One frame of every camera: the grey images, their spline coefficients and pyramids, and
     the person's masks (``None`` where there is none)."""
 
-    def __init__(self, images, levels: int, masks=None):
-        self.images = [np.asarray(im) for im in images]
+    def __init__(self, images, levels: int, masks=None, *, cameras: int | None = None,
+                 index: int | None = None):
+        self.images = _grey_images(images, cameras, index)
         self.splines = [prefilter(im) for im in self.images]
         if masks is None:
             masks = [None] * len(self.images)
@@ -305,6 +306,27 @@ class _Frame:
                     p.append(cv2.pyrDown(p[-1]))
                 self._pyramids.append(p)
         return self._pyramids[c][level]
+
+
+def _grey_images(images, cameras: int | None, index: int | None) -> list[np.ndarray]:
+    """The images of one frame as arrays, or a :class:`ShapeError` that names the frame and the
+    camera: ``cameras`` grey images (H, W) of numbers, one per camera (a camera's recording
+    shorter than the others', a colour image)."""
+    where = "" if index is None else f" in frame {index}"
+    try:
+        out = [np.asarray(im) for im in images]
+    except TypeError:
+        raise ShapeError(f"frames: expected a sequence of images per frame, got "
+                         f"{type(images).__name__}{where}") from None
+    if cameras is not None and len(out) != cameras:
+        raise ShapeError(f"frames: expected {cameras} images per frame (one per camera), got "
+                         f"{len(out)}{where}")
+    for c, im in enumerate(out):
+        if im.ndim != 2 or im.dtype.kind not in "iuf":
+            raise ShapeError(f"frames: expected grey images (H, W) of numbers, got "
+                             f"{im.dtype} {im.shape} from camera {c}{where} (colour: "
+                             "mocaplab.images.to_grey)")
+    return out
 
 
 _PYRAMID_TYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.int16),
@@ -1314,11 +1336,13 @@ def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndar
     levels = config.leader_levels
     ch = _Chunk(rig, xy0, template, len(rows), fps, config)
     ch.set_surfaces(surfaces)
-    first = _Frame(get(int(rows[0])), levels, get_mask(int(rows[0])))
+    C = len(rig)
+    first = _Frame(get(int(rows[0])), levels, get_mask(int(rows[0])), cameras=C, index=int(rows[0]))
     ch.start(first, xy0)
     prev = first
     for k in range(1, len(rows)):
-        cur = _Frame(get(int(rows[k])), levels, get_mask(int(rows[k])))
+        cur = _Frame(get(int(rows[k])), levels, get_mask(int(rows[k])), cameras=C,
+                     index=int(rows[k]))
         ch.step(k, prev, cur)
         prev = cur
         if progress is not None:
@@ -1385,7 +1409,8 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     Raises
     ------
     ShapeError
-        ``xy`` not of shape (C, N, 2) for the rig's C cameras.
+        ``xy`` not of shape (C, N, 2) for the rig's C cameras; a frame (any of them, when
+        it is read) not C grey images (H, W).
     ConfigError
         A bad frame range or template.
     """
@@ -1394,6 +1419,9 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     if isinstance(template, bool) or not isinstance(template, int | np.integer) \
             or not 0 <= template < C:
         raise ConfigError(f"template: expected a camera index in 0..{C - 1}, got {template!r}")
+    for name, v in (("start", start), ("stop", stop)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | np.integer)):
+            raise ConfigError(f"{name}: expected a frame number (an integer), got {v!r}")
     if stop is None:
         if callable(frames):
             raise ConfigError("stop: required when frames is a callable")
@@ -1405,10 +1433,7 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     if isinstance(fps, bool) or not isinstance(fps, int | float | np.number) \
             or not np.isfinite(fps) or fps <= 0:
         raise ConfigError(f"fps: expected a positive number, got {fps!r}")
-    probe = frames(start) if callable(frames) else frames[start]
-    if len(probe) != C:
-        raise ShapeError(f"frames: expected {C} images per frame (one per camera), got "
-                         f"{len(probe)}")
+    probe = _grey_images(frames(start) if callable(frames) else frames[start], C, start)
     spread = float(np.ptp(np.asarray(probe[template], dtype=np.float64)))
     if not spread >= 10 * config.temporal.min_contrast:
         raise ConfigError(
