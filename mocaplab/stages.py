@@ -300,7 +300,7 @@ class TrackingStageConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filters: FilterConfig = field(default_factory=FilterConfig)
     new_every: int | None = 10    # every this many frames, new points where no live track is
-    #                               (None: only the start frame's points)
+    #                               (None or 0: only the start frame's points)
     matching: SurfaceConfig = field(default_factory=SurfaceConfig)  # ... measured with this
     mask_threshold: float | None = 12.0  # the person's masks (background subtraction, grey
     #                               levels): matches weigh the person's pixels only, and new
@@ -311,6 +311,41 @@ class TrackingStageConfig:
     trc: bool = True              # also write exports/tracking/trajectories.trc (OpenSim markers)
     c3d: bool = True              # ... and trajectories.c3d (with the biomech extra's ezc3d)
     force: bool = False
+
+    def __post_init__(self):
+        def whole(v, lo):
+            return not isinstance(v, bool) and isinstance(v, int | np.integer) and v >= lo
+
+        if not whole(self.start, 0):
+            raise ConfigError(f"TrackingStageConfig.start: expected a frame number >= 0, got "
+                              f"{self.start!r}")
+        if self.stop is not None and not whole(self.stop, 1):
+            raise ConfigError(f"TrackingStageConfig.stop: expected None or a frame number >= 1, "
+                              f"got {self.stop!r}")
+        if self.new_every is not None and not whole(self.new_every, 0):
+            raise ConfigError(f"TrackingStageConfig.new_every: expected None or a whole number "
+                              f"of frames (0: as None), got {self.new_every!r}")
+        for name in ("start", "stop", "new_every"):  # numpy integers as ints: the key, the report
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, int(getattr(self, name)))
+        for name, kind in (("tracking", TrackingConfig), ("filters", FilterConfig),
+                           ("matching", SurfaceConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(f"TrackingStageConfig.{name}: expected a {kind.__name__}, got "
+                                  f"{getattr(self, name)!r}")
+        m = self.mask_threshold
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int | float | np.number)
+                              or not math.isfinite(m) or m < 0):
+            raise ConfigError(f"TrackingStageConfig.mask_threshold: expected None or grey levels "
+                              f">= 0, got {m!r}")
+        for name in ("keypoints", "rig"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"TrackingStageConfig.{name}: expected a file name in the "
+                                  f"dataset, got {getattr(self, name)!r}")
+        for name in ("trc", "c3d", "force"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"TrackingStageConfig.{name}: expected True or False, got "
+                                  f"{getattr(self, name)!r}")
 
 
 class DatasetFrames:

@@ -364,3 +364,25 @@ def test_a_few_key_points_are_tracked_with_companions_that_calibrate_the_agreeme
                   | (np.isnan(keys.xyz) & np.isnan(main.xyz[:, pick])), axis=-1)
     assert same[-1].mean() > 0.75
     assert keys.tracked[-1].sum() >= main.tracked[-1, pick].sum()
+
+
+def test_tracking_stage_config_names_the_bad_value_and_what_was_expected():
+    from mocaplab.tracking import FilterConfig
+
+    for kw, what in ((dict(start="0"), "start: expected a frame number"),
+                     (dict(start=-1), "start: expected a frame number"),
+                     (dict(stop=3.0), "stop: expected None or a frame number"),
+                     (dict(new_every=1.5), "new_every: expected None or a whole number"),
+                     (dict(new_every=-1), "new_every: expected None or a whole number"),
+                     (dict(mask_threshold="12"), "mask_threshold: expected None or grey levels"),
+                     (dict(tracking={"radius": 4}), "tracking: expected a TrackingConfig"),
+                     (dict(filters=None), "filters: expected a FilterConfig"),
+                     (dict(trc="no"), "trc: expected True or False")):
+        with pytest.raises(ConfigError, match=f"TrackingStageConfig.{what}"):
+            TrackingStageConfig(**kw)
+    # numpy integers are frame numbers too, and key and report the same as ints
+    cfg = TrackingStageConfig(start=np.int64(1), stop=np.int64(3), new_every=np.int64(2),
+                              filters=FilterConfig())
+    assert (type(cfg.start), type(cfg.stop), type(cfg.new_every)) == (int, int, int)
+    assert cfg == TrackingStageConfig(start=1, stop=3, new_every=2)
+
