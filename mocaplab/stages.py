@@ -535,13 +535,16 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
         Trajectories.from_arrays(dataset.load_result("tracking", n))
         for n in ("trajectories", "filtered")])
     if old is not None:
-        # exports asked for now that the saved run did not write: from its trajectories
-        trc = config.trc and not dataset.has_export("tracking/trajectories.trc")
-        c3d = config.c3d and not dataset.has_export("tracking/trajectories.c3d")
+        # exports asked for now that the saved run did not write (a file there already is
+        # another run's, of other trajectories), or that are gone: from its trajectories
+        trc, c3d = (ask and (f"tracking/trajectories.{ext}" not in old.get("exports", [])
+                             or not dataset.has_export(f"tracking/trajectories.{ext}"))
+                    for ask, ext in ((config.trc, "trc"), (config.c3d, "c3d")))
         if trc or c3d:
             kept = Trajectories.from_arrays(dataset.load_result("tracking", "filtered"))
             done, said = tracking_exports(dataset, kept, trc=trc, c3d=c3d)
-            old = {**old, "exports": [*old.get("exports", []), *done],
+            old = {**old, "exports": [*old.get("exports", []),
+                                      *(d for d in done if d not in old.get("exports", []))],
                    "warnings": [*old.get("warnings", []),
                                 *(w for w in said if w not in old.get("warnings", []))]}
             dataset.save_report("tracking", old)

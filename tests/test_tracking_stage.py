@@ -386,3 +386,20 @@ def test_tracking_stage_config_names_the_bad_value_and_what_was_expected():
     assert (type(cfg.start), type(cfg.stop), type(cfg.new_every)) == (int, int, int)
     assert cfg == TrackingStageConfig(start=1, stop=3, new_every=2)
 
+
+def test_an_export_asked_for_on_a_rerun_is_this_runs_not_another_runs_left_there(small_dataset):
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    run_tracking(twin, TrackingStageConfig(stop=2, new_every=None, c3d=False))
+    other = twin.load_export("tracking/trajectories.trc")       # of two frames
+    cfg = TrackingStageConfig(stop=3, new_every=None, trc=False, c3d=False)
+    rep = run_tracking(twin, cfg)                                # three frames, no export
+    assert rep["exports"] == [] and twin.load_export("tracking/trajectories.trc") == other
+    again = run_tracking(twin, replace(cfg, trc=True))           # from the saved trajectories
+    assert again["key"] == rep["key"] and again["exports"] == ["tracking/trajectories.trc"]
+    trc = twin.load_export("tracking/trajectories.trc").decode()
+    assert trc.splitlines()[2].split("\t")[2] == "3"           # NumFrames: this run's
+    del twin._exports["tracking/trajectories.trc"]              # removed by hand: written again
+    assert run_tracking(twin, replace(cfg, trc=True)) == again
+    assert twin.load_export("tracking/trajectories.trc").decode() == trc
