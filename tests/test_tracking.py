@@ -555,6 +555,29 @@ def test_track_names_the_frame_and_camera_of_colour_or_missing_images(plane):
             track(images, rig, xy0, template=1, **kw)
 
 
+
+def test_tracking_and_filter_configs_name_a_flag_or_setting_of_the_wrong_type(plane):
+    images, rig, xy0, _ = plane
+    for name in ("own_surface", "model_error", "epipolar", "anchor", "retry_tracked",
+                 "agreement_calibrated"):
+        with pytest.raises(ConfigError, match=f"TrackingConfig.{name}: expected True or False"):
+            TrackingConfig(**{name: "no"})     # a string is true: it would be silently on
+    with pytest.raises(ConfigError, match="TrackingConfig.temporal: expected an LSMConfig"):
+        TrackingConfig(temporal={"patch": 13})
+    with pytest.raises(ConfigError, match="config: expected a TrackingConfig"):
+        track(images[:2], rig, xy0, template=1, config={"radius": 4})
+    for name in ("uniformity", "born", "jump", "drift"):
+        with pytest.raises(ConfigError, match=f"FilterConfig.{name}: expected True or False"):
+            FilterConfig(**{name: "no"})
+    # zero neighbours leave nothing to compare with: said, not an IndexError in the filter
+    for name in ("born_neighbours", "jump_neighbours", "drift_neighbours"):
+        with pytest.raises(ConfigError, match=f"FilterConfig.{name}: expected an integer >= 1"):
+            FilterConfig(**{name: 0})
+    assert FilterConfig(min_neighbours=0, min_length=0, time_window=0).min_length == 0
+    with pytest.raises(ConfigError, match="config: expected a FilterConfig"):
+        filter_trajectories(_trajectories(np.random.default_rng(0)), {"max_speed": 6.0})
+
+
 # -- filters ----------------------------------------------------------------------------------
 def _field_with_slips(rng, T=12, N=400, jump=0.03):
     """Points on a body moving at 1.4 m/s; a few slip off by ``jump`` metres at a known frame."""

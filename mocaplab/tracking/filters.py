@@ -105,11 +105,15 @@ class FilterConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
                     or v <= 0:
                 raise ConfigError(f"FilterConfig.{name}: expected a positive number, got {v!r}")
-        for name in ("time_window", "min_neighbours", "min_length", "born_neighbours",
-                     "jump_neighbours", "drift_neighbours"):
+        for name, lo in (("time_window", 0), ("min_neighbours", 0), ("min_length", 0),
+                         ("born_neighbours", 1), ("jump_neighbours", 1), ("drift_neighbours", 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ConfigError(f"FilterConfig.{name}: expected an integer >= 0, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"FilterConfig.{name}: expected an integer >= {lo}, got {v!r}")
+        for name in ("uniformity", "born", "jump", "drift"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"FilterConfig.{name}: expected True or False, got "
+                                  f"{getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -448,6 +452,8 @@ def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig(
         failure; removed ones are all NaN), statuses set to the filter that cut them.
     FilterReport
     """
+    if not isinstance(config, FilterConfig):
+        raise ConfigError(f"config: expected a FilterConfig, got {config!r}")
     counts = {}
     total = int(np.count_nonzero(traj.tracked.any(0)))
 

@@ -250,9 +250,15 @@ class TrackingConfig:
         if self.carry not in ("rigid", "step"):
             raise ConfigError(f"TrackingConfig.carry: expected 'rigid' or 'step', got "
                               f"{self.carry!r}")
-        if not isinstance(self.resume_rays, bool):
-            raise ConfigError(f"TrackingConfig.resume_rays: expected True or False, got "
-                              f"{self.resume_rays!r}")
+        for name in ("resume_rays", "retry_tracked", "agreement_calibrated", "epipolar", "anchor",
+                     "model_error", "own_surface"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"TrackingConfig.{name}: expected True or False, got "
+                                  f"{getattr(self, name)!r}")
+        for name in ("temporal", "check", "spatial"):
+            if not isinstance(getattr(self, name), LSMConfig):
+                raise ConfigError(f"TrackingConfig.{name}: expected an LSMConfig, got "
+                                  f"{getattr(self, name)!r}")
         if self.resume_neighbours > self.neighbours:
             raise ConfigError(f"TrackingConfig.resume_neighbours: expected at most neighbours "
                               f"({self.neighbours}), got {self.resume_neighbours!r}")
@@ -1414,6 +1420,8 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
     ConfigError
         A bad frame range or template.
     """
+    if not isinstance(config, TrackingConfig):
+        raise ConfigError(f"config: expected a TrackingConfig, got {config!r}")
     C = len(rig)
     xy = check_array("xy", xy, (C, "N", 2))
     if isinstance(template, bool) or not isinstance(template, int | np.integer) \
