@@ -1197,6 +1197,19 @@ def test_jump_filter_truncates_a_step_off_the_neighbours_step():
     assert not jump_outliers(tr).any()
 
 
+
+def test_trajectories_without_covariances_are_filtered_without_the_jump_test():
+    # positions from elsewhere (another tracker, truth) carry zero covariances: the jump
+    # filter's chi test cannot be taken (np.linalg.solve raised "Singular matrix"), the rest can
+    tr, _, _ = _field_with_slips(np.random.default_rng(3), jump=0.05)
+    bare = replace(tr, cov=np.zeros_like(tr.cov))
+    assert not jump_outliers(bare).any()
+    got, rep = filter_trajectories(bare)
+    want, want_rep = filter_trajectories(bare, FilterConfig(jump=False))
+    assert np.array_equal(got.xyz, want.xyz, equal_nan=True) and rep == want_rep
+    assert got.tracked.sum() < bare.tracked.sum()      # the slips are still cut
+
+
 def _jump_reference(tr, cfg):
     """Plain loops: every point's step against the median step of its nearest neighbours."""
     T, N = tr.xyz.shape[:2]

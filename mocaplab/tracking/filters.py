@@ -405,7 +405,8 @@ def jump_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> 
     distribution with three degrees of freedom; the frame's robust variance
     factor ``f = median(z) / 1.538`` (the chi median) absorbs a common
     misstatement of the covariances.  A step is an outlier where
-    ``z > jump_k_sigma * f`` and ``|s - m| > jump_min_m``.
+    ``z > jump_k_sigma * f`` and ``|s - m| > jump_min_m``; a step whose ``S`` is singular
+    (trajectories given without covariances: all zero) is not tested.
     """
     from scipy.spatial import cKDTree
 
@@ -423,8 +424,7 @@ def jump_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> 
         d = step - np.median(step[nb[:, 1:]], axis=1)
         S = traj.cov[t, idx] + traj.cov[t - 1, idx]
         with np.errstate(invalid="ignore"):
-            z = np.sqrt(np.maximum(np.einsum("ni,ni->n", d, np.linalg.solve(S, d[..., None])[..., 0]),
-                                   0.0))
+            z = np.sqrt(np.maximum(np.einsum("ni,ni->n", d, _solve_or_nan(S, d)), 0.0))
         fin = np.isfinite(z)
         if not fin.any():
             continue
@@ -433,6 +433,18 @@ def jump_outliers(traj: Trajectories, config: FilterConfig = FilterConfig()) -> 
             out[t, idx] = (z > config.jump_k_sigma * f) & (np.linalg.norm(d, axis=1)
                                                            > config.jump_min_m)
     return out
+
+
+def _solve_or_nan(S: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``S^-1 d`` for every point, (N, 3); NaN for a point whose ``S`` (N, 3, 3) is singular
+    (trajectories given without covariances, all zero): its step is not tested."""
+    try:
+        return np.linalg.solve(S, d[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(d.shape, np.nan)
+        ok = np.linalg.det(S) != 0
+        out[ok] = np.linalg.solve(S[ok], d[ok][..., None])[..., 0]
+        return out
 
 
 def filter_trajectories(traj: Trajectories, config: FilterConfig = FilterConfig()
