@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 import warnings
 import zipfile
@@ -87,18 +88,27 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
+#: The random part of :func:`tempfile.mkstemp`'s names.
+_MKSTEMP_NAME = re.compile(r"[a-z0-9_]{8}")
+
+
 def remove_stale_temporaries(root: str | Path) -> list[Path]:
     """Remove the temporary files of :func:`atomic_write_bytes` whose writer died, under ``root``.
 
-    Only files named ``.<name>.<pid>.<random>.tmp`` whose process no longer
-    exists on this machine are removed; returns them.
+    Only files named ``.<name>.<pid>.<random>.tmp`` (``<random>`` the eight
+    characters of :func:`tempfile.mkstemp`) whose process no longer exists on
+    this machine are removed; returns them.  Other files of the dataset's
+    folders, e.g. a user's ``.take.2024.v1.tmp`` beside the frames, are not
+    touched.
     """
     out = []
     for p in Path(root).rglob(".*.tmp"):
         parts = p.name.split(".")
+        if len(parts) < 5 or not _MKSTEMP_NAME.fullmatch(parts[-2]):
+            continue
         try:
             pid = int(parts[-3])
-        except (IndexError, ValueError):
+        except ValueError:
             continue
         try:
             os.kill(pid, 0)

@@ -165,14 +165,17 @@ def test_stage_caches_recompute_what_does_not_read_back(small_dataset, tmp_path)
     # a temporary file of a writer that died is removed; a live writer's is kept
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True).stdout.strip()
-    stale = root / "results" / f".rig.json.{dead}.abcd.tmp"
-    live = root / "results" / f".rig.json.{os.getpid()}.abcd.tmp"
-    stale.write_text("x")
-    live.write_text("x")
+    stale = root / "results" / f".rig.json.{dead}.abcd_123.tmp"   # as mkstemp names them
+    live = root / "results" / f".rig.json.{os.getpid()}.abcd_123.tmp"
+    # the user's own files that look alike are not the stage's to remove
+    theirs = [root / "frames" / meta.cameras[0] / ".take.2024.v1.tmp",
+              root / "results" / f".notes.{dead}.draft.tmp"]
+    for p in (stale, live, *theirs):
+        p.write_text("x")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         run_calibration(ds)
-    assert not stale.exists() and live.exists()
+    assert not stale.exists() and live.exists() and all(p.exists() for p in theirs)
 
 
 def test_tracking_progressive_frames(small_progressive):
@@ -403,3 +406,4 @@ def test_an_export_asked_for_on_a_rerun_is_this_runs_not_another_runs_left_there
     del twin._exports["tracking/trajectories.trc"]              # removed by hand: written again
     assert run_tracking(twin, replace(cfg, trc=True)) == again
     assert twin.load_export("tracking/trajectories.trc").decode() == trc
+
