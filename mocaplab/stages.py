@@ -551,6 +551,12 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
         return old
     from .images import pad_mask, stack_padded
 
+    # the key points file checked before the tracking it would otherwise end, unsaved
+    keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
+    if keypoints is not None and not config.start <= keypoints[0] < stop - 1:
+        raise ConfigError(f"{config.keypoints}: frame {keypoints[0]}: expected one of the tracked "
+                          f"frames {config.start}..{stop - 2} (the key points are tracked from it "
+                          "to the next)")
     t0 = time.perf_counter()
     tpl = default_template(len(rig))
     masks = (None if config.mask_threshold is None
@@ -615,13 +621,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                     seen = surfaces(np.concatenate([live, new], axis=1), k)
                     parts.append(_pad_rows(track_few(new, k, live, seen), all_rows))
             traj = Trajectories.concatenate(parts)
-        keypoints = _load_keypoints(dataset, config.keypoints, len(rig))
         if keypoints is not None:
             kf, names, kxy = keypoints
-            if not config.start <= kf < stop - 1:
-                raise ConfigError(f"{config.keypoints}: frame {kf}: expected one of the tracked "
-                                  f"frames {config.start}..{stop - 2} (the key points are "
-                                  "tracked from it to the next)")
             row = kf - config.start
             live = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
             seen = surfaces(np.concatenate([live, kxy], 1) if row else live, kf)

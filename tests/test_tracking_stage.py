@@ -407,3 +407,25 @@ def test_an_export_asked_for_on_a_rerun_is_this_runs_not_another_runs_left_there
     assert run_tracking(twin, replace(cfg, trc=True)) == again
     assert twin.load_export("tracking/trajectories.trc").decode() == trc
 
+
+def test_a_key_points_file_for_a_frame_not_tracked_is_said_before_the_tracking(small_dataset,
+                                                                               monkeypatch):
+    import mocaplab.stages as stages
+    from mocaplab.stages import save_keypoints
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    twin.save_result("surface", "frame000001", {   # an empty cloud: the run is quick
+        "xy": np.zeros((3, 0, 2)), "xyz": np.zeros((0, 3)), "cov": np.zeros((0, 3, 3)),
+        **{k: np.zeros(0) for k in ("residual", "ncc", "grey", "n_views", "sigma0")}})
+    save_keypoints(twin, ["a"], np.full((3, 1, 2), 50.0), frame=0)    # before the start frame
+    tracked = []
+    monkeypatch.setattr(stages, "track", lambda *a, **k: tracked.append(1) or 1 / 0)
+    with pytest.raises(ConfigError, match=r"keypoints.json: frame 0: expected one of the tracked "
+                                          r"frames 1\.\.2"):
+        run_tracking(twin, TrackingStageConfig(start=1, new_every=None))
+    assert tracked == []   # not after a whole run's tracking, lost
+    twin.save_json("keypoints.json", {"frame": 1, "names": ["a"], "xy": [[[1, 2]]]})  # one camera
+    with pytest.raises(DatasetError, match="keypoints.json: expected frame, names and xy"):
+        run_tracking(twin, TrackingStageConfig(start=1, new_every=None))
+    assert tracked == []
