@@ -514,6 +514,8 @@ def test_track_bad_arguments(plane):
         track(images, rig, xy0[:2], template=1)
     with pytest.raises(ConfigError, match="template"):
         track(images, rig, xy0, template=3)
+    with pytest.raises(ConfigError, match="rig: expected at least 2 cameras"):  # not all lost
+        track(images[:, 1:2], type(rig)((rig[1],)), xy0[1:2], template=0)
     with pytest.raises(ConfigError, match="start, stop"):
         track(images, rig, xy0, template=1, start=6)
     with pytest.raises(ConfigError, match=r"start, stop: .* <= 6 \(the frames given\)"):

@@ -1418,11 +1418,14 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         ``xy`` not of shape (C, N, 2) for the rig's C cameras; a frame (any of them, when
         it is read) not C grey images (H, W).
     ConfigError
-        A bad frame range or template.
+        A bad frame range or template; a rig of one camera.
     """
     if not isinstance(config, TrackingConfig):
         raise ConfigError(f"config: expected a TrackingConfig, got {config!r}")
     C = len(rig)
+    if C < 2:
+        raise ConfigError(f"rig: expected at least 2 cameras (a point is intersected from the "
+                          f"template camera and another), got {C}")
     xy = check_array("xy", xy, (C, "N", 2))
     if isinstance(template, bool) or not isinstance(template, int | np.integer) \
             or not 0 <= template < C:
