@@ -464,6 +464,18 @@ def _pad_rows(t: Trajectories, rows: np.ndarray) -> Trajectories:
     return replace(t, xyz=xyz, cov=cov, xy=xy, sigma0=s0, frames=np.asarray(rows))
 
 
+def _tracking_result(dataset: Dataset, name: str, key: str) -> Trajectories:
+    """``results/tracking/<name>.npz`` read back, or a :class:`DatasetError` when another run
+    wrote it: a run stopped after its results and before its report leaves the report of the
+    run before, whose key they must not pass for (files without a key, of earlier versions,
+    are taken)."""
+    arrays = dataset.load_result("tracking", name)
+    if "key" in arrays and str(arrays["key"]) != key:
+        raise DatasetError(f"results/tracking/{name}.npz: written by another run (key "
+                           f"{arrays['key']}) than the report's ({key})")
+    return Trajectories.from_arrays(arrays)
+
+
 def tracking_warnings(traj: Trajectories, n_start: int) -> list[str]:
     """Why a tracking result is poor, in words (empty list: nothing to say)."""
     out = []
@@ -532,8 +544,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
                 "rows": [config.start, stop], "fps": meta.fps,
                 "images": dataset.input_fingerprint("frames")})
     old = saved_report(dataset, "tracking", key, force=config.force, reads_back=lambda: [
-        Trajectories.from_arrays(dataset.load_result("tracking", n))
-        for n in ("trajectories", "filtered")])
+        _tracking_result(dataset, n, key)
+        for n in ("trajectories", "filtered", *(["keypoints"] if keyfile is not None else []))])
     if old is not None:
         # exports asked for now that the saved run did not write (a file there already is
         # another run's, of other trajectories), or that are gone: from its trajectories
@@ -627,7 +639,7 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             live = cloud.xy if row == 0 else np.concatenate([p.xy[row] for p in parts], axis=1)
             seen = surfaces(np.concatenate([live, kxy], 1) if row else live, kf)
             keys = _pad_rows(track_few(kxy, kf, live, seen), all_rows)
-            dataset.save_result("tracking", "keypoints", {**keys.to_arrays(),
+            dataset.save_result("tracking", "keypoints", {**keys.to_arrays(), "key": np.array(key),
                                                            "names": np.array(names)})
     finally:
         for relpath in stored:  # only a folder dataset stores them
@@ -636,8 +648,8 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             (dataset.root / "results/tracking/surfaces").rmdir()  # the folder made for them
     seconds = round(time.perf_counter() - t0, 2)
     kept, filt = filter_trajectories(traj, config.filters)
-    dataset.save_result("tracking", "trajectories", traj.to_arrays())
-    dataset.save_result("tracking", "filtered", kept.to_arrays())
+    dataset.save_result("tracking", "trajectories", {**traj.to_arrays(), "key": np.array(key)})
+    dataset.save_result("tracking", "filtered", {**kept.to_arrays(), "key": np.array(key)})
     exports, export_warnings = tracking_exports(dataset, kept, trc=config.trc, c3d=config.c3d)
     ended = np.bincount(traj.status, minlength=len(STATUS))
     report = {"stage": "tracking", "key": key, "points": len(traj), "start_points": len(cloud),

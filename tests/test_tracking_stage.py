@@ -429,3 +429,29 @@ def test_a_key_points_file_for_a_frame_not_tracked_is_said_before_the_tracking(s
     with pytest.raises(DatasetError, match="keypoints.json: expected frame, names and xy"):
         run_tracking(twin, TrackingStageConfig(start=1, new_every=None))
     assert tracked == []
+
+
+def test_a_run_stopped_before_its_report_leaves_no_results_that_pass_for_the_run_before(
+        small_dataset, monkeypatch):
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    a = TrackingStageConfig(stop=2, new_every=None, trc=False, c3d=False)
+    rep = run_tracking(twin, a)
+    want = twin.load_result("tracking", "filtered")
+    save_report = twin.save_report
+
+    def killed(*args):  # the run is stopped after saving its results, before its report
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(twin, "save_report", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_tracking(twin, replace(a, stop=3))
+    monkeypatch.setattr(twin, "save_report", save_report)
+    # the report is still the first run's; its results are not: computed again, not returned
+    with pytest.warns(UserWarning, match=r"tracking/trajectories.npz: written by another run"):
+        again = run_tracking(twin, a)
+    assert again["key"] == rep["key"]
+    got = twin.load_result("tracking", "filtered")
+    assert got["xyz"].shape == want["xyz"].shape
+    assert np.array_equal(got["xyz"], want["xyz"], equal_nan=True)
