@@ -541,7 +541,7 @@ def test_track_bad_arguments(plane):
 
 
 
-def test_track_names_the_frame_and_camera_of_colour_or_missing_images(plane):
+def test_track_names_the_frame_and_camera_of_colour_missing_or_nan_images(plane):
     images, rig, xy0, _ = plane
     colour = np.repeat(images[:3, ..., None], 3, axis=-1)   # (T, C, H, W, 3)
     with pytest.raises(ShapeError, match=r"grey images .* \(140, 240, 3\) from camera 0 in frame 0"):
@@ -552,6 +552,10 @@ def test_track_names_the_frame_and_camera_of_colour_or_missing_images(plane):
 
     with pytest.raises(ShapeError, match="expected 3 images per frame .* got 2 in frame 2"):
         track(short, rig, xy0, template=1, stop=4)
+    holed = images[:4].copy()
+    holed[2, 1, 0, 0] = np.nan     # one pixel: the prefilter spread it over the whole image
+    with pytest.raises(ShapeError, match="finite grey levels, got 1 NaN .* camera 1 in frame 2"):
+        track(holed, rig, xy0, template=1)
     for name, kw in (("start", {"start": 1.0}), ("stop", {"stop": 3.0})):
         with pytest.raises(ConfigError, match=f"{name}: expected a frame number"):
             track(images, rig, xy0, template=1, **kw)

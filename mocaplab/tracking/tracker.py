@@ -316,8 +316,9 @@ class _Frame:
 
 def _grey_images(images, cameras: int | None, index: int | None) -> list[np.ndarray]:
     """The images of one frame as arrays, or a :class:`ShapeError` that names the frame and the
-    camera: ``cameras`` grey images (H, W) of numbers, one per camera (a camera's recording
-    shorter than the others', a colour image)."""
+    camera: ``cameras`` grey images (H, W) of finite numbers, one per camera (a camera's
+    recording shorter than the others', a colour image, NaN where an undistortion left no
+    pixel)."""
     where = "" if index is None else f" in frame {index}"
     try:
         out = [np.asarray(im) for im in images]
@@ -332,6 +333,11 @@ def _grey_images(images, cameras: int | None, index: int | None) -> list[np.ndar
             raise ShapeError(f"frames: expected grey images (H, W) of numbers, got "
                              f"{im.dtype} {im.shape} from camera {c}{where} (colour: "
                              "mocaplab.images.to_grey)")
+        if im.dtype.kind == "f" and not np.isfinite(im).all():  # the spline prefilter would
+            # spread one NaN over the whole image, and every match in it fail
+            raise ShapeError(f"frames: expected finite grey levels, got "
+                             f"{np.count_nonzero(~np.isfinite(im))} NaN or infinite pixel(s) "
+                             f"from camera {c}{where}")
     return out
 
 
