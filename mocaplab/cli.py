@@ -49,7 +49,7 @@ def _cmd_new(args) -> int:
         args.dataset, args.frames, calibration=args.calibration or (), names=args.names,
         rig=args.rig, interlaced=args.interlaced, first_field=args.first_field, fps=args.fps,
         bar_length=args.bar_length, focal=args.focal, name=args.name, copy=args.copy,
-        overwrite=args.overwrite)
+        overwrite=args.overwrite, bit_depth=args.bit_depth)
     for line in notes:
         print(line)
     return 0
@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--bar-length", type=float, metavar="M", help="reference bar length, metres")
     n.add_argument("--focal", type=float, metavar="PX",
                    help="focal length guess for the calibration, pixels")
+    n.add_argument("--bit-depth", type=int, choices=[8, 10, 12, 14, 16],
+                   help="significant bits of 16-bit image files (12: values 0..4095); "
+                   "default: found from each folder's first, middle and last images")
     n.add_argument("--name", help="dataset name (default: the folder's)")
     n.add_argument("--copy", action="store_true",
                    help="copy the files into the dataset (default: refer to them where they are)")

@@ -40,6 +40,7 @@ from .errors import DatasetError, FrameCountError, ImageError, RigError, RigFile
 from .rigfile import rig_from_dict, rig_from_toml, rig_to_dict, rig_to_toml
 
 __all__ = [
+    "BIT_DEPTHS",
     "Dataset",
     "DatasetMeta",
     "FrameSource",
@@ -47,6 +48,7 @@ __all__ = [
     "Probe",
     "atomic_write_bytes",
     "atomic_write_text",
+    "bit_depth_of",
     "create_dataset",
     "probe",
     "read_frames",
@@ -146,27 +148,74 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 # -- images and videos --------------------------------------------------------------
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as 8-bit grey, shape (H, W).
+BIT_DEPTHS = (8, 10, 12, 14, 16)
+"""The significant bits a 16-bit image file may hold (its values in ``0 .. 2**bits - 1``)."""
 
-    Colour images are converted with :func:`mocaplab.images.to_grey`.
-    """
+
+def _decode_raw(path: Path) -> np.ndarray:
+    """An image file's pixels as stored (8 or 16 bits, grey or colour)."""
     import cv2
 
-    from .images import to_grey
-
-    path = Path(path)
     data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
     if data is None:
         raise ImageError(f"{path}: image file not found")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise ImageError(f"{path}: not a readable image (expected {', '.join(IMAGE_SUFFIXES)})")
-    if img.dtype != np.uint8:
-        if img.dtype == np.uint16:
-            img = (img >> 8).astype(np.uint8)
-        else:
-            raise ImageError(f"{path}: expected 8- or 16-bit pixels, got {img.dtype}")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise ImageError(f"{path}: expected 8- or 16-bit pixels, got {img.dtype}")
+    return img
+
+
+def bit_depth_of(images) -> int:
+    """The smallest of :data:`BIT_DEPTHS` that holds every value of 16-bit images.
+
+    A camera's 10-, 12- or 14-bit pixels are stored in 16-bit files in one of
+    two ways: scaled to the whole 16-bit range (PNG's rule; such files hold
+    values above 2**14 and read as 16 bits) or as they come off the sensor, in
+    the low bits (many machine-vision TIFFs).  Reading the second kind as 16
+    bits would leave 16 grey levels of a 12-bit image.
+    """
+    top = max((int(np.max(a)) if np.size(a) else 0) for a in images)
+    return next(b for b in BIT_DEPTHS if top < 1 << b)
+
+
+def _to_8bit(img: np.ndarray, bits: int, path: Path, *, clip: bool = False) -> np.ndarray:
+    """16-bit pixels of ``bits`` significant bits to 8 bits (their top 8 bits)."""
+    if img.dtype == np.uint8:
+        return img
+    if bits == 16 or int(img.max(initial=0)) < 1 << bits:
+        return (img >> (bits - 8)).astype(np.uint8)
+    if not clip:
+        raise ImageError(f"{path}: values up to {int(img.max())}, above the {bits}-bit range "
+                         f"(0..{(1 << bits) - 1}) given by bit_depth")
+    return np.minimum(img >> (bits - 8), 255).astype(np.uint8)
+
+
+def read_image(path: str | Path, *, bit_depth: int | None = None) -> np.ndarray:
+    """Read an image file as 8-bit grey, shape (H, W).
+
+    Colour images are converted with :func:`mocaplab.images.to_grey`.
+    16-bit files keep the top 8 of their ``bit_depth`` significant bits
+    (one of :data:`BIT_DEPTHS`); by default the depth is the smallest that
+    holds this image's values (:func:`bit_depth_of`).  A sequence should
+    read every frame with one depth: :class:`FrameSource` finds it once for
+    a folder, and ``dataset.json``'s ``bit_depth`` states it.
+
+    Raises
+    ------
+    ImageError
+        The file is missing or not an 8- or 16-bit image, ``bit_depth`` is
+        not one of :data:`BIT_DEPTHS`, or the image holds values above it.
+    """
+    from .images import to_grey
+
+    path = Path(path)
+    if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+        raise ImageError(f"bit_depth: expected one of {BIT_DEPTHS}, got {bit_depth!r}")
+    img = _decode_raw(path)
+    if img.dtype == np.uint16:
+        img = _to_8bit(img, bit_depth_of([img]) if bit_depth is None else bit_depth, path)
     return to_grey(img, order="bgr")
 
 
@@ -212,6 +261,13 @@ class FrameSource:
         How many decoded frames to keep (least recently used out first).
     name : str, optional
         How messages name the source (default: its path).
+    bit_depth : int, optional
+        The significant bits of a folder's 16-bit images (one of
+        :data:`BIT_DEPTHS`; a value above it is an ``ImageError``).  By
+        default the smallest depth that holds the values of the folder's
+        first, middle and last images, found once and used for every frame,
+        so that one grey level means the same in all of them (a later image
+        brighter than those three is clipped at 255, with a warning).
 
     Attributes
     ----------
@@ -237,11 +293,16 @@ class FrameSource:
     decode.
     """
 
-    def __init__(self, source, *, cache: int = 4, name: str | None = None):
+    def __init__(self, source, *, cache: int = 4, name: str | None = None,
+                 bit_depth: int | None = None):
         import cv2
 
         if isinstance(cache, bool) or not isinstance(cache, int) or cache < 0:
             raise DatasetError(f"cache: expected a whole number of frames >= 0, got {cache!r}")
+        if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+            raise DatasetError(f"bit_depth: expected one of {BIT_DEPTHS} or None, "
+                               f"got {bit_depth!r}")
+        self._bits, self._bits_stated, self._clipped = bit_depth, bit_depth is not None, False
         self._cache: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()
         self._keep = cache
         self._cap = None
@@ -351,7 +412,10 @@ class FrameSource:
         if self.kind == "memory":
             return self._array[i]
         if self.kind == "images":
-            img = read_image(self._files[i])
+            img = _decode_raw(self._files[i])
+            if img.dtype == np.uint16:
+                img = self._to_8bit(img, i)
+            img = to_grey(img, order="bgr")
             if self._size is not None and img.shape != (self._size[1], self._size[0]):
                 raise ImageError(f"{self._files[i]}: image size {self._size} expected (as "
                                  f"{self._size_from}), got {img.shape[::-1]}")
@@ -376,6 +440,28 @@ class FrameSource:
                                   f"{self._count} frames)")
         self._next = i + 1
         return to_grey(img, order="bgr")
+
+    @property
+    def bit_depth(self) -> int | None:
+        """The significant bits of a folder's 16-bit images: as given, else as found
+        once a 16-bit image was read; None for 8-bit images, videos and arrays."""
+        return self._bits
+
+    def _to_8bit(self, img: np.ndarray, i: int) -> np.ndarray:
+        """Frame ``i``'s 16-bit pixels at the folder's one bit depth (see ``bit_depth``)."""
+        if self._bits is None:
+            n = len(self._files)
+            picks = sorted({0, n // 2, n - 1})
+            self._bits = bit_depth_of(img if j == i else _decode_raw(self._files[j])
+                                      for j in picks)
+        out = _to_8bit(img, self._bits, self._files[i], clip=not self._bits_stated)
+        if not self._clipped and int(img.max(initial=0)) >= 1 << self._bits:
+            self._clipped = True
+            warnings.warn(f"{self._files[i]}: values up to {int(img.max())} lie above the "
+                          f"{self._bits}-bit range found from the folder's first, middle and "
+                          f"last images and are clipped at 255; state bit_depth in "
+                          f"dataset.json to read every frame at one depth", stacklevel=4)
+        return out
 
     def __getitem__(self, index) -> np.ndarray:
         """Frame ``index`` (negative counts from the end), (H, W) uint8, read-only."""
@@ -446,7 +532,8 @@ class FrameSource:
         return state
 
 
-def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> np.ndarray:
+def read_frames(source: str | Path, *, frames: Sequence[int] | None = None,
+                bit_depth: int | None = None) -> np.ndarray:
     """Read a camera's frames from an image folder or a video file.
 
     Parameters
@@ -455,6 +542,8 @@ def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> n
         A folder of images (sorted by name) or a video file.
     frames : sequence of int, optional
         Which frames to read (default all).
+    bit_depth : int, optional
+        The significant bits of 16-bit images (see :class:`FrameSource`).
 
     Returns
     -------
@@ -464,7 +553,7 @@ def read_frames(source: str | Path, *, frames: Sequence[int] | None = None) -> n
     --------
     FrameSource : the same files one frame at a time.
     """
-    src = FrameSource(source, cache=0)
+    src = FrameSource(source, cache=0, bit_depth=bit_depth)
     try:
         if frames is not None and any(not 0 <= int(i) < len(src) for i in frames):
             raise FrameCountError(f"{source}: asked for frames up to {max(frames)}, the "
@@ -543,6 +632,12 @@ class DatasetMeta:
         Image folders or videos kept outside the usual places, by kind and
         camera: ``{"frames": {"left": "/data/left.mp4"}}``; a relative path
         is relative to the dataset folder.  Written by ``mocaplab new``.
+    bit_depth : int or None
+        The significant bits of 16-bit image files, one of :data:`BIT_DEPTHS`
+        (12 for a 12-bit camera whose files hold 0..4095); every frame keeps
+        its top 8 bits.  None (the default, and no field in ``dataset.json``):
+        found per camera from its first, middle and last images
+        (:class:`FrameSource`).  Unused for 8-bit images and videos.
     """
 
     name: str
@@ -560,8 +655,13 @@ class DatasetMeta:
     extra: Mapping[str, Any] = field(default_factory=dict)
     image_sizes: tuple[tuple[int, int], ...] = ()
     files: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+    bit_depth: int | None = None
 
     def __post_init__(self):
+        if self.bit_depth is not None and (isinstance(self.bit_depth, bool)
+                                           or self.bit_depth not in BIT_DEPTHS):
+            raise DatasetError(f"bit_depth: expected one of {BIT_DEPTHS} or None, "
+                               f"got {self.bit_depth!r}")
         cams = tuple(self.cameras)
         object.__setattr__(self, "cameras", cams)
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -600,6 +700,8 @@ class DatasetMeta:
                            if self.image_sizes else list(self.image_size))
         if not self.files:
             del d["files"]
+        if self.bit_depth is None:
+            del d["bit_depth"]
         d["format"] = "mocaplab-dataset"
         d["version"] = 1
         return d
@@ -700,12 +802,16 @@ class DatasetMeta:
         extra = d.get("extra", {})
         if not isinstance(extra, Mapping):
             raise bad("extra", "an object", extra)
+        bits = d.get("bit_depth")
+        if bits is not None and (isinstance(bits, bool) or bits not in BIT_DEPTHS):
+            raise bad("bit_depth", f"one of {list(BIT_DEPTHS)} (the significant bits of "
+                      "16-bit image files) or null", bits)
         return cls(
             name=name, cameras=tuple(cams), fps=float(fps), frame_count=count,
             image_size=(size[0], size[1]), interlaced=interlaced, parity=parity, first_field=first,
             field_delay=float(delay), bar_length=None if bar is None else float(bar),
             calibration_count=calib, source=src, extra=dict(extra), image_sizes=sizes,
-            files=files)
+            files=files, bit_depth=None if bits is None else int(bits))
 
 
 _META_KEYS = frozenset(f.name for f in fields(DatasetMeta)) | {"format", "version"}
@@ -1046,13 +1152,17 @@ class Dataset(_Base):
         return True
 
     def _open_source(self, kind: str, camera: str) -> FrameSource:
-        return FrameSource(self._camera_source(kind, camera), cache=self.frame_cache)
+        return FrameSource(self._camera_source(kind, camera), cache=self.frame_cache,
+                           bit_depth=self.load_meta().bit_depth)
 
     def _fingerprint(self, kind: str, camera: str) -> list:
-        """Names, sizes and modification times of the files a camera's images come from."""
+        """Names, sizes and modification times of the files a camera's images come from
+        (and ``dataset.json``'s ``bit_depth`` when it is stated: it changes the grey levels)."""
         path = self._camera_source(kind, camera)
         files = _image_files(path) if path.is_dir() else [path]
-        return [str(path)] + [(f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files]
+        bits = self.load_meta().bit_depth
+        return ([str(path)] + ([("bit_depth", bits)] if bits is not None else [])
+                + [(f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files])
 
     def save_frames(self, camera: str, images: np.ndarray, *, kind: str = "frames",
                     start: int = 0) -> None:
@@ -1313,10 +1423,12 @@ class Probe:
     count: int
     fps: float | None            # the video's frame rate, None for images
     codec: str = ""              # the video's FourCC
+    bit_depth: int | None = None  # a folder of 16-bit images: the significant bits found
 
     def describe(self) -> str:
         what = (f"video {self.codec or '?'}, {self.fps:g} fps" if self.kind == "video"
-                else "image folder")
+                else "image folder" + (f", 16-bit files holding {self.bit_depth}-bit values"
+                                       if self.bit_depth else ""))
         return f"{self.path} ({what}): {self.count} frames of {self.size[0]}x{self.size[1]}"
 
 
@@ -1324,7 +1436,8 @@ def probe(path: str | Path) -> Probe:
     """Look into an image folder or video: its size, frame count, rate and codec.
 
     Reads the header of a video (and decodes its first frame), or the first
-    image of a folder.  Raises :class:`~mocaplab.errors.ImageError` for what
+    image of a folder (and of 16-bit images its middle and last, for their
+    bit depth, :class:`FrameSource`).  Raises :class:`~mocaplab.errors.ImageError` for what
     OpenCV cannot read.
     """
     import cv2
@@ -1337,7 +1450,7 @@ def probe(path: str | Path) -> Probe:
             codec = "".join(chr((code >> 8 * k) & 0xFF) for k in range(4)).strip("\0 ")
             first = src[0]
             size = (first.shape[1], first.shape[0])
-        return Probe(Path(path), src.kind, size, len(src), src.fps, codec)
+        return Probe(Path(path), src.kind, size, len(src), src.fps, codec, src.bit_depth)
     finally:
         src.close()
 
@@ -1351,8 +1464,8 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
                    rig: str | Path | None = None, interlaced: int | None = None,
                    first_field: int | None = None, fps: float | None = None,
                    bar_length: float | None = None, focal: float | None = None,
-                   name: str | None = None, copy: bool = False, overwrite: bool = False
-                   ) -> tuple[DatasetMeta, list[str]]:
+                   name: str | None = None, copy: bool = False, overwrite: bool = False,
+                   bit_depth: int | None = None) -> tuple[DatasetMeta, list[str]]:
     """Write ``dataset.json`` for one's own recording by looking into its files.
 
     Parameters
@@ -1389,6 +1502,10 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
         (``dataset.json``'s ``files``), and nothing is copied or linked.
     overwrite : bool
         Replace an existing ``dataset.json`` (and ``rig.json`` with ``rig``).
+    bit_depth : {8, 10, 12, 14, 16}, optional
+        The significant bits of 16-bit image files (``DatasetMeta.bit_depth``);
+        by default found from each folder's first, middle and last images,
+        as the notes say.
 
     Returns
     -------
@@ -1424,6 +1541,9 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
     for opt, v in (("interlaced", interlaced), ("first_field", first_field)):
         if v is not None and (isinstance(v, bool) or v not in (0, 1)):
             raise ConfigError(f"{opt}: expected the field parity 0 or 1, got {v!r}")
+    if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+        raise ConfigError(f"bit_depth: expected one of {BIT_DEPTHS} (the significant bits of "
+                          f"16-bit image files), got {bit_depth!r}")
     if (root / "dataset.json").exists() and not overwrite:
         raise DatasetError(f"{root / 'dataset.json'}: already there (overwrite=True, "
                            "or --overwrite, replaces it)")
@@ -1509,6 +1629,11 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
                     pass
                 files.setdefault(kind, {})[c] = str(ref)
                 notes.append(f"{kind} of {c!r}: referenced where it is ({ref}), not copied")
+    deep = {pr.bit_depth for pr in (*found.values(), *bar.values()) if pr.bit_depth}
+    if deep and bit_depth is None:
+        notes.append(f"16-bit images: read as {'- and '.join(map(str, sorted(deep)))}-bit values "
+                     "(the largest value of each folder's first, middle and last images); "
+                     "give bit_depth (--bit-depth) to state the cameras' depth")
     if len(set(sizes)) > 1:
         notes.append("cameras of different sizes: " + ", ".join(
             f"{c} {w}x{h}" for c, (w, h) in zip(names, sizes, strict=True)))
@@ -1523,7 +1648,8 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
         first_field=first_field or 0, bar_length=None if bar_length is None else float(bar_length),
         calibration_count=bar[names[0]].count if bar else 0,
         source=f"mocaplab new: {len(names)} cameras",
-        extra={} if focal is None else {"focal_guess": float(focal)}, files=files)
+        extra={} if focal is None else {"focal_guess": float(focal)}, files=files,
+        bit_depth=bit_depth)
     Dataset(root).save_meta(meta)
     ds = Dataset(root)
     for kind in ("frames", "calibration") if bar else ("frames",):

@@ -288,3 +288,24 @@ def test_run_calibrates_and_measures_a_dataset_and_reports(small_dataset, tmp_pa
     # a rerun resumes: the saved stages are not computed again
     assert main(["run", str(ds), "--stages", "calibration", "surface", "--quiet"]) == 0
     assert "frame 0:" in capsys.readouterr().out
+
+
+def test_new_dataset_of_12_bit_images(tmp_path, capsys, rng):
+    import cv2
+
+    rec = tmp_path / "rec"
+    for c in ("left", "right"):
+        (rec / c).mkdir(parents=True)
+        for i in range(4):
+            cv2.imwrite(str(rec / c / f"{i:04d}.tif"),
+                        rng.integers(0, 4096, (24, 32)).astype(np.uint16))
+    args = ["new", str(tmp_path / "mine"), "--frames", str(rec / "left"), str(rec / "right"),
+            "--fps", "60"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "left (image folder, 16-bit files holding 12-bit values): 4 frames of 32x24" in out
+    assert "16-bit images: read as 12-bit values" in out and "--bit-depth" in out
+    assert "bit_depth" not in json.loads((tmp_path / "mine" / "dataset.json").read_text())
+    assert main([*args, "--overwrite", "--bit-depth", "14"]) == 0
+    assert "16-bit images: read as" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "mine" / "dataset.json").read_text())["bit_depth"] == 14

@@ -514,3 +514,85 @@ def test_surface_stage_on_cameras_of_different_sizes(tmp_path, small_dataset):
     cloud = Cloud.from_arrays(ds.load_result("surface", "frame000001"))
     right = cloud.xy[2][np.isfinite(cloud.xy[2, :, 0])]
     assert len(right) > 0.5 * n and right[:, 0].max() <= W - 8 - 0.5
+
+
+# -- 16-bit images -------------------------------------------------------------------------
+def _write16(folder, images):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, img in enumerate(images):
+        assert cv2.imwrite(str(folder / f"{i:06d}.png"), img.astype(np.uint16))
+
+
+def _top8(values, bits):
+    """The slow reference: each value's top 8 of ``bits`` bits, by integer division."""
+    return np.array([[min(int(v) // 2 ** (bits - 8), 255) for v in row] for row in values],
+                    np.uint8)
+
+
+@pytest.mark.parametrize("bits", [10, 12, 14, 16])
+def test_16_bit_images_keep_their_top_8_significant_bits(tmp_path, rng, bits):
+    # a camera's 12-bit pixels stored as they come, 0..4095, are 0..15 in their top
+    # 8 of 16 bits: 16 grey levels left of 4096; read at their depth they keep 256
+    imgs = rng.integers(0, 2 ** bits, (3, 6, 7))
+    imgs[1, 0, 0] = 2 ** bits - 1  # the middle image reaches the top of the range
+    imgs[0] //= 3                  # a dark first image: not what decides the depth alone
+    _write16(tmp_path / "cam", imgs)
+    src = FrameSource(tmp_path / "cam", cache=0)
+    got = src.read()
+    assert src.bit_depth == bits
+    for t in range(3):
+        assert np.array_equal(got[t], _top8(imgs[t], bits))
+    assert len(np.unique(got[1])) > 32  # not the 16 levels of reading 12 bits as 16
+    assert np.array_equal(read_frames(tmp_path / "cam", frames=[0]), got[:1])
+    # one image alone is read at its own depth; stated, at the depth given
+    from mocaplab.dataset import read_image
+    assert np.array_equal(read_image(tmp_path / "cam" / "000001.png"), got[1])
+    assert np.array_equal(read_image(tmp_path / "cam" / "000001.png", bit_depth=16),
+                          _top8(imgs[1], 16))
+    if bits < 16:
+        with pytest.raises(ImageError, match=r"000001.png: values up to .* above the "
+                           rf"{bits - 2}-bit range"):
+            read_image(tmp_path / "cam" / "000001.png", bit_depth=bits - 2)
+
+
+def test_a_16_bit_folder_reads_every_frame_at_one_depth(tmp_path, rng):
+    # first, middle and last images decide; a brighter one between is clipped, with a warning
+    imgs = rng.integers(0, 1000, (5, 6, 7))
+    imgs[1, 2, 3] = 4000
+    _write16(tmp_path / "cam", imgs)
+    src = FrameSource(tmp_path / "cam", cache=0)
+    assert np.array_equal(src[3], _top8(imgs[3], 10))  # found from frames 0, 2 and 4
+    assert src.bit_depth == 10
+    with pytest.warns(UserWarning, match=r"000001.png: values up to 4000 lie above the "
+                      "10-bit range .* clipped at 255; state bit_depth"):
+        assert np.array_equal(src[1], _top8(imgs[1], 10))
+    assert src[1][2, 3] == 255
+    # stated in dataset.json: every frame at that depth, a value above it an error
+    ds = Dataset(tmp_path / "d")
+    ds.save_meta(DatasetMeta(name="t", cameras=("cam",), fps=25.0, frame_count=5,
+                             image_size=(7, 6), bit_depth=12))
+    _write16(tmp_path / "d" / "frames" / "cam", imgs)
+    assert json.loads((tmp_path / "d" / "dataset.json").read_text())["bit_depth"] == 12
+    assert Dataset(tmp_path / "d").load_meta().bit_depth == 12
+    assert np.array_equal(ds.load_frames("cam"), np.stack([_top8(x, 12) for x in imgs]))
+    before = ds.input_fingerprint()
+    ds.save_meta(replace(ds.load_meta(), bit_depth=10))
+    ds = Dataset(tmp_path / "d")
+    assert ds.input_fingerprint() != before  # other grey levels: the stages compute again
+    with pytest.raises(ImageError, match=r"frames/cam/000001.png: values up to 4000, above "
+                       r"the 10-bit range \(0..1023\) given by bit_depth"):
+        ds.load_frames("cam")
+    # an 8-bit dataset's dataset.json and fingerprint are as before: no bit_depth field
+    ds2 = Dataset(tmp_path / "d2")
+    fill(ds2, rng)
+    assert "bit_depth" not in json.loads((tmp_path / "d2" / "dataset.json").read_text())
+
+
+@pytest.mark.parametrize("value", [11, 0, True, "12"])
+def test_bit_depth_in_dataset_json_is_checked(tmp_path, rng, value):
+    ds = dataset_with_meta(tmp_path, rng, bit_depth=value)
+    with pytest.raises(DatasetError, match=r"dataset.json: field 'bit_depth': expected one of "
+                       r"\[8, 10, 12, 14, 16\]"):
+        ds.load_meta()
+    with pytest.raises(DatasetError, match="bit_depth: expected one of"):
+        FrameSource(tmp_path, bit_depth=value)
