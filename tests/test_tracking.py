@@ -34,6 +34,7 @@ from mocaplab.tracking.trajectories import (
     FILTER_JUMP,
     FILTER_SPEED,
     FILTER_UNIFORMITY,
+    NOT_STARTED,
     OUTSIDE,
 )
 
@@ -236,6 +237,29 @@ def test_points_that_leave_the_image_are_said_to_have_left_it():
     assert np.mean(tr.status[gone] == OUTSIDE) > 0.9, [STATUS[s] for s in tr.status[gone]]
     stay = ~out.any(0) & (seen[..., 0].max(0) < rig[1].width - 20)
     assert np.mean(tr.status[stay] == OUTSIDE) == 0 and tr.tracked[-1, stay].mean() > 0.9
+
+
+def test_points_without_a_start_are_said_not_to_have_started(plane):
+    # a point needs the template camera and one other at the start; NaN or a position off
+    # the image said "left the image" or "spatial matching failed" before
+    images, rig, xy0, _ = plane
+    xy = xy0.copy()
+    xy[:, 0] = np.nan                 # given in no camera
+    xy[1, 1] = np.nan                 # not in the template camera
+    xy[[0, 2], 2] = np.nan            # in the template camera alone
+    xy[:, 3] = -50.0                  # off every image
+    xy[1, 4] = [1000.0, 20.0]         # off the template camera's image
+    xy[0, 5] = np.nan                 # missing in one search camera: starts from the other
+    xy[2, 6] = [-30.0, 10.0]          # off one search camera's image: starts from the other
+    tr = track(images[:3], rig, xy, template=1, fps=50.0)
+    assert [STATUS[s] for s in tr.status[:5]] == [STATUS[NOT_STARTED]] * 5
+    assert np.all(np.isnan(tr.xyz[:, :5])) and np.all(np.isnan(tr.xy[:, :, :5]))
+    assert tr.tracked[-1, 5:7].all() and np.all(tr.status[5:7] == 0)
+    assert np.isnan(tr.xy[0, 0, 5, 0]) and np.isnan(tr.xy[0, 2, 6, 0])
+    assert tr.tracked[-1, 7:].mean() > 0.9  # the others as ever
+    # and the filters leave such points as they are
+    kept, _ = filter_trajectories(tr)
+    assert np.all(kept.status[:5] == NOT_STARTED)
 
 
 def test_track_results_do_not_depend_on_chunks_or_executor(plane):

@@ -25,6 +25,7 @@ from ..geometry import intersect
 from ..images import foreground_mask, median_background, subtract_background
 from ..surface import SurfaceConfig, auto_seeds, measure
 from ..tracking import TrackingConfig, Trajectories, filter_trajectories, track
+from ..tracking.trajectories import FILTERED
 from .data import default_dataset, processed_view
 from .figures import Figure
 from .memory import PeakMemory
@@ -139,7 +140,7 @@ def _scores(traj: Trajectories, gt: _Truth) -> dict:
     e = err_kept[np.isfinite(err_kept)]
     false_before = _false(err) & started
     good = started & ~false_before
-    removed_good = good & (kept.status >= 7)
+    removed_good = good & np.isin(kept.status, FILTERED)
     # predicted against empirical 3-D error, over the kept positions
     sig = np.sqrt(np.trace(kept.cov, axis1=-2, axis2=-1))
     fin = np.isfinite(err_kept) & np.isfinite(sig)

@@ -90,6 +90,7 @@ from .search import ncc_search
 from .trajectories import (
     DISAGREE,
     NO_CORRELATION,
+    NOT_STARTED,
     OUTSIDE,
     RESIDUAL,
     SPATIAL,
@@ -620,18 +621,25 @@ class _Chunk:
         self.first = frame
         obs = xy0.copy()
         cov = np.zeros((self.C, self.N, 2, 2))
-        ok_all = np.all(np.isfinite(xy0[self.tpl]), axis=1)
+        # a point starts where the template camera and at least one other see it: a
+        # position given (not NaN) within the camera's image; else NOT_STARTED
+        given = np.stack([np.all(np.isfinite(xy0[c]), axis=1)
+                          & np.all((xy0[c] >= -0.5)
+                                   & (xy0[c] <= [self.rig[c].width - 0.5,
+                                                 self.rig[c].height - 0.5]), axis=1)
+                          for c in range(self.C)])
+        ok_all = given[self.tpl] & np.delete(given, self.tpl, axis=0).any(axis=0)
         for s in range(self.C):
             if s == self.tpl:
                 continue
-            sel = ok_all & np.all(np.isfinite(xy0[s]), axis=1)
+            sel = ok_all & given[s]
             r = self._spatial(frame, s, xy0[self.tpl], xy0[s], sel,
                               round_trip=self.cfg.model_error)
             good = r[2]
             obs[s, ~good] = np.nan
             cov[s, good] = r[1][good]
         self._intersect(0, obs, cov, ok_all)
-        self.status[self.alive & ~ok_all] = OUTSIDE
+        self.status[self.alive & ~ok_all] = NOT_STARTED
         self.alive &= ok_all & np.isfinite(self.xyz[0, :, 0])
 
     def _spatial(self, frame: _Frame, s: int, txy: np.ndarray, start: np.ndarray,

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import DatasetError, ShapeError, check_array
 
-__all__ = ["STATUS", "TRACKED", "Trajectories", "finite_differences"]
+__all__ = ["FILTERED", "STATUS", "TRACKED", "Trajectories", "finite_differences"]
 
 #: Why a trajectory ended (``Trajectories.status``); 0: tracked to the last frame.
 STATUS = (
@@ -37,10 +37,14 @@ STATUS = (
     "filtered: born off its neighbours",
     "filtered: a step off its neighbours' step",
     "filtered: drifted from its neighbours",
+    "not started: no position in the template camera's image and another's",
 )
 (TRACKED, NO_CORRELATION, TEMPORAL, SPATIAL, DISAGREE, OUTSIDE, RESIDUAL,
  FILTER_SPEED, FILTER_ACCELERATION, FILTER_UNIFORMITY, FILTER_BORN,
- FILTER_JUMP, FILTER_DRIFT) = range(len(STATUS))
+ FILTER_JUMP, FILTER_DRIFT, NOT_STARTED) = range(len(STATUS))
+#: The statuses the false-trajectory filters give (:func:`~mocaplab.tracking.filter_trajectories`).
+FILTERED = (FILTER_SPEED, FILTER_ACCELERATION, FILTER_UNIFORMITY, FILTER_BORN, FILTER_JUMP,
+            FILTER_DRIFT)
 
 
 def finite_differences(xyz, cov, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
