@@ -476,6 +476,53 @@ def _tracking_result(dataset: Dataset, name: str, key: str) -> Trajectories:
     return Trajectories.from_arrays(arrays)
 
 
+class _Checkpoint:
+    """The finished chunks of one tracking run, kept in ``results/tracking/chunks/`` as they
+    are taken, so that a run stopped mid-way (Ctrl-C, a lost worker, a machine shut down)
+    resumes from them: :func:`mocaplab.tracking.track`'s ``checkpoint``.  A chunk file
+    carries the run's key; one of another run is computed again, and a ``force``d run
+    (``resume=False``) computes every chunk."""
+
+    folder = "results/tracking/chunks"
+
+    def __init__(self, dataset, key: str, *, resume: bool = True):
+        self.dataset, self.key, self.resume = dataset, key, resume
+        self.resumed, self.names = 0, set()
+
+    def load(self, name: str) -> Trajectories | None:
+        rel = f"{self.folder}/{name}"
+        if not self.resume or not self.dataset.has_arrays(rel):
+            return None
+        try:
+            arrays = self.dataset.load_arrays(rel)
+            if str(arrays.pop("key", "")) != self.key:
+                return None
+            traj = Trajectories.from_arrays(arrays)
+        except (DatasetError, KeyError, ValueError):  # cut short or of another version
+            return None
+        self.names.add(name)
+        self.resumed += 1
+        return traj
+
+    def save(self, name: str, traj: Trajectories) -> None:
+        self.dataset.save_arrays(f"{self.folder}/{name}", {**traj.to_arrays(),
+                                                          "key": np.array(self.key)})
+        self.names.add(name)
+
+    def clear(self) -> None:
+        """The run's results are saved: its chunks, and those runs stopped before it left
+        (``chunk-*.npz``, the tracking stage's own), are removed."""
+        for name in self.names:
+            self.dataset.remove_arrays(f"{self.folder}/{name}")
+        if isinstance(self.dataset, Dataset):
+            folder = self.dataset.root / self.folder
+            if folder.is_dir():
+                for f in folder.glob("chunk-*.npz"):
+                    f.unlink(missing_ok=True)
+                if not any(folder.iterdir()):
+                    folder.rmdir()
+
+
 def tracking_warnings(traj: Trajectories, n_start: int) -> list[str]:
     """Why a tracking result is poor, in words (empty list: nothing to say)."""
     out = []
@@ -578,8 +625,9 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
             dataset.background(c)
     # the chunks' trajectories come back through the dataset, not the executor's wire
     executor = results_in(dataset, executor, "results/tracking/tasks", Trajectories)
+    checkpoint = _Checkpoint(dataset, key, resume=not config.force)
     run = dict(template=tpl, stop=stop, fps=meta.fps, config=config.tracking, masks=masks,
-               executor=executor, progress=progress)
+               executor=executor, progress=progress, checkpoint=checkpoint)
     stored: list[str] = []  # the surface maps this run writes for its tasks, removed at its end
 
     def surfaces(points: np.ndarray, k: int):
@@ -650,11 +698,14 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
     kept, filt = filter_trajectories(traj, config.filters)
     dataset.save_result("tracking", "trajectories", {**traj.to_arrays(), "key": np.array(key)})
     dataset.save_result("tracking", "filtered", {**kept.to_arrays(), "key": np.array(key)})
+    checkpoint.clear()
     exports, export_warnings = tracking_exports(dataset, kept, trc=config.trc, c3d=config.c3d)
     ended = np.bincount(traj.status, minlength=len(STATUS))
     report = {"stage": "tracking", "key": key, "points": len(traj), "start_points": len(cloud),
               "frames": [config.start, stop],
               "seconds": seconds,
+              # chunks of points taken from a run of this key stopped before its end
+              "resumed_chunks": checkpoint.resumed,
               "survival": [round(float(x), 4) for x in traj.survival()],
               "survival_filtered": [round(float(x), 4) for x in kept.survival()],
               "ended": {STATUS[i]: int(n) for i, n in enumerate(ended) if n},

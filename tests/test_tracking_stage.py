@@ -455,3 +455,93 @@ def test_a_run_stopped_before_its_report_leaves_no_results_that_pass_for_the_run
     got = twin.load_result("tracking", "filtered")
     assert got["xyz"].shape == want["xyz"].shape
     assert np.array_equal(got["xyz"], want["xyz"], equal_nan=True)
+
+
+def test_a_tracking_run_stopped_mid_way_resumes_from_its_finished_chunks(small_dataset,
+                                                                          monkeypatch):
+    import mocaplab.tracking.tracker as tracker
+    from mocaplab.tracking import FilterConfig, TrackingConfig
+
+    twin = MemoryDataset.from_dataset(small_dataset)
+    twin.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(twin, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    cfg = TrackingStageConfig(stop=4, new_every=2, trc=False, c3d=False,
+                              matching=half_size_config(),
+                              tracking=TrackingConfig(chunk=250, min_calibration=50))
+    chunk = tracker._track_chunk
+    calls, stop_at = [], [None]
+
+    def counted(*args):
+        calls.append(args[2].shape[1])
+        if len(calls) == stop_at[0]:
+            raise KeyboardInterrupt  # Ctrl-C in the middle of a chunk
+        return chunk(*args)
+
+    def chunks_kept():
+        return [p for p in twin._arrays if p.startswith("results/tracking/chunks/")]
+
+    def run(config, stop=None):
+        calls.clear()
+        stop_at[0] = stop
+        twin._json.pop("results/reports/tracking.json", None)  # no run of it has ended
+        if stop is None:
+            return run_tracking(twin, config)
+        with pytest.raises(KeyboardInterrupt):
+            run_tracking(twin, config)
+        return None
+
+    monkeypatch.setattr(tracker, "_track_chunk", counted)
+    whole = run(cfg)
+    n = len(calls)
+    want = {k: twin.load_result("tracking", k) for k in ("trajectories", "filtered")}
+    assert whole["resumed_chunks"] == 0 and n >= 4  # the first frame's chunks, the new points'
+    assert chunks_kept() == []  # a run that ends removes its chunks
+    run(cfg, stop=3)
+    assert len(chunks_kept()) == 2  # the two chunks finished before it
+    again = run(cfg)
+    # only the chunks not finished are tracked again, and the result is the whole run's
+    assert again["resumed_chunks"] == 2 and len(calls) == n - 2
+    for name, arrays in want.items():
+        got = twin.load_result("tracking", name)
+        for k in ("xyz", "cov", "xy", "sigma0", "status"):
+            assert np.array_equal(got[k], arrays[k], equal_nan=True), (name, k)
+    assert again["survival"] == whole["survival"] and again["ended"] == whole["ended"]
+    assert chunks_kept() == []
+    # chunks of another run (other filters: the same chunks, another key) are not taken
+    run(replace(cfg, filters=FilterConfig(max_speed=9.0)), stop=3)
+    assert len(chunks_kept()) == 2
+    assert run(cfg)["resumed_chunks"] == 0 and len(calls) == n
+    # and a forced run computes every chunk
+    run(cfg, stop=3)
+    assert run(replace(cfg, force=True))["resumed_chunks"] == 0 and len(calls) == n
+    assert chunks_kept() == []
+
+
+def test_tracking_checkpoint_of_a_folder_dataset_keeps_its_chunks_and_only_removes_them(
+        tmp_path):
+    from mocaplab.dataset import Dataset
+    from mocaplab.stages import _Checkpoint
+
+    ds = Dataset(tmp_path / "d")
+    rng = np.random.default_rng(0)
+    T, N, C = 3, 4, 2
+    traj = Trajectories(rng.normal(size=(T, N, 3)), np.tile(np.eye(3), (T, N, 1, 1)),
+                        rng.normal(size=(T, C, N, 2)), np.ones((T, N)), np.zeros(N, np.int64),
+                        np.arange(T), 25.0, 0, ("a", "b"))
+    a = _Checkpoint(ds, "key-a")
+    a.save("chunk-000000-x", traj)
+    assert a.load("chunk-000000-y") is None
+    back = _Checkpoint(ds, "key-a").load("chunk-000000-x")
+    assert np.array_equal(back.xyz, traj.xyz) and np.array_equal(back.xy, traj.xy)
+    assert _Checkpoint(ds, "key-b").load("chunk-000000-x") is None  # another run's
+    assert _Checkpoint(ds, "key-a", resume=False).load("chunk-000000-x") is None
+    folder = tmp_path / "d" / "results" / "tracking" / "chunks"
+    (folder / "chunk-000000-x.npz").with_name("chunk-000002-z.npz").write_bytes(b"cut sh")
+    assert _Checkpoint(ds, "key-a").load("chunk-000002-z") is None  # unreadable: again
+    mine = folder / "notes.txt"
+    mine.write_text("kept")
+    _Checkpoint(ds, "key-b").clear()
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+    mine.unlink()
+    _Checkpoint(ds, "key-a").clear()
+    assert not folder.exists()

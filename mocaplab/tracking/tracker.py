@@ -74,8 +74,9 @@ frames per camera and the first frame (for the anchored matches).
 
 from __future__ import annotations
 
+import hashlib
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -1374,9 +1375,28 @@ def _track_chunk(frames, rig: Rig, xy0: np.ndarray, template: int, rows: np.ndar
     return ch.result(rows, tuple(rig.names))
 
 
+def _chunk_names(xy: np.ndarray, chunks: list, rows: np.ndarray, template: int, fps: float,
+                 config: TrackingConfig, surfaces, masked: bool) -> list[str]:
+    """The chunks' names in a checkpoint: digests of what their trajectories depend on
+    within one run (see :func:`track`'s ``checkpoint``)."""
+    run = hashlib.sha256()
+    run.update(np.ascontiguousarray(rows, np.int64).tobytes())
+    run.update(repr((template, fps, asdict(config), masked)).encode())
+    if surfaces is not None:
+        for a in (surfaces.labels, surfaces.depth):
+            run.update(np.ascontiguousarray(a).tobytes())
+    names = []
+    for idx in chunks:
+        h = run.copy()
+        h.update(np.ascontiguousarray(xy[:, idx], np.float64).tobytes())
+        names.append(f"chunk-{int(rows[0]):06d}-{h.hexdigest()[:24]}")
+    return names
+
+
 def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | None = None,
           fps: float = 25.0, config: TrackingConfig = TrackingConfig(), masks=None,
-          surface=None, executor=None, progress: bool = False) -> Trajectories:
+          surface=None, executor=None, progress: bool = False,
+          checkpoint=None) -> Trajectories:
     """Track N surface points through the frames ``start .. stop - 1``.
 
     Parameters
@@ -1420,6 +1440,15 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         ``Client``); serial without one.  Results do not depend on it.
     progress : bool
         A progress bar over the frames of every chunk.
+    checkpoint : object, optional
+        Where finished chunks are kept, so that a run stopped mid-way resumes
+        from them: ``checkpoint.load(name)`` gives a chunk's trajectories
+        saved before (or None) and ``checkpoint.save(name, trajectories)``
+        keeps one as soon as it is taken.  ``name`` is a digest of what the
+        chunk's result depends on here (its points, frames, template, rate,
+        config, surface maps, whether there are masks); the frames, rig and
+        masks themselves are the store's to tell apart, e.g. by a key of the
+        whole run (as ``run_tracking`` does).  Results do not depend on it.
 
     Returns
     -------
@@ -1489,22 +1518,37 @@ def track(frames, rig: Rig, xy, *, template: int, start: int = 0, stop: int | No
         chunks[-2:] = [np.concatenate(chunks[-2:])]
     total = len(chunks) * (len(rows) - 1)
     bar = progress_bar(total=total, desc="tracking", disable=not progress)
+    parts: list[Trajectories | None] = [None] * len(chunks)
+    names = [None] * len(chunks)
+    if checkpoint is not None:
+        names = _chunk_names(xy, chunks, rows, int(template), float(fps), config, surfaces,
+                             masks is not None)
+        for i, (idx, name) in enumerate(zip(chunks, names, strict=True)):
+            kept = checkpoint.load(name)
+            if kept is not None and kept.xyz.shape[:2] == (len(rows), len(idx)):
+                parts[i] = kept
+                bar.update(len(rows) - 1)
+    todo = [i for i, part in enumerate(parts) if part is None]
     futures = []
     try:
         if executor is None:
-            parts = [_track_chunk(frames, rig, xy[:, idx], int(template), rows, float(fps),
-                                  config, bar, masks, windows(idx))
-                     for idx in chunks]
+            for i in todo:
+                parts[i] = _track_chunk(frames, rig, xy[:, chunks[i]], int(template), rows,
+                                        float(fps), config, bar, masks, windows(chunks[i]))
+                if checkpoint is not None:
+                    checkpoint.save(names[i], parts[i])
         else:
-            futures = [executor.submit(_track_chunk, frames, rig, xy[:, idx], int(template),
-                                       rows, float(fps), config, None, masks, windows(idx))
-                       for idx in chunks]
-            parts = []
-            for f in futures:
-                parts.append(f.result())
+            futures = [executor.submit(_track_chunk, frames, rig, xy[:, chunks[i]],
+                                       int(template), rows, float(fps), config, None, masks,
+                                       windows(chunks[i]))
+                       for i in todo]
+            for i, f in zip(todo, futures, strict=True):  # in order: taken and kept one by one
+                parts[i] = f.result()
+                if checkpoint is not None:
+                    checkpoint.save(names[i], parts[i])
                 bar.update(len(rows) - 1)
     except BaseException:   # a chunk failed or the run was interrupted: nothing left behind
-        abandon(futures)
+        abandon(futures)    # but the chunks kept in the checkpoint
         raise
     finally:
         bar.close()
