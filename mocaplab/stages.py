@@ -616,6 +616,10 @@ def run_tracking(dataset: Dataset, config: TrackingStageConfig = TrackingStageCo
         raise ConfigError(f"{config.keypoints}: frame {keypoints[0]}: expected one of the tracked "
                           f"frames {config.start}..{stop - 2} (the key points are tracked from it "
                           "to the next)")
+    # every camera's last frame read before the tracking: a video whose header overstates
+    # its length (or a cut last image) would otherwise end the run there, every chunk with it
+    for c in meta.cameras:
+        dataset.frame(c, stop - 1)
     t0 = time.perf_counter()
     tpl = default_template(len(rig))
     masks = (None if config.mask_threshold is None

@@ -545,3 +545,26 @@ def test_tracking_checkpoint_of_a_folder_dataset_keeps_its_chunks_and_only_remov
     mine.unlink()
     _Checkpoint(ds, "key-a").clear()
     assert not folder.exists()
+
+
+def test_a_last_frame_that_does_not_read_is_said_before_the_tracking(small_dataset, tmp_path,
+                                                                     monkeypatch):
+    import shutil
+
+    import mocaplab.tracking.tracker as tracker
+    from mocaplab.dataset import Dataset
+    from mocaplab.errors import ImageError
+
+    root = tmp_path / "ds"
+    shutil.copytree(small_dataset.root, root, ignore=shutil.ignore_patterns("results"))
+    ds = Dataset(root)
+    ds.save_rig(StudioTruth.load(small_dataset).rig)
+    run_surface(ds, SurfaceStageConfig(frames=(0,), matching=half_size_config()))
+    cam = ds.load_meta().cameras[2]
+    last = sorted((root / "frames" / cam).iterdir())[-1]
+    last.write_bytes(last.read_bytes()[:100])  # a copy cut short
+    calls = []
+    monkeypatch.setattr(tracker, "_track_chunk", lambda *a: calls.append(1))
+    with pytest.raises(ImageError, match=rf"frames/{cam}/{last.name}: not a readable image"):
+        run_tracking(ds, TrackingStageConfig(trc=False, c3d=False))
+    assert calls == []  # said before any point was tracked
