@@ -152,6 +152,11 @@ BIT_DEPTHS = (8, 10, 12, 14, 16)
 """The significant bits a 16-bit image file may hold (its values in ``0 .. 2**bits - 1``)."""
 
 
+def _is_bit_depth(value) -> bool:
+    """Whether ``value`` is None (not stated) or one of :data:`BIT_DEPTHS`."""
+    return value is None or (not isinstance(value, bool) and value in BIT_DEPTHS)
+
+
 def _decode_raw(path: Path) -> np.ndarray:
     """An image file's pixels as stored (8 or 16 bits, grey or colour)."""
     import cv2
@@ -211,7 +216,7 @@ def read_image(path: str | Path, *, bit_depth: int | None = None) -> np.ndarray:
     from .images import to_grey
 
     path = Path(path)
-    if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+    if not _is_bit_depth(bit_depth):
         raise ImageError(f"bit_depth: expected one of {BIT_DEPTHS}, got {bit_depth!r}")
     img = _decode_raw(path)
     if img.dtype == np.uint16:
@@ -299,7 +304,7 @@ class FrameSource:
 
         if isinstance(cache, bool) or not isinstance(cache, int) or cache < 0:
             raise DatasetError(f"cache: expected a whole number of frames >= 0, got {cache!r}")
-        if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+        if not _is_bit_depth(bit_depth):
             raise DatasetError(f"bit_depth: expected one of {BIT_DEPTHS} or None, "
                                f"got {bit_depth!r}")
         self._bits, self._bits_stated, self._clipped = bit_depth, bit_depth is not None, False
@@ -658,8 +663,7 @@ class DatasetMeta:
     bit_depth: int | None = None
 
     def __post_init__(self):
-        if self.bit_depth is not None and (isinstance(self.bit_depth, bool)
-                                           or self.bit_depth not in BIT_DEPTHS):
+        if not _is_bit_depth(self.bit_depth):
             raise DatasetError(f"bit_depth: expected one of {BIT_DEPTHS} or None, "
                                f"got {self.bit_depth!r}")
         cams = tuple(self.cameras)
@@ -803,7 +807,7 @@ class DatasetMeta:
         if not isinstance(extra, Mapping):
             raise bad("extra", "an object", extra)
         bits = d.get("bit_depth")
-        if bits is not None and (isinstance(bits, bool) or bits not in BIT_DEPTHS):
+        if not _is_bit_depth(bits):
             raise bad("bit_depth", f"one of {list(BIT_DEPTHS)} (the significant bits of "
                       "16-bit image files) or null", bits)
         return cls(
@@ -1541,7 +1545,7 @@ def create_dataset(root: str | Path, frames: Sequence[str | Path], *,
     for opt, v in (("interlaced", interlaced), ("first_field", first_field)):
         if v is not None and (isinstance(v, bool) or v not in (0, 1)):
             raise ConfigError(f"{opt}: expected the field parity 0 or 1, got {v!r}")
-    if bit_depth is not None and (isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS):
+    if not _is_bit_depth(bit_depth):
         raise ConfigError(f"bit_depth: expected one of {BIT_DEPTHS} (the significant bits of "
                           f"16-bit image files), got {bit_depth!r}")
     if (root / "dataset.json").exists() and not overwrite:

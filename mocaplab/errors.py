@@ -5,7 +5,8 @@ module (and only these are raised for bad input), and its message says where
 the problem is (file, field or argument), what was expected and what came.
 Failures of *estimation* are not errors: they are results (``success=False``
 and a reason code per point).
-:func:`check_array` is the one check of array arguments at public entries.
+:func:`check_array` is the one check of array arguments at public entries;
+:func:`check_fields` the one check of a config's flags and nested configs.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ __all__ = [
     "RigFileError",
     "ShapeError",
     "check_array",
+    "check_fields",
 ]
 
 
@@ -120,3 +122,21 @@ def check_array(name: str, value, shape: tuple, *, dtype=np.float64, finite: boo
         bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
         raise ShapeError(f"{name}: expected finite numbers, got {bad} NaN or infinite value(s)")
     return a
+
+
+def check_fields(config, kind: type, names) -> None:
+    """A :class:`ConfigError` naming ``Config.field`` for the first of the fields ``names`` of
+    ``config`` that is not a ``kind``: a flag (``bool``: ``True`` or ``False``, not a string
+    such as ``'no'``, which would turn the option on) or a nested config's class."""
+    for name in names:
+        value = getattr(config, name)
+        if not isinstance(value, kind):
+            what = "True or False" if kind is bool else f"{_article(kind.__name__)} {kind.__name__}"
+            raise ConfigError(f"{type(config).__name__}.{name}: expected {what}, got {value!r}")
+
+
+def _article(word: str) -> str:
+    """'a' or 'an' before a class name: 'an' before a vowel, or before a leading initialism
+    spelled out from a vowel sound ('an LSMConfig', 'a SurfaceConfig')."""
+    spelled = len(word) > 1 and word[:2].isupper()
+    return "an" if word[0] in "AEIOU" or (spelled and word[0] in "FHLMNRSX") else "a"

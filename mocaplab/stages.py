@@ -24,7 +24,7 @@ from .calibration import CalibrationConfig, TargetConfig, calibrate_bar
 from .camera import default_template
 from .dataset import Dataset
 from .engine import map_tasks, results_in
-from .errors import ConfigError, DatasetError, MocaplabError
+from .errors import ConfigError, DatasetError, MocaplabError, check_fields
 from .export import cloud_ply_bytes
 from .fitting.sequence import SequenceConfig
 from .rigfile import rig_to_dict
@@ -330,9 +330,7 @@ class TrackingStageConfig:
                 object.__setattr__(self, name, int(getattr(self, name)))
         for name, kind in (("tracking", TrackingConfig), ("filters", FilterConfig),
                            ("matching", SurfaceConfig)):
-            if not isinstance(getattr(self, name), kind):
-                raise ConfigError(f"TrackingStageConfig.{name}: expected a {kind.__name__}, got "
-                                  f"{getattr(self, name)!r}")
+            check_fields(self, kind, (name,))
         m = self.mask_threshold
         if m is not None and (isinstance(m, bool) or not isinstance(m, int | float | np.number)
                               or not math.isfinite(m) or m < 0):
@@ -342,10 +340,7 @@ class TrackingStageConfig:
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"TrackingStageConfig.{name}: expected a file name in the "
                                   f"dataset, got {getattr(self, name)!r}")
-        for name in ("trc", "c3d", "force"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"TrackingStageConfig.{name}: expected True or False, got "
-                                  f"{getattr(self, name)!r}")
+        check_fields(self, bool, ("trc", "c3d", "force"))
 
 
 class DatasetFrames:

@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, check_fields
 from .trajectories import (
     FILTER_ACCELERATION,
     FILTER_BORN,
@@ -110,10 +110,7 @@ class FilterConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"FilterConfig.{name}: expected an integer >= {lo}, got {v!r}")
-        for name in ("uniformity", "born", "jump", "drift"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"FilterConfig.{name}: expected True or False, got "
-                                  f"{getattr(self, name)!r}")
+        check_fields(self, bool, ("uniformity", "born", "jump", "drift"))
 
 
 @dataclass(frozen=True)

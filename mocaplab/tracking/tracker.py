@@ -83,7 +83,7 @@ import numpy as np
 
 from ..camera import Rig
 from ..engine import abandon
-from ..errors import ConfigError, DatasetError, ShapeError, check_array
+from ..errors import ConfigError, DatasetError, ShapeError, check_array, check_fields
 from ..geometry import epipolar_tangents, intersect
 from ..lsm import LSMConfig, match, prefilter
 from ..progress import progress_bar
@@ -252,15 +252,9 @@ class TrackingConfig:
         if self.carry not in ("rigid", "step"):
             raise ConfigError(f"TrackingConfig.carry: expected 'rigid' or 'step', got "
                               f"{self.carry!r}")
-        for name in ("resume_rays", "retry_tracked", "agreement_calibrated", "epipolar", "anchor",
-                     "model_error", "own_surface"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"TrackingConfig.{name}: expected True or False, got "
-                                  f"{getattr(self, name)!r}")
-        for name in ("temporal", "check", "spatial"):
-            if not isinstance(getattr(self, name), LSMConfig):
-                raise ConfigError(f"TrackingConfig.{name}: expected an LSMConfig, got "
-                                  f"{getattr(self, name)!r}")
+        check_fields(self, bool, ("resume_rays", "retry_tracked", "agreement_calibrated",
+                                  "epipolar", "anchor", "model_error", "own_surface"))
+        check_fields(self, LSMConfig, ("temporal", "check", "spatial"))
         if self.resume_neighbours > self.neighbours:
             raise ConfigError(f"TrackingConfig.resume_neighbours: expected at most neighbours "
                               f"({self.neighbours}), got {self.resume_neighbours!r}")
